@@ -1,0 +1,174 @@
+"""TTF configuration: one validated dataclass, named presets, and the `preset:key=value` syntax."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+MODES = ("hybrid", "pixel", "attention")
+ATTENTION_SOURCES = ("text", "action")
+PIXEL_SPACES = ("normalized", "rgb")
+
+
+@dataclass(frozen=True)
+class TTFConfig:
+    """Temporal Token Fusion settings.
+
+    mode: which detectors mark a patch for recomputation. ``hybrid`` = pixel OR attention (the paper's
+        method), ``pixel`` and ``attention`` are the ablations of the paper's Table 4.
+    keyframe: K. Every K-th policy query of an episode (step 0, K, 2K, ...) recomputes every patch.
+    topk: k. The k patches with the highest attention relevance are always recomputed.
+    tau: pixel threshold; a patch changed when its mean |delta gray| is strictly greater than tau. Units
+        follow ``pixel_space``: with ``normalized`` tau is in units of each tower's normalised input
+        (SigLIP: (x - 0.5) / 0.5, so tau 0.03 = 0.015 in [0, 1] pixel units; DINO: ImageNet std ~0.226, so
+        tau 0.03 = ~0.0068), with ``rgb`` tau is in [0, 1] pixel units.
+    attention_source: ``text`` averages the rows of every prompt position after the vision tokens;
+        ``action`` uses the single row of the last prefill position, the query whose output is the first
+        action token (the reference's action mode reads a row beyond the sequence and is broken).
+    attention_layer: 0-based decoder layer whose prefill attention probabilities are read.
+    max_text_rows: cap on the text rows averaged (the reference reads at most 35); None = all.
+    pixel_space: ``normalized`` = the reference: one mask per vision tower, computed on that tower's
+        normalised model input; ``rgb`` = the paper's equations literally: one mask per patch on the
+        [0, 1] RGB image, shared by all towers.
+    num_patches: N, patches per image (16 x 16 = 256 for 224 px and 14 px patches).
+    patch_size: pixels per patch side for the pixel detector.
+    """
+
+    mode: str = "hybrid"
+    keyframe: int = 3
+    topk: int = 70
+    tau: float = 0.03
+    attention_source: str = "text"
+    attention_layer: int = 15
+    max_text_rows: int | None = 35
+    pixel_space: str = "normalized"
+    num_patches: int = 256
+    patch_size: int = 14
+
+    def __post_init__(self) -> None:
+        def fail(message: str) -> None:
+            raise ValueError(f"invalid TTF config: {message}")
+
+        if self.mode not in MODES:
+            fail(f"mode {self.mode!r} is unknown; accepted: {', '.join(MODES)}")
+        if self.attention_source not in ATTENTION_SOURCES:
+            fail(f"attention_source {self.attention_source!r} is unknown; accepted: {', '.join(ATTENTION_SOURCES)}")
+        if self.pixel_space not in PIXEL_SPACES:
+            fail(f"pixel_space {self.pixel_space!r} is unknown; accepted: {', '.join(PIXEL_SPACES)}")
+        if not _is_int(self.keyframe) or self.keyframe < 1:
+            fail(f"keyframe (K) must be an integer >= 1, got {self.keyframe!r}")
+        if not _is_int(self.num_patches) or self.num_patches < 1:
+            fail(f"num_patches must be an integer >= 1, got {self.num_patches!r}")
+        if not _is_int(self.topk) or not 0 <= self.topk <= self.num_patches:
+            fail(f"topk (k) must be an integer in [0, num_patches={self.num_patches}], got {self.topk!r}")
+        if isinstance(self.tau, bool) or not isinstance(self.tau, (int, float)) or not self.tau >= 0:
+            fail(f"tau must be a number >= 0, got {self.tau!r}")
+        if not _is_int(self.attention_layer) or self.attention_layer < 0:
+            fail(f"attention_layer must be an integer >= 0, got {self.attention_layer!r}")
+        if self.max_text_rows is not None and (not _is_int(self.max_text_rows) or self.max_text_rows < 1):
+            fail(f"max_text_rows must be None or an integer >= 1, got {self.max_text_rows!r}")
+        if not _is_int(self.patch_size) or self.patch_size < 1:
+            fail(f"patch_size must be an integer >= 1, got {self.patch_size!r}")
+
+    @property
+    def uses_pixels(self) -> bool:
+        return self.mode in ("hybrid", "pixel")
+
+    @property
+    def uses_attention(self) -> bool:
+        return self.mode in ("hybrid", "attention")
+
+    def replace(self, **changes) -> "TTFConfig":
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def _is_int(value) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+_LIBERO = TTFConfig()
+
+PRESETS: dict[str, TTFConfig] = {
+    # The paper's LIBERO / SimplerEnv setting, with the reference's per-tower masks.
+    "libero": _LIBERO,
+    # The paper's Franka setting.
+    "real-robot": _LIBERO.replace(tau=0.01, topk=100),
+    "pixel-only": _LIBERO.replace(mode="pixel"),
+    "attention-only": _LIBERO.replace(mode="attention"),
+    # The paper's equations read literally: one mask per patch on the [0, 1] RGB image.
+    "paper-literal": _LIBERO.replace(pixel_space="rgb"),
+}
+
+# Short names accepted in overrides, e.g. `libero:K=5,k=100`.
+_ALIASES = {"K": "keyframe", "k": "topk", "layer": "attention_layer", "attention": "attention_source"}
+OFF = "off"
+
+
+def preset(name: str) -> TTFConfig:
+    try:
+        return PRESETS[name]
+    except KeyError:
+        raise ValueError(f"unknown TTF preset {name!r}; accepted: {', '.join(PRESETS)} (or 'off')") from None
+
+
+def parse_ttf(spec: str) -> TTFConfig | None:
+    """Parse `off`, a preset name, or `preset:key=value,...` (e.g. `libero:keyframe=5,topk=100`)."""
+    spec = spec.strip()
+    if spec == OFF:
+        return None
+    name, _, overrides = spec.partition(":")
+    config = preset(name.strip())
+    if not overrides.strip():
+        return config
+    fields = {f.name: f for f in dataclasses.fields(TTFConfig)}
+    changes = {}
+    for item in overrides.split(","):
+        key, sep, raw = item.partition("=")
+        key = _ALIASES.get(key.strip(), key.strip())
+        if not sep or key not in fields:
+            raise ValueError(
+                f"bad TTF override {item.strip()!r} in {spec!r}; write key=value with key one of: "
+                f"{', '.join(fields)} (aliases: {', '.join(f'{a}={b}' for a, b in _ALIASES.items())})"
+            )
+        changes[key] = _parse_value(key, raw.strip(), getattr(config, key))
+    return config.replace(**changes)
+
+
+def _parse_value(key: str, raw: str, current):
+    if key == "max_text_rows" and raw.lower() in ("none", "all"):
+        return None
+    if isinstance(current, bool):
+        return raw.lower() in ("1", "true", "yes")
+    if isinstance(current, int) or key == "max_text_rows":
+        try:
+            return int(raw)
+        except ValueError:
+            raise ValueError(f"TTF override {key}={raw!r}: expected an integer") from None
+    if isinstance(current, float):
+        try:
+            return float(raw)
+        except ValueError:
+            raise ValueError(f"TTF override {key}={raw!r}: expected a number") from None
+    return raw
+
+
+def parse_ttf_list(spec: str) -> list[tuple[str, TTFConfig | None]]:
+    """Parse a comma-separated list of settings, where each preset may carry `:overrides`.
+
+    `off,libero,libero:keyframe=5,topk=100,pixel-only` -> four settings; a bare `key=value` item continues
+    the overrides of the setting before it.
+    """
+    settings: list[str] = []
+    for item in (part.strip() for part in spec.split(",")):
+        if not item:
+            continue
+        if "=" in item and ":" not in item and settings:
+            settings[-1] += "," + item
+        else:
+            settings.append(item)
+    if not settings:
+        raise ValueError("no TTF setting given; accepted: off, a preset name, or preset:key=value")
+    return [(label, parse_ttf(label)) for label in settings]

@@ -1,0 +1,194 @@
+"""Per-episode TTF state: cached tokens, pixels and attention, the step counter, and statistics.
+
+One `TemporalFusion` object is one episode stream (one robot, one session). Models receive it as an
+argument and stay stateless; `reset()` starts a new episode.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Mapping
+
+import torch
+
+from .config import TTFConfig
+from .detectors import combine_masks, fuse_tokens, is_keyframe, pixel_change_mask, topk_mask
+
+
+@dataclass
+class FusionStep:
+    """What TTF decided at one policy query. Masks are [B, N] bool, True = recomputed (fresh token)."""
+
+    step: int
+    keyframe: bool
+    recompute: dict[str, torch.Tensor]
+    pixel_changed: dict[str, torch.Tensor] | None = None
+    attention_topk: torch.Tensor | None = None
+
+    @property
+    def reused(self) -> dict[str, int]:
+        """Reused token slots per tower, summed over the batch."""
+        return {tower: int((~mask).sum()) for tower, mask in self.recompute.items()}
+
+    @property
+    def slots(self) -> int:
+        return sum(mask.numel() for mask in self.recompute.values())
+
+
+@dataclass
+class FusionStats:
+    """Fusion rate as the reference reports it: reused slots / all slots, keyframes included (they reuse 0)."""
+
+    queries: int = 0
+    keyframes: int = 0
+    reused_slots: int = 0
+    total_slots: int = 0
+    reused_per_tower: dict[str, int] = field(default_factory=dict)
+
+    @property
+    def fusion_rate(self) -> float:
+        return self.reused_slots / self.total_slots if self.total_slots else 0.0
+
+    def add(self, record: FusionStep) -> None:
+        self.queries += 1
+        self.keyframes += int(record.keyframe)
+        self.total_slots += record.slots
+        for tower, count in record.reused.items():
+            self.reused_slots += count
+            self.reused_per_tower[tower] = self.reused_per_tower.get(tower, 0) + count
+
+    def __add__(self, other: "FusionStats") -> "FusionStats":
+        towers = set(self.reused_per_tower) | set(other.reused_per_tower)
+        return FusionStats(
+            queries=self.queries + other.queries,
+            keyframes=self.keyframes + other.keyframes,
+            reused_slots=self.reused_slots + other.reused_slots,
+            total_slots=self.total_slots + other.total_slots,
+            reused_per_tower={t: self.reused_per_tower.get(t, 0) + other.reused_per_tower.get(t, 0) for t in sorted(towers)},
+        )
+
+    def to_dict(self) -> dict:
+        return {
+            "queries": self.queries,
+            "keyframes": self.keyframes,
+            "reused_slots": self.reused_slots,
+            "total_slots": self.total_slots,
+            "fusion_rate": self.fusion_rate,
+            "reused_per_tower": dict(self.reused_per_tower),
+        }
+
+
+class TemporalFusion:
+    """TTF for one episode stream over named token groups ("towers").
+
+    Each step: `fuse(tokens, pixels)` with the current frame's tokens; then, once the language model has
+    run, `observe_attention(scores)` with the relevance scores the next step will use.
+
+    tokens: {tower: [B, N, D_tower]}. pixels: either {tower: [B, 3, H, W]} (one mask per tower, the
+    reference) or a single [B, 3, H, W] tensor (one mask shared by all towers, the paper's equations).
+    """
+
+    def __init__(self, config: TTFConfig, keep_history: bool = False):
+        self.config = config
+        self.keep_history = keep_history
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget everything: the next step is step 0, a keyframe."""
+        self.step = 0
+        self._tokens: dict[str, torch.Tensor] | None = None
+        self._pixels: dict[str, torch.Tensor] | torch.Tensor | None = None
+        self._scores: torch.Tensor | None = None
+        self.stats = FusionStats()
+        self.history: list[FusionStep] = []
+        self.last: FusionStep | None = None
+
+    @property
+    def next_is_keyframe(self) -> bool:
+        return is_keyframe(self.step, self.config.keyframe, self._tokens is not None)
+
+    @property
+    def needs_attention(self) -> bool:
+        """Whether the caller must pass attention scores after this step (costs one captured layer)."""
+        return self.config.uses_attention
+
+    def fuse(
+        self, tokens: Mapping[str, torch.Tensor], pixels: Mapping[str, torch.Tensor] | torch.Tensor
+    ) -> tuple[dict[str, torch.Tensor], FusionStep]:
+        self._check_inputs(tokens, pixels)
+        keyframe = self.next_is_keyframe
+        pixel_changed = attention_topk = None
+        if keyframe:
+            recompute = {t: torch.ones(x.shape[:2], dtype=torch.bool, device=x.device) for t, x in tokens.items()}
+            fused = dict(tokens)
+        else:
+            if self.config.uses_pixels:
+                pixel_changed = self._pixel_masks(tokens, pixels)
+            if self.config.uses_attention:
+                if self._scores is None:
+                    raise RuntimeError(
+                        "TTF needs the previous step's attention scores, but none were observed; the model must "
+                        "capture attention at the configured layer (no silent fallback to full recomputation)"
+                    )
+                attention_topk = topk_mask(self._scores, self.config.topk)
+            recompute = {
+                t: combine_masks(
+                    self.config.mode,
+                    None if pixel_changed is None else pixel_changed[t],
+                    attention_topk,
+                )
+                for t in tokens
+            }
+            fused = {t: fuse_tokens(x, self._tokens[t], recompute[t]) for t, x in tokens.items()}
+
+        record = FusionStep(self.step, keyframe, recompute, pixel_changed, attention_topk)
+        self._tokens = fused
+        self._pixels = dict(pixels) if isinstance(pixels, Mapping) else pixels
+        self._scores = None  # scores are valid for one step only
+        self.step += 1
+        self.stats.add(record)
+        self.last = record
+        if self.keep_history:
+            self.history.append(record)
+        return fused, record
+
+    def observe_attention(self, scores: torch.Tensor) -> None:
+        """Relevance scores [B, N] from this step's forward pass, used by the next step's top-k."""
+        n = self.config.num_patches
+        if scores.dim() != 2 or scores.shape[1] != n:
+            raise ValueError(f"attention scores must be [B, {n}], got shape {tuple(scores.shape)}")
+        self._scores = scores.detach()
+
+    def _pixel_masks(self, tokens, pixels) -> dict[str, torch.Tensor]:
+        c = self.config
+        if isinstance(pixels, torch.Tensor):
+            shared = pixel_change_mask(pixels, self._pixels, c.tau, c.patch_size)
+            return {t: shared for t in tokens}
+        return {t: pixel_change_mask(pixels[t], self._pixels[t], c.tau, c.patch_size) for t in tokens}
+
+    def _check_inputs(self, tokens, pixels) -> None:
+        if not tokens:
+            raise ValueError("tokens must name at least one tower")
+        n = self.config.num_patches
+        batch = None
+        for tower, x in tokens.items():
+            if x.dim() != 3 or x.shape[1] != n:
+                raise ValueError(f"tokens[{tower!r}] must be [B, {n}, D], got shape {tuple(x.shape)}")
+            batch = x.shape[0] if batch is None else batch
+            if x.shape[0] != batch:
+                raise ValueError("all towers must have the same batch size")
+        if isinstance(pixels, Mapping):
+            if set(pixels) != set(tokens):
+                raise ValueError(f"pixels name towers {sorted(pixels)}, tokens name {sorted(tokens)}")
+            views = list(pixels.values())
+        else:
+            views = [pixels]
+        for view in views:
+            if view.dim() != 4 or view.shape[0] != batch or view.shape[1] != 3:
+                raise ValueError(f"pixels must be [B={batch}, 3, H, W], got shape {tuple(view.shape)}")
+        if self._tokens is not None:
+            previous = next(iter(self._tokens.values()))
+            if previous.shape[0] != batch or set(self._tokens) != set(tokens):
+                raise ValueError("batch size or towers changed within an episode; call reset() first")
+            if isinstance(pixels, Mapping) != isinstance(self._pixels, Mapping):
+                raise ValueError("pixels switched between per-tower and shared within an episode; call reset() first")
