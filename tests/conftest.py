@@ -8,3 +8,25 @@ def _deterministic_torch():
     torch.set_num_threads(1)
     torch.manual_seed(0)
     yield
+
+
+@pytest.fixture(scope="session")
+def tiny_checkpoint_dir(tmp_path_factory):
+    from ttf_vla.models.openvla import make_checkpoint
+
+    return make_checkpoint(tmp_path_factory.mktemp("tiny") / "checkpoint", seed=0)
+
+
+@pytest.fixture(scope="session")
+def tiny_checkpoint(tiny_checkpoint_dir):
+    from ttf_vla.models.openvla import load_checkpoint
+
+    torch.set_num_threads(1)
+    return load_checkpoint(tiny_checkpoint_dir, dtype=torch.float32)
+
+
+@pytest.fixture(scope="session")
+def moving_frames():
+    from ttf_vla.demo import moving_object_frames
+
+    return moving_object_frames(num_frames=7)

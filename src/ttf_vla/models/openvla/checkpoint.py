@@ -51,7 +51,7 @@ class Checkpoint:
     processor: ImageProcessor
     tokenizer: PromptTokenizer
     norm_stats: dict
-    path: Path
+    path: Path | None  # None for an in-memory model
 
 
 def load_checkpoint(path: str | Path, dtype: torch.dtype = torch.bfloat16, device: str | torch.device = "cpu") -> Checkpoint:

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import torch
 
-from .checkpoint import save_checkpoint
+from .checkpoint import Checkpoint, save_checkpoint
 from .config import OpenVLAConfig
 from .llama import LlamaConfig
 from .model import OpenVLA
@@ -88,3 +88,10 @@ def make_checkpoint(path: str | Path, size: str = "tiny", seed: int = 0, max_sha
     model = build_model(config, seed)
     save_checkpoint(model, path, PromptTokenizer.tiny(), ImageProcessor(), config.norm_stats, max_shard_bytes=max_shard_bytes)
     return Path(path)
+
+
+def random_checkpoint(size: str = "tiny", seed: int = 0, dtype: torch.dtype = torch.float32) -> Checkpoint:
+    """An in-memory checkpoint of `size` (no files), for benchmarks."""
+    config = small_config(size)
+    model = build_model(config, seed).to(dtype).requires_grad_(False)
+    return Checkpoint(model, ImageProcessor(), PromptTokenizer.tiny(), config.norm_stats, path=None)

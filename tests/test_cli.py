@@ -1,0 +1,56 @@
+import json
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from ttf_vla.cli import main
+from ttf_vla.demo import DEMO_INSTRUCTION, DEMO_UNNORM_KEY, format_table, run_demo
+
+FIELDS = {"step", "keyframe", "action", "reused", "recompute", "ms"}
+
+
+def act(capsys, checkpoint, frames, ttf):
+    code = main(
+        ["act", "--checkpoint", str(checkpoint), "--frames", str(frames), "--instruction", DEMO_INSTRUCTION,
+         "--unnorm-key", DEMO_UNNORM_KEY, "--ttf", ttf, "--json"]
+    )
+    out = capsys.readouterr().out
+    assert code == 0
+    return [json.loads(line) for line in out.splitlines()]
+
+
+def test_act_json_lines(capsys, tmp_path, tiny_checkpoint_dir, moving_frames):
+    np.save(tmp_path / "frames.npy", moving_frames[:4])
+    lines = act(capsys, tiny_checkpoint_dir, tmp_path / "frames.npy", "libero:keyframe=2")
+    assert len(lines) == 4 and all(set(line) == FIELDS for line in lines)
+    assert [line["keyframe"] for line in lines] == [True, False, True, False]
+    assert lines[1]["reused"]["dino"] == 256 - len(lines[1]["recompute"]["dino"]) > 0
+    assert all(len(line["action"]) == 7 for line in lines)
+
+    folder = tmp_path / "pngs"
+    folder.mkdir()
+    for i, frame in enumerate(moving_frames[:2]):
+        Image.fromarray(frame).save(folder / f"{i:03d}.png")
+    off = act(capsys, tiny_checkpoint_dir, folder, "off")
+    assert all(line["reused"] == {"dino": 0, "siglip": 0} and len(line["recompute"]["siglip"]) == 256 for line in off)
+    assert off[0]["action"] == lines[0]["action"]  # keyframe = baseline
+
+
+def test_act_errors_are_clear(capsys, tmp_path, tiny_checkpoint_dir, moving_frames):
+    np.save(tmp_path / "frames.npy", moving_frames[:1])
+    code = main(["act", "--checkpoint", str(tiny_checkpoint_dir), "--frames", str(tmp_path / "frames.npy"),
+                 "--instruction", "x", "--ttf", "libero:keyframe=0", "--json"])
+    captured = capsys.readouterr()
+    assert code == 2 and captured.out == "" and "keyframe (K) must be an integer >= 1" in captured.err
+    np.save(tmp_path / "bad.npy", np.zeros((2, 8, 8), np.uint8))
+    code = main(["act", "--checkpoint", str(tiny_checkpoint_dir), "--frames", str(tmp_path / "bad.npy"), "--instruction", "x"])
+    assert code == 2 and "[T, H, W, 3] uint8" in capsys.readouterr().err
+
+
+def test_demo_runs_and_keyframes_match(tmp_path):
+    result = run_demo(tmp_path / "demo", num_frames=4)
+    assert result.picture.is_file()
+    baseline, ttf = result.rows
+    assert ttf["keyframes_equal"] and 0 < ttf["fusion_rate"] < 1
+    assert "| libero |" in format_table(result.rows)
