@@ -1,4 +1,5 @@
 # The two commands of the README. Each creates .venv (Python >= 3.10) and installs what it needs.
+# LIBERO renders headless through MUJOCO_GL=egl, which ttf_vla.envs.libero sets itself.
 PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
@@ -23,7 +24,7 @@ $(VENV)/.torch:
 	touch $@
 
 $(VENV)/.core: $(VENV)/.torch pyproject.toml
-	$(PIP) -e .
+	$(PIP) -e ".[libero]"
 	touch $@
 
 $(VENV)/.dev: $(VENV)/.core pyproject.toml

@@ -18,6 +18,7 @@ def main(argv: list[str] | None = None) -> int:
     demo.add_argument("--out", default="out/demo", help="folder for the tiny checkpoint and the mask picture")
     demo.add_argument("--frames", type=int, default=12)
     demo.add_argument("--ttf", default="libero", help="TTF setting to compare against the baseline")
+    demo.add_argument("--libero-steps", type=int, default=40, help="policy steps of the LIBERO episode pair (0 skips it)")
     demo.set_defaults(run=_demo)
 
     tiny = commands.add_parser("make-tiny-checkpoint", help="write a small random OpenVLA in the real checkpoint layout")
@@ -35,6 +36,33 @@ def main(argv: list[str] | None = None) -> int:
     act.add_argument("--json", action="store_true", help="print one JSON object per frame and nothing else on stdout")
     _add_model_args(act)
     act.set_defaults(run=_act)
+
+    evaluate = commands.add_parser("eval", help="closed-loop evaluation").add_subparsers(dest="benchmark", required=True)
+    libero = evaluate.add_parser(
+        "libero",
+        help="the LIBERO protocol of OpenVLA and the TTF paper; several TTF settings on the same (paired) episodes",
+        description="Example: ttf-vla eval libero --checkpoint DIR --suite libero_object --ttf off,libero "
+        "--trials 20 --tasks 0-9 --workers 2 --out runs/object. Keyframe sweep: --ttf off,libero:K=2,libero,libero:K=5,libero:K=10.",
+    )
+    libero.add_argument("--checkpoint", default=None, help="OpenVLA checkpoint directory (default: the embedded tiny random model)")
+    libero.add_argument("--suite", default="libero_object", help="one or more suites, comma-separated (libero_spatial, libero_object, libero_goal, libero_10, or a LIBERO-PRO variant)")
+    libero.add_argument("--ttf", default="off,libero", help="comma-separated settings: off, presets, preset:key=value (default: off,libero)")
+    libero.add_argument("--trials", type=int, default=20, help="initial states per task: the first N (paper: 20, OpenVLA: 50)")
+    libero.add_argument("--tasks", default="all", help="task indices: 0-9, 0,3,5, or all")
+    libero.add_argument("--workers", type=int, default=1, help="worker processes, each with its own env and model")
+    libero.add_argument("--out", required=True, help="results folder; rerunning with the same --out resumes")
+    libero.add_argument("--max-steps", type=int, default=None, help="cap the policy steps per episode (quick runs)")
+    libero.add_argument("--no-center-crop", action="store_true", help="skip the 0.9-area centre crop (use for checkpoints not trained with it)")
+    libero.add_argument("--seed", type=int, default=7)
+    libero.add_argument("--video", action="store_true", help="save each episode as a GIF with the recompute mask drawn over it")
+    libero.add_argument("--allow-errors", action="store_true", help="exit 0 even when episodes raised")
+    _add_model_args(libero)
+    libero.set_defaults(run=_eval_libero)
+
+    report = commands.add_parser("report", help="tables (paper Table 1/4 shape), paired statistics and plots of an eval folder")
+    report.add_argument("dir")
+    report.add_argument("--baseline", default="off", help="the setting the others are compared with")
+    report.set_defaults(run=_report)
 
     args = parser.parse_args(argv)
     try:
@@ -66,7 +94,74 @@ def _demo(args) -> int:
     print("Tiny OpenVLA, RANDOM weights (actions are meaningless), generated moving-object frames:\n")
     print(format_table(result.rows))
     print(f"\nmask picture: {result.picture}  (dimmed = reused, red = pixels changed, blue = attention top-k, magenta = both)")
+    if args.libero_steps <= 0:
+        return 0
+    try:
+        import ttf_vla.envs.libero  # noqa: F401  (sets headless rendering)
+        import libero  # noqa: F401
+    except ImportError:
+        print("\nLIBERO is not installed: skipping the closed-loop part (pip install 'ttf-vla[libero]')", file=sys.stderr)
+        return 0
+    from .demo import run_libero_demo
+
+    out = Path(args.out) / "libero"
+    print(f"\nA real LIBERO closed loop (libero_object task 0, {args.libero_steps} policy steps, same RANDOM weights):\n")
+    store = run_libero_demo(out, max_steps=args.libero_steps)
+    _print_report(str(out))
+    videos = [line["video"] for line in store.lines if line.get("video")]
+    print(f"\nepisode videos with the recompute mask: {', '.join(videos)}")
     return 0
+
+
+def _eval_libero(args) -> int:
+    from .evaluation.libero_eval import EvalConfig, evaluate, parse_tasks
+
+    checkpoint = args.checkpoint
+    if checkpoint is None:
+        from .defaults import DEFAULT_LABEL, default_checkpoint
+
+        print(f"model: {DEFAULT_LABEL}", file=sys.stderr)
+        checkpoint = str(default_checkpoint())
+    device, dtype = _model_placement(args)
+    config = EvalConfig(
+        checkpoint=checkpoint,
+        suites=[s.strip() for s in args.suite.split(",") if s.strip()],
+        settings=[args.ttf],
+        out=args.out,
+        trials=args.trials,
+        tasks=parse_tasks(args.tasks),
+        workers=args.workers,
+        max_steps=args.max_steps,
+        center_crop=not args.no_center_crop,
+        seed=args.seed,
+        dtype="bf16" if str(dtype).endswith("bfloat16") else "fp32",
+        device=str(device),
+        video=args.video,
+        allow_errors=args.allow_errors,
+    )
+    store = evaluate(config)
+    errors = [line for line in store.lines if line.get("error")]
+    _print_report(args.out)
+    if errors:
+        print(f"{len(errors)} episode(s) raised errors (tracebacks in {Path(args.out) / 'eval.log'})", file=sys.stderr)
+        return 0 if args.allow_errors else 1
+    return 0
+
+
+def _report(args) -> int:
+    if not (Path(args.dir) / "episodes.jsonl").is_file():
+        raise FileNotFoundError(f"{args.dir} has no episodes.jsonl (is it a `ttf-vla eval` --out folder?)")
+    _print_report(args.dir, args.baseline)
+    return 0
+
+
+def _print_report(out_dir: str, baseline: str = "off") -> None:
+    from .evaluation.report import format_markdown, write_report
+
+    report = write_report(out_dir, baseline=baseline)
+    print(format_markdown(report))
+    written = ", ".join(p for p in report["paths"].values() if p)
+    print(f"\nwritten: {written}", file=sys.stderr)
 
 
 def _make_tiny(args) -> int:

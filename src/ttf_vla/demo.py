@@ -107,3 +107,25 @@ def format_table(rows: list[dict]) -> str:
             f"{'yes' if r['keyframes_equal'] else 'NO'} |"
         )
     return "\n".join(lines)
+
+
+def run_libero_demo(out_dir: str | Path = "out/demo/libero", max_steps: int = 40, checkpoint: str | None = None):
+    """A real LIBERO closed loop: one libero_object episode, baseline and TTF, with mask videos."""
+    import shutil
+
+    from .defaults import default_checkpoint
+    from .evaluation.libero_eval import EvalConfig, evaluate
+
+    out_dir = Path(out_dir)
+    shutil.rmtree(out_dir, ignore_errors=True)  # a demo starts afresh; `ttf-vla eval` is the resumable one
+    config = EvalConfig(
+        checkpoint=checkpoint or str(default_checkpoint()),
+        suites=["libero_object"],
+        settings=["off,libero"],
+        out=str(out_dir),
+        trials=1,
+        tasks=[0],
+        max_steps=max_steps,
+        video=True,
+    )
+    return evaluate(config)

@@ -121,3 +121,17 @@ def test_single_file_checkpoints_load(tiny_checkpoint_dir, tmp_path):
 def test_layerscale_is_stored_under_scale_factor():
     assert to_checkpoint_key("vision_backbone.featurizer.blocks.3.ls1.gamma") == "vision_backbone.featurizer.blocks.3.ls1.scale_factor"
     assert to_checkpoint_key("language_model.model.norm.weight") == "language_model.model.norm.weight"
+
+
+def test_inspect_finds_the_same_faults_without_loading(tiny_checkpoint_dir, tmp_path):
+    from ttf_vla.models.openvla import inspect_checkpoint
+
+    assert inspect_checkpoint(tiny_checkpoint_dir).text.num_hidden_layers == 32
+    path = copy_of(tiny_checkpoint_dir, tmp_path)
+    key = "language_model.model.norm.weight"
+    shard = path / index_of(path)[key]
+    tensors = load_file(str(shard))
+    tensors[key] = torch.zeros(5)
+    save_file(tensors, str(shard))
+    with pytest.raises(CheckpointError, match=r"language_model.model.norm.weight has shape \(5,\)"):
+        inspect_checkpoint(path)

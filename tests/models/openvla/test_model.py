@@ -104,9 +104,9 @@ def test_bad_images_are_rejected(tiny_checkpoint, image, message):
 def test_bad_unnorm_key_and_instruction_are_rejected(tiny_checkpoint):
     policy = OpenVLAPolicy(tiny_checkpoint)
     image = np.zeros((224, 224, 3), np.uint8)
-    with pytest.raises(ValueError, match="unknown unnorm_key 'bridge_orig'.*libero_object_no_noops, libero_spatial_no_noops"):
+    with pytest.raises(ValueError, match="unknown unnorm_key 'bridge_orig'; this checkpoint has: libero_10_no_noops, libero_goal_no_noops, libero_object_no_noops"):
         policy.act(image, INSTRUCTION, "bridge_orig")
-    with pytest.raises(ValueError, match="pass unnorm_key, one of: libero_object_no_noops"):
+    with pytest.raises(ValueError, match="pass unnorm_key, one of: libero_10_no_noops, "):
         policy.act(image, INSTRUCTION, None)
     with pytest.raises(ValueError, match="instruction|task"):
         policy.act(image, "  ", KEY)

@@ -1,7 +1,7 @@
 """OpenVLA (DINOv2 + SigLIP + Llama-2) in plain PyTorch, loading the real checkpoint layout."""
 
 from .actions import ActionTokenizer, resolve_unnorm_key, unnormalize
-from .checkpoint import Checkpoint, CheckpointError, load_checkpoint, save_checkpoint
+from .checkpoint import Checkpoint, CheckpointError, inspect_checkpoint, load_checkpoint, save_checkpoint
 from .config import OpenVLAConfig
 from .model import OpenVLA, StepOutput
 from .processor import ImageProcessor
@@ -18,6 +18,7 @@ __all__ = [
     "PromptTokenizer",
     "StepOutput",
     "build_model",
+    "inspect_checkpoint",
     "load_checkpoint",
     "make_checkpoint",
     "resolve_unnorm_key",

@@ -54,42 +54,70 @@ class Checkpoint:
     path: Path | None  # None for an in-memory model
 
 
+def inspect_checkpoint(path: str | Path) -> OpenVLAConfig:
+    """Check a checkpoint directory completely (files, tensor names, shapes) without loading any weights.
+
+    Returns its config, with the action statistics filled in. Cheap even for the 7B model, so a long
+    evaluation can fail before its first episode rather than in a worker.
+    """
+    path = Path(path)
+    config, expected, shard_of = _open(path)
+    for shard in sorted(set(shard_of.values())):
+        with safe_open(str(path / shard), framework="pt") as f:
+            stored = set(f.keys())
+            _check_shard(shard, shard_of, stored)
+            for key in stored:
+                if shard_of.get(key) == shard:
+                    _check_shape(key, tuple(f.get_slice(key).get_shape()), expected, shard)
+    return config
+
+
 def load_checkpoint(path: str | Path, dtype: torch.dtype = torch.bfloat16, device: str | torch.device = "cpu") -> Checkpoint:
     path = Path(path)
+    config, expected, shard_of = _open(path)
+    with torch.device("meta"):
+        model = OpenVLA(config)
+    state = {}
+    for shard in sorted(set(shard_of.values())):
+        with safe_open(str(path / shard), framework="pt", device=str(device)) as f:
+            stored = set(f.keys())
+            _check_shard(shard, shard_of, stored)
+            for key in stored:
+                if shard_of.get(key) != shard:
+                    continue  # the index is authoritative for which shard holds a tensor
+                tensor = f.get_tensor(key)
+                _check_shape(key, tuple(tensor.shape), expected, shard)
+                state[to_module_key(key)] = tensor.to(dtype) if tensor.is_floating_point() else tensor
+    model.load_state_dict(state, strict=True, assign=True)
+    model.eval().requires_grad_(False)
+    return Checkpoint(model, ImageProcessor.from_dir(path), PromptTokenizer.from_dir(path), config.norm_stats, path)
+
+
+def _open(path: Path) -> tuple[OpenVLAConfig, dict[str, tuple], dict[str, str]]:
+    """Config, the architecture's expected {checkpoint key: shape}, and the checkpoint's {key: shard}."""
     if not path.is_dir():
         raise CheckpointError(f"checkpoint directory {path} does not exist")
     missing = [name for name in REQUIRED_FILES if not (path / name).is_file()]
     if missing:
         raise CheckpointError(f"checkpoint {path} is missing {', '.join(missing)}")
     config = OpenVLAConfig.from_hf_dict(json.loads((path / "config.json").read_text()))
-    norm_stats = _read_norm_stats(path, config)
-    config = config.replace(norm_stats=norm_stats)
-
+    config = config.replace(norm_stats=_read_norm_stats(path, config))
     with torch.device("meta"):
-        model = OpenVLA(config)
-    expected = {to_checkpoint_key(k): v for k, v in model.state_dict().items()}
+        expected = {to_checkpoint_key(k): tuple(v.shape) for k, v in OpenVLA(config).state_dict().items()}
     shard_of = _weight_map(path)
     _check_keys(path, set(expected), set(shard_of))
+    return config, expected, shard_of
 
-    state = {}
-    for shard in sorted(set(shard_of.values())):
-        with safe_open(str(path / shard), framework="pt", device=str(device)) as f:
-            stored = set(f.keys())
-            absent = sorted(k for k, s in shard_of.items() if s == shard and k not in stored)
-            if absent:
-                raise CheckpointError(f"shard {shard} lacks {len(absent)} tensors its index lists, e.g. {absent[:3]}")
-            for key in stored:
-                if shard_of.get(key) != shard:
-                    continue  # the index is authoritative for which shard holds a tensor
-                tensor = f.get_tensor(key)
-                if tuple(tensor.shape) != tuple(expected[key].shape):
-                    raise CheckpointError(
-                        f"tensor {key} has shape {tuple(tensor.shape)} in {shard}, the architecture expects {tuple(expected[key].shape)}"
-                    )
-                state[to_module_key(key)] = tensor.to(dtype) if tensor.is_floating_point() else tensor
-    model.load_state_dict(state, strict=True, assign=True)
-    model.eval().requires_grad_(False)
-    return Checkpoint(model, ImageProcessor.from_dir(path), PromptTokenizer.from_dir(path), norm_stats, path)
+
+def _check_shard(shard: str, shard_of: dict[str, str], stored: set[str]) -> None:
+    absent = sorted(k for k, s in shard_of.items() if s == shard and k not in stored)
+    if absent:
+        raise CheckpointError(f"shard {shard} lacks {len(absent)} tensors its index lists, e.g. {absent[:3]}")
+
+
+def _check_shape(key: str, shape: tuple, expected: dict[str, tuple], shard: str) -> None:
+    if shape != expected[key]:
+        raise CheckpointError(f"tensor {key} has shape {shape} in {shard}, the architecture expects {expected[key]}")
 
 
 def save_checkpoint(

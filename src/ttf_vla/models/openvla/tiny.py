@@ -47,7 +47,7 @@ def small_config(size: str = "tiny", **llama_changes) -> OpenVLAConfig:
 
 
 def example_norm_stats() -> dict:
-    """Plausible LIBERO-like statistics under two keys (so `unnorm_key` must be chosen)."""
+    """Plausible LIBERO-like statistics under the four fine-tunes' keys (so `unnorm_key` must be chosen)."""
 
     def stats(scale: float) -> dict:
         q = [0.9375 * scale, 0.8575 * scale, 0.9375 * scale, 0.1125, 0.1821, 0.3557, 1.0]
@@ -65,7 +65,8 @@ def example_norm_stats() -> dict:
             "num_trajectories": 10,
         }
 
-    return {"libero_object_no_noops": stats(1.0), "libero_spatial_no_noops": stats(0.8)}
+    scales = {"libero_spatial": 0.8, "libero_object": 1.0, "libero_goal": 0.9, "libero_10": 1.0}
+    return {f"{suite}_no_noops": stats(scale) for suite, scale in scales.items()}
 
 
 def build_model(config: OpenVLAConfig, seed: int = 0) -> OpenVLA:

@@ -1,0 +1,1 @@
+"""Closed-loop evaluation: running episodes and reporting on them."""

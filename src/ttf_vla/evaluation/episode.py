@@ -1,0 +1,194 @@
+"""One LIBERO episode: a plain function from an `EpisodeSpec` to its result line.
+
+A `WorkerContext` holds what is expensive (the loaded checkpoint, the current task's env, one policy
+per TTF setting, all sharing the weights) for the life of a worker process or actor; `run_episode`
+is all an executor calls.
+"""
+
+from __future__ import annotations
+
+import random
+import time
+import traceback
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import torch
+
+from ..fusion import parse_ttf
+from ..models.openvla import Checkpoint, load_checkpoint
+from ..policy import OpenVLAPolicy
+
+SEED = 7  # OpenVLA's LIBERO evaluation seeds everything with 7
+
+
+@dataclass(frozen=True, order=True)
+class EpisodeSpec:
+    """Everything that decides an episode's outcome. Settings with equal (suite, task, init_state) are paired."""
+
+    suite: str
+    task: int
+    init_state: int
+    setting: str  # `off`, a preset, or `preset:key=value,...`
+    max_steps: int
+    unnorm_key: str
+    center_crop: bool = True
+    seed: int = SEED
+    resolution: int = 256
+
+    @property
+    def key(self) -> tuple:
+        return (self.suite, self.task, self.init_state, self.setting)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class ModelSource:
+    """Where a worker gets its model: picklable, so worker processes and actors load it themselves."""
+
+    checkpoint: str
+    dtype: str = "fp32"
+    device: str = "cpu"
+
+    def load(self) -> Checkpoint:
+        dtypes = {"fp32": torch.float32, "bf16": torch.bfloat16}
+        return load_checkpoint(self.checkpoint, dtype=dtypes[self.dtype], device=self.device)
+
+
+class WorkerContext:
+    """A worker's long-lived state: one checkpoint, the env of the task it ran last, policies per setting."""
+
+    def __init__(self, source: ModelSource, env_factory: Callable[..., Any] | None = None, video_dir: str | None = None):
+        self.source = source
+        self.checkpoint = source.load()
+        self.env_factory = env_factory or _libero_env
+        self.video_dir = Path(video_dir) if video_dir else None
+        self._env = None
+        self._env_key: tuple | None = None
+        self._policies: dict[str, OpenVLAPolicy] = {}
+        self._warm_up()
+
+    def _warm_up(self) -> None:
+        """One throw-away query, so the first episode's step times do not include one-off start-up costs."""
+        warm = OpenVLAPolicy(self.checkpoint)
+        key = sorted(self.checkpoint.norm_stats)[0]
+        warm.act(np.zeros((224, 224, 3), np.uint8), "warm up", key)
+
+    def env(self, spec: EpisodeSpec):
+        key = (spec.suite, spec.task, spec.resolution)
+        if self._env_key != key:
+            self.close_env()
+            self._env = self.env_factory(spec.suite, spec.task, resolution=spec.resolution)
+            self._env_key = key
+        return self._env
+
+    def policy(self, setting: str) -> OpenVLAPolicy:
+        if setting not in self._policies:
+            self._policies[setting] = OpenVLAPolicy(self.checkpoint, ttf=parse_ttf(setting), keep_history=self.video_dir is not None)
+        return self._policies[setting]
+
+    def close_env(self) -> None:
+        if self._env is not None:
+            try:
+                self._env.close()
+            finally:
+                self._env, self._env_key = None, None
+
+    def close(self) -> None:
+        self.close_env()
+
+
+def _libero_env(suite: str, task: int, resolution: int):
+    from ..envs.libero import LiberoEnv
+
+    return LiberoEnv(suite, task, resolution=resolution)
+
+
+def run_episode(spec: EpisodeSpec, context: WorkerContext) -> dict:
+    """Run one episode; an exception becomes an `error` (with `traceback`), never a silent failure."""
+    from ..envs.preprocess import postprocess_action, preprocess_libero_frame
+
+    start = time.perf_counter()
+    result: dict[str, Any] = {**spec.to_dict(), "success": False, "steps": 0, "error": None}
+    policy_ms = env_ms = 0.0
+    frames: list[np.ndarray] = []
+    policy = None
+    try:
+        _seed_everything(spec.seed)
+        policy = context.policy(spec.setting)
+        policy.reset()
+        env = context.env(spec)  # built once per task and worker: not counted as env time
+        t = time.perf_counter()
+        obs = env.reset(spec.init_state)  # includes the wait steps
+        result["reset_ms"] = round((time.perf_counter() - t) * 1000, 3)
+        result.update(task_name=getattr(env, "task_name", ""), instruction=env.instruction)
+        for _ in range(spec.max_steps):
+            image = preprocess_libero_frame(env.frame(obs), center_crop=spec.center_crop)
+            if context.video_dir is not None:
+                frames.append(image)
+            t = time.perf_counter()
+            action = policy.act(image, env.instruction, spec.unnorm_key)
+            policy_ms += (time.perf_counter() - t) * 1000
+            t = time.perf_counter()
+            obs, done = env.step(postprocess_action(action))
+            env_ms += (time.perf_counter() - t) * 1000
+            result["steps"] += 1
+            if done:
+                result["success"] = True
+                break
+    except Exception as error:  # recorded, reported, and counted apart from failures
+        result["error"] = f"{type(error).__name__}: {error}".splitlines()[0][:500]
+        result["traceback"] = traceback.format_exc()
+        context.close_env()  # an env that raised may be broken; build a fresh one next time
+    stats = policy.stats if policy is not None else None
+    result.update(
+        ttf=None if policy is None or policy.ttf_config is None else policy.ttf_config.to_dict(),
+        fusion_rate=stats.fusion_rate if stats else 0.0,
+        reused_slots=stats.reused_slots if stats else 0,
+        total_slots=stats.total_slots if stats else 0,
+        policy_ms=round(policy_ms, 3),
+        env_ms=round(env_ms, 3),
+        episode_s=round(time.perf_counter() - start, 3),
+    )
+    if policy is not None and policy.ttf_config is None:
+        # The baseline reuses nothing; count its slots so fusion rates compare like for like.
+        result["total_slots"] = result["steps"] * 2 * context.checkpoint.model.num_patches
+    if context.video_dir is not None and frames and result["error"] is None:
+        result["video"] = str(_save_video(context.video_dir, spec, frames, policy))
+    return result
+
+
+def _seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+def episode_name(spec: EpisodeSpec) -> str:
+    setting = "".join(c if c.isalnum() or c in "-_" else "_" for c in spec.setting)
+    return f"{spec.suite}_task{spec.task:02d}_init{spec.init_state:02d}_{setting}"
+
+
+def _save_video(video_dir: Path, spec: EpisodeSpec, frames: list[np.ndarray], policy: OpenVLAPolicy) -> Path:
+    """An animated GIF of the policy's view, with TTF's recompute mask drawn over each frame."""
+    from PIL import Image
+
+    from ..visualize import overlay_masks
+
+    history = policy.fusion.history if policy.fusion is not None else []
+    shown = []
+    for i, frame in enumerate(frames):
+        if i < len(history):
+            step = history[i]
+            pixel = step.pixel_changed["dino"][0].cpu().numpy() if step.pixel_changed else None
+            attention = step.attention_topk[0].cpu().numpy() if step.attention_topk is not None else None
+            frame = overlay_masks(frame, step.recompute["dino"][0].cpu().numpy(), pixel, attention, step.keyframe)
+        shown.append(Image.fromarray(frame))
+    video_dir.mkdir(parents=True, exist_ok=True)
+    path = video_dir / f"{episode_name(spec)}.gif"
+    shown[0].save(path, save_all=True, append_images=shown[1:], duration=100, loop=0)
+    return path

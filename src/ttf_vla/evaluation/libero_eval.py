@@ -1,0 +1,149 @@
+"""`ttf-vla eval libero`: plan the paired episodes, check everything up front, run, store, report."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from ..fusion import parse_ttf_list
+from ..models.openvla import inspect_checkpoint
+from .episode import SEED, EpisodeSpec, ModelSource
+from .progress import Progress
+from .store import ResultsStore, episode_key
+
+SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10")
+
+
+@dataclass
+class EvalConfig:
+    checkpoint: str
+    suites: list[str]
+    settings: list[str]
+    out: str
+    trials: int = 20
+    tasks: list[int] | None = None  # None = every task of the suite
+    workers: int = 1
+    max_steps: int | None = None  # cap below the suite's budget, for quick runs
+    center_crop: bool = True
+    seed: int = SEED
+    resolution: int = 256
+    dtype: str = "fp32"
+    device: str = "cpu"
+    video: bool = False
+    allow_errors: bool = False
+    extra: dict = field(default_factory=dict)
+
+
+def parse_tasks(text: str | None) -> list[int] | None:
+    """`0-9`, `0,3,5`, `2-4,7`, or None / `all`."""
+    if text is None or text.strip() in ("", "all"):
+        return None
+    tasks: list[int] = []
+    for part in text.split(","):
+        low, sep, high = part.strip().partition("-")
+        try:
+            tasks.extend(range(int(low), int(high) + 1) if sep else [int(low)])
+        except ValueError:
+            raise ValueError(f"--tasks {text!r}: expected indices like 0-9 or 0,3,5") from None
+    return sorted(set(tasks))
+
+
+def resolve_unnorm_key(norm_stats: dict, suite: str) -> str:
+    """`<suite>`, then `<suite>_no_noops` (the LIBERO fine-tunes' keys), then the same for a variant's base suite."""
+    from ..envs.libero import MAX_STEPS
+
+    base = max((s for s in MAX_STEPS if suite.startswith(s)), key=len, default=suite)
+    for key in (suite, f"{suite}_no_noops", base, f"{base}_no_noops"):
+        if key in norm_stats:
+            return key
+    raise ValueError(
+        f"the checkpoint has no action statistics for suite {suite!r} (tried {suite!r}, {suite + '_no_noops'!r}); "
+        f"it has: {', '.join(sorted(norm_stats))}"
+    )
+
+
+def plan(config: EvalConfig) -> list[EpisodeSpec]:
+    """Every (suite, task, init state, setting), checked against the benchmark and the checkpoint first."""
+    from ..envs import libero
+
+    settings = [label for label, _ in parse_ttf_list(",".join(config.settings))]
+    if len(set(settings)) != len(settings):
+        raise ValueError(f"--ttf lists a setting twice: {settings}")
+    if config.trials < 1:
+        raise ValueError(f"--trials must be >= 1, got {config.trials}")
+    model_config = inspect_checkpoint(config.checkpoint)
+    known = libero.list_suites()
+    specs = []
+    for suite in config.suites:
+        if suite not in known:
+            raise ValueError(f"unknown suite {suite!r}; this LIBERO install has: {', '.join(sorted(known))}")
+        unnorm_key = resolve_unnorm_key(model_config.norm_stats, suite)
+        budget = libero.max_steps(suite)
+        steps = min(budget, config.max_steps) if config.max_steps else budget
+        tasks = libero.suite_tasks(suite)
+        chosen = config.tasks if config.tasks is not None else [t.index for t in tasks]
+        for task in chosen:
+            if not 0 <= task < len(tasks):
+                raise ValueError(f"task {task} is out of range for {suite} (0..{len(tasks) - 1})")
+            if tasks[task].num_init_states < config.trials:
+                raise ValueError(
+                    f"{suite} task {task} has {tasks[task].num_init_states} initial states, fewer than --trials {config.trials}"
+                )
+            for init in range(config.trials):
+                for setting in settings:
+                    specs.append(
+                        EpisodeSpec(suite, task, init, setting, steps, unnorm_key, config.center_crop, config.seed, config.resolution)
+                    )
+    return specs
+
+
+def protocol(config: EvalConfig) -> dict:
+    return {
+        "checkpoint": str(Path(config.checkpoint).resolve()),
+        "dtype": config.dtype,
+        "max_steps": config.max_steps,
+        "center_crop": config.center_crop,
+        "seed": config.seed,
+        "resolution": config.resolution,
+        "suites": config.suites,
+        "settings": config.settings,
+        "trials": config.trials,
+        "tasks": config.tasks,
+        "workers": config.workers,
+        **config.extra,
+    }
+
+
+def evaluate(config: EvalConfig, executor=None) -> ResultsStore:
+    """Run every planned episode not already in `out/episodes.jsonl`; return the store."""
+    from .local import run_local
+
+    specs = plan(config)
+    store = ResultsStore(config.out)
+    store.check_protocol(protocol(config))
+    done = store.done()
+    pending = [s for s in specs if s.key not in done]
+    planned = {s.key for s in specs}
+    finished = [line for line in store.lines if episode_key(line) in planned]
+    progress = Progress(
+        len(specs),
+        done=len(finished),
+        successes=sum(bool(line["success"]) for line in finished),
+        errors=sum(line.get("error") is not None for line in finished),
+    )
+    if finished:
+        store.log(f"resuming: {len(finished)} of {len(specs)} episodes already done")
+    progress.render("starting" if pending else "nothing left to run")
+
+    def on_result(line: dict) -> None:
+        store.append(line)
+        progress.update(line, f"{line['suite']} t{line['task']} i{line['init_state']} {line['setting']}")
+
+    video_dir = str(Path(config.out) / "videos") if config.video else None
+    source = ModelSource(str(config.checkpoint), config.dtype, config.device)
+    try:
+        (executor or run_local)(pending, source, config.workers, on_result, video_dir=video_dir)
+    finally:
+        progress.close()
+        store.close()
+    return store

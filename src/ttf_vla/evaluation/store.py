@@ -1,0 +1,93 @@
+"""The results file: one JSON line per finished episode, flushed as it ends; a restart skips what is there."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+EPISODES_FILE = "episodes.jsonl"
+RUN_FILE = "run.json"
+LOG_FILE = "eval.log"
+
+# What must not change between a run and its resumption: a different value would mix incomparable episodes.
+PROTOCOL_FIELDS = ("checkpoint", "dtype", "max_steps", "center_crop", "seed", "resolution")
+
+
+def episode_key(line: dict) -> tuple:
+    return (line["suite"], line["task"], line["init_state"], line["setting"])
+
+
+class ResultsStore:
+    def __init__(self, out_dir: str | Path):
+        self.dir = Path(out_dir)
+        self.dir.mkdir(parents=True, exist_ok=True)
+        self.path = self.dir / EPISODES_FILE
+        self.lines = read_lines(self.path)
+        self._file = None
+
+    def done(self) -> set[tuple]:
+        return {episode_key(line) for line in self.lines}
+
+    def append(self, line: dict) -> None:
+        if self._file is None:
+            self._file = self.path.open("a", encoding="utf-8")
+        traceback = line.pop("traceback", None)
+        self._file.write(json.dumps(line, sort_keys=True) + "\n")
+        self._file.flush()
+        os.fsync(self._file.fileno())
+        self.lines.append(line)
+        if traceback:
+            self.log(f"episode {episode_key(line)} raised:\n{traceback}")
+
+    def log(self, message: str) -> None:
+        with (self.dir / LOG_FILE).open("a", encoding="utf-8") as log:
+            log.write(message.rstrip() + "\n")
+
+    def check_protocol(self, run: dict) -> None:
+        """Record the run's protocol, or refuse to resume a run whose protocol differs."""
+        file = self.dir / RUN_FILE
+        if file.is_file():
+            previous = json.loads(file.read_text())
+            changed = [f for f in PROTOCOL_FIELDS if f in previous and previous[f] != run.get(f)]
+            if changed and self.lines:
+                details = ", ".join(f"{f}: {previous[f]!r} -> {run.get(f)!r}" for f in changed)
+                raise ValueError(
+                    f"{self.dir} holds episodes of a run with a different protocol ({details}); use another --out"
+                )
+        file.write_text(json.dumps(run, indent=2, sort_keys=True))
+
+    def close(self) -> None:
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+
+
+def read_lines(path: Path, repair: bool = True) -> list[dict]:
+    """Parse a JSONL file. A partial last line (a run killed mid-write) is dropped, and with `repair`
+    cut from the file, so the next append starts on a clean line."""
+    if not path.is_file():
+        return []
+    data = path.read_bytes()
+    complete = data.rfind(b"\n") + 1
+    tail = data[complete:]
+    if tail.strip():
+        try:
+            json.loads(tail)
+            complete = len(data)  # a whole record that only lacks its newline
+        except json.JSONDecodeError:
+            pass
+    if repair and (complete < len(data) or not data[:complete].endswith(b"\n")):
+        with path.open("r+b") as f:
+            f.truncate(complete)
+            if complete and not data[:complete].endswith(b"\n"):
+                f.seek(0, os.SEEK_END)
+                f.write(b"\n")
+    lines = []
+    for number, text in enumerate(data[:complete].decode("utf-8").splitlines(), start=1):
+        if text.strip():
+            try:
+                lines.append(json.loads(text))
+            except json.JSONDecodeError:
+                raise ValueError(f"{path}:{number} is not valid JSON") from None
+    return lines

@@ -1,0 +1,115 @@
+"""The harness on a scripted stand-in env (fast); the real LIBERO loop is in test_libero_eval.py."""
+
+import json
+from functools import partial
+
+import numpy as np
+import pytest
+
+from ttf_vla.evaluation.episode import EpisodeSpec, ModelSource, WorkerContext, run_episode
+from ttf_vla.evaluation.local import run_local
+from ttf_vla.evaluation.store import ResultsStore, read_lines
+
+
+class ScriptedEnv:
+    """Moves a block across the frame; succeeds at `succeed_at` policy steps, raises at `fail_at`."""
+
+    instruction = "pick up the alphabet soup and place it in the basket"
+    task_name = "scripted"
+
+    def __init__(self, suite, task, resolution=256, succeed_at=None, fail_at=None):
+        self.resolution, self.succeed_at, self.fail_at = resolution, succeed_at, fail_at
+        self.t = 0
+        self.inits = []
+
+    def reset(self, init_state):
+        self.t = 0
+        self.inits.append(init_state)
+        return {"t": 0, "init": init_state}
+
+    def frame(self, obs):
+        image = np.full((self.resolution, self.resolution, 3), 120 + obs["init"], np.uint8)
+        x = 10 + 8 * obs["t"]
+        image[100:140, x : x + 30] = (200, 30, 30)
+        return image
+
+    def step(self, action):
+        assert action.shape == (7,) and action[-1] in (-1.0, 0.0, 1.0)
+        self.t += 1
+        if self.fail_at is not None and self.t == self.fail_at:
+            raise RuntimeError("simulated physics blow-up")
+        return {"t": self.t, "init": self.inits[-1]}, self.succeed_at is not None and self.t >= self.succeed_at
+
+    def close(self):
+        pass
+
+
+def spec(setting="libero", init=0, max_steps=6):
+    return EpisodeSpec("libero_object", 0, init, setting, max_steps, "libero_object_no_noops")
+
+
+@pytest.fixture
+def source(tiny_checkpoint_dir):
+    return ModelSource(str(tiny_checkpoint_dir))
+
+
+def test_episode_line_has_every_field(source):
+    context = WorkerContext(source, env_factory=partial(ScriptedEnv, succeed_at=4))
+    line = run_episode(spec(), context)
+    for field in ("suite", "task", "init_state", "setting", "success", "steps", "error", "fusion_rate",
+                  "policy_ms", "env_ms", "reused_slots", "total_slots", "instruction", "ttf", "seed", "max_steps"):
+        assert field in line
+    assert line["success"] and line["steps"] == 4 and line["error"] is None
+    assert line["total_slots"] == 4 * 512 and 0 < line["fusion_rate"] < 1
+    assert line["ttf"]["keyframe"] == 3
+    off = run_episode(spec("off"), context)
+    assert off["fusion_rate"] == 0.0 and off["total_slots"] == 4 * 512 and off["ttf"] is None
+
+
+def test_an_exception_is_an_error_not_a_failure(source):
+    context = WorkerContext(source, env_factory=partial(ScriptedEnv, fail_at=2))
+    line = run_episode(spec(), context)
+    assert line["error"] == "RuntimeError: simulated physics blow-up"
+    assert "Traceback" in line["traceback"] and not line["success"] and line["steps"] == 1
+
+
+def test_paired_settings_see_the_same_initial_state(source):
+    env = ScriptedEnv("libero_object", 0)
+    context = WorkerContext(source, env_factory=lambda *a, **k: env)
+    lines = [run_episode(spec(setting, init=init, max_steps=2), context) for init in (3, 5) for setting in ("off", "libero")]
+    assert env.inits == [3, 3, 5, 5]
+    assert [l["init_state"] for l in lines] == [3, 3, 5, 5]
+
+
+def test_results_are_written_as_they_end_and_a_restart_skips_them(source, tmp_path):
+    store = ResultsStore(tmp_path)
+    specs = [spec(s, init=i, max_steps=2) for i in (0, 1) for s in ("off", "libero")]
+    seen = []
+
+    def on_result(line):
+        store.append(line)
+        seen.append(len(read_lines(tmp_path / "episodes.jsonl", repair=False)))
+
+    run_local(specs[:3], source, 1, on_result, env_factory=ScriptedEnv)
+    assert seen == [1, 2, 3]  # on disk before the next episode starts
+    again = ResultsStore(tmp_path)
+    pending = [s for s in specs if s.key not in again.done()]
+    assert pending == specs[3:]
+
+
+def test_a_truncated_last_line_is_dropped_and_repaired(tmp_path):
+    path = tmp_path / "episodes.jsonl"
+    path.write_text(json.dumps({"suite": "a", "task": 0, "init_state": 0, "setting": "off"}) + "\n" + '{"suite": "a", "ta')
+    store = ResultsStore(tmp_path)
+    assert len(store.lines) == 1
+    store.append({"suite": "a", "task": 0, "init_state": 1, "setting": "off"})
+    store.close()
+    assert [l["init_state"] for l in read_lines(path)] == [0, 1]
+
+
+def test_resuming_with_another_protocol_is_refused(tmp_path):
+    store = ResultsStore(tmp_path)
+    store.check_protocol({"checkpoint": "/a", "max_steps": 10})
+    store.append({"suite": "a", "task": 0, "init_state": 0, "setting": "off"})
+    with pytest.raises(ValueError, match="max_steps: 10 -> 20"):
+        ResultsStore(tmp_path).check_protocol({"checkpoint": "/a", "max_steps": 20})

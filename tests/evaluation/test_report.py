@@ -1,0 +1,240 @@
+import json
+import math
+import sys
+
+import pytest
+
+from ttf_vla.evaluation.report import (
+    format_markdown,
+    keyframe_sweep,
+    newcombe_paired_interval,
+    read_episodes,
+    sign_test_p,
+    summarize,
+    wilson_interval,
+    write_report,
+)
+from ttf_vla.fusion.config import parse_ttf
+
+
+def episode(setting="off", suite="libero_object", task=0, init_state=0, success=True, error=None, **extra):
+    config = parse_ttf(setting)
+    record = {
+        "suite": suite,
+        "task": task,
+        "task_name": f"task_{task}",
+        "instruction": "pick up the ketchup",
+        "init_state": init_state,
+        "setting": setting,
+        "ttf": config.to_dict() if config is not None else None,
+        "success": success,
+        "steps": 100,
+        "error": error,
+        "fusion_rate": 0.0,
+        "reused_slots": 0,
+        "total_slots": 51200,
+        "policy_ms": 15000.0,
+        "env_ms": 6000.0,
+        "episode_s": 21.0,
+        "seed": 7,
+        "max_steps": 280,
+    }
+    record.update(extra)
+    return record
+
+
+def paired_case():
+    """10 pairs: 3 both succeed, 4 only TTF, 1 only the baseline, 2 both fail; plus unpaired noise."""
+    outcomes = [(True, True)] * 3 + [(False, True)] * 4 + [(True, False)] + [(False, False)] * 2
+    episodes = []
+    for init, (base, ttf) in enumerate(outcomes):
+        episodes.append(episode("off", init_state=init, success=base))
+        episodes.append(episode("libero", init_state=init, success=ttf))
+    episodes.append(episode("libero", init_state=50, success=True))  # no baseline partner
+    episodes.append(episode("off", init_state=51, success=False))  # no TTF partner
+    episodes.append(episode("libero", init_state=52, success=True))  # partner errored
+    episodes.append(episode("off", init_state=52, success=False, error="RuntimeError: env crashed"))
+    return episodes
+
+
+def test_rates_errors_fusion_and_average():
+    episodes = [
+        episode("off", "libero_object", init_state=0, success=True),
+        episode("off", "libero_object", init_state=1, success=False),
+        episode("off", "libero_object", init_state=2, success=False, error="RuntimeError: boom"),
+        episode("off", "libero_spatial", init_state=0, success=True),
+        episode("off", "libero_spatial", init_state=1, success=True),
+        # Fusion rate is slot-weighted, not a mean of the per-episode rates (0.5 and 0.1 -> 0.2, not 0.3).
+        episode("libero", "libero_object", init_state=0, success=True, reused_slots=500, total_slots=1000),
+        episode("libero", "libero_object", init_state=1, success=True, reused_slots=400, total_slots=4000),
+        episode("libero", "libero_spatial", init_state=0, success=False, reused_slots=300, total_slots=1000),
+        episode("libero", "libero_spatial", init_state=1, success=True, reused_slots=100, total_slots=1000),
+    ]
+    summary = summarize(episodes)
+    assert summary["settings"] == ["off", "libero"]
+    assert summary["suites"] == ["libero_object", "libero_spatial"]
+    cell = summary["cells"]["off"]["libero_object"]
+    assert (cell["n"], cell["successes"], cell["failures"], cell["errors"]) == (3, 1, 1, 1)
+    assert cell["success_rate"] == pytest.approx(0.5)  # 1 / (3 - 1): the error is not a failure
+    assert summary["errors"] == 1
+    assert summary["error_episodes"][0] == {
+        "suite": "libero_object",
+        "task": 0,
+        "init_state": 2,
+        "setting": "off",
+        "error": "RuntimeError: boom",
+    }
+    assert summary["cells"]["libero"]["libero_object"]["fusion_rate"] == pytest.approx(900 / 5000)
+    assert summary["cells"]["libero"]["libero_spatial"]["fusion_rate"] == pytest.approx(0.2)
+    assert summary["cells"]["off"]["libero_spatial"]["fusion_rate"] == 0.0
+    # Avg = mean of the suite success rates.
+    assert summary["average"]["off"]["success_rate"] == pytest.approx((0.5 + 1.0) / 2)
+    assert summary["average"]["libero"]["success_rate"] == pytest.approx((1.0 + 0.5) / 2)
+    assert summary["average"]["libero"]["fusion_rate"] == pytest.approx(1300 / 7000)
+    assert summary["cells"]["off"]["libero_object"]["policy_ms_per_step"] == pytest.approx(150.0)
+    assert summary["cells"]["off"]["libero_object"]["env_ms_per_step"] == pytest.approx(60.0)
+    assert summary["cells"]["off"]["libero_object"]["mean_steps"] == pytest.approx(100.0)
+    json.dumps(summary)
+
+
+def test_paired_difference_ci_and_exact_sign_test():
+    summary = summarize(paired_case())
+    comparison = summary["comparisons"]["libero"]["all"]
+    assert comparison["pairs"] == 10  # unpaired episodes and the pair with an error are ignored
+    assert (comparison["setting_only"], comparison["baseline_only"]) == (4, 1)
+    assert (comparison["both_success"], comparison["both_fail"]) == (3, 2)
+    assert comparison["unpaired"] == 2  # no partner, or the partner errored
+    assert comparison["difference"] == pytest.approx(0.3)
+    assert comparison["setting_rate"] == pytest.approx(0.7) and comparison["baseline_rate"] == pytest.approx(0.4)
+    # By hand: 2 * (C(5,0) + C(5,1)) / 2**5 = 2 * 6 / 32.
+    assert comparison["p_value"] == pytest.approx(0.375)
+    low, high = comparison["ci"]
+    assert -1 <= low < 0.3 < high <= 1
+    assert summary["comparisons"]["libero"]["suites"]["libero_object"]["pairs"] == 10
+    assert "off" not in summary["comparisons"]
+
+
+def test_statistics_against_known_values():
+    assert sign_test_p(0, 0) == 1.0
+    assert sign_test_p(3, 3) == 1.0
+    assert sign_test_p(0, 6) == pytest.approx(2 / 64)
+    assert sign_test_p(6, 16) == pytest.approx(2 * sum(math.comb(22, i) for i in range(7)) / 2**22)
+    # Cavo et al. 2012 paired table [[59, 6], [16, 80]]: Newcombe interval -0.1186 to -0.0046 (Fagerland et al.).
+    low, high = newcombe_paired_interval(59, 6, 16, 80)
+    assert (round(low, 4), round(high, 4)) == (-0.1186, -0.0046)
+    # All pairs agree: the interval is not degenerate and stays inside [-1, 1].
+    low, high = newcombe_paired_interval(5, 0, 0, 5)
+    assert -1 <= low < 0 < high <= 1
+    assert newcombe_paired_interval(0, 0, 0, 0) is None
+    low, high = wilson_interval(0, 10)
+    assert low == 0.0 and 0.25 < high < 0.35
+
+
+def test_missing_baseline_skips_comparisons():
+    episodes = [episode("libero", init_state=0), episode("pixel-only", init_state=0)]
+    summary = summarize(episodes)
+    assert summary["baseline_present"] is False and summary["comparisons"] == {}
+    text = format_markdown(summary)
+    assert "Δ vs" not in text and "absent" in text
+    summary = summarize(episodes, baseline="libero")
+    assert summary["comparisons"]["pixel-only"]["all"]["pairs"] == 1
+
+
+def test_read_episodes_tolerates_truncated_last_line_and_keeps_last_duplicate(tmp_path):
+    path = tmp_path / "episodes.jsonl"
+    first = episode("off", init_state=0, success=False)
+    other = episode("libero", init_state=0, success=True)
+    rerun = episode("off", init_state=0, success=True, steps=42)
+    path.write_text(
+        "\n".join(json.dumps(e) for e in (first, other, rerun)) + "\n" + json.dumps(episode("off", init_state=1))[:37]
+    )
+    episodes = read_episodes(path)
+    assert len(episodes) == 2
+    assert [e["setting"] for e in episodes] == ["off", "libero"]  # first-appearance order kept
+    assert episodes[0]["success"] is True and episodes[0]["steps"] == 42
+
+
+def test_read_episodes_rejects_corruption_before_the_end(tmp_path):
+    path = tmp_path / "episodes.jsonl"
+    path.write_text(json.dumps(episode())[:20] + "\n" + json.dumps(episode(init_state=1)) + "\n")
+    with pytest.raises(ValueError, match=r"episodes.jsonl:1 is not valid JSON"):
+        read_episodes(path)
+
+
+def test_keyframe_sweep_detected_and_sorted():
+    labels = ["off", "libero:keyframe=2", "libero", "libero:keyframe=10"]
+    episodes = []
+    for label in labels:
+        for init in range(4):
+            success = init < 2 + (label == "libero")
+            episodes.append(episode(label, init_state=init, success=success, reused_slots=10 * init, total_slots=100))
+    sweep = keyframe_sweep(episodes)
+    assert sweep is not None and list(sweep) == ["libero_object"]
+    rows = sweep["libero_object"]
+    assert [row[0] for row in rows] == [2, 3, 10]
+    assert rows[1] == (3, pytest.approx(0.75), pytest.approx(60 / 400), 4)
+    assert rows[0][1] == pytest.approx(0.5)
+    summary = summarize(episodes)
+    expected = [[2, ["libero:keyframe=2"]], [3, ["libero"]], [10, ["libero:keyframe=10"]]]
+    assert summary["keyframe_sweep"]["settings"] == expected
+    assert "## Keyframe sweep" in format_markdown(summary)
+
+
+def test_no_keyframe_sweep_for_different_modes():
+    episodes = [episode(label, init_state=0) for label in ("off", "libero", "pixel-only")]
+    assert keyframe_sweep(episodes) is None
+    assert summarize(episodes)["keyframe_sweep"] is None
+    assert "Keyframe sweep" not in format_markdown(summarize(episodes))
+
+
+def test_markdown_layout_flags_errors_and_uneven_cells():
+    episodes = paired_case() + [episode("off", suite="libero_spatial", init_state=0)]
+    text = format_markdown(summarize(episodes))
+    assert "**1 episode errored** (not counted as failures): libero_object task 0 init 52 `off`" in text
+    header = next(line for line in text.splitlines() if line.startswith("| setting | Object"))
+    assert "Avg %" in header and "fusion Object %" in header and "Δ vs `off`" in header
+    libero_row = next(line for line in text.splitlines() if line.startswith("| `libero` |"))
+    assert "+30.0 [" in libero_row and "10 (+4/-1)" in libero_row and "0.375" in libero_row
+    assert "n=12" in text  # cells differ in size, so each one says its n
+    assert "## Timing" in text and "policy ms/step" in text
+
+
+def test_write_report_outputs_and_is_deterministic(tmp_path):
+    episodes = paired_case()
+    for label in ("libero:keyframe=2", "libero:keyframe=30"):
+        episodes += [episode(label, init_state=init, success=init % 2 == 0) for init in range(10)]
+    lines = [json.dumps(e) for e in episodes]
+    (tmp_path / "episodes.jsonl").write_text("\n".join(lines) + "\n")
+    (tmp_path / "run.json").write_text(json.dumps({"ttf": "off,libero", "seed": 7}))
+    result = write_report(tmp_path)
+    for name in ("summary.md", "summary.json", "summary.png", "keyframe_sweep.png"):
+        assert (tmp_path / name).is_file() and (tmp_path / name).stat().st_size > 0
+    assert result["paths"]["figure"] == str(tmp_path / "summary.png")
+    assert result["paths"]["keyframe_figure"] == str(tmp_path / "keyframe_sweep.png")
+    text = (tmp_path / "summary.md").read_text()
+    for label in ("off", "libero", "libero:keyframe=2", "libero:keyframe=30"):
+        assert f"`{label}`" in text
+    assert "episode errored** (not counted as failures)" in text
+    stored = json.loads((tmp_path / "summary.json").read_text())
+    assert stored["comparisons"]["libero"]["all"]["difference"] == pytest.approx(0.3)
+    assert stored["run"] == {"ttf": "off,libero", "seed": 7}
+    first_md, first_json = text, (tmp_path / "summary.json").read_text()
+    write_report(tmp_path)
+    assert (tmp_path / "summary.md").read_text() == first_md
+    assert (tmp_path / "summary.json").read_text() == first_json
+
+
+def test_write_report_without_matplotlib_keeps_the_tables(tmp_path, monkeypatch):
+    (tmp_path / "episodes.jsonl").write_text("\n".join(json.dumps(e) for e in paired_case()) + "\n")
+    for name in [m for m in sys.modules if m == "matplotlib" or m.startswith("matplotlib.")]:
+        monkeypatch.delitem(sys.modules, name)
+    monkeypatch.setitem(sys.modules, "matplotlib", None)
+    with pytest.raises(ImportError, match=r"ttf-vla\[libero\]"):
+        write_report(tmp_path)
+    assert (tmp_path / "summary.md").is_file() and (tmp_path / "summary.json").is_file()
+    assert not (tmp_path / "summary.png").exists()
+
+
+def test_write_report_needs_the_episode_log(tmp_path):
+    with pytest.raises(FileNotFoundError, match="episodes.jsonl"):
+        write_report(tmp_path)
