@@ -9,6 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .placement import add_placement_args, resolve_placement
+
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="ttf-vla", description="Temporal Token Fusion for VLA policies.")
@@ -34,7 +36,7 @@ def main(argv: list[str] | None = None) -> int:
     act.add_argument("--unnorm-key", default=None, help="action statistics key (needed when the checkpoint has several)")
     act.add_argument("--ttf", default="libero", help="preset name, 'off', or preset:key=value,... (e.g. libero:keyframe=5)")
     act.add_argument("--json", action="store_true", help="print one JSON object per frame and nothing else on stdout")
-    _add_model_args(act)
+    add_placement_args(act)
     act.set_defaults(run=_act)
 
     evaluate = commands.add_parser("eval", help="closed-loop evaluation").add_subparsers(dest="benchmark", required=True)
@@ -56,7 +58,7 @@ def main(argv: list[str] | None = None) -> int:
     libero.add_argument("--seed", type=int, default=7)
     libero.add_argument("--video", action="store_true", help="save each episode as a GIF with the recompute mask drawn over it")
     libero.add_argument("--allow-errors", action="store_true", help="exit 0 even when episodes raised")
-    _add_model_args(libero)
+    add_placement_args(libero)
     libero.set_defaults(run=_eval_libero)
 
     report = commands.add_parser("report", help="tables (paper Table 1/4 shape), paired statistics and plots of an eval folder")
@@ -64,27 +66,16 @@ def main(argv: list[str] | None = None) -> int:
     report.add_argument("--baseline", default="off", help="the setting the others are compared with")
     report.set_defaults(run=_report)
 
+    from .serving.commands import register as register_serving
+
+    register_serving(commands)
+
     args = parser.parse_args(argv)
     try:
         return args.run(args)
     except (ValueError, FileNotFoundError, TypeError, RuntimeError) as error:
         print(f"ttf-vla {args.command}: error: {error}", file=sys.stderr)
         return 2
-
-
-def _add_model_args(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--device", default=None, help="cpu, cuda, cuda:1 ... (default: cuda if available)")
-    parser.add_argument("--dtype", default="auto", choices=["auto", "bf16", "fp32"], help="auto = bf16 on CUDA, fp32 on CPU")
-
-
-def _model_placement(args) -> tuple:
-    import torch
-
-    device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
-    dtype = {"bf16": torch.bfloat16, "fp32": torch.float32}.get(args.dtype)
-    if dtype is None:
-        dtype = torch.bfloat16 if str(device).startswith("cuda") else torch.float32
-    return device, dtype
 
 
 def _demo(args) -> int:
@@ -122,7 +113,7 @@ def _eval_libero(args) -> int:
 
         print(f"model: {DEFAULT_LABEL}", file=sys.stderr)
         checkpoint = str(default_checkpoint())
-    device, dtype = _model_placement(args)
+    device, dtype = resolve_placement(args.device, args.dtype)
     config = EvalConfig(
         checkpoint=checkpoint,
         suites=[s.strip() for s in args.suite.split(",") if s.strip()],
@@ -198,7 +189,7 @@ def _act(args) -> int:
 
     ttf = parse_ttf(args.ttf)
     frames = load_frames(args.frames)
-    device, dtype = _model_placement(args)
+    device, dtype = resolve_placement(args.device, args.dtype)
     checkpoint = load_checkpoint(args.checkpoint, dtype=dtype, device=device)
     policy = OpenVLAPolicy(checkpoint, ttf=ttf)
     for frame in frames:

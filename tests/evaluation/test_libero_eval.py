@@ -9,7 +9,8 @@ pytest.importorskip("libero")
 
 from ttf_vla.cli import main  # noqa: E402
 from ttf_vla.envs.libero import LiberoEnv  # noqa: E402
-from ttf_vla.evaluation.libero_eval import EvalConfig, evaluate, plan, resolve_unnorm_key  # noqa: E402
+from ttf_vla.envs.libero import unnorm_key_for_suite  # noqa: E402
+from ttf_vla.evaluation.libero_eval import EvalConfig, evaluate, plan  # noqa: E402
 from ttf_vla.evaluation.local import run_local  # noqa: E402
 
 pytestmark = pytest.mark.slow
@@ -81,6 +82,7 @@ def test_paired_plan_and_unnorm_keys(tiny_checkpoint_dir, tmp_path):
         by_episode.setdefault((s.task, s.init_state), set()).add(s.setting)
     assert all(v == {"off", "libero", "libero:K=5"} for v in by_episode.values())
     assert {s.max_steps for s in specs} == {3}
-    assert resolve_unnorm_key({"libero_object_no_noops": {}}, "libero_object_swap") == "libero_object_no_noops"
+    assert unnorm_key_for_suite({"libero_object_no_noops": {}}, "libero_object_swap") == "libero_object_no_noops"
+    assert unnorm_key_for_suite(["libero_object", "libero_object_no_noops"], "libero_object") == "libero_object"
     with pytest.raises(ValueError, match="no action statistics for suite 'libero_goal'.*it has: bridge_orig"):
-        resolve_unnorm_key({"bridge_orig": {}}, "libero_goal")
+        unnorm_key_for_suite({"bridge_orig": {}}, "libero_goal")

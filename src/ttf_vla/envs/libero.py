@@ -45,6 +45,7 @@ __all__ = [
     "max_steps",
     "suite_tasks",
     "init_states",
+    "unnorm_key_for_suite",
 ]
 
 MAX_STEPS: dict[str, int] = {
@@ -159,6 +160,20 @@ def max_steps(suite: str) -> int:
             f"no step budget for LIBERO suite {suite!r}: it is none of, and no variant of, {known}"
         )
     return MAX_STEPS[best]
+
+
+def unnorm_key_for_suite(keys, suite: str) -> str:
+    """The action-statistics key for a suite: `<suite>`, then `<suite>_no_noops` (the LIBERO fine-tunes' keys),
+    then the same for a variant's base suite (libero_object_swap -> libero_object_no_noops)."""
+    keys = set(keys)
+    base = max((s for s in MAX_STEPS if suite.startswith(s)), key=len, default=suite)
+    for key in (suite, f"{suite}_no_noops", base, f"{base}_no_noops"):
+        if key in keys:
+            return key
+    raise ValueError(
+        f"the checkpoint has no action statistics for suite {suite!r} (tried {suite!r}, {suite + '_no_noops'!r}); "
+        f"it has: {', '.join(sorted(keys))}"
+    )
 
 
 @dataclass(frozen=True)

@@ -17,7 +17,6 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
-from ..fusion import parse_ttf
 from ..models.openvla import Checkpoint, load_checkpoint
 from ..policy import OpenVLAPolicy
 
@@ -88,7 +87,7 @@ class WorkerContext:
 
     def policy(self, setting: str) -> OpenVLAPolicy:
         if setting not in self._policies:
-            self._policies[setting] = OpenVLAPolicy(self.checkpoint, ttf=parse_ttf(setting), keep_history=self.video_dir is not None)
+            self._policies[setting] = OpenVLAPolicy(self.checkpoint, ttf=setting, keep_history=self.video_dir is not None)
         return self._policies[setting]
 
     def close_env(self) -> None:

@@ -48,20 +48,6 @@ def parse_tasks(text: str | None) -> list[int] | None:
     return sorted(set(tasks))
 
 
-def resolve_unnorm_key(norm_stats: dict, suite: str) -> str:
-    """`<suite>`, then `<suite>_no_noops` (the LIBERO fine-tunes' keys), then the same for a variant's base suite."""
-    from ..envs.libero import MAX_STEPS
-
-    base = max((s for s in MAX_STEPS if suite.startswith(s)), key=len, default=suite)
-    for key in (suite, f"{suite}_no_noops", base, f"{base}_no_noops"):
-        if key in norm_stats:
-            return key
-    raise ValueError(
-        f"the checkpoint has no action statistics for suite {suite!r} (tried {suite!r}, {suite + '_no_noops'!r}); "
-        f"it has: {', '.join(sorted(norm_stats))}"
-    )
-
-
 def plan(config: EvalConfig) -> list[EpisodeSpec]:
     """Every (suite, task, init state, setting), checked against the benchmark and the checkpoint first."""
     from ..envs import libero
@@ -77,7 +63,7 @@ def plan(config: EvalConfig) -> list[EpisodeSpec]:
     for suite in config.suites:
         if suite not in known:
             raise ValueError(f"unknown suite {suite!r}; this LIBERO install has: {', '.join(sorted(known))}")
-        unnorm_key = resolve_unnorm_key(model_config.norm_stats, suite)
+        unnorm_key = libero.unnorm_key_for_suite(model_config.norm_stats, suite)
         budget = libero.max_steps(suite)
         steps = min(budget, config.max_steps) if config.max_steps else budget
         tasks = libero.suite_tasks(suite)

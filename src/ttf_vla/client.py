@@ -1,0 +1,94 @@
+"""A small client for `ttf-vla serve` (standard library only, no extra needed).
+
+    client = PolicyClient("http://127.0.0.1:8000", session="franka-1")
+    client.reset()                                   # new episode: the next step is a keyframe
+    action = client.act(image, "pick up the ketchup", unnorm_key="libero_object_no_noops")
+    client.last                                      # {"session", "episode", "step", "keyframe", "policy_ms"}
+    client.session_info()["stats"]["fusion_rate"]
+
+A `PolicyClient` is a `ttf_vla.policy.Policy` (`act` + `reset`), so the robot control loop takes it or an
+in-process `OpenVLAPolicy` alike. One client is one robot: it is not meant to be shared between threads.
+"""
+
+from __future__ import annotations
+
+import json
+import urllib.error
+import urllib.parse
+import urllib.request
+from email.message import Message
+
+import numpy as np
+
+from .serving.jsonnumpy import encode_array, loads
+
+DEFAULT_SESSION = "default"  # the session of requests that name none, as on the server
+
+
+class PolicyServerError(RuntimeError):
+    """The server answered with an error status; `message` is its explanation, `body` its JSON answer."""
+
+    def __init__(self, status: int, message: str, body: dict | None = None):
+        super().__init__(f"policy server answered {status}: {message}")
+        self.status = status
+        self.message = message
+        self.body = body or {}
+
+
+class PolicyClient:
+    def __init__(self, url: str = "http://127.0.0.1:8000", session: str | None = None, timeout_s: float = 30.0):
+        self.url = url.rstrip("/")
+        self.session = session
+        self.timeout_s = timeout_s
+        self.last: dict | None = None
+        # No proxies: a robot talks to its policy server directly, whatever http_proxy says.
+        self._opener = urllib.request.build_opener(urllib.request.ProxyHandler({}))
+
+    def act(self, image, instruction: str, unnorm_key: str | None = None) -> np.ndarray:
+        payload = {"image": encode_array(np.asarray(image)), "instruction": instruction}
+        if unnorm_key is not None:
+            payload["unnorm_key"] = unnorm_key
+        body, headers = self._request("POST", "/act", self._with_session(payload))
+        action = loads(body)
+        if not isinstance(action, np.ndarray) or action.shape != (7,):
+            raise PolicyServerError(200, f"expected a 7-d action array, got {action!r}")
+        self.last = {
+            "session": headers.get("X-TTF-Session"),
+            "episode": int(headers.get("X-TTF-Episode", -1)),
+            "step": int(headers.get("X-TTF-Step", -1)),
+            "keyframe": headers.get("X-TTF-Keyframe") == "1",
+            "policy_ms": float(headers.get("X-TTF-Ms", "nan")),
+        }
+        return action
+
+    def reset(self) -> dict:
+        """Start a new episode of this client's session."""
+        self.last = None
+        return json.loads(self._request("POST", "/reset", self._with_session({}))[0])
+
+    def session_info(self) -> dict:
+        session = urllib.parse.quote(self.session or DEFAULT_SESSION, safe="")
+        return json.loads(self._request("GET", f"/sessions/{session}")[0])
+
+    def health(self) -> dict:
+        return json.loads(self._request("GET", "/health")[0])
+
+    def _with_session(self, payload: dict) -> dict:
+        return payload if self.session is None else {**payload, "session": self.session}
+
+    def _request(self, method: str, path: str, payload: dict | None = None) -> tuple[bytes, Message]:
+        data = None if payload is None else json.dumps(payload).encode()
+        request = urllib.request.Request(self.url + path, data=data, method=method)
+        if data is not None:
+            request.add_header("Content-Type", "application/json")
+        try:
+            with self._opener.open(request, timeout=self.timeout_s) as response:
+                return response.read(), response.headers  # case-insensitive
+        except urllib.error.HTTPError as error:
+            raw = error.read()
+            try:
+                body = json.loads(raw)
+            except ValueError:
+                body = {}
+            message = body.get("error") or body.get("detail") or raw.decode(errors="replace")[:500]
+            raise PolicyServerError(error.code, str(message), body) from None

@@ -1,0 +1,136 @@
+"""`ttf-vla serve` (the policy server) and `ttf-vla robot` (a LIBERO task driven through a server).
+
+`register(subparsers)` adds both to the `ttf-vla` parser; `python -m ttf_vla.serving.commands` runs them alone.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+
+from ..placement import add_placement_args, resolve_placement
+
+
+def register(subparsers) -> None:
+    serve = subparsers.add_parser(
+        "serve",
+        help="episode-aware policy server, compatible with OpenVLA's deploy API (needs the 'serve' extra)",
+        description="Example: ttf-vla serve --checkpoint DIR --ttf real-robot --host 127.0.0.1 --port 8000. "
+        "POST /act, POST /reset, GET /health, GET /sessions/{id}; see docs/serving.md.",
+    )
+    serve.add_argument("--checkpoint", required=True, help="OpenVLA checkpoint directory")
+    serve.add_argument("--ttf", default="real-robot", help="preset, 'off', or preset:key=value,... (default: real-robot, tau 0.01, k 100)")
+    serve.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1; 0.0.0.0 exposes it to the network)")
+    serve.add_argument("--port", type=int, default=8000)
+    serve.add_argument("--session-timeout", type=float, default=600.0, help="drop sessions idle this many seconds (default 600)")
+    serve.add_argument("--max-body-mb", type=float, default=16.0, help="largest accepted request body in MiB (default 16: a full-HD frame)")
+    serve.add_argument("--max-sessions", type=int, default=64)
+    add_placement_args(serve)
+    serve.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    serve.add_argument("--log-level", default="info", choices=["critical", "error", "warning", "info", "debug"])
+    serve.set_defaults(run=_serve)
+
+    robot = subparsers.add_parser(
+        "robot",
+        help="run a LIBERO task as the robot of a fixed-rate control loop against a policy server",
+        description="Example: ttf-vla robot --url http://127.0.0.1:8000 --suite libero_object --task 0 --hz 5",
+    )
+    robot.add_argument("--url", default="http://127.0.0.1:8000", help="policy server (ttf-vla serve)")
+    robot.add_argument("--suite", default="libero_object")
+    robot.add_argument("--task", type=int, default=0, help="task index in the suite")
+    robot.add_argument("--init-state", type=int, default=0, help="initial state of the first episode")
+    robot.add_argument("--episodes", type=int, default=1, help="episodes on consecutive initial states")
+    robot.add_argument("--hz", type=float, default=5.0, help="control rate; 0 = as fast as possible (default 5)")
+    robot.add_argument("--max-steps", type=int, default=None, help="policy steps per episode (default: the suite's budget)")
+    robot.add_argument("--unnorm-key", default=None, help="default: <suite>_no_noops if the server has it")
+    robot.add_argument("--session", default=None, help="session id (default: libero-<suite>-<task>)")
+    robot.add_argument("--no-center-crop", action="store_true", help="skip the 0.9-area centre crop")
+    robot.add_argument("--json", action="store_true", help="one JSON line per tick, then one per episode")
+    robot.set_defaults(run=_robot)
+
+
+def _serve(args) -> int:
+    try:
+        import fastapi  # noqa: F401
+        import uvicorn  # noqa: F401
+    except ImportError as error:
+        raise RuntimeError(f"the serve command needs the 'serve' extra ({error}): pip install 'ttf-vla[serve]'") from None
+    import torch
+
+    from ..fusion import parse_ttf_list
+    from ..models.openvla import load_checkpoint
+    from .server import serve
+
+    settings = parse_ttf_list(args.ttf)  # a bad setting fails before the (slow) model load
+    if len(settings) != 1:
+        raise ValueError(f"serve takes one TTF setting, got {len(settings)}: {[label for label, _ in settings]}")
+    ttf = settings[0][0]
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
+    device, dtype = resolve_placement(args.device, args.dtype)
+    checkpoint = load_checkpoint(args.checkpoint, dtype=dtype, device=device)
+    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    print(f"serving {args.checkpoint} with TTF {args.ttf} on http://{args.host}:{args.port}", file=sys.stderr)
+    serve(
+        checkpoint,
+        host=args.host,
+        port=args.port,
+        log_level=args.log_level,
+        ttf=ttf,
+        session_timeout_s=args.session_timeout,
+        max_body_bytes=int(args.max_body_mb * 1024 * 1024),
+        max_sessions=args.max_sessions,
+    )
+    return 0
+
+
+def _robot(args) -> int:
+    from ..client import PolicyClient
+    from .robot import LiberoRobot, run_control_loop
+
+    client = PolicyClient(args.url, session=args.session or f"libero-{args.suite}-{args.task}")
+    from ..envs.libero import max_steps, unnorm_key_for_suite
+
+    unnorm_key = args.unnorm_key or unnorm_key_for_suite(client.health()["unnorm_keys"], args.suite)
+    if args.max_steps is None:
+        args.max_steps = max_steps(args.suite)
+    logging.basicConfig(level=logging.WARNING, stream=sys.stderr, format="%(name)s: %(message)s")
+    robot = LiberoRobot(args.suite, args.task, init_state_index=args.init_state, center_crop=not args.no_center_crop)
+    def print_tick(tick) -> None:
+        print(json.dumps({"tick": {k: round(v, 3) if isinstance(v, float) else v for k, v in vars(tick).items()}}), flush=True)
+
+    on_tick = print_tick if args.json else None
+    try:
+        for episode in range(args.episodes):
+            robot.init_state_index = args.init_state + episode
+            result = run_control_loop(
+                robot, client, hz=args.hz or None, max_steps=args.max_steps, unnorm_key=unnorm_key, on_tick=on_tick
+            )
+            summary = {"episode": episode, "init_state": robot.init_state_index, **result.summary()}
+            if args.json:
+                print(json.dumps(summary), flush=True)
+            else:
+                print(
+                    f"episode {episode} (init state {robot.init_state_index}): {'done' if result.done else 'not done'} "
+                    f"after {result.steps} steps, {result.overruns} overruns, median policy {summary['median_act_ms']} ms"
+                )
+    finally:
+        robot.close()
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="ttf-vla", description="ttf-vla serving commands")
+    register(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args(argv)
+    try:
+        return args.run(args)
+    except (ValueError, FileNotFoundError, TypeError, RuntimeError, OSError) as error:
+        print(f"ttf-vla {args.command}: error: {error}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,327 @@
+"""An episode-aware policy server, compatible with OpenVLA's deploy API (`POST /act`).
+
+OpenVLA's own server is stateless. TTF is not: every robot (a *session*) gets its own `OpenVLAPolicy`
+over the shared weights, so two robots never see each other's tokens. Requests of one session run in
+arrival order (a FIFO `asyncio.Lock`); one global model lock lets a single forward run at a time. Every
+request is validated completely before its session is touched, so a rejected request never resets,
+advances or re-instructs it.
+
+Endpoints (see docs/serving.md):
+    POST /act            {"image": json-numpy HxWx3 uint8, "instruction": str, "unnorm_key"?: str, "session"?: str}
+                         or {"encoded": "<that payload as a json-numpy JSON string>"}; answers the action as a
+                         json-numpy array (or, for the encoded form, as a json-numpy JSON string), like OpenVLA.
+    POST /reset          {"session"?: str}: the session's next step starts a new episode (a keyframe).
+    GET  /health         model, TTF setting, statistics keys, live sessions.
+    GET  /sessions       the live session ids.
+    GET  /sessions/{id}  step count, episode, last step record and fusion statistics of one session.
+Errors answer 4xx (5xx for a failure inside the model) with {"error": "<what was wrong>", ...}.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import re
+import socket
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Iterator
+
+import numpy as np
+from fastapi import FastAPI, Request
+from fastapi.responses import JSONResponse
+from starlette.concurrency import run_in_threadpool
+
+from ..client import DEFAULT_SESSION
+from ..fusion import TTFConfig
+from ..models.openvla.actions import ACTION_DIM, resolve_unnorm_key
+from ..models.openvla.checkpoint import Checkpoint
+from ..policy import OpenVLAPolicy
+from .jsonnumpy import JsonNumpyError, encode_array
+from .jsonnumpy import dumps as jsonnumpy_dumps
+from .jsonnumpy import loads as jsonnumpy_loads
+
+log = logging.getLogger("ttf_vla.serving")
+
+SESSION_ID = re.compile(r"[A-Za-z0-9._:@-]{1,128}")
+IMAGE_HINT = 'an HxWx3 uint8 RGB array in json-numpy form ({"__numpy__": base64, "dtype": "|u1", "shape": [H, W, 3]})'
+
+
+class RequestError(Exception):
+    """A request the server refuses; becomes {"error": message, **extra} with this status."""
+
+    def __init__(self, status: int, message: str, **extra):
+        super().__init__(message)
+        self.status, self.message, self.extra = status, message, extra
+
+
+@dataclass
+class ActRequest:
+    session: str
+    image: np.ndarray
+    instruction: str
+    unnorm_key: str
+    encoded: bool
+
+
+@dataclass
+class Session:
+    """One episode stream: a policy with its own TTF state, and what the server knows about it."""
+
+    id: str
+    policy: OpenVLAPolicy
+    lock: asyncio.Lock = field(default_factory=asyncio.Lock)
+    instruction: str | None = None
+    episode: int = 0
+    steps_total: int = 0
+    pending: int = 0  # requests inside or waiting for `lock`
+    last_used: float = field(default_factory=time.monotonic)
+
+    def start_episode(self) -> None:
+        if self.policy.step:
+            self.episode += 1
+        self.policy.reset()
+
+    def step(self, request: ActRequest, model_lock: threading.Lock) -> np.ndarray:
+        if request.instruction != self.instruction:
+            self.start_episode()  # a new instruction is a new episode
+            self.instruction = request.instruction
+        with model_lock:
+            try:
+                action = self.policy.act(request.image, request.instruction, request.unnorm_key)
+            except Exception:
+                self.policy.reset()  # TTF may have taken half a step: never continue from that
+                raise
+        self.steps_total += 1
+        return action
+
+    def info(self) -> dict:
+        last = self.policy.last.to_json() if self.policy.last is not None else None
+        return {
+            "session": self.id,
+            "episode": self.episode,
+            "step": self.policy.step,
+            "steps_total": self.steps_total,
+            "instruction": self.instruction,
+            "idle_s": round(time.monotonic() - self.last_used, 3),
+            "last": last,
+            "stats": self.policy.stats.to_dict(),
+        }
+
+
+class SessionRegistry:
+    """Live sessions by id. Used from the event loop only, so it needs no lock of its own."""
+
+    def __init__(self, make_policy, timeout_s: float, max_sessions: int):
+        self.make_policy, self.timeout_s, self.max_sessions = make_policy, timeout_s, max_sessions
+        self.sessions: dict[str, Session] = {}
+
+    def get(self, session_id: str, create: bool) -> Session:
+        self.sweep()
+        session = self.sessions.get(session_id)
+        if session is None:
+            if not create:
+                raise RequestError(404, f"unknown session {session_id!r} (never used, or dropped after {self.timeout_s:g} s idle)")
+            if len(self.sessions) >= self.max_sessions:
+                raise RequestError(503, f"too many sessions ({self.max_sessions}); reuse a session id or wait for idle ones to expire")
+            session = self.sessions[session_id] = Session(session_id, self.make_policy())
+            log.info("session %s created", session_id)
+        return session
+
+    def sweep(self) -> None:
+        """Drop sessions idle longer than the timeout (never one with a request in flight)."""
+        now = time.monotonic()
+        for session_id, session in list(self.sessions.items()):
+            if not session.pending and now - session.last_used > self.timeout_s:
+                del self.sessions[session_id]
+                log.info("session %s dropped after %.0f s idle", session_id, now - session.last_used)
+
+
+def create_app(
+    checkpoint: Checkpoint,
+    ttf: TTFConfig | str | None = "real-robot",
+    session_timeout_s: float = 600.0,
+    max_body_bytes: int = 16 * 1024 * 1024,
+    max_sessions: int = 64,
+) -> FastAPI:
+    """The FastAPI app serving `checkpoint` with TTF setting `ttf` (`off`/None for the plain model)."""
+    # Fail now, not at the first request, if the setting is invalid or the model cannot run it.
+    config = OpenVLAPolicy(checkpoint, ttf=ttf).ttf_config
+    unnorm_keys = sorted(checkpoint.norm_stats)
+    model = checkpoint.model
+    max_prompt_tokens = model.config.text.max_position_embeddings - model.num_patches - ACTION_DIM
+    model_lock = threading.Lock()
+    registry = SessionRegistry(lambda: OpenVLAPolicy(checkpoint, ttf=ttf), session_timeout_s, max_sessions)
+
+    app = FastAPI(title="ttf-vla policy server", description=__doc__)
+    app.state.registry = registry
+
+    @app.exception_handler(RequestError)
+    async def _refused(request: Request, error: RequestError) -> JSONResponse:
+        return JSONResponse({"error": error.message, **error.extra}, status_code=error.status)
+
+    async def read_json(request: Request) -> dict:
+        # An oversized body is still read to its end (up to 8x the limit, without keeping it): simple
+        # clients send the whole body before reading the answer, and would see a broken pipe, not the 413.
+        body, size = bytearray(), 0
+        async for chunk in request.stream():
+            size += len(chunk)
+            if size <= max_body_bytes:
+                body += chunk
+            elif size > 8 * max_body_bytes:
+                break
+        if size > max_body_bytes:
+            got = f"more than {8 * max_body_bytes}" if size > 8 * max_body_bytes else str(size)
+            raise RequestError(413, f"request body of {got} bytes exceeds the limit of {max_body_bytes} bytes")
+        return _parse_object(bytes(body) or b"{}", "request body")
+
+    def parse_act(payload: dict) -> ActRequest:
+        encoded = "encoded" in payload
+        if encoded:
+            if set(payload) != {"encoded"} or not isinstance(payload["encoded"], str):
+                raise RequestError(400, 'the encoded form is {"encoded": "<json-numpy JSON string of the payload>"} and nothing else')
+            payload = _parse_object(payload["encoded"], '"encoded"')
+        image = payload.get("image")
+        if image is None:
+            raise RequestError(400, f'"image" is missing: send {IMAGE_HINT}')
+        if not isinstance(image, np.ndarray):
+            raise RequestError(400, f'"image" is not an image array (got a JSON {_json_type(image)}): send {IMAGE_HINT}')
+        if image.dtype != np.uint8:
+            raise RequestError(400, f'"image" must have dtype uint8 (0-255), got {image.dtype}')
+        if image.ndim != 3 or image.shape[2] != 3 or 0 in image.shape:
+            raise RequestError(400, f'"image" must have shape [H, W, 3] (RGB), got {list(image.shape)}')
+        instruction = payload.get("instruction")
+        if not isinstance(instruction, str) or not instruction.strip():
+            raise RequestError(400, f'"instruction" must be a non-empty string, got {instruction!r}')
+        prompt_tokens = len(checkpoint.tokenizer.prompt_ids(instruction))
+        if prompt_tokens > max_prompt_tokens:
+            raise RequestError(400, f'"instruction" is too long: its prompt has {prompt_tokens} tokens, the model takes at most {max_prompt_tokens}')
+        unnorm_key = payload.get("unnorm_key")
+        if unnorm_key is not None and not isinstance(unnorm_key, str):
+            raise RequestError(400, f'"unnorm_key" must be a string, got a JSON {_json_type(unnorm_key)}', unnorm_keys=unnorm_keys)
+        try:
+            unnorm_key = resolve_unnorm_key(checkpoint.norm_stats, unnorm_key)
+        except ValueError as error:
+            raise RequestError(400, str(error), unnorm_keys=unnorm_keys) from None
+        return ActRequest(_session_id(payload), image, instruction, unnorm_key, encoded)
+
+    @contextlib.asynccontextmanager
+    async def using(session: Session):
+        """Hold `session` in arrival order; it is not dropped while a request waits for it or runs."""
+        session.pending += 1
+        try:
+            async with session.lock:
+                yield session
+        finally:
+            session.pending -= 1
+            session.last_used = time.monotonic()
+
+    @app.post("/act")
+    async def act(request: Request) -> JSONResponse:
+        act_request = parse_act(await read_json(request))  # everything is checked before the session is touched
+        async with using(registry.get(act_request.session, create=True)) as session:
+            try:
+                action = await run_in_threadpool(session.step, act_request, model_lock)
+            except Exception as error:
+                log.exception("policy step of session %s failed", session.id)
+                raise RequestError(500, f"the policy failed: {type(error).__name__}: {error}; the session was reset") from None
+            headers = {
+                "X-TTF-Session": session.id,
+                "X-TTF-Episode": str(session.episode),
+                "X-TTF-Step": str(session.policy.last.step),
+                "X-TTF-Keyframe": "1" if session.policy.last.keyframe else "0",
+                "X-TTF-Ms": f"{session.policy.last.ms:.3f}",  # the policy's own time, without HTTP
+            }
+        # OpenVLA answers the array itself, or for the encoded form the json-numpy string of it.
+        content = jsonnumpy_dumps(action) if act_request.encoded else encode_array(action)
+        return JSONResponse(content, headers=headers)
+
+    @app.post("/reset")
+    async def reset(request: Request) -> dict:
+        session_id = _session_id(await read_json(request))
+        async with using(registry.get(session_id, create=True)) as session:
+            session.start_episode()
+            return {"session": session.id, "episode": session.episode, "step": session.policy.step}
+
+    @app.get("/health")
+    async def health() -> dict:
+        registry.sweep()
+        return {
+            "status": "ok",
+            "checkpoint": str(checkpoint.path) if checkpoint.path is not None else None,
+            "ttf": config.to_dict() if config is not None else None,
+            "unnorm_keys": unnorm_keys,
+            "sessions": len(registry.sessions),
+            "session_timeout_s": session_timeout_s,
+            "max_body_bytes": max_body_bytes,
+        }
+
+    @app.get("/sessions")
+    async def sessions() -> dict:
+        registry.sweep()
+        return {"sessions": sorted(registry.sessions)}
+
+    @app.get("/sessions/{session_id}")
+    async def session_info(session_id: str) -> dict:
+        async with using(registry.get(session_id, create=False)) as session:
+            return session.info()
+
+    return app
+
+
+def _parse_object(text: bytes | str, what: str) -> dict:
+    try:
+        payload = jsonnumpy_loads(text)
+    except JsonNumpyError as error:
+        raise RequestError(400, f"{what} holds a bad json-numpy array: {error}") from None
+    except (ValueError, RecursionError) as error:
+        raise RequestError(400, f"{what} is not valid JSON: {error}") from None
+    if not isinstance(payload, dict):
+        raise RequestError(400, f"{what} must be a JSON object, got a JSON {_json_type(payload)}")
+    return payload
+
+
+def _session_id(payload: dict) -> str:
+    session = payload.get("session", DEFAULT_SESSION)
+    if not isinstance(session, str) or not SESSION_ID.fullmatch(session):
+        raise RequestError(400, f'"session" must be 1-128 characters of A-Z a-z 0-9 . _ : @ -, got {session!r}')
+    return session
+
+
+def _json_type(value) -> str:
+    if isinstance(value, np.generic):
+        return "json-numpy scalar"
+    return {dict: "object", list: "array", str: "string", bool: "boolean", type(None): "null"}.get(type(value), "number")
+
+
+@contextlib.contextmanager
+def serve_in_thread(app: FastAPI, host: str = "127.0.0.1", port: int = 0, timeout_s: float = 10.0) -> Iterator[str]:
+    """Run `app` with uvicorn in a background thread (port 0 = a free one); yields its base URL, stops it on exit."""
+    import uvicorn
+
+    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    sock.bind((host, port))
+    server = uvicorn.Server(uvicorn.Config(app, log_level="warning", lifespan="off"))
+    thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, name="ttf-vla-server", daemon=True)
+    thread.start()
+    try:
+        deadline = time.monotonic() + timeout_s
+        while not server.started:
+            if not thread.is_alive() or time.monotonic() > deadline:
+                raise RuntimeError(f"the policy server did not start on {host}:{port} within {timeout_s:g} s")
+            time.sleep(0.01)
+        yield f"http://{host}:{sock.getsockname()[1]}"
+    finally:
+        server.should_exit = True
+        thread.join(timeout_s)
+        sock.close()
+
+
+def serve(checkpoint: Checkpoint, host: str = "127.0.0.1", port: int = 8000, log_level: str = "info", **app_options) -> None:
+    """Serve until interrupted (what `ttf-vla serve` runs)."""
+    import uvicorn
+
+    uvicorn.run(create_app(checkpoint, **app_options), host=host, port=port, log_level=log_level)

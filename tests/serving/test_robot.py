@@ -1,0 +1,172 @@
+"""The fixed-rate control loop, the LIBERO robot, and the whole loop camera -> HTTP -> policy -> robot."""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+import pytest
+
+from ttf_vla.serving.robot import LiberoRobot, run_control_loop
+
+KEY = "libero_object_no_noops"
+
+
+class FrameRobot:
+    """A robot whose camera plays back frames; done after `done_after` actions."""
+
+    instruction = "pick up the ketchup"
+
+    def __init__(self, frames, done_after: int | None = None):
+        self.frames, self.done_after = frames, done_after
+        self.actions: list[np.ndarray] = []
+        self.resets = 0
+
+    def reset(self) -> None:
+        self.resets += 1
+        self.actions = []
+
+    def observe(self) -> np.ndarray:
+        return self.frames[len(self.actions) % len(self.frames)]
+
+    def apply(self, action) -> bool:
+        self.actions.append(np.asarray(action))
+        return self.done_after is not None and len(self.actions) >= self.done_after
+
+    def close(self) -> None:
+        pass
+
+
+class FakeClock:
+    """Time moves only when the loop works (`cost` per policy call) or sleeps."""
+
+    def __init__(self):
+        self.now = 0.0
+        self.sleeps: list[float] = []
+
+    def __call__(self) -> float:
+        return self.now
+
+    def sleep(self, seconds: float) -> None:
+        self.sleeps.append(seconds)
+        self.now += seconds
+
+
+class SlowPolicy:
+    def __init__(self, clock: FakeClock, costs: list[float]):
+        self.clock, self.costs, self.resets, self.calls = clock, list(costs), 0, []
+
+    def act(self, image, instruction, unnorm_key=None):
+        self.calls.append((instruction, unnorm_key))
+        self.clock.now += self.costs.pop(0)
+        return np.zeros(7)
+
+    def reset(self):
+        self.resets += 1
+
+
+def test_loop_keeps_the_rate_and_logs_overruns(caplog, moving_frames):
+    clock = FakeClock()
+    policy = SlowPolicy(clock, [0.05, 0.25, 0.05, 0.05])  # the second step takes longer than 200 ms
+    robot = FrameRobot(moving_frames)
+    with caplog.at_level(logging.WARNING, logger="ttf_vla.robot"):
+        result = run_control_loop(robot, policy, hz=5.0, max_steps=4, unnorm_key=KEY, clock=clock, sleep=clock.sleep)
+    assert result.steps == 4 and not result.done and result.overruns == 1 and result.period_ms == 200.0
+    assert [t.overrun for t in result.ticks] == [False, True, False, False]
+    # No sleep after the late step (and no burst to catch up), none after the last one.
+    assert clock.sleeps == pytest.approx([0.15, 0.15])
+    assert clock.now == pytest.approx(0.05 + 0.15 + 0.25 + 0.05 + 0.15 + 0.05)
+    assert "step 1 overran: 250.0 ms > 200.0 ms period" in caplog.text
+    assert policy.calls == [("pick up the ketchup", KEY)] * 4 and policy.resets == 1 and robot.resets == 1
+    summary = result.summary()
+    assert summary["median_act_ms"] == pytest.approx(50.0) and summary["overruns"] == 1
+
+
+def test_loop_stops_when_the_robot_is_done(moving_frames):
+    clock = FakeClock()
+    robot = FrameRobot(moving_frames, done_after=2)
+    result = run_control_loop(robot, SlowPolicy(clock, [0.01] * 5), hz=None, max_steps=5, clock=clock, sleep=clock.sleep)
+    assert result.done and result.steps == 2 and clock.sleeps == [] and result.period_ms is None
+    with pytest.raises(ValueError, match="hz must be > 0"):
+        run_control_loop(robot, SlowPolicy(clock, []), hz=0)
+
+
+class FakeLiberoEnv:
+    instruction = "put the bowl on the plate"
+
+    def __init__(self):
+        rng = np.random.default_rng(0)
+        self.image = rng.integers(0, 256, size=(256, 256, 3), dtype=np.uint8)
+        self.steps, self.closed, self.reset_with = [], False, None
+
+    def reset(self, init_state_index):
+        self.reset_with = init_state_index
+        return {"agentview_image": self.image}
+
+    def step(self, action):
+        self.steps.append(np.asarray(action))
+        return {"agentview_image": self.image}, len(self.steps) >= 3
+
+    def frame(self, obs):
+        return obs["agentview_image"]
+
+    def close(self):
+        self.closed = True
+
+
+def test_libero_robot_processes_frames_and_actions_as_openvla():
+    from ttf_vla.envs.preprocess import postprocess_action, preprocess_libero_frame
+
+    env = FakeLiberoEnv()
+    robot = LiberoRobot("libero_goal", 0, init_state_index=4, env=env)
+    robot.reset()
+    assert env.reset_with == 4 and robot.instruction == env.instruction
+    image = robot.observe()
+    np.testing.assert_array_equal(image, preprocess_libero_frame(env.image, center_crop=True))
+    assert image.shape == (224, 224, 3) and image.dtype == np.uint8
+    action = np.array([0.1, -0.2, 0.3, 0.0, 0.0, 0.1, 0.9])  # OpenVLA: gripper 0.9 = open
+    assert robot.apply(action) is False
+    np.testing.assert_array_equal(env.steps[-1], postprocess_action(action))
+    assert env.steps[-1][-1] == -1.0  # LIBERO: -1 = open
+    robot.close()
+    assert env.closed
+
+
+def test_whole_loop_over_http_matches_the_policy_in_process(tiny_checkpoint, moving_frames):
+    pytest.importorskip("fastapi")
+    from ttf_vla.client import PolicyClient
+    from ttf_vla.policy import OpenVLAPolicy
+    from ttf_vla.serving.server import create_app, serve_in_thread
+
+    reference = OpenVLAPolicy(tiny_checkpoint, ttf="real-robot")
+    expected = [reference.act(f, FrameRobot.instruction, KEY) for f in moving_frames[:3]]
+    with serve_in_thread(create_app(tiny_checkpoint, "real-robot")) as url:
+        client = PolicyClient(url, session="loop")
+        robot = FrameRobot(moving_frames)
+        result = run_control_loop(robot, client, hz=50.0, max_steps=3, unnorm_key=KEY)
+        info = client.session_info()
+    assert result.steps == 3 and len(result.ticks) == 3
+    np.testing.assert_array_equal(np.stack(robot.actions), np.stack(expected))
+    assert info["step"] == 3 and info["stats"]["keyframes"] == 1
+    assert info["last"]["reused"] == reference.last.to_json()["reused"]
+
+
+@pytest.mark.slow
+def test_libero_task_as_the_robot_end_to_end(tiny_checkpoint):
+    """camera (LIBERO render) -> HTTP -> policy -> action -> LIBERO step, at 5 Hz."""
+    pytest.importorskip("libero")
+    pytest.importorskip("fastapi")
+    from ttf_vla.client import PolicyClient
+    from ttf_vla.serving.server import create_app, serve_in_thread
+
+    robot = LiberoRobot("libero_object", 0, init_state_index=0)
+    try:
+        with serve_in_thread(create_app(tiny_checkpoint, "real-robot")) as url:
+            client = PolicyClient(url, session="libero-object-0")
+            result = run_control_loop(robot, client, hz=5.0, max_steps=4, unnorm_key=KEY)
+            info = client.session_info()
+    finally:
+        robot.close()
+    assert result.steps == 4 and not result.done  # random weights do not solve the task in 4 steps
+    assert info["step"] == 4 and info["instruction"] == robot.instruction and info["stats"]["keyframes"] == 2  # K = 3
+    assert all(t.act_ms > 0 and t.apply_ms > 0 for t in result.ticks)

@@ -1,0 +1,278 @@
+"""The policy server over real HTTP on 127.0.0.1, with the tiny checkpoint."""
+
+from __future__ import annotations
+
+import base64
+import json
+import threading
+import time
+import urllib.error
+import urllib.request
+
+import numpy as np
+import pytest
+
+pytest.importorskip("fastapi")
+pytest.importorskip("uvicorn")
+
+from ttf_vla.policy import OpenVLAPolicy  # noqa: E402
+from ttf_vla.serving import jsonnumpy  # noqa: E402
+from ttf_vla.serving.server import create_app, serve_in_thread  # noqa: E402
+
+KEY = "libero_object_no_noops"
+TTF = "real-robot"
+MAX_BODY = 1_000_000
+_OPENER = urllib.request.build_opener(urllib.request.ProxyHandler({}))
+
+
+@pytest.fixture(scope="module")
+def server(tiny_checkpoint):
+    app = create_app(tiny_checkpoint, TTF, max_body_bytes=MAX_BODY)
+    with serve_in_thread(app) as url:
+        yield url, app
+
+
+def http(url: str, path: str, body: bytes | None = None, method: str | None = None) -> tuple[int, bytes, dict]:
+    request = urllib.request.Request(url + path, data=body, method=method or ("POST" if body is not None else "GET"))
+    request.add_header("Content-Type", "application/json")
+    try:
+        with _OPENER.open(request, timeout=30) as response:
+            return response.status, response.read(), {k.lower(): v for k, v in response.headers.items()}
+    except urllib.error.HTTPError as error:
+        return error.code, error.read(), {k.lower(): v for k, v in error.headers.items()}
+
+
+def act(url: str, image, instruction: str, session: str | None = None, unnorm_key: str | None = KEY, **extra):
+    payload = {"image": image, "instruction": instruction, **extra}
+    if unnorm_key is not None:
+        payload["unnorm_key"] = unnorm_key
+    if session is not None:
+        payload["session"] = session
+    status, body, _ = http(url, "/act", jsonnumpy.dumps(payload).encode())
+    assert status == 200, body
+    return jsonnumpy.loads(body)
+
+
+def info(url: str, session: str) -> dict:
+    status, body, _ = http(url, f"/sessions/{session}")
+    assert status == 200, body
+    return json.loads(body)
+
+
+def record(step_json: dict) -> dict:
+    return {k: v for k, v in step_json.items() if k != "ms"}
+
+
+def reference(checkpoint, frames, instruction: str) -> list[tuple[np.ndarray, dict]]:
+    """What one policy alone does on this frame sequence: (action, step record without timing) per step."""
+    policy = OpenVLAPolicy(checkpoint, ttf=TTF)
+    out = []
+    for frame in frames:
+        action = policy.act(frame, instruction, KEY)
+        out.append((action, record(policy.last.to_json())))
+    return out
+
+
+def test_openvla_client_format_gets_a_7d_action(server):
+    """A client written against OpenVLA's deploy.py docs: json_numpy-encoded payload, plain and `encoded`."""
+    json_numpy = pytest.importorskip("json_numpy")
+    url, _ = server
+    image = np.zeros((256, 256, 3), dtype=np.uint8)
+    payload = {"image": image, "instruction": "do something", "unnorm_key": KEY, "session": "openvla-format"}
+    status, body, headers = http(url, "/act", json_numpy.dumps(payload).encode())
+    assert status == 200 and headers["content-type"] == "application/json"
+    action = json_numpy.loads(body)
+    assert isinstance(action, np.ndarray) and action.shape == (7,) and action.dtype == np.float64
+    assert headers["x-ttf-session"] == "openvla-format" and headers["x-ttf-step"] == "0" and headers["x-ttf-keyframe"] == "1"
+
+    encoded = json.dumps({"encoded": json_numpy.dumps(payload)}).encode()
+    status, body, headers = http(url, "/act", encoded)
+    assert status == 200
+    answer = json.loads(body)
+    assert isinstance(answer, str)  # OpenVLA answers the encoded form with a json-numpy string
+    np.testing.assert_array_equal(json_numpy.loads(answer), action)
+    assert headers["x-ttf-step"] == "1"
+
+
+def test_requests_without_session_share_the_default_session(server, moving_frames):
+    url, _ = server
+    act(url, moving_frames[0], "go default")
+    act(url, moving_frames[1], "go default")
+    state = info(url, "default")
+    assert state["session"] == "default" and state["step"] == 2 and state["instruction"] == "go default"
+
+
+def test_interleaved_sessions_match_each_session_alone(server, tiny_checkpoint, moving_frames):
+    url, _ = server
+    frames_a, frames_b = moving_frames[:4], moving_frames[::-1][:4]
+    ref_a = reference(tiny_checkpoint, frames_a, "pick up the ketchup")
+    ref_b = reference(tiny_checkpoint, frames_b, "open the drawer")
+    # Sanity: one shared state would show (the step records differ), so the test can see a leak.
+    shared = OpenVLAPolicy(tiny_checkpoint, ttf=TTF)
+    leaked = []
+    for fa, fb in zip(frames_a, frames_b):
+        shared.act(fa, "pick up the ketchup", KEY)
+        leaked.append(record(shared.last.to_json()))
+        shared.act(fb, "open the drawer", KEY)
+    assert leaked != [r for _, r in ref_a]
+
+    for i in range(4):
+        for session, frames, instruction, ref in (("a", frames_a, "pick up the ketchup", ref_a), ("b", frames_b, "open the drawer", ref_b)):
+            action = act(url, frames[i], instruction, session=f"interleaved-{session}")
+            np.testing.assert_array_equal(action, ref[i][0])
+            assert record(info(url, f"interleaved-{session}")["last"]) == ref[i][1]
+
+
+def test_concurrent_sessions_match_each_session_alone(server, tiny_checkpoint, moving_frames):
+    url, _ = server
+    jobs = {"cc-a": (moving_frames[:3], "pick up the ketchup"), "cc-b": (moving_frames[3:6], "open the drawer")}
+    results: dict[str, list] = {}
+
+    def run(session, frames, instruction):
+        results[session] = [(act(url, f, instruction, session=session), record(info(url, session)["last"])) for f in frames]
+
+    threads = [threading.Thread(target=run, args=(s, *job)) for s, job in jobs.items()]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(60)
+    for session, (frames, instruction) in jobs.items():
+        ref = reference(tiny_checkpoint, frames, instruction)
+        assert len(results[session]) == len(ref)
+        for (action, rec), (ref_action, ref_rec) in zip(results[session], ref):
+            np.testing.assert_array_equal(action, ref_action)
+            assert rec == ref_rec
+
+
+def test_reset_and_new_instruction_start_an_episode(server, moving_frames):
+    url, _ = server
+    s = "reset-me"
+    for frame in moving_frames[:2]:
+        act(url, frame, "pick up the ketchup", session=s)
+    state = info(url, s)
+    assert state["step"] == 2 and state["last"]["keyframe"] is False and state["stats"]["keyframes"] == 1
+
+    status, body, _ = http(url, "/reset", json.dumps({"session": s}).encode())
+    assert status == 200 and json.loads(body) == {"session": s, "episode": 1, "step": 0}
+    state = info(url, s)
+    assert state["step"] == 0 and state["last"] is None and state["stats"]["queries"] == 0
+
+    act(url, moving_frames[2], "pick up the ketchup", session=s)
+    state = info(url, s)
+    assert state["last"]["keyframe"] is True and state["last"]["step"] == 0
+    assert state["stats"] == {**state["stats"], "queries": 1, "keyframes": 1, "reused_slots": 0}
+    assert state["episode"] == 1 and state["steps_total"] == 3
+
+    act(url, moving_frames[3], "pick up the ketchup", session=s)
+    act(url, moving_frames[4], "open the drawer", session=s)  # a new instruction: a new episode
+    state = info(url, s)
+    assert state["episode"] == 2 and state["step"] == 1 and state["last"]["keyframe"] is True
+    assert state["instruction"] == "open the drawer"
+
+
+def _raw_image(array: np.ndarray) -> dict:
+    return jsonnumpy.encode_array(array)
+
+
+def _bad_requests(image: np.ndarray, session: str) -> list[tuple[str, bytes, int, str]]:
+    def body(**payload) -> bytes:
+        return json.dumps({"instruction": "a different instruction", "unnorm_key": KEY, "session": session, **payload}).encode()
+
+    good = _raw_image(image)
+    short = {**good, "__numpy__": base64.b64encode(b"\x00" * 10).decode()}
+    big = np.zeros((700, 700, 3), dtype=np.uint8)  # about 2 MB of base64: over the 1 MB limit
+    return [
+        ("not an image", body(image="a cat"), 400, "not an image array"),
+        ("a nested list", body(image=image[:2, :2].tolist()), 400, "JSON array"),
+        ("no image", body(), 400, '"image" is missing'),
+        ("grey HxW", body(image=_raw_image(image[..., 0])), 400, "shape [H, W, 3]"),
+        ("RGBA", body(image=_raw_image(np.zeros((8, 8, 4), np.uint8))), 400, "got [8, 8, 4]"),
+        ("float image", body(image=_raw_image(image.astype(np.float32) / 255)), 400, "dtype uint8 (0-255), got float32"),
+        ("bad base64", body(image={**good, "__numpy__": "!!not base64!!"}), 400, "not valid base64"),
+        ("short data", body(image=short), 400, "holds 10 bytes"),
+        ("object dtype", body(image={**good, "dtype": "O"}), 400, "not allowed"),
+        ("unknown unnorm_key", body(image=good, unnorm_key="bridge_orig"), 400, "libero_object_no_noops"),
+        ("oversized", body(image=_raw_image(big)), 413, f"limit of {MAX_BODY} bytes"),
+        ("not JSON", b"{image: nope", 400, "not valid JSON"),
+        ("a JSON list", b"[1, 2]", 400, "must be a JSON object"),
+        ("no instruction", body(image=good, instruction=""), 400, '"instruction" must be a non-empty string'),
+        ("endless instruction", body(image=good, instruction="pick it up " * 2000), 400, '"instruction" is too long'),
+        ("bad session id", body(image=good, session="a b/c"), 400, '"session" must be'),
+        ("encoded + extra keys", json.dumps({"encoded": "{}", "session": session}).encode(), 400, "the encoded form"),
+        ("encoded not a payload", json.dumps({"encoded": "[1]"}).encode(), 400, '"encoded" must be a JSON object'),
+    ]
+
+
+def test_bad_input_is_refused_with_a_message_and_leaves_the_session_intact(server, tiny_checkpoint, moving_frames):
+    url, _ = server
+    s = "victim"
+    frames = moving_frames[:3]
+    ref = reference(tiny_checkpoint, frames, "pick up the ketchup")
+    for frame in frames[:2]:
+        act(url, frame, "pick up the ketchup", session=s)
+    before = info(url, s)
+
+    for name, body, status, message in _bad_requests(frames[2], s):
+        got, answer, _ = http(url, "/act", body)
+        assert got == status, (name, answer)
+        error = json.loads(answer)["error"]
+        assert message in error, (name, error)
+        after = info(url, s)
+        assert (after["step"], after["steps_total"], after["episode"], after["instruction"]) == (2, 2, 0, "pick up the ketchup"), name
+        assert after["last"] == before["last"] and after["stats"] == before["stats"], name
+
+    unknown_key = {name: body for name, body, _, _ in _bad_requests(frames[2], s)}["unknown unnorm_key"]
+    got, answer, _ = http(url, "/act", unknown_key)
+    assert json.loads(answer)["unnorm_keys"] == sorted(tiny_checkpoint.norm_stats)
+    got, answer, _ = http(url, "/sessions/nobody-here")
+    assert got == 404 and "unknown session 'nobody-here'" in json.loads(answer)["error"]
+    got, answer, _ = http(url, "/reset", b"{not json")
+    assert got == 400 and info(url, s)["step"] == 2  # a broken reset does not reset
+
+    # The next valid request continues the episode exactly where it was.
+    action = act(url, frames[2], "pick up the ketchup", session=s)
+    np.testing.assert_array_equal(action, ref[2][0])
+    state = info(url, s)
+    assert state["step"] == 3 and record(state["last"]) == ref[2][1]
+    assert http(url, "/health")[0] == 200
+
+
+def test_failure_inside_the_model_answers_500_and_resets_the_session(server, moving_frames):
+    url, app = server
+    s = "crashy"
+    act(url, moving_frames[0], "pick up", session=s)
+    policy = app.state.registry.sessions[s].policy
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("simulated CUDA error")
+
+    policy.act = broken
+    status, body, _ = http(url, "/act", jsonnumpy.dumps({"image": moving_frames[1], "instruction": "pick up", "unnorm_key": KEY, "session": s}).encode())
+    assert status == 500 and "simulated CUDA error" in json.loads(body)["error"]
+    del policy.act
+    assert info(url, s)["step"] == 0
+    act(url, moving_frames[1], "pick up", session=s)
+    assert info(url, s)["last"]["keyframe"] is True
+
+
+def test_health_and_session_list(server, tiny_checkpoint):
+    url, _ = server
+    status, body, _ = http(url, "/health")
+    health = json.loads(body)
+    assert status == 200 and health["status"] == "ok"
+    assert health["ttf"]["tau"] == 0.01 and health["ttf"]["topk"] == 100
+    assert health["unnorm_keys"] == sorted(tiny_checkpoint.norm_stats)
+    assert http(url, "/sessions")[0] == 200
+
+
+def test_idle_sessions_are_dropped(tiny_checkpoint, moving_frames):
+    app = create_app(tiny_checkpoint, "off", session_timeout_s=0.3)
+    with serve_in_thread(app) as url:
+        act(url, moving_frames[0], "pick up", session="sleepy")
+        assert info(url, "sleepy")["step"] == 1
+        time.sleep(0.5)
+        status, body, _ = http(url, "/sessions/sleepy")
+        assert status == 404 and "dropped after 0.3 s idle" in json.loads(body)["error"]
+        assert json.loads(http(url, "/health")[1])["sessions"] == 0
+        act(url, moving_frames[1], "pick up", session="sleepy")  # comes back as a new episode
+        assert info(url, "sleepy")["step"] == 1
