@@ -5,7 +5,7 @@
 Each configuration runs the same paired episodes (libero_object task 0, settings off and libero) into a
 fresh folder. Wall time includes worker start-up (model load, env build), as a user sees it. From the
 episode lines: env step ms, policy step ms, reset ms, and the harness's own share of the episode time
-(everything that is neither policy, env step nor reset: preprocessing, bookkeeping, result writing).
+(everything that is neither policy, env step, reset nor env build: preprocessing, bookkeeping, writing).
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ def measure(checkpoint: str, workers: int, trials: int, max_steps: int) -> dict:
     lines = [l for l in store.lines if l["error"] is None]
     steps = sum(l["steps"] for l in lines)
     episode_s = sum(l["episode_s"] for l in lines)
-    accounted = sum(l["policy_ms"] + l["env_ms"] + l.get("reset_ms", 0.0) for l in lines) / 1000
+    accounted = sum(l["policy_ms"] + l["env_ms"] + l["reset_ms"] + l["env_build_ms"] for l in lines) / 1000
     return {
         "workers": workers,
         "episodes": len(store.lines),
@@ -47,7 +47,7 @@ def measure(checkpoint: str, workers: int, trials: int, max_steps: int) -> dict:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--checkpoint", default=None, help="default: the embedded tiny random model")
-    parser.add_argument("--trials", type=int, default=4)
+    parser.add_argument("--trials", type=int, default=6)
     parser.add_argument("--max-steps", type=int, default=30)
     parser.add_argument("--workers", default="1,2")
     args = parser.parse_args()

@@ -78,10 +78,14 @@ class WorkerContext:
         warm.act(np.zeros((224, 224, 3), np.uint8), "warm up", key)
 
     def env(self, spec: EpisodeSpec):
+        """The task's env, built when the task changes; `last_build_ms` says what building it cost."""
         key = (spec.suite, spec.task, spec.resolution)
+        self.last_build_ms = 0.0
         if self._env_key != key:
             self.close_env()
+            start = time.perf_counter()
             self._env = self.env_factory(spec.suite, spec.task, resolution=spec.resolution)
+            self.last_build_ms = (time.perf_counter() - start) * 1000
             self._env_key = key
         return self._env
 
@@ -121,6 +125,7 @@ def run_episode(spec: EpisodeSpec, context: WorkerContext) -> dict:
         policy = context.policy(spec.setting)
         policy.reset()
         env = context.env(spec)  # built once per task and worker: not counted as env time
+        result["env_build_ms"] = round(context.last_build_ms, 3)
         t = time.perf_counter()
         obs = env.reset(spec.init_state)  # includes the wait steps
         result["reset_ms"] = round((time.perf_counter() - t) * 1000, 3)

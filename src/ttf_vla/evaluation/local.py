@@ -20,6 +20,9 @@ def _init_worker(source: ModelSource, video_dir: str | None, threads: int) -> No
     import torch
 
     torch.set_num_threads(threads)
+    # Mesa's software renderer (behind MUJOCO_GL=egl without a GPU) starts a thread per core in every
+    # process; workers sharing the cores would then fight over them.
+    os.environ.setdefault("LP_NUM_THREADS", str(threads))
     global _context
     _context = WorkerContext(source, video_dir=video_dir)
 
