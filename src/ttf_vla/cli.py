@@ -51,7 +51,11 @@ def main(argv: list[str] | None = None) -> int:
     libero.add_argument("--ttf", default="off,libero", help="comma-separated settings: off, presets, preset:key=value (default: off,libero)")
     libero.add_argument("--trials", type=int, default=20, help="initial states per task: the first N (paper: 20, OpenVLA: 50)")
     libero.add_argument("--tasks", default="all", help="task indices: 0-9, 0,3,5, or all")
-    libero.add_argument("--workers", type=int, default=1, help="worker processes, each with its own env and model")
+    libero.add_argument("--workers", type=int, default=1, help="worker processes (local) or Ray actors (ray), each with its own env and model")
+    libero.add_argument("--executor", choices=("local", "ray"), default="local", help="local: worker processes on this machine; ray: Ray actors on a cluster (pip install 'ttf-vla[ray]', docs/ray.md)")
+    libero.add_argument("--ray-address", default=None, help="with --executor ray: HOST:PORT or auto to join a running cluster (default: a local Ray instance for the run)")
+    libero.add_argument("--gpus-per-worker", type=float, default=0.0, help="with --executor ray: GPUs per actor (1 for the 7B model; a fraction shares a GPU)")
+    libero.add_argument("--cpus-per-worker", type=float, default=1.0, help="with --executor ray: CPUs per actor (its torch threads)")
     libero.add_argument("--out", required=True, help="results folder; rerunning with the same --out resumes")
     libero.add_argument("--max-steps", type=int, default=None, help="cap the policy steps per episode (quick runs)")
     libero.add_argument("--no-center-crop", action="store_true", help="skip the 0.9-area centre crop (use for checkpoints not trained with it)")
@@ -130,7 +134,14 @@ def _eval_libero(args) -> int:
         video=args.video,
         allow_errors=args.allow_errors,
     )
-    store = evaluate(config)
+    executor = None
+    if args.executor == "ray":
+        from .evaluation.ray_executor import RayExecutor
+
+        executor = RayExecutor(address=args.ray_address, cpus_per_worker=args.cpus_per_worker, gpus_per_worker=args.gpus_per_worker)
+    elif args.ray_address or args.gpus_per_worker or args.cpus_per_worker != 1.0:
+        raise ValueError("--ray-address, --gpus-per-worker and --cpus-per-worker need --executor ray")
+    store = evaluate(config, executor=executor)
     errors = [line for line in store.lines if line.get("error")]
     _print_report(args.out)
     if errors:

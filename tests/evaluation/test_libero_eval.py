@@ -86,3 +86,43 @@ def test_paired_plan_and_unnorm_keys(tiny_checkpoint_dir, tmp_path):
     assert unnorm_key_for_suite(["libero_object", "libero_object_no_noops"], "libero_object") == "libero_object"
     with pytest.raises(ValueError, match="no action statistics for suite 'libero_goal'.*it has: bridge_orig"):
         unnorm_key_for_suite({"bridge_orig": {}}, "libero_goal")
+
+
+def _spawned_workers() -> list[int]:
+    import os
+    from pathlib import Path
+
+    pids = []
+    for proc in Path("/proc").iterdir():
+        if proc.name.isdigit():
+            try:
+                status = (proc / "status").read_text()
+                cmdline = (proc / "cmdline").read_bytes()
+            except OSError:
+                continue
+            if f"PPid:\t{os.getpid()}\n" in status and b"spawn_main" in cmdline:
+                pids.append(int(proc.name))
+    return pids
+
+
+def test_a_killed_worker_loses_no_episode_and_writes_none_twice(tiny_checkpoint_dir, tmp_path):
+    import os
+    import signal
+
+    from ttf_vla.evaluation.episode import ModelSource
+
+    specs = plan(config(tiny_checkpoint_dir, tmp_path, trials=3, max_steps=2))
+    lines, killed = [], []
+
+    def on_result(line):
+        lines.append(line)
+        if not killed:
+            victim = next(p for p in _spawned_workers() if p != line["worker"])
+            os.kill(victim, signal.SIGKILL)  # the other worker, most likely mid-episode
+            killed.append(victim)
+
+    run_local(specs, ModelSource(str(tiny_checkpoint_dir)), 2, on_result)
+    keys = [(l["init_state"], l["setting"]) for l in lines]
+    assert sorted(keys) == sorted((s.init_state, s.setting) for s in specs) and len(set(keys)) == len(keys)
+    assert all(l["error"] is None for l in lines)
+    assert killed[0] not in {l["worker"] for l in lines[1:]}  # the killed worker finished nothing more

@@ -7,6 +7,7 @@ is all an executor calls.
 
 from __future__ import annotations
 
+import hashlib
 import random
 import time
 import traceback
@@ -120,6 +121,7 @@ def run_episode(spec: EpisodeSpec, context: WorkerContext) -> dict:
     policy_ms = env_ms = 0.0
     frames: list[np.ndarray] = []
     policy = None
+    actions = hashlib.sha256()  # every action of the episode, in order: equal digests, equal actions
     try:
         _seed_everything(spec.seed)
         policy = context.policy(spec.setting)
@@ -137,6 +139,7 @@ def run_episode(spec: EpisodeSpec, context: WorkerContext) -> dict:
             t = time.perf_counter()
             action = policy.act(image, env.instruction, spec.unnorm_key)
             policy_ms += (time.perf_counter() - t) * 1000
+            actions.update(np.asarray(action, dtype=np.float64).tobytes())
             t = time.perf_counter()
             obs, done = env.step(postprocess_action(action))
             env_ms += (time.perf_counter() - t) * 1000
@@ -150,6 +153,7 @@ def run_episode(spec: EpisodeSpec, context: WorkerContext) -> dict:
         context.close_env()  # an env that raised may be broken; build a fresh one next time
     stats = policy.stats if policy is not None else None
     result.update(
+        actions=actions.hexdigest()[:16],
         ttf=None if policy is None or policy.ttf_config is None else policy.ttf_config.to_dict(),
         fusion_rate=stats.fusion_rate if stats else 0.0,
         reused_slots=stats.reused_slots if stats else 0,

@@ -123,7 +123,9 @@ def evaluate(config: EvalConfig, executor=None) -> ResultsStore:
 
     def on_result(line: dict) -> None:
         store.append(line)
-        progress.update(line, f"{line['suite']} t{line['task']} i{line['init_state']} {line['setting']}")
+        label = f"{line['suite']} t{line['task']} i{line['init_state']} {line['setting']}"
+        describe = getattr(executor, "describe", None)  # e.g. the Ray executor's "actors 2/2 alive"
+        progress.update(line, f"{label} | {describe()}" if describe else label)
 
     video_dir = str(Path(config.out) / "videos") if config.video else None
     source = ModelSource(str(config.checkpoint), config.dtype, config.device)

@@ -56,42 +56,44 @@ def run_local(
         raise ValueError("a custom env_factory is only supported with workers=1")
     threads = max(1, (os.cpu_count() or 1) // workers)
     attempts = {spec: 0 for spec in specs}
-    queue = list(specs)
+    queue, suspects = list(specs), []
+    while queue or suspects:
+        # A dead worker breaks the whole pool, so every episode then in flight is a suspect and runs again
+        # alone, before anything else; there a death is its own. An episode is given up only after a death
+        # of its own, so one crash never condemns the episodes that happened to run beside it.
+        alone = bool(suspects)
+        batch = [suspects.pop(0)] if alone else queue
+        in_flight, unstarted = _run_pool(batch, workers, on_result, (source, video_dir, threads))
+        queue = queue if alone else unstarted
+        for spec in in_flight:
+            attempts[spec] += 1
+            if alone and attempts[spec] >= MAX_ATTEMPTS:
+                on_result(_died(spec, attempts[spec]))
+            else:
+                suspects.append(spec)
 
-    def retry_or_fail(spec: EpisodeSpec) -> None:
-        # Its worker died (killed, out of memory): run it again in a fresh pool, a bounded number of times.
-        attempts[spec] += 1
-        if attempts[spec] >= MAX_ATTEMPTS:
-            on_result(_died(spec, attempts[spec]))
-        else:
-            queue.append(spec)
-    while queue:
-        with ProcessPoolExecutor(
-            max_workers=min(workers, len(queue)),
-            mp_context=get_context("spawn"),
-            initializer=_init_worker,
-            initargs=(source, video_dir, threads),
-        ) as pool:
-            # At most one episode per worker in flight, so a dead worker takes only running episodes with it.
-            running: dict = {}
-            broken = False
-            while (queue or running) and not broken:
-                while queue and len(running) < workers:
-                    spec = queue.pop(0)
-                    running[pool.submit(_run_in_worker, spec)] = spec
-                finished, _ = wait(running, return_when=FIRST_COMPLETED)
-                for future in finished:
-                    spec = running.pop(future)
-                    try:
-                        result = future.result()
-                    except BrokenProcessPool:
-                        broken = True
-                        retry_or_fail(spec)
-                    else:
-                        on_result(result)
-            for spec in running.values():  # still in flight when the pool broke
-                retry_or_fail(spec)
-            queue.sort()
+
+def _run_pool(specs: list[EpisodeSpec], workers: int, on_result, initargs) -> tuple[list, list]:
+    """Run specs on a fresh pool until done or a worker dies; return (in flight, not started) at that point."""
+    queue = sorted(specs)
+    with ProcessPoolExecutor(
+        max_workers=min(workers, len(queue)), mp_context=get_context("spawn"), initializer=_init_worker, initargs=initargs
+    ) as pool:
+        # One episode per worker in flight, so a dead worker takes only running episodes with it.
+        running: dict = {}
+        while queue or running:
+            while queue and len(running) < workers:
+                spec = queue.pop(0)
+                running[pool.submit(_run_in_worker, spec)] = spec
+            finished, _ = wait(running, return_when=FIRST_COMPLETED)
+            for future in finished:
+                try:
+                    result = future.result()
+                except BrokenProcessPool:
+                    return sorted(running.values()), queue
+                running.pop(future)
+                on_result(result)
+    return [], []
 
 
 def _died(spec: EpisodeSpec, attempts: int) -> dict:

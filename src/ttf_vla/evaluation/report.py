@@ -634,6 +634,24 @@ def _plot_sweep(summary: dict, path: Path) -> None:
 # ---------------------------------------------------------------------------------------------- writing
 
 
+def _in_plan_order(episodes: list[dict], run: dict | None) -> list[dict]:
+    """Suites and settings in the order the run named them, not the order parallel workers finished in."""
+    if not run:
+        return episodes
+    from ..fusion import parse_ttf_list
+
+    try:
+        settings = [label for label, _ in parse_ttf_list(",".join(run.get("settings") or []))]
+    except ValueError:
+        settings = []
+    suites = list(run.get("suites") or [])
+
+    def rank(names: list, name) -> int:
+        return names.index(name) if name in names else len(names)
+
+    return sorted(episodes, key=lambda e: (rank(suites, e["suite"]), rank(settings, e["setting"])))
+
+
 def write_report(out_dir: str | Path, baseline: str = "off") -> dict:
     """Write `summary.md`, `summary.json`, `summary.png` (and `keyframe_sweep.png`) next to the episodes.
 
@@ -644,13 +662,16 @@ def write_report(out_dir: str | Path, baseline: str = "off") -> dict:
     episodes_path = out_dir / "episodes.jsonl"
     if not episodes_path.is_file():
         raise FileNotFoundError(f"no episode log at {episodes_path}: run `ttf-vla eval ... --out {out_dir}` first")
-    summary = summarize(read_episodes(episodes_path), baseline=baseline)
     run_path = out_dir / "run.json"
+    run = None
     if run_path.is_file():
         try:
-            summary["run"] = json.loads(run_path.read_text(encoding="utf-8"))
+            run = json.loads(run_path.read_text(encoding="utf-8"))
         except json.JSONDecodeError:
-            summary["run"] = None
+            pass
+    summary = summarize(_in_plan_order(read_episodes(episodes_path), run), baseline=baseline)
+    if run_path.is_file():
+        summary["run"] = run
     paths: dict[str, str | None] = {
         "markdown": str(out_dir / "summary.md"),
         "json": str(out_dir / "summary.json"),
