@@ -7,7 +7,7 @@ from PIL import Image
 from ttf_vla.cli import main
 from ttf_vla.demo import DEMO_INSTRUCTION, DEMO_UNNORM_KEY, format_table, run_demo
 
-FIELDS = {"step", "keyframe", "action", "reused", "recompute", "ms"}
+FIELDS = {"step", "keyframe", "action", "reused", "recompute", "ms", "flops"}
 
 
 def act(capsys, checkpoint, frames, ttf):
@@ -35,6 +35,12 @@ def test_act_json_lines(capsys, tmp_path, tiny_checkpoint_dir, moving_frames):
     off = act(capsys, tiny_checkpoint_dir, folder, "off")
     assert all(line["reused"] == {"dino": 0, "siglip": 0} and len(line["recompute"]["siglip"]) == 256 for line in off)
     assert off[0]["action"] == lines[0]["action"]  # keyframe = baseline
+    assert all(line["flops"] > 0 for line in off + lines)
+
+    kqv = act(capsys, tiny_checkpoint_dir, tmp_path / "frames.npy", "ttf-kqv:keyframe=2")
+    assert [line["action"] for line in kqv[::2]] == [line["action"] for line in lines[::2]]  # keyframes
+    assert kqv[1]["flops"] < lines[1]["flops"]  # the fused tokens skipped the decoder
+    assert len(act(capsys, tiny_checkpoint_dir, tmp_path / "frames.npy", "vla-cache")) == 4
 
 
 def test_act_errors_are_clear(capsys, tmp_path, tiny_checkpoint_dir, moving_frames):

@@ -34,7 +34,7 @@ def main(argv: list[str] | None = None) -> int:
     act.add_argument("--frames", required=True, help="a folder of PNG/JPEG frames (sorted by name) or a [T,H,W,3] uint8 .npy")
     act.add_argument("--instruction", required=True)
     act.add_argument("--unnorm-key", default=None, help="action statistics key (needed when the checkpoint has several)")
-    act.add_argument("--ttf", default="libero", help="preset name, 'off', or preset:key=value,... (e.g. libero:keyframe=5)")
+    act.add_argument("--ttf", default="libero", help="'off', a TTF preset, vla-cache, vla-cache+ttf or ttf-kqv, each with :key=value,... (e.g. libero:keyframe=5, ttf-kqv:towers=1)")
     act.add_argument("--json", action="store_true", help="print one JSON object per frame and nothing else on stdout")
     add_placement_args(act)
     act.set_defaults(run=_act)
@@ -48,7 +48,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     libero.add_argument("--checkpoint", default=None, help="OpenVLA checkpoint directory (default: the embedded tiny random model)")
     libero.add_argument("--suite", default="libero_object", help="one or more suites, comma-separated (libero_spatial, libero_object, libero_goal, libero_10, or a LIBERO-PRO variant)")
-    libero.add_argument("--ttf", default="off,libero", help="comma-separated settings: off, presets, preset:key=value (default: off,libero)")
+    libero.add_argument("--ttf", default="off,libero", help="comma-separated settings: off, presets, vla-cache, vla-cache+ttf, ttf-kqv, each with :key=value (default: off,libero)")
     libero.add_argument("--trials", type=int, default=20, help="initial states per task: the first N (paper: 20, OpenVLA: 50)")
     libero.add_argument("--tasks", default="all", help="task indices: 0-9, 0,3,5, or all")
     libero.add_argument("--workers", type=int, default=1, help="worker processes (local) or Ray actors (ray), each with its own env and model")
@@ -194,11 +194,14 @@ def load_frames(path: str | Path) -> np.ndarray:
 
 
 def _act(args) -> int:
-    from .fusion import parse_ttf
+    from .fusion import parse_ttf_list
     from .models.openvla import load_checkpoint
     from .policy import OpenVLAPolicy
 
-    ttf = parse_ttf(args.ttf)
+    settings = parse_ttf_list(args.ttf)  # a bad setting fails before the (slow) model load
+    if len(settings) != 1:
+        raise ValueError(f"act takes one setting, got {len(settings)}: {[label for label, _ in settings]}")
+    ttf = settings[0][0]
     frames = load_frames(args.frames)
     device, dtype = resolve_placement(args.device, args.dtype)
     checkpoint = load_checkpoint(args.checkpoint, dtype=dtype, device=device)
@@ -211,7 +214,10 @@ def _act(args) -> int:
         else:
             reused = ", ".join(f"{t} {n}" for t, n in record["reused"].items())
             action = " ".join(f"{a:+.4f}" for a in record["action"])
-            print(f"step {record['step']:3d} {'key' if record['keyframe'] else '   '}  reused {reused}  {record['ms']:7.1f} ms  action {action}")
+            print(
+                f"step {record['step']:3d} {'key' if record['keyframe'] else '   '}  reused {reused}  "
+                f"{record['ms']:7.1f} ms  {record['flops'] / 1e9:7.2f} GFLOPs  action {action}"
+            )
     if not args.json and policy.fusion is not None:
         print(f"fusion rate {policy.stats.fusion_rate:.1%} over {policy.stats.queries} queries")
     return 0

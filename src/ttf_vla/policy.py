@@ -1,4 +1,4 @@
-"""A policy is `act(image, instruction, unnorm_key) -> action` plus `reset()`; TTF state lives per policy."""
+"""A policy is `act(image, instruction, unnorm_key) -> action` plus `reset()`; TTF and reuse state live per policy."""
 
 from __future__ import annotations
 
@@ -10,10 +10,13 @@ from typing import Iterator, Protocol
 import numpy as np
 import torch
 
-from .fusion import FusionStats, TemporalFusion, TTFConfig, parse_ttf
+from . import flops
+from .fusion import FusionStats, TemporalFusion, TTFConfig
 from .models.openvla.actions import ActionTokenizer, resolve_unnorm_key, unnormalize
 from .models.openvla.checkpoint import Checkpoint
+from .models.openvla.reuse import ReuseState
 from .models.openvla.vision import TOWERS
+from .reuse import ImportanceFusion, InferenceSetting, parse_setting
 
 
 class Policy(Protocol):
@@ -34,6 +37,11 @@ class StepRecord:
     recompute: dict[str, list[int]]
     ms: float
     first_logits: torch.Tensor = field(repr=False)
+    flops: int = 0  # measured: the FLOPs of every matmul this query executed (see ttf_vla.flops)
+    flops_by_phase: dict[str, int] = field(default_factory=dict)
+    phase_ms: dict[str, float] = field(default_factory=dict)
+    kv_reused: list[int] = field(default_factory=list)  # positions whose decoder K/V came from the last step
+    prefill_rows: int = 0  # rows that entered the decoder's first layer
 
     def to_json(self) -> dict:
         return {
@@ -43,19 +51,36 @@ class StepRecord:
             "reused": dict(self.reused),
             "recompute": {t: list(v) for t, v in self.recompute.items()},
             "ms": round(self.ms, 3),
+            "flops": self.flops,
         }
 
 
 class OpenVLAPolicy:
-    """OpenVLA with optional TTF. Several policies can share one loaded checkpoint (same weights)."""
+    """OpenVLA with optional TTF, VLA-Cache, or both, or ttf-kqv. Several policies can share one loaded
+    checkpoint (same weights); each keeps its own episode state.
 
-    def __init__(self, checkpoint: Checkpoint, ttf: TTFConfig | str | None = None, keep_history: bool = False):
+    ttf: a label (`off`, a TTF preset, `vla-cache`, `vla-cache+ttf`, `ttf-kqv`, each with `:key=value`
+        overrides), a TTFConfig, an InferenceSetting, or None (off).
+    """
+
+    def __init__(
+        self, checkpoint: Checkpoint, ttf: TTFConfig | InferenceSetting | str | None = None, keep_history: bool = False
+    ):
         self.checkpoint = checkpoint
         self.model = checkpoint.model
-        config = parse_ttf(ttf) if isinstance(ttf, str) else ttf
-        self.fusion = TemporalFusion(config, keep_history=keep_history) if config is not None else None
+        self.setting = parse_setting(ttf)
+        s = self.setting
+        if s.ttf is None:
+            self.fusion = None
+        elif s.vla_cache is not None:
+            self.fusion = ImportanceFusion(s.ttf, s.vla_cache, keep_history=keep_history)
+        else:
+            self.fusion = TemporalFusion(s.ttf, keep_history=keep_history)
         if self.fusion is not None:
             self.model.check_fusion(self.fusion)
+        self.model.check_setting(s)
+        self.reuse = ReuseState(s) if s.reuses_kv else None
+        self.profile = False  # True: phase times wait for the GPU at phase boundaries (costs syncs)
         self.actions = ActionTokenizer(self.model.config.n_action_bins, vocab_base=self.model.config.pad_token_id)
         self._ttf_enabled = True
         self.step = 0
@@ -75,10 +100,12 @@ class OpenVLAPolicy:
         self.last = None
         if self.fusion is not None:
             self.fusion.reset()
+        if self.reuse is not None:
+            self.reuse.reset()
 
     @contextlib.contextmanager
     def ttf_disabled(self) -> Iterator[None]:
-        """Run the plain model for the calls inside; TTF state is left untouched by them."""
+        """Run the plain model for the calls inside; TTF and reuse state are left untouched by them."""
         previous, self._ttf_enabled = self._ttf_enabled, False
         try:
             yield
@@ -91,9 +118,22 @@ class OpenVLAPolicy:
         input_ids = torch.tensor([self.checkpoint.tokenizer.prompt_ids(instruction)], device=self.model.device)
         processed = self.checkpoint.processor(image)
         fusion = self.fusion if self._ttf_enabled else None
-        out = self.model.step(
-            processed.pixel_values.to(self.model.device), input_ids, fusion=fusion, rgb=processed.rgb
-        )
+        reuse = self.reuse if self._ttf_enabled else None
+        meter = flops.Meter(sync=self.profile)
+        fusion_step = fusion.step if fusion is not None else None
+        try:
+            with flops.metering(meter):
+                out = self.model.step(
+                    processed.pixel_values.to(self.model.device), input_ids, fusion=fusion, rgb=processed.rgb, reuse=reuse
+                )
+        except Exception:
+            # A failure after TTF advanced leaves half a step (fused tokens stored, no attention yet):
+            # restart the episode state, so the next query is a keyframe rather than built on a broken one.
+            if fusion is not None and fusion.step != fusion_step:
+                for state in (fusion, reuse):
+                    if state is not None:
+                        state.reset()
+            raise
         token_ids = out.token_ids[0].tolist()
         action = unnormalize(self.actions.decode(token_ids), stats)
         n = self.model.num_patches
@@ -112,6 +152,11 @@ class OpenVLAPolicy:
             recompute=recompute,
             ms=(time.perf_counter() - start) * 1000.0,
             first_logits=out.first_logits[0].float().cpu(),
+            flops=meter.total,
+            flops_by_phase=dict(meter.flops),
+            phase_ms=dict(meter.ms),
+            kv_reused=out.reuse.kv_positions if out.reuse is not None else [],
+            prefill_rows=out.reuse.prefill_rows if out.reuse is not None else input_ids.shape[1] + n,
         )
         self.step += 1
         return action

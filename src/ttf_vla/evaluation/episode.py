@@ -154,7 +154,8 @@ def run_episode(spec: EpisodeSpec, context: WorkerContext) -> dict:
     stats = policy.stats if policy is not None else None
     result.update(
         actions=actions.hexdigest()[:16],
-        ttf=None if policy is None or policy.ttf_config is None else policy.ttf_config.to_dict(),
+        # The whole setting (TTF fields plus the reuse kind), so ttf-kqv and libero never pool in a sweep.
+        ttf=None if policy is None or policy.setting.kind == "off" else policy.setting.to_dict(),
         fusion_rate=stats.fusion_rate if stats else 0.0,
         reused_slots=stats.reused_slots if stats else 0,
         total_slots=stats.total_slots if stats else 0,
@@ -162,7 +163,7 @@ def run_episode(spec: EpisodeSpec, context: WorkerContext) -> dict:
         env_ms=round(env_ms, 3),
         episode_s=round(time.perf_counter() - start, 3),
     )
-    if policy is not None and policy.ttf_config is None:
+    if policy is not None and policy.fusion is None:
         # The baseline reuses nothing; count its slots so fusion rates compare like for like.
         result["total_slots"] = result["steps"] * 2 * context.checkpoint.model.num_patches
     if context.video_dir is not None and frames and result["error"] is None:

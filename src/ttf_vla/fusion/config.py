@@ -107,11 +107,25 @@ _ALIASES = {"K": "keyframe", "k": "topk", "layer": "attention_layer", "attention
 OFF = "off"
 
 
+# Inference settings built on TTF (ttf_vla.reuse): valid in `parse_ttf_list` and `OpenVLAPolicy(ttf=...)`,
+# but not TTF presets, so `parse_ttf` refuses them rather than return a config that would silently drop
+# the reuse part.
+SETTING_NAMES = ("vla-cache", "vla-cache+ttf", "ttf-kqv")
+
+
 def preset(name: str) -> TTFConfig:
     try:
         return PRESETS[name]
     except KeyError:
-        raise ValueError(f"unknown TTF preset {name!r}; accepted: {', '.join(PRESETS)} (or 'off')") from None
+        if name in SETTING_NAMES:
+            raise ValueError(
+                f"{name!r} is an inference setting (TTF/VLA-Cache with K/V reuse), not a TTF preset: pass the label to "
+                f"OpenVLAPolicy(checkpoint, ttf={name!r}) or parse it with ttf_vla.reuse.parse_setting"
+            ) from None
+        raise ValueError(
+            f"unknown TTF preset {name!r}; accepted: {', '.join(PRESETS)} (or 'off'; "
+            f"settings: {', '.join(SETTING_NAMES)})"
+        ) from None
 
 
 def parse_ttf(spec: str) -> TTFConfig | None:
@@ -155,11 +169,13 @@ def _parse_value(key: str, raw: str, current):
     return raw
 
 
-def parse_ttf_list(spec: str) -> list[tuple[str, TTFConfig | None]]:
+def parse_ttf_list(spec: str) -> list[tuple[str, "TTFConfig | InferenceSetting | None"]]:
     """Parse a comma-separated list of settings, where each preset may carry `:overrides`.
 
     `off,libero,libero:keyframe=5,topk=100,pixel-only` -> four settings; a bare `key=value` item continues
-    the overrides of the setting before it.
+    the overrides of the setting before it. Off and TTF presets give a TTFConfig (or None); the settings
+    `vla-cache`, `vla-cache+ttf` and `ttf-kqv` (with overrides) give a `ttf_vla.reuse.InferenceSetting`.
+    Every label is valid for `OpenVLAPolicy(checkpoint, ttf=label)`.
     """
     settings: list[str] = []
     for item in (part.strip() for part in spec.split(",")):
@@ -171,4 +187,12 @@ def parse_ttf_list(spec: str) -> list[tuple[str, TTFConfig | None]]:
             settings.append(item)
     if not settings:
         raise ValueError("no TTF setting given; accepted: off, a preset name, or preset:key=value")
-    return [(label, parse_ttf(label)) for label in settings]
+    return [(label, _parse_label(label)) for label in settings]
+
+
+def _parse_label(label: str):
+    if label.partition(":")[0].strip() in SETTING_NAMES:
+        from ..reuse.config import parse_setting  # the reuse package builds on this module
+
+        return parse_setting(label)
+    return parse_ttf(label)

@@ -6,11 +6,16 @@ from __future__ import annotations
 import pytest
 import torch
 
+from torch.nn.attention import SDPBackend, sdpa_kernel
+from torch.utils.flop_counter import FlopCounterMode
+
+from ttf_vla import flops
 from ttf_vla.models.openvla.llama import (
     AttentionCapture,
     KVCache,
     LlamaConfig,
     LlamaForCausalLM,
+    decode_greedy,
     generate_greedy,
 )
 
@@ -215,6 +220,43 @@ def test_cache_crop_clone_and_rewrite() -> None:
     model(embeds(1, 4, seed=7), torch.arange(8, 12), cache)
     assert not torch.equal(cache.k[0], snapshot.k[0])
     torch.testing.assert_close(model(x[:, 11:], torch.tensor([11]), snapshot), full[:, 11:], atol=ATOL, rtol=0)
+
+
+@pytest.mark.parametrize("kv_heads", [2, HEADS])
+@torch.no_grad()
+def test_flop_count_equals_torch_flop_counter(kv_heads: int) -> None:
+    """Our per-call counts equal FlopCounterMode's for the decoder's matmuls: projections, MLP, attention
+    (full, cached, gapped rows), lm_head and the capture's side matmul. The math SDPA backend makes
+    attention visible to FlopCounterMode as matmuls."""
+    model = random_model(kv_heads)
+    x = embeds(2, 14)
+    cache = KVCache.for_config(model.config, 2, 20)
+    calls = [
+        lambda: model(x, torch.arange(14), logits_for="all"),
+        lambda: model(x[:, :10], torch.arange(10), cache, AttentionCapture(layer=1, query_start=4)),
+        lambda: model(x[:, [3, 5, 12]], torch.tensor([3, 5, 12]), cache, logits_for="all"),
+        lambda: generate_greedy(model, x, 4, capture=AttentionCapture(layer=2, query_start=8)),
+    ]
+    for call in calls:
+        meter = flops.Meter()
+        with sdpa_kernel(SDPBackend.MATH), FlopCounterMode(display=False) as reference, flops.metering(meter):
+            call()
+        assert meter.total == reference.get_total_flops() > 0
+
+
+@torch.no_grad()
+def test_decode_greedy_continues_a_prefill_as_generate_greedy_does() -> None:
+    model = random_model()
+    x = embeds(1, 9)
+    tokens, first = generate_greedy(model, x, 5)
+    cache = KVCache.for_config(model.config, 1, 14)
+    logits = model(x, torch.arange(9), cache)[:, -1]
+    assert torch.equal(decode_greedy(model, logits, cache, 9, 5), tokens)
+    assert torch.equal(logits.float(), first)
+    meter = flops.Meter()
+    with flops.metering(meter):
+        generate_greedy(model, x, 3)
+    assert set(meter.flops) == {"prefill", "decode"} and set(meter.ms) == {"prefill", "decode"}
 
 
 @torch.no_grad()

@@ -154,3 +154,19 @@ def test_full_size_architecture_matches_the_real_checkpoint():
     ):
         assert key in state
     assert state["language_model.model.embed_tokens.weight"].shape == (32064, 4096)
+
+
+def test_a_failed_query_restarts_the_episode_state(tiny_checkpoint, moving_frames, monkeypatch):
+    policy = OpenVLAPolicy(tiny_checkpoint, ttf="libero")
+    run(policy, moving_frames[:2])
+    lm = tiny_checkpoint.model.language_model
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("CUDA out of memory (simulated)")
+
+    monkeypatch.setattr(lm, "forward", broken)
+    with pytest.raises(RuntimeError, match="simulated"):
+        policy.act(moving_frames[2], INSTRUCTION, KEY)
+    monkeypatch.undo()
+    policy.act(moving_frames[3], INSTRUCTION, KEY)  # no "missing attention" error: a fresh keyframe
+    assert policy.last.keyframe and policy.fusion.step == 1

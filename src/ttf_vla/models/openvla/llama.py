@@ -4,6 +4,9 @@ Module and parameter names mirror Hugging Face's ``LlamaForCausalLM`` so checkpo
 unchanged. Every row carries its absolute position, and the KV cache stores a position's K/V
 at slot ``position``: a forward may therefore recompute any subset of positions against an
 earlier cache (VLA-Cache / token fusion) and still see the K/V of the rows it left out.
+
+Every matmul reports its FLOPs to the active `ttf_vla.flops.Meter` (integer arithmetic on shapes;
+nothing when no meter is active).
 """
 
 from __future__ import annotations
@@ -15,6 +18,8 @@ from typing import Any, Literal, Mapping, NamedTuple
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+from ... import flops
 
 LogitsFor = Literal["all", "last"] | None
 
@@ -132,15 +137,40 @@ class KVCache:
         return new
 
 
+def attention_probs(q: torch.Tensor, k: torch.Tensor, query_positions: torch.Tensor,
+                    key_positions: torch.Tensor, scale: float) -> torch.Tensor:
+    """fp32 causal softmax probabilities [B, H, Q, K] of RoPE'd queries against keys (a side
+    computation: layer outputs always come from SDPA). Reports its matmul as the ``probe`` phase."""
+    b, h, nq, d = q.shape
+    flops.add(flops.attention_flops(b, h, nq, k.shape[2], d) // 2, phase="probe")  # Q K^T only
+    scores = torch.matmul(q.float(), k.float().transpose(-1, -2)) * scale
+    scores = scores.masked_fill(key_positions[None, :] > query_positions[:, None], float("-inf"))
+    return scores.softmax(dim=-1)  # -inf -> exactly 0
+
+
 @dataclass
 class AttentionCapture:
     """Request fp32 head-resolved softmax probabilities of one layer for query rows with
-    position >= query_start. Filled by forward: ``probs`` [B, H, Q, K], ``query_positions`` [Q]."""
+    position >= query_start. Filled by forward: ``probs`` [B, H, Q, K], ``query_positions`` [Q].
+
+    Any object with the same ``check(num_layers, end)`` and ``observe(layer_idx, q, k, positions,
+    key_positions, scale)`` methods can be passed as ``capture`` (e.g. a probe of every layer)."""
 
     layer: int
     query_start: int = 0
     probs: torch.Tensor | None = None
     query_positions: torch.Tensor | None = None
+
+    def check(self, num_layers: int, end: int) -> None:
+        if not 0 <= self.layer < num_layers:
+            raise ValueError(f"capture layer {self.layer} out of range [0, {num_layers})")
+        if end <= self.query_start:
+            raise ValueError(f"no query row has position >= query_start={self.query_start}")
+
+    def observe(self, layer_idx: int, q: torch.Tensor, k: torch.Tensor, positions: torch.Tensor,
+                key_positions: torch.Tensor, scale: float) -> None:
+        if layer_idx == self.layer:
+            self.record(q, k, positions, key_positions, scale)
 
     def record(self, q: torch.Tensor, k: torch.Tensor, positions: torch.Tensor,
                key_positions: torch.Tensor, scale: float) -> None:
@@ -148,9 +178,7 @@ class AttentionCapture:
         if rows.numel() == 0:
             raise ValueError(f"no query row has position >= query_start={self.query_start}")
         qpos = positions[rows]
-        scores = torch.matmul(q[:, :, rows].float(), k.float().transpose(-1, -2)) * scale
-        scores = scores.masked_fill(key_positions[None, :] > qpos[:, None], float("-inf"))
-        self.probs = scores.softmax(dim=-1)  # -inf -> exactly 0
+        self.probs = attention_probs(q[:, :, rows], k, qpos, key_positions, scale)
         self.query_positions = qpos
 
 
@@ -236,9 +264,15 @@ class LlamaAttention(nn.Module):
             v = v.repeat_interleave(self.n_heads // self.n_kv, dim=1)
         out = F.scaled_dot_product_attention(q, k, v, attn_mask=plan.mask, is_causal=plan.is_causal,
                                              scale=self.scale)
-        if capture is not None and capture.layer == self.layer_idx:
+        meter = flops.active()
+        if meter is not None:
+            weights = (self.q_proj.weight.numel() + self.k_proj.weight.numel()
+                       + self.v_proj.weight.numel() + self.o_proj.weight.numel())
+            meter.add(2 * b * s * weights
+                      + flops.attention_flops(b, self.n_heads, s, k.shape[2], self.head_dim))
+        if capture is not None:
             # Side computation only: the layer output above is untouched.
-            capture.record(q, k, positions, plan.key_positions, self.scale)
+            capture.observe(self.layer_idx, q, k, positions, plan.key_positions, self.scale)
         return self.o_proj(out.transpose(1, 2).reshape(b, s, self.n_heads * self.head_dim))
 
 
@@ -250,6 +284,10 @@ class LlamaMLP(nn.Module):
         self.down_proj = nn.Linear(config.intermediate_size, config.hidden_size, bias=False)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        meter = flops.active()
+        if meter is not None:
+            weights = self.gate_proj.weight.numel() + self.up_proj.weight.numel() + self.down_proj.weight.numel()
+            meter.add(2 * (x.numel() // x.shape[-1]) * weights)
         return self.down_proj(F.silu(self.gate_proj(x)) * self.up_proj(x))
 
 
@@ -302,10 +340,7 @@ class LlamaModel(nn.Module):
                 raise ValueError(f"cache batch size {cache.batch_size} != "
                                  f"input batch size {inputs_embeds.shape[0]}")
         if capture is not None:
-            if not 0 <= capture.layer < len(self.layers):
-                raise ValueError(f"capture layer {capture.layer} out of range [0, {len(self.layers)})")
-            if plan.end <= capture.query_start:
-                raise ValueError(f"no query row has position >= query_start={capture.query_start}")
+            capture.check(len(self.layers), plan.end)
         h = inputs_embeds
         for layer in self.layers:
             h = layer(h, positions, cache, capture, plan)
@@ -325,14 +360,17 @@ class LlamaForCausalLM(nn.Module):
     def forward(self, inputs_embeds: torch.Tensor, positions: torch.Tensor, cache: KVCache | None = None,
                 capture: AttentionCapture | None = None, logits_for: LogitsFor = "last") -> torch.Tensor:
         """Logits [B,S,V] ("all"), [B,1,V] ("last"), or final normed hidden states (None)."""
+        if logits_for not in ("all", "last", None):
+            raise ValueError(f"logits_for must be 'all', 'last' or None, got {logits_for!r}")
         h = self.model(inputs_embeds, positions, cache, capture)
         if logits_for is None:
             return h
-        if logits_for == "last":
-            return self.lm_head(h[:, -1:])
-        if logits_for == "all":
-            return self.lm_head(h)
-        raise ValueError(f"logits_for must be 'all', 'last' or None, got {logits_for!r}")
+        return self.logits(h[:, -1:] if logits_for == "last" else h)
+
+    def logits(self, hidden: torch.Tensor) -> torch.Tensor:
+        """lm_head on final normed hidden states [B, S, D] -> [B, S, V]."""
+        flops.add(flops.linear_flops(hidden.shape[0] * hidden.shape[1], self.lm_head.weight))
+        return self.lm_head(hidden)
 
 
 @torch.no_grad()
@@ -347,11 +385,22 @@ def generate_greedy(model: LlamaForCausalLM, inputs_embeds: torch.Tensor, num_to
     device = inputs_embeds.device
     cache = KVCache.for_config(model.config, b, cache_capacity or s + num_tokens,
                                inputs_embeds.dtype, device)
-    logits = model(inputs_embeds, torch.arange(s, device=device), cache, capture, "last")[:, -1]
-    first_logits = logits.float()
+    with flops.phase("prefill"):
+        logits = model(inputs_embeds, torch.arange(s, device=device), cache, capture, "last")[:, -1]
+    with flops.phase("decode"):
+        return decode_greedy(model, logits, cache, s, num_tokens), logits.float()
+
+
+@torch.no_grad()
+def decode_greedy(model: LlamaForCausalLM, logits: torch.Tensor, cache: KVCache, start: int,
+                  num_tokens: int) -> torch.Tensor:
+    """Greedy tokens [B, num_tokens] after a prefill of positions 0..start-1 into ``cache`` whose
+    last-row logits [B, V] choose the first token; token i is then fed at position start + i - 1."""
+    if num_tokens < 1:
+        raise ValueError(f"num_tokens must be >= 1, got {num_tokens}")
     tokens = [logits.argmax(dim=-1)]
     for step in range(1, num_tokens):
-        pos = torch.tensor([s + step - 1], device=device)
+        pos = torch.tensor([start + step - 1], device=logits.device)
         logits = model(model.embed(tokens[-1][:, None]), pos, cache, None, "last")[:, -1]
         tokens.append(logits.argmax(dim=-1))
-    return torch.stack(tokens, dim=1), first_logits
+    return torch.stack(tokens, dim=1)

@@ -1,0 +1,303 @@
+"""Inference settings beyond plain TTF: VLA-Cache, TTF on VLA-Cache, and direct K/V reuse (ttf-kqv).
+
+An `InferenceSetting` is what one `--ttf` label means: a TTF config (or none), a VLA-Cache config (or
+none), and whether fused tokens skip the decoder (ttf-kqv). Labels:
+
+    off | <TTF preset>[:overrides]        plain OpenVLA / TTF (see ttf_vla.fusion.config)
+    vla-cache[:overrides]                 VLA-Cache
+    vla-cache+ttf[:overrides]             TTF fusion on VLA-Cache, mask from VLA-Cache's importance
+    ttf-kqv[:overrides]                   the `libero` TTF preset + direct K/V reuse of fused tokens
+
+Overrides are `key=value` pairs, e.g. `vla-cache+ttf:rate=0.5`, `ttf-kqv:keyframe=5,towers=1`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+from ..fusion.config import PRESETS, SETTING_NAMES, TTFConfig, _is_int, parse_ttf
+
+VLA_CACHE, VLA_CACHE_TTF, TTF_KQV = SETTING_NAMES  # "vla-cache", "vla-cache+ttf", "ttf-kqv"
+
+FUSION_LIMITS = ("target", "cap")
+FUSION_RANKS = ("importance", "similarity")
+
+
+@dataclass(frozen=True)
+class VLACacheConfig:
+    """VLA-Cache (Xu et al. 2025) and, for `vla-cache+ttf`, how TTF picks its fused patches.
+
+    static_threshold: a patch is static when the cosine similarity of its raw 14x14x3 uint8 block
+        between the current and the previous frame is >= this.
+    static_topk: at most this many static patches, the most similar first.
+    evict_topk: task-relevant eviction: the previous step's `evict_topk` most important patches
+        (text-to-vision attention of `attention_layer`) are never reused.
+    attention_layer: decoder layer whose prefill attention gives the importance scores.
+    max_text_rows: importance = mean over the prompt rows after the vision tokens, at most this many
+        (35, as VLA-Cache's and TTF's reference code); None = all.
+    reuse_layers: decoder layers at which reusable positions are dropped from the prefill (layers
+        before the first one always recompute everything).
+    growth_factor: damping of increases in the entropy-based layer schedule.
+    fusion_rate: vla-cache+ttf only: fraction of the patches fused (previous token kept) at each
+        non-keyframe step (the paper: 0.3 for LIBERO Object/Spatial/Long, 0.5 for Goal).
+    fusion_limit: ``target`` = exactly round(rate * N) patches are fused, chosen among all patches;
+        ``cap`` = only VLA-Cache's reusable patches (static, not task-relevant) may be fused, at most
+        round(rate * N) of them.
+    fusion_rank: which candidates are fused first: ``importance`` (lowest importance first) or
+        ``similarity`` (highest raw-patch cosine similarity first).
+    """
+
+    static_threshold: float = 0.996
+    static_topk: int = 130
+    evict_topk: int = 120
+    attention_layer: int = 15
+    max_text_rows: int | None = 35
+    reuse_layers: tuple[int, ...] = (2, 6, 9, 11)
+    growth_factor: float = 0.55
+    patch_size: int = 14
+    num_patches: int = 256
+    fusion_rate: float = 0.3
+    fusion_limit: str = "target"
+    fusion_rank: str = "importance"
+
+    def __post_init__(self) -> None:
+        def fail(message: str) -> None:
+            raise ValueError(f"invalid VLA-Cache config: {message}")
+
+        if not _is_number(self.static_threshold) or not -1.0 <= self.static_threshold <= 1.0:
+            fail(f"static_threshold must be a cosine similarity in [-1, 1], got {self.static_threshold!r}")
+        if not _is_int(self.num_patches) or self.num_patches < 1:
+            fail(f"num_patches must be an integer >= 1, got {self.num_patches!r}")
+        for name in ("static_topk", "evict_topk"):
+            value = getattr(self, name)
+            if not _is_int(value) or not 0 <= value <= self.num_patches:
+                fail(f"{name} must be an integer in [0, num_patches={self.num_patches}], got {value!r}")
+        if not _is_int(self.attention_layer) or self.attention_layer < 0:
+            fail(f"attention_layer must be an integer >= 0, got {self.attention_layer!r}")
+        if self.max_text_rows is not None and (not _is_int(self.max_text_rows) or self.max_text_rows < 1):
+            fail(f"max_text_rows must be None or an integer >= 1, got {self.max_text_rows!r}")
+        layers = self.reuse_layers
+        if (
+            not isinstance(layers, tuple)
+            or not layers
+            or not all(_is_int(layer) and layer >= 0 for layer in layers)
+            or any(b <= a for a, b in zip(layers, layers[1:]))
+        ):
+            fail(f"reuse_layers must be a non-empty, strictly increasing tuple of layer indices >= 0, got {layers!r}")
+        if not _is_number(self.growth_factor) or not 0.0 <= self.growth_factor <= 1.0:
+            fail(f"growth_factor must be a number in [0, 1], got {self.growth_factor!r}")
+        if not _is_int(self.patch_size) or self.patch_size < 1:
+            fail(f"patch_size must be an integer >= 1, got {self.patch_size!r}")
+        if not _is_number(self.fusion_rate) or not 0.0 <= self.fusion_rate <= 1.0:
+            fail(f"fusion_rate must be a number in [0, 1], got {self.fusion_rate!r}")
+        if self.fusion_limit not in FUSION_LIMITS:
+            fail(f"fusion_limit {self.fusion_limit!r} is unknown; accepted: {', '.join(FUSION_LIMITS)}")
+        if self.fusion_rank not in FUSION_RANKS:
+            fail(f"fusion_rank {self.fusion_rank!r} is unknown; accepted: {', '.join(FUSION_RANKS)}")
+
+    @property
+    def fused_per_step(self) -> int:
+        """Patches fused at a non-keyframe step under `target` (at most this many under `cap`)."""
+        return round(self.fusion_rate * self.num_patches)
+
+    def replace(self, **changes) -> "VLACacheConfig":
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["reuse_layers"] = list(self.reuse_layers)
+        return d
+
+
+def _is_number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def importance_ttf_config(vla_cache: VLACacheConfig, keyframe: int = 3) -> TTFConfig:
+    """The TTF config of `vla-cache+ttf`: keyframes every `keyframe` steps, attention from the same layer
+    and rows as VLA-Cache's importance. With the default `target` + `importance` fusion this is exactly
+    TTF's attention-only mode with k = N - round(rate * N)."""
+    return PRESETS["attention-only"].replace(
+        keyframe=keyframe,
+        topk=vla_cache.num_patches - vla_cache.fused_per_step,
+        attention_layer=vla_cache.attention_layer,
+        max_text_rows=vla_cache.max_text_rows,
+        num_patches=vla_cache.num_patches,
+        patch_size=vla_cache.patch_size,
+    )
+
+
+@dataclass(frozen=True)
+class InferenceSetting:
+    """What one `--ttf` label means.
+
+    ttf: TTF config, or None (no token fusion).
+    vla_cache: VLA-Cache config, or None. With `ttf` as well, TTF's fused patches are chosen from
+        VLA-Cache's importance scores (`vla-cache+ttf`).
+    kv_reuse: ttf-kqv: on non-keyframe steps, the positions whose token TTF fused in both towers are
+        not recomputed in the decoder; their K/V at every layer come from the previous step's cache.
+    reuse_towers: ttf-kqv only: the same inside each vision tower, per tower.
+    label: the label it was parsed from (informational).
+    """
+
+    ttf: TTFConfig | None = None
+    vla_cache: VLACacheConfig | None = None
+    kv_reuse: bool = False
+    reuse_towers: bool = False
+    label: str | None = field(default=None, compare=False)
+
+    def __post_init__(self) -> None:
+        def fail(message: str) -> None:
+            raise ValueError(f"invalid inference setting: {message}")
+
+        if self.kv_reuse and self.ttf is None:
+            fail("kv_reuse (ttf-kqv) reuses the K/V of the tokens TTF fuses, so it needs a TTF config")
+        if self.kv_reuse and self.vla_cache is not None:
+            fail("kv_reuse (ttf-kqv) and VLA-Cache are separate settings; pick one")
+        if self.reuse_towers and not self.kv_reuse:
+            fail("reuse_towers needs kv_reuse (ttf-kqv)")
+        if self.vla_cache is not None and self.ttf is not None:
+            expected = importance_ttf_config(self.vla_cache, self.ttf.keyframe)
+            if self.ttf != expected:
+                fail(
+                    "with VLA-Cache, TTF's fusion follows VLA-Cache's importance scores: build the TTF config with "
+                    "importance_ttf_config(vla_cache, keyframe) (set the fused share with fusion_rate, not topk)"
+                )
+
+    @property
+    def kind(self) -> str:
+        if self.vla_cache is not None:
+            return VLA_CACHE_TTF if self.ttf is not None else VLA_CACHE
+        if self.kv_reuse:
+            return TTF_KQV
+        return "ttf" if self.ttf is not None else "off"
+
+    @property
+    def reuses_kv(self) -> bool:
+        """Whether the model keeps a decoder cache across steps (VLA-Cache or ttf-kqv)."""
+        return self.vla_cache is not None or self.kv_reuse
+
+    def to_dict(self) -> dict:
+        d = self.ttf.to_dict() if self.ttf is not None else {}
+        d.update(
+            setting=self.kind,
+            vla_cache=self.vla_cache.to_dict() if self.vla_cache is not None else None,
+            kv_reuse=self.kv_reuse,
+            reuse_towers=self.reuse_towers,
+        )
+        return d
+
+
+# Short names accepted in overrides of the new settings.
+_VLA_ALIASES = {
+    "layer": "attention_layer",
+    "sim": "static_threshold",
+    "static": "static_topk",
+    "evict": "evict_topk",
+    "layers": "reuse_layers",
+    "growth": "growth_factor",
+    "rate": "fusion_rate",
+    "limit": "fusion_limit",
+    "rank": "fusion_rank",
+}
+_TTF_ALIASES = {"K": "keyframe", "k": "topk", "layer": "attention_layer", "attention": "attention_source"}
+_FUSION_FIELDS = ("fusion_rate", "fusion_limit", "fusion_rank")
+
+
+def is_setting_name(spec: str) -> bool:
+    return spec.strip().partition(":")[0].strip() in SETTING_NAMES
+
+
+def parse_setting(spec: str | TTFConfig | InferenceSetting | None) -> InferenceSetting:
+    """Any `--ttf` label (or a TTFConfig / InferenceSetting / None) -> InferenceSetting."""
+    if isinstance(spec, InferenceSetting):
+        return spec
+    if spec is None or isinstance(spec, TTFConfig):
+        return InferenceSetting(ttf=spec)
+    if not isinstance(spec, str):
+        raise TypeError(f"a setting must be a label, a TTFConfig, an InferenceSetting or None, got {type(spec).__name__}")
+    label = spec.strip()
+    name, _, overrides = label.partition(":")
+    name = name.strip()
+    if name not in SETTING_NAMES:
+        return InferenceSetting(ttf=parse_ttf(label), label=label)
+    items = _split_overrides(overrides, label)
+    if name == TTF_KQV:
+        towers = False
+        ttf_items = []
+        for key, raw in items:
+            if key in ("towers", "reuse_towers"):
+                towers = _parse_bool(key, raw)
+            else:
+                ttf_items.append(f"{key}={raw}")
+        ttf = parse_ttf("libero" + (":" + ",".join(ttf_items) if ttf_items else ""))
+        return InferenceSetting(ttf=ttf, kv_reuse=True, reuse_towers=towers, label=label)
+
+    keyframe = PRESETS["libero"].keyframe
+    changes = {}
+    fields = {f.name: f for f in dataclasses.fields(VLACacheConfig)}
+    for key, raw in items:
+        if name == VLA_CACHE_TTF and _TTF_ALIASES.get(key, key) == "keyframe":
+            keyframe = _parse_int(key, raw)
+            continue
+        full = _VLA_ALIASES.get(key, key)
+        if full not in fields:
+            accepted = list(fields) + (["keyframe (K)"] if name == VLA_CACHE_TTF else [])
+            raise ValueError(
+                f"bad override {key}={raw!r} in {label!r}; {name} accepts: {', '.join(accepted)} "
+                f"(aliases: {', '.join(f'{a}={b}' for a, b in _VLA_ALIASES.items())})"
+                + ("; VLA-Cache has no keyframes" if name == VLA_CACHE and _TTF_ALIASES.get(key, key) == "keyframe" else "")
+            )
+        if name == VLA_CACHE and full in _FUSION_FIELDS:
+            raise ValueError(f"{key} in {label!r} sets how TTF fuses on VLA-Cache; it applies to {VLA_CACHE_TTF} only")
+        changes[full] = _parse_field(full, raw, getattr(VLACacheConfig(), full))
+    vla = VLACacheConfig(**changes)
+    ttf = importance_ttf_config(vla, keyframe) if name == VLA_CACHE_TTF else None
+    return InferenceSetting(ttf=ttf, vla_cache=vla, label=label)
+
+
+def _split_overrides(overrides: str, label: str) -> list[tuple[str, str]]:
+    items = []
+    for item in overrides.split(","):
+        if not item.strip():
+            continue
+        key, sep, raw = item.partition("=")
+        if not sep or not key.strip():
+            raise ValueError(f"bad override {item.strip()!r} in {label!r}; write key=value")
+        items.append((key.strip(), raw.strip()))
+    return items
+
+
+def _parse_field(key: str, raw: str, current):
+    if key == "max_text_rows" and raw.lower() in ("none", "all"):
+        return None
+    if key == "reuse_layers":
+        try:
+            return tuple(int(part) for part in raw.replace("+", "/").split("/") if part.strip())
+        except ValueError:
+            raise ValueError(f"override {key}={raw!r}: expected layer indices separated by '/', e.g. 2/6/9/11") from None
+    if isinstance(current, int) or key == "max_text_rows":
+        return _parse_int(key, raw)
+    if isinstance(current, float):
+        try:
+            return float(raw)
+        except ValueError:
+            raise ValueError(f"override {key}={raw!r}: expected a number") from None
+    return raw
+
+
+def _parse_int(key: str, raw: str) -> int:
+    try:
+        return int(raw)
+    except ValueError:
+        raise ValueError(f"override {key}={raw!r}: expected an integer") from None
+
+
+def _parse_bool(key: str, raw: str) -> bool:
+    value = raw.lower()
+    if value in ("1", "true", "yes", "on"):
+        return True
+    if value in ("0", "false", "no", "off"):
+        return False
+    raise ValueError(f"override {key}={raw!r}: expected 1/0, true/false or yes/no")

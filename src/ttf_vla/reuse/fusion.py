@@ -1,0 +1,115 @@
+"""TTF on VLA-Cache: token fusion whose mask comes from VLA-Cache's importance scores.
+
+The paper (Configuration Strategy): "Since VLA-Cache uses patch importance scoring, we directly utilize
+its scores for patch selection", with task-adaptive fusion rates (30% Object/Spatial/Long, 50% Goal).
+Its code is unreleased; our reading, configurable through `VLACacheConfig`:
+
+- importance = the previous step's text-to-vision attention of VLA-Cache's layer (the scores it evicts
+  with), one mask per patch, shared by both towers;
+- ``target`` (default): at each non-keyframe step exactly round(rate * N) patches are fused, the least
+  important ones. This is TTF's attention-only mode with k = N - round(rate * N);
+- ``cap``: only VLA-Cache's reusable patches (static and not task-relevant) may be fused, at most
+  round(rate * N) of them;
+- ``rank=similarity`` fuses the most similar raw patches first instead of the least important;
+- TTF's keyframes still apply (every K-th step fuses nothing).
+
+Same interface as `ttf_vla.fusion.TemporalFusion` (config, step, stats, history, last, reset,
+next_is_keyframe, needs_attention, observe_attention), so policies, reports and videos use it alike.
+"""
+
+from __future__ import annotations
+
+from typing import Mapping
+
+import torch
+
+from ..fusion import FusionStats, FusionStep, TTFConfig, fuse_tokens, is_keyframe, topk_mask
+from .config import VLACacheConfig
+
+
+class ImportanceFusion:
+    def __init__(self, config: TTFConfig, vla_cache: VLACacheConfig, keep_history: bool = False):
+        self.config = config
+        self.vla_cache = vla_cache
+        self.keep_history = keep_history
+        self.reset()
+
+    def reset(self) -> None:
+        self.step = 0
+        self._tokens: dict[str, torch.Tensor] | None = None
+        self._scores: torch.Tensor | None = None
+        self.stats = FusionStats()
+        self.history: list[FusionStep] = []
+        self.last: FusionStep | None = None
+
+    @property
+    def next_is_keyframe(self) -> bool:
+        return is_keyframe(self.step, self.config.keyframe, self._tokens is not None)
+
+    @property
+    def needs_attention(self) -> bool:
+        return True
+
+    def recompute_mask(
+        self, batch: int, similarity: torch.Tensor | None = None, reusable: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """[B, N] bool, True = recompute, for a non-keyframe step."""
+        if self._scores is None:
+            raise RuntimeError(
+                "TTF on VLA-Cache needs the previous step's importance scores, but none were observed "
+                "(no silent fallback to full recomputation)"
+            )
+        v, n = self.vla_cache, self.config.num_patches
+        scores = self._scores
+        if scores.shape[0] != batch:
+            raise ValueError(f"importance scores are for batch {scores.shape[0]}, tokens for batch {batch}")
+        if v.fusion_rank == "importance":
+            key = scores.float()  # high importance = recomputed first
+        else:
+            if similarity is None:
+                raise ValueError("fusion_rank='similarity' needs the raw-patch similarity of this step")
+            key = -similarity.float()  # low similarity = recomputed first
+        if v.fusion_limit == "cap":
+            if reusable is None:
+                raise ValueError("fusion_limit='cap' needs VLA-Cache's reusable mask of this step")
+            key = torch.where(reusable, key, torch.full_like(key, float("inf")))  # never fused
+            fused = (reusable.sum(dim=1).clamp(max=v.fused_per_step)).tolist()
+        else:
+            fused = [v.fused_per_step] * batch
+        return torch.cat([topk_mask(key[i : i + 1], n - fused[i]) for i in range(batch)])
+
+    def fuse(
+        self,
+        tokens: Mapping[str, torch.Tensor],
+        similarity: torch.Tensor | None = None,
+        reusable: torch.Tensor | None = None,
+    ) -> tuple[dict[str, torch.Tensor], FusionStep]:
+        n = self.config.num_patches
+        shapes = {tuple(x.shape[:2]) for x in tokens.values()}
+        if len(shapes) != 1 or next(iter(shapes))[1] != n:
+            raise ValueError(f"tokens must all be [B, {n}, D], got {[tuple(x.shape) for x in tokens.values()]}")
+        batch = next(iter(shapes))[0]
+        keyframe = self.next_is_keyframe
+        if keyframe:
+            mask = torch.ones(batch, n, dtype=torch.bool, device=next(iter(tokens.values())).device)
+            fused = dict(tokens)
+        else:
+            if set(self._tokens) != set(tokens):
+                raise ValueError("towers changed within an episode; call reset() first")
+            mask = self.recompute_mask(batch, similarity, reusable)
+            fused = {t: fuse_tokens(x, self._tokens[t], mask) for t, x in tokens.items()}
+        record = FusionStep(self.step, keyframe, {t: mask for t in tokens})
+        self._tokens = fused
+        self._scores = None  # valid for one step only
+        self.step += 1
+        self.stats.add(record)
+        self.last = record
+        if self.keep_history:
+            self.history.append(record)
+        return fused, record
+
+    def observe_attention(self, scores: torch.Tensor) -> None:
+        n = self.config.num_patches
+        if scores.dim() != 2 or scores.shape[1] != n:
+            raise ValueError(f"importance scores must be [B, {n}], got shape {tuple(scores.shape)}")
+        self._scores = scores.detach()
