@@ -142,15 +142,19 @@ class TemporalFusion:
             fused = {t: fuse_tokens(x, self._tokens[t], recompute[t]) for t, x in tokens.items()}
 
         record = FusionStep(self.step, keyframe, recompute, pixel_changed, attention_topk)
+        self._commit(record, fused, dict(pixels) if isinstance(pixels, Mapping) else pixels)
+        return fused, record
+
+    def _commit(self, record: FusionStep, fused: dict[str, torch.Tensor], pixels=None) -> None:
+        """End a step: its fused tokens (and pixels) become the previous ones; the step is counted."""
         self._tokens = fused
-        self._pixels = dict(pixels) if isinstance(pixels, Mapping) else pixels
+        self._pixels = pixels
         self._scores = None  # scores are valid for one step only
         self.step += 1
         self.stats.add(record)
         self.last = record
         if self.keep_history:
             self.history.append(record)
-        return fused, record
 
     def observe_attention(self, scores: torch.Tensor) -> None:
         """Relevance scores [B, N] from this step's forward pass, used by the next step's top-k."""

@@ -13,8 +13,8 @@ Its code is unreleased; our reading, configurable through `VLACacheConfig`:
 - ``rank=similarity`` fuses the most similar raw patches first instead of the least important;
 - TTF's keyframes still apply (every K-th step fuses nothing).
 
-Same interface as `ttf_vla.fusion.TemporalFusion` (config, step, stats, history, last, reset,
-next_is_keyframe, needs_attention, observe_attention), so policies, reports and videos use it alike.
+A subclass of `ttf_vla.fusion.TemporalFusion` (same state, statistics, reset and keyframes; only the
+mask differs), so policies, reports and videos use it alike.
 """
 
 from __future__ import annotations
@@ -23,28 +23,16 @@ from typing import Mapping
 
 import torch
 
-from ..fusion import FusionStats, FusionStep, TTFConfig, fuse_tokens, is_keyframe, topk_mask
+from ..fusion import FusionStep, TemporalFusion, TTFConfig, fuse_tokens, topk_mask
 from .config import VLACacheConfig
 
 
-class ImportanceFusion:
+class ImportanceFusion(TemporalFusion):
+    """`TemporalFusion` whose non-keyframe mask comes from VLA-Cache's importance scores."""
+
     def __init__(self, config: TTFConfig, vla_cache: VLACacheConfig, keep_history: bool = False):
-        self.config = config
         self.vla_cache = vla_cache
-        self.keep_history = keep_history
-        self.reset()
-
-    def reset(self) -> None:
-        self.step = 0
-        self._tokens: dict[str, torch.Tensor] | None = None
-        self._scores: torch.Tensor | None = None
-        self.stats = FusionStats()
-        self.history: list[FusionStep] = []
-        self.last: FusionStep | None = None
-
-    @property
-    def next_is_keyframe(self) -> bool:
-        return is_keyframe(self.step, self.config.keyframe, self._tokens is not None)
+        super().__init__(config, keep_history=keep_history)
 
     @property
     def needs_attention(self) -> bool:
@@ -99,17 +87,5 @@ class ImportanceFusion:
             mask = self.recompute_mask(batch, similarity, reusable)
             fused = {t: fuse_tokens(x, self._tokens[t], mask) for t, x in tokens.items()}
         record = FusionStep(self.step, keyframe, {t: mask for t in tokens})
-        self._tokens = fused
-        self._scores = None  # valid for one step only
-        self.step += 1
-        self.stats.add(record)
-        self.last = record
-        if self.keep_history:
-            self.history.append(record)
+        self._commit(record, fused)
         return fused, record
-
-    def observe_attention(self, scores: torch.Tensor) -> None:
-        n = self.config.num_patches
-        if scores.dim() != 2 or scores.shape[1] != n:
-            raise ValueError(f"importance scores must be [B, {n}], got shape {tuple(scores.shape)}")
-        self._scores = scores.detach()

@@ -148,7 +148,7 @@ def create_app(
 ) -> FastAPI:
     """The FastAPI app serving `checkpoint` with TTF setting `ttf` (`off`/None for the plain model)."""
     # Fail now, not at the first request, if the setting is invalid or the model cannot run it.
-    config = OpenVLAPolicy(checkpoint, ttf=ttf).ttf_config
+    setting = OpenVLAPolicy(checkpoint, ttf=ttf).setting
     unnorm_keys = sorted(checkpoint.norm_stats)
     model = checkpoint.model
     max_prompt_tokens = model.config.text.max_position_embeddings - model.num_patches - ACTION_DIM
@@ -251,7 +251,7 @@ def create_app(
         return {
             "status": "ok",
             "checkpoint": str(checkpoint.path) if checkpoint.path is not None else None,
-            "ttf": config.to_dict() if config is not None else None,
+            "ttf": setting.to_dict() if setting.kind != "off" else None,  # TTF fields + the reuse kind
             "unnorm_keys": unnorm_keys,
             "sessions": len(registry.sessions),
             "session_timeout_s": session_timeout_s,
