@@ -126,6 +126,9 @@ def test_tower_features_are_the_second_to_last_block_without_prefix_or_norm(tiny
         x = block(x)
     assert tower.num_prefix_tokens == 5  # CLS + 4 registers
     torch.testing.assert_close(tower_features(tower, images), x[:, 5:], rtol=0, atol=0)
+    # ... and exactly what OpenVLA's remote code computes.
+    (reference,) = tower.get_intermediate_layers(images, n={len(tower.blocks) - 2})
+    assert torch.equal(tower_features(tower, images), reference)
 
 
 def test_full_size_architecture_matches_the_real_checkpoint():

@@ -16,8 +16,20 @@ def create_tower(model_id: str, image_size: int, overrides: dict) -> nn.Module:
 
 
 def tower_features(tower: nn.Module, images: torch.Tensor) -> torch.Tensor:
-    """Output of the second-to-last block, prefix tokens (CLS, registers) dropped, no final norm: [B, N, D]."""
-    (features,) = tower.get_intermediate_layers(images, n={len(tower.blocks) - 2})
+    """Output of the second-to-last block, prefix tokens (CLS, registers) dropped, no final norm: [B, N, D].
+
+    The same features as OpenVLA's `get_intermediate_layers(n={depth - 2})`, but `stop_early` skips the
+    last block, whose output nobody reads.
+    """
+    (features,) = tower.forward_intermediates(
+        images,
+        indices=[len(tower.blocks) - 2],
+        return_prefix_tokens=False,
+        norm=False,
+        output_fmt="NLC",
+        intermediates_only=True,
+        stop_early=True,
+    )
     return features
 
 
