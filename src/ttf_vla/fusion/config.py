@@ -103,7 +103,7 @@ PRESETS: dict[str, TTFConfig] = {
 }
 
 # Short names accepted in overrides, e.g. `libero:K=5,k=100`.
-_ALIASES = {"K": "keyframe", "k": "topk", "layer": "attention_layer", "attention": "attention_source"}
+ALIASES = {"K": "keyframe", "k": "topk", "layer": "attention_layer", "attention": "attention_source"}
 OFF = "off"
 
 
@@ -141,17 +141,18 @@ def parse_ttf(spec: str) -> TTFConfig | None:
     changes = {}
     for item in overrides.split(","):
         key, sep, raw = item.partition("=")
-        key = _ALIASES.get(key.strip(), key.strip())
+        key = ALIASES.get(key.strip(), key.strip())
         if not sep or key not in fields:
             raise ValueError(
                 f"bad TTF override {item.strip()!r} in {spec!r}; write key=value with key one of: "
-                f"{', '.join(fields)} (aliases: {', '.join(f'{a}={b}' for a, b in _ALIASES.items())})"
+                f"{', '.join(fields)} (aliases: {', '.join(f'{a}={b}' for a, b in ALIASES.items())})"
             )
-        changes[key] = _parse_value(key, raw.strip(), getattr(config, key))
+        changes[key] = parse_value(key, raw.strip(), getattr(config, key))
     return config.replace(**changes)
 
 
-def _parse_value(key: str, raw: str, current):
+def parse_value(key: str, raw: str, current, what: str = "TTF override"):
+    """One override value, typed like the field's current value (`none`/`all` for max_text_rows)."""
     if key == "max_text_rows" and raw.lower() in ("none", "all"):
         return None
     if isinstance(current, bool):
@@ -160,13 +161,18 @@ def _parse_value(key: str, raw: str, current):
         try:
             return int(raw)
         except ValueError:
-            raise ValueError(f"TTF override {key}={raw!r}: expected an integer") from None
+            raise ValueError(f"{what} {key}={raw!r}: expected an integer") from None
     if isinstance(current, float):
         try:
             return float(raw)
         except ValueError:
-            raise ValueError(f"TTF override {key}={raw!r}: expected a number") from None
+            raise ValueError(f"{what} {key}={raw!r}: expected a number") from None
     return raw
+
+
+def is_setting_name(spec: str) -> bool:
+    """Whether a label names one of SETTING_NAMES (with or without overrides)."""
+    return spec.strip().partition(":")[0].strip() in SETTING_NAMES
 
 
 def parse_ttf_list(spec: str) -> list[tuple[str, "TTFConfig | InferenceSetting | None"]]:
@@ -191,7 +197,7 @@ def parse_ttf_list(spec: str) -> list[tuple[str, "TTFConfig | InferenceSetting |
 
 
 def _parse_label(label: str):
-    if label.partition(":")[0].strip() in SETTING_NAMES:
+    if is_setting_name(label):
         from ..reuse.config import parse_setting  # the reuse package builds on this module
 
         return parse_setting(label)

@@ -16,7 +16,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 
-from ..fusion.config import PRESETS, SETTING_NAMES, TTFConfig, _is_int, parse_ttf
+from ..fusion.config import ALIASES, PRESETS, SETTING_NAMES, TTFConfig, _is_int, is_setting_name, parse_ttf, parse_value
 
 VLA_CACHE, VLA_CACHE_TTF, TTF_KQV = SETTING_NAMES  # "vla-cache", "vla-cache+ttf", "ttf-kqv"
 
@@ -201,12 +201,7 @@ _VLA_ALIASES = {
     "limit": "fusion_limit",
     "rank": "fusion_rank",
 }
-_TTF_ALIASES = {"K": "keyframe", "k": "topk", "layer": "attention_layer", "attention": "attention_source"}
 _FUSION_FIELDS = ("fusion_rate", "fusion_limit", "fusion_rank")
-
-
-def is_setting_name(spec: str) -> bool:
-    return spec.strip().partition(":")[0].strip() in SETTING_NAMES
 
 
 def parse_setting(spec: str | TTFConfig | InferenceSetting | None) -> InferenceSetting:
@@ -238,7 +233,7 @@ def parse_setting(spec: str | TTFConfig | InferenceSetting | None) -> InferenceS
     changes = {}
     fields = {f.name: f for f in dataclasses.fields(VLACacheConfig)}
     for key, raw in items:
-        if name == VLA_CACHE_TTF and _TTF_ALIASES.get(key, key) == "keyframe":
+        if name == VLA_CACHE_TTF and ALIASES.get(key, key) == "keyframe":
             keyframe = _parse_int(key, raw)
             continue
         full = _VLA_ALIASES.get(key, key)
@@ -247,7 +242,7 @@ def parse_setting(spec: str | TTFConfig | InferenceSetting | None) -> InferenceS
             raise ValueError(
                 f"bad override {key}={raw!r} in {label!r}; {name} accepts: {', '.join(accepted)} "
                 f"(aliases: {', '.join(f'{a}={b}' for a, b in _VLA_ALIASES.items())})"
-                + ("; VLA-Cache has no keyframes" if name == VLA_CACHE and _TTF_ALIASES.get(key, key) == "keyframe" else "")
+                + ("; VLA-Cache has no keyframes" if name == VLA_CACHE and ALIASES.get(key, key) == "keyframe" else "")
             )
         if name == VLA_CACHE and full in _FUSION_FIELDS:
             raise ValueError(f"{key} in {label!r} sets how TTF fuses on VLA-Cache; it applies to {VLA_CACHE_TTF} only")
@@ -270,28 +265,16 @@ def _split_overrides(overrides: str, label: str) -> list[tuple[str, str]]:
 
 
 def _parse_field(key: str, raw: str, current):
-    if key == "max_text_rows" and raw.lower() in ("none", "all"):
-        return None
     if key == "reuse_layers":
         try:
             return tuple(int(part) for part in raw.replace("+", "/").split("/") if part.strip())
         except ValueError:
             raise ValueError(f"override {key}={raw!r}: expected layer indices separated by '/', e.g. 2/6/9/11") from None
-    if isinstance(current, int) or key == "max_text_rows":
-        return _parse_int(key, raw)
-    if isinstance(current, float):
-        try:
-            return float(raw)
-        except ValueError:
-            raise ValueError(f"override {key}={raw!r}: expected a number") from None
-    return raw
+    return parse_value(key, raw, current, what="override")
 
 
 def _parse_int(key: str, raw: str) -> int:
-    try:
-        return int(raw)
-    except ValueError:
-        raise ValueError(f"override {key}={raw!r}: expected an integer") from None
+    return parse_value(key, raw, 0, what="override")
 
 
 def _parse_bool(key: str, raw: str) -> bool:
