@@ -16,11 +16,11 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="ttf-vla", description="Temporal Token Fusion for VLA policies.")
     commands = parser.add_subparsers(dest="command", required=True)
 
-    demo = commands.add_parser("demo", help="baseline vs TTF on a generated moving-object scene (tiny random model)")
-    demo.add_argument("--out", default="out/demo", help="folder for the tiny checkpoint and the mask picture")
+    demo = commands.add_parser("demo", help="baseline vs TTF with the embedded model: a moving-object scene, then a real LIBERO episode pair")
+    demo.add_argument("--out", default="out/demo", help="folder for the mask picture, the episode lines and the videos")
     demo.add_argument("--frames", type=int, default=12)
     demo.add_argument("--ttf", default="libero", help="TTF setting to compare against the baseline")
-    demo.add_argument("--libero-steps", type=int, default=40, help="policy steps of the LIBERO episode pair (0 skips it)")
+    demo.add_argument("--libero-steps", type=int, default=None, help="cap on the policy steps of the LIBERO episode pair (default: the suite's 280; 0 skips it)")
     demo.set_defaults(run=_demo)
 
     tiny = commands.add_parser("make-tiny-checkpoint", help="write a small random OpenVLA in the real checkpoint layout")
@@ -46,11 +46,11 @@ def main(argv: list[str] | None = None) -> int:
         description="Example: ttf-vla eval libero --checkpoint DIR --suite libero_object --ttf off,libero "
         "--trials 20 --tasks 0-9 --workers 2 --out runs/object. Keyframe sweep: --ttf off,libero:K=2,libero,libero:K=5,libero:K=10.",
     )
-    libero.add_argument("--checkpoint", default=None, help="OpenVLA checkpoint directory (default: the embedded tiny random model)")
+    libero.add_argument("--checkpoint", default=None, help="OpenVLA checkpoint directory (default: the embedded libero-object-small model)")
     libero.add_argument("--suite", default="libero_object", help="one or more suites, comma-separated (libero_spatial, libero_object, libero_goal, libero_10, or a LIBERO-PRO variant)")
     libero.add_argument("--ttf", default="off,libero", help="comma-separated settings: off, presets, vla-cache, vla-cache+ttf, ttf-kqv, each with :key=value (default: off,libero)")
     libero.add_argument("--trials", type=int, default=20, help="initial states per task: the first N (paper: 20, OpenVLA: 50)")
-    libero.add_argument("--tasks", default="all", help="task indices: 0-9, 0,3,5, or all")
+    libero.add_argument("--tasks", default=None, help="task indices: 0-9, 0,3,5, or all (default: all; with the embedded model, the tasks it was trained on: 0,2,7)")
     libero.add_argument("--workers", type=int, default=1, help="worker processes (local) or Ray actors (ray), each with its own env and model")
     libero.add_argument("--executor", choices=("local", "ray"), default="local", help="local: worker processes on this machine; ray: Ray actors on a cluster (pip install 'ttf-vla[ray]', docs/ray.md)")
     libero.add_argument("--ray-address", default=None, help="with --executor ray: HOST:PORT or auto to join a running cluster (default: a local Ray instance for the run)")
@@ -74,6 +74,10 @@ def main(argv: list[str] | None = None) -> int:
 
     register_serving(commands)
 
+    from .training.commands import register as register_training
+
+    register_training(commands)
+
     args = parser.parse_args(argv)
     try:
         return args.run(args)
@@ -83,13 +87,15 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _demo(args) -> int:
+    from .defaults import DEFAULT_LABEL
     from .demo import format_table, run_demo
 
+    print(f"model: {DEFAULT_LABEL}\n")
     result = run_demo(args.out, num_frames=args.frames, ttf=args.ttf)
-    print("Tiny OpenVLA, RANDOM weights (actions are meaningless), generated moving-object frames:\n")
+    print("Generated moving-object frames (not a LIBERO scene: this part shows the mechanics, not the task):\n")
     print(format_table(result.rows))
     print(f"\nmask picture: {result.picture}  (dimmed = reused, red = pixels changed, blue = attention top-k, magenta = both)")
-    if args.libero_steps <= 0:
+    if args.libero_steps is not None and args.libero_steps <= 0:
         return 0
     try:
         import ttf_vla.envs.libero  # noqa: F401  (sets headless rendering)
@@ -100,8 +106,9 @@ def _demo(args) -> int:
     from .demo import run_libero_demo
 
     out = Path(args.out) / "libero"
-    print(f"\nA real LIBERO closed loop (libero_object task 0, {args.libero_steps} policy steps, same RANDOM weights):\n")
-    store = run_libero_demo(out, max_steps=args.libero_steps)
+    budget = f"up to {args.libero_steps}" if args.libero_steps else "up to 280"
+    print(f"\nA real LIBERO closed loop: libero_object task 0, initial state 0, {budget} policy steps, baseline and {args.ttf}:\n")
+    store = run_libero_demo(out, max_steps=args.libero_steps, ttf=args.ttf)
     _print_report(str(out))
     videos = [line["video"] for line in store.lines if line.get("video")]
     print(f"\nepisode videos with the recompute mask: {', '.join(videos)}")
@@ -111,12 +118,14 @@ def _demo(args) -> int:
 def _eval_libero(args) -> int:
     from .evaluation.libero_eval import EvalConfig, evaluate, parse_tasks
 
-    checkpoint = args.checkpoint
+    checkpoint, tasks = args.checkpoint, parse_tasks(args.tasks)
     if checkpoint is None:
-        from .defaults import DEFAULT_LABEL, default_checkpoint
+        from .defaults import DEFAULT_LABEL, DEFAULT_TASKS, default_checkpoint
 
         print(f"model: {DEFAULT_LABEL}", file=sys.stderr)
         checkpoint = str(default_checkpoint())
+        if args.tasks is None:
+            tasks = list(DEFAULT_TASKS)
     device, dtype = resolve_placement(args.device, args.dtype)
     config = EvalConfig(
         checkpoint=checkpoint,
@@ -124,7 +133,7 @@ def _eval_libero(args) -> int:
         settings=[args.ttf],
         out=args.out,
         trials=args.trials,
-        tasks=parse_tasks(args.tasks),
+        tasks=tasks,
         workers=args.workers,
         max_steps=args.max_steps,
         center_crop=not args.no_center_crop,

@@ -1,30 +1,29 @@
-"""The embedded default model: what commands use when no --checkpoint is given."""
+"""The embedded default model: what commands use when no --checkpoint is given.
+
+It is a small OpenVLA (our architecture, the real checkpoint layout) trained on this kind of machine by
+behaviour cloning on scripted libero_object demonstrations; `assets/README.md` says exactly how to
+rebuild it, `docs/training.md` what it does and does not do yet.
+"""
 
 from __future__ import annotations
 
-import os
-import shutil
-import sys
 from pathlib import Path
 
-from .models.openvla import make_checkpoint
-
-DEFAULT_LABEL = "tiny OpenVLA with RANDOM weights (no checkpoint given): the loop is real, the actions are not"
-
-
-def cache_dir() -> Path:
-    return Path(os.environ.get("TTF_VLA_CACHE", Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "ttf-vla"))
+DEFAULT_NAME = "libero-object-small"
+DEFAULT_CHECKPOINT = Path(__file__).parent / "assets" / DEFAULT_NAME
+DEFAULT_LABEL = (
+    f"{DEFAULT_NAME} (the embedded default: a 15M-parameter OpenVLA trained on CPU by behaviour cloning on scripted "
+    "demos of libero_object tasks 0, 2 and 7; it imitates the expert on held-out frames but does not yet complete "
+    "the tasks in closed loop: see docs/training.md)"
+)
+DEFAULT_TASKS = (0, 2, 7)  # the libero_object tasks it was trained on
 
 
 def default_checkpoint() -> Path:
-    """Build (once) and return the tiny random checkpoint; deterministic, so a cached copy is the same model."""
-    path = cache_dir() / "tiny-random-seed0"
-    if not (path / "config.json").is_file():
-        print(f"building the {DEFAULT_LABEL.split(' (')[0]} at {path}", file=sys.stderr)
-        partial = path.with_name(f"{path.name}.partial-{os.getpid()}")
-        make_checkpoint(partial, seed=0)
-        try:
-            partial.replace(path)  # atomic: a killed build never leaves a half checkpoint behind
-        except OSError:  # another process finished first
-            shutil.rmtree(partial, ignore_errors=True)
-    return path
+    """The shipped checkpoint folder; a clear error if the package was installed without it."""
+    if not (DEFAULT_CHECKPOINT / "config.json").is_file():
+        raise FileNotFoundError(
+            f"the embedded checkpoint is missing from {DEFAULT_CHECKPOINT}; reinstall ttf-vla with its package data "
+            "(pip install -e . from the repository) or pass --checkpoint"
+        )
+    return DEFAULT_CHECKPOINT

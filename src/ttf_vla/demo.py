@@ -1,7 +1,6 @@
-"""README command 1: baseline vs TTF, side by side, on a generated scene with a moving object.
-
-Random weights (a tiny model of the real architecture): the actions mean nothing; the point is to see
-what TTF reuses, what it costs, and that keyframes match the baseline exactly.
+"""README command 1: baseline vs TTF with the embedded model, first frame by frame on a generated scene
+with a moving object (what TTF reuses, what it costs, keyframes equal to the baseline), then on a real
+LIBERO closed-loop episode pair (success, fusion rate, mask videos).
 """
 
 from __future__ import annotations
@@ -14,7 +13,7 @@ import numpy as np
 import torch
 
 from .fusion import parse_ttf
-from .models.openvla import load_checkpoint, make_checkpoint
+from .models.openvla import load_checkpoint
 from .policy import OpenVLAPolicy
 from .visualize import mask_grid, overlay_masks, save_png
 
@@ -46,15 +45,19 @@ class DemoResult:
     picture: Path
 
 
-def run_demo(out_dir: str | Path = "out/demo", num_frames: int = 12, ttf: str = "libero", seed: int = 0) -> DemoResult:
+def run_demo(
+    out_dir: str | Path = "out/demo", num_frames: int = 12, ttf: str = "libero", seed: int = 0, checkpoint: str | Path | None = None
+) -> DemoResult:
+    from .defaults import default_checkpoint
+
     torch.manual_seed(seed)
     out_dir = Path(out_dir)
-    checkpoint_dir = make_checkpoint(out_dir / "tiny-checkpoint", seed=seed)
-    checkpoint = load_checkpoint(checkpoint_dir, dtype=torch.float32)
+    loaded = load_checkpoint(checkpoint or default_checkpoint(), dtype=torch.float32)
     frames = moving_object_frames(num_frames, seed=seed)
 
-    baseline = OpenVLAPolicy(checkpoint, ttf=None)
-    fused = OpenVLAPolicy(checkpoint, ttf=parse_ttf(ttf), keep_history=True)
+    parse_ttf(ttf)  # a bad label fails here, before any step
+    baseline = OpenVLAPolicy(loaded, ttf=None)
+    fused = OpenVLAPolicy(loaded, ttf=ttf, keep_history=True)
     base_records, ttf_records = [], []
     # Interleave the two policies frame by frame so machine noise hits both alike.
     for frame in frames:
@@ -109,8 +112,10 @@ def format_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def run_libero_demo(out_dir: str | Path = "out/demo/libero", max_steps: int = 40, checkpoint: str | None = None):
-    """A real LIBERO closed loop: one libero_object episode, baseline and TTF, with mask videos."""
+def run_libero_demo(out_dir: str | Path = "out/demo/libero", max_steps: int | None = None, checkpoint: str | None = None,
+                    ttf: str = "libero"):
+    """A real LIBERO closed loop: one libero_object episode (task 0, init state 0), baseline and TTF, with mask
+    videos; `max_steps` None runs the suite's whole budget."""
     import shutil
 
     from .defaults import default_checkpoint
@@ -121,7 +126,7 @@ def run_libero_demo(out_dir: str | Path = "out/demo/libero", max_steps: int = 40
     config = EvalConfig(
         checkpoint=checkpoint or str(default_checkpoint()),
         suites=["libero_object"],
-        settings=["off,libero"],
+        settings=[f"off,{ttf}"],
         out=str(out_dir),
         trials=1,
         tasks=[0],

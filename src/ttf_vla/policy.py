@@ -16,7 +16,7 @@ from .models.openvla.actions import ActionTokenizer, resolve_unnorm_key, unnorma
 from .models.openvla.checkpoint import Checkpoint
 from .models.openvla.reuse import ReuseState
 from .models.openvla.vision import TOWERS
-from .reuse import ImportanceFusion, InferenceSetting, parse_setting
+from .reuse import ImportanceFusion, InferenceSetting, parse_setting, with_default_layer
 
 
 class Policy(Protocol):
@@ -68,7 +68,8 @@ class OpenVLAPolicy:
     ):
         self.checkpoint = checkpoint
         self.model = checkpoint.model
-        self.setting = parse_setting(ttf)
+        # A label without a layer reads the checkpoint's own (models not 32 layers deep state one).
+        self.setting = parse_setting(with_default_layer(ttf, self.model.config.ttf_attention_layer))
         s = self.setting
         if s.ttf is None:
             self.fusion = None

@@ -116,3 +116,16 @@ def test_to_dict_names_the_setting():
     assert d["setting"] == "vla-cache+ttf" and d["keyframe"] == 3 and d["vla_cache"]["fusion_rate"] == 0.5
     assert parse_setting("vla-cache").to_dict()["vla_cache"]["reuse_layers"] == [2, 6, 9, 11]
     assert parse_setting("ttf-kqv").to_dict()["kv_reuse"] is True
+
+
+def test_a_checkpoint_layer_fills_in_labels_that_leave_it_out():
+    from ttf_vla.reuse import with_default_layer
+
+    assert with_default_layer("libero", 1) == "libero:attention_layer=1"
+    assert with_default_layer("libero:K=5", 1) == "libero:K=5,attention_layer=1"
+    assert with_default_layer("attention-only", None) == "attention-only"  # the 7B model: presets unchanged
+    for stated in ("libero:layer=2", "libero:attention_layer=2", "vla-cache:layer=0"):
+        assert with_default_layer(stated, 1) == stated
+    assert with_default_layer("off", 1) == "off"
+    assert parse_setting(with_default_layer("ttf-kqv:towers=1", 1)).ttf.attention_layer == 1
+    assert parse_setting(with_default_layer("vla-cache+ttf", 1)).vla_cache.attention_layer == 1

@@ -328,6 +328,23 @@ class LiberoEnv:
                 obs, _reward, _done, _info = self._env.step(wait)
         return obs
 
+    def reset_random(self, seed: int) -> dict[str, Any]:
+        """Reset to a fresh placement drawn from the task's own placement sampler, then wait.
+
+        Demonstrations are collected from such placements so that the 50 fixed evaluation states
+        stay unseen. LIBERO's samplers draw from NumPy's global RNG, so ``seed`` fixes the layout.
+        """
+        self._require_open()
+        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
+            raise TypeError(f"seed must be an int, got {type(seed).__name__}")
+        with _stdout_to_stderr():
+            np.random.seed(int(seed))
+            obs = self._env.reset()
+            wait = np.asarray(WAIT_ACTION, dtype=np.float64)
+            for _ in range(NUM_WAIT_STEPS):
+                obs, _reward, _done, _info = self._env.step(wait)
+        return obs
+
     def step(self, action7: Sequence[float] | np.ndarray) -> tuple[dict[str, Any], bool]:
         """Apply a 7-D LIBERO action (already post-processed); return ``(obs, done)``, done = success."""
         self._require_open()

@@ -426,3 +426,15 @@ def postprocess_action(action7: np.ndarray) -> np.ndarray:
     g = np.sign(g)
     out[..., -1] = -g + 0.0  # + 0.0 turns -0.0 into 0.0
     return out
+
+
+def policy_action(libero_action7: np.ndarray) -> np.ndarray:
+    """LIBERO action -> the OpenVLA action that `postprocess_action` maps back to it (for training).
+
+    The gripper -1 (open) becomes 1 and +1 (close) becomes 0, OpenVLA's convention; dims 0-5 unchanged.
+    """
+    arr = np.array(libero_action7, dtype=np.float64, copy=True)
+    if arr.ndim == 0 or arr.shape[-1] != 7:
+        raise ValueError(f"action must have 7 values in its last axis, got shape {arr.shape}")
+    arr[..., -1] = (arr[..., -1] < 0).astype(np.float64)
+    return arr

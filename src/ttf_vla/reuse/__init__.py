@@ -14,6 +14,7 @@ from .config import (
     importance_ttf_config,
     is_setting_name,
     parse_setting,
+    with_default_layer,
 )
 from .fusion import ImportanceFusion
 from .vla_cache import (
@@ -37,6 +38,7 @@ __all__ = [
     "importance_ttf_config",
     "is_setting_name",
     "parse_setting",
+    "with_default_layer",
     "ImportanceFusion",
     "attention_entropy",
     "drop_counts",

@@ -16,7 +16,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 
-from ..fusion.config import ALIASES, PRESETS, SETTING_NAMES, TTFConfig, _is_int, is_setting_name, parse_ttf, parse_value
+from ..fusion.config import ALIASES, OFF, PRESETS, SETTING_NAMES, TTFConfig, _is_int, is_setting_name, parse_ttf, parse_value
 
 VLA_CACHE, VLA_CACHE_TTF, TTF_KQV = SETTING_NAMES  # "vla-cache", "vla-cache+ttf", "ttf-kqv"
 
@@ -250,6 +250,23 @@ def parse_setting(spec: str | TTFConfig | InferenceSetting | None) -> InferenceS
     vla = VLACacheConfig(**changes)
     ttf = importance_ttf_config(vla, keyframe) if name == VLA_CACHE_TTF else None
     return InferenceSetting(ttf=ttf, vla_cache=vla, label=label)
+
+
+def with_default_layer(spec, layer: int | None):
+    """`spec` reading attention at decoder `layer` unless it names a layer itself.
+
+    The presets' layer 15 is the 7B model's (of 32); a checkpoint of another depth states its own
+    (`OpenVLAConfig.ttf_attention_layer`), and labels that leave the layer out get that one.
+    Non-string specs (configs the caller built) and `off` are returned unchanged.
+    """
+    if layer is None or not isinstance(spec, str) or spec.strip() == OFF:
+        return spec
+    label = spec.strip()
+    overrides = label.partition(":")[2]
+    keys = {ALIASES.get(k, _VLA_ALIASES.get(k, k)) for k, _ in _split_overrides(overrides, label)}
+    if "attention_layer" in keys:
+        return spec
+    return f"{label}{',' if overrides.strip() else ':'}attention_layer={layer}"
 
 
 def _split_overrides(overrides: str, label: str) -> list[tuple[str, str]]:

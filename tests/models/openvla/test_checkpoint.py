@@ -135,3 +135,24 @@ def test_inspect_finds_the_same_faults_without_loading(tiny_checkpoint_dir, tmp_
     save_file(tensors, str(shard))
     with pytest.raises(CheckpointError, match=r"language_model.model.norm.weight has shape \(5,\)"):
         inspect_checkpoint(path)
+
+
+def test_the_checkpoint_attention_layer_round_trips_and_is_checked(tiny_checkpoint, tmp_path):
+    from ttf_vla.models.openvla.config import ATTENTION_LAYER_KEY
+    from ttf_vla.policy import OpenVLAPolicy
+
+    from ttf_vla.models.openvla import OpenVLAConfig
+
+    model = tiny_checkpoint.model
+    original = model.config
+    config = original.replace(ttf_attention_layer=3)
+    assert OpenVLAConfig.from_hf_dict(config.to_hf_dict()).ttf_attention_layer == 3
+    assert ATTENTION_LAYER_KEY not in model.config.to_hf_dict()  # absent for models that read the presets' layer
+    with pytest.raises(ValueError, match="32-layer decoder"):
+        model.config.replace(ttf_attention_layer=32)
+    model.config = config
+    try:
+        assert OpenVLAPolicy(tiny_checkpoint, ttf="libero").ttf_config.attention_layer == 3
+        assert OpenVLAPolicy(tiny_checkpoint, ttf="libero:layer=7").ttf_config.attention_layer == 7
+    finally:
+        model.config = original

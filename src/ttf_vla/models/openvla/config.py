@@ -24,8 +24,10 @@ HF_LLAMA_DEFAULTS = dict(
     max_position_embeddings=2048,
 )
 
-# Our own key in config.json: timm keyword overrides per tower, for the small models we build.
+# Our own keys in config.json: timm keyword overrides per tower, for the small models we build, and the
+# decoder layer that TTF settings read on a model whose depth is not the 7B model's 32 layers.
 TOWER_OVERRIDES_KEY = "ttf_vla_timm_overrides"
+ATTENTION_LAYER_KEY = "ttf_vla_attention_layer"
 
 
 @dataclass
@@ -39,6 +41,8 @@ class OpenVLAConfig:
     n_action_bins: int = 256
     pad_token_id: int = 32000
     norm_stats: dict = field(default_factory=dict)
+    # Where TTF reads attention when a setting does not say (None: the presets' layer 15, the 7B model's).
+    ttf_attention_layer: int | None = None
 
     def __post_init__(self) -> None:
         if len(self.timm_model_ids) != 2:
@@ -49,6 +53,9 @@ class OpenVLAConfig:
             raise ValueError(f"image_size must be a multiple of the 14-pixel patch, got {self.image_size}")
         if self.n_action_bins < 2 or self.n_action_bins > self.text.vocab_size:
             raise ValueError(f"n_action_bins={self.n_action_bins} does not fit vocab {self.text.vocab_size}")
+        layer = self.ttf_attention_layer
+        if layer is not None and not 0 <= layer < self.text.num_hidden_layers:
+            raise ValueError(f"{ATTENTION_LAYER_KEY}={layer} is not a layer of this {self.text.num_hidden_layers}-layer decoder")
 
     @property
     def num_patches(self) -> int:
@@ -72,6 +79,7 @@ class OpenVLAConfig:
             n_action_bins=int(d.get("n_action_bins", 256)),
             pad_token_id=int(d.get("pad_token_id", 32000)),
             norm_stats=d.get("norm_stats") or {},
+            ttf_attention_layer=d.get(ATTENTION_LAYER_KEY),
         )
 
     def to_hf_dict(self) -> dict:
@@ -95,6 +103,8 @@ class OpenVLAConfig:
         }
         if any(self.tower_overrides):
             d[TOWER_OVERRIDES_KEY] = [dict(o) for o in self.tower_overrides]
+        if self.ttf_attention_layer is not None:
+            d[ATTENTION_LAYER_KEY] = self.ttf_attention_layer
         return d
 
     def replace(self, **changes) -> "OpenVLAConfig":

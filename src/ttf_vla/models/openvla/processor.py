@@ -68,9 +68,12 @@ class ImageProcessor:
         pil = to_pil(image)
         if pil.size != (self.size, self.size):
             pil = pil.resize((self.size, self.size), Image.Resampling.BICUBIC)
-        rgb = torch.from_numpy(np.asarray(pil, dtype=np.float32) / 255.0).permute(2, 0, 1)
-        pixel_values = (rgb.repeat(2, 1, 1) - self._mean) / self._std
-        return ProcessedImage(pixel_values.unsqueeze(0), rgb.unsqueeze(0))
+        rgb = torch.from_numpy(np.asarray(pil, dtype=np.float32) / 255.0).permute(2, 0, 1).unsqueeze(0)
+        return ProcessedImage(self.normalize(rgb), rgb)
+
+    def normalize(self, rgb: torch.Tensor) -> torch.Tensor:
+        """[B, 3, S, S] in [0, 1] -> [B, 6, S, S]: DINO-normalised channels 0-2, SigLIP-normalised 3-5."""
+        return (rgb.repeat(1, 2, 1, 1) - self._mean.to(rgb)) / self._std.to(rgb)
 
 
 def to_pil(image: Image.Image | np.ndarray) -> Image.Image:

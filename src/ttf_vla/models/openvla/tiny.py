@@ -22,9 +22,11 @@ def _tower(width: int, depth: int, heads: int) -> dict:
     return {"embed_dim": width, "depth": depth, "num_heads": heads}
 
 
-# Decoders keep 32 layers so the presets' layer 15 exists, as in the 7B model.
+# tiny keeps 32 decoder layers so the presets' layer 15 exists, as in the 7B model.
 SIZES = {
     "tiny": dict(towers=(_tower(32, 2, 2), _tower(48, 2, 2)), hidden=64, intermediate=128, layers=32, heads=4),
+    # The shipped LIBERO policy (see ttf_vla/assets): sized so demos + training fit ~2 h of a 2-core CPU.
+    "libero-small": dict(towers=(_tower(96, 3, 3), _tower(96, 3, 3)), hidden=192, intermediate=512, layers=3, heads=6),
     "mid": dict(towers=(_tower(384, 12, 6), _tower(384, 12, 6)), hidden=768, intermediate=2048, layers=12, heads=12),
 }
 

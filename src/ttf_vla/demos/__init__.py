@@ -1,0 +1,1 @@
+"""Scripted experts and demonstration collection for behaviour cloning."""

@@ -1,0 +1,200 @@
+"""Collect scripted demonstrations: the expert acts from privileged state, the policy's view is stored.
+
+Each attempt is one random placement (`LiberoEnv.reset_random(seed)`, never one of the 50 fixed
+evaluation states). With `noise` > 0 the executed action is the expert's plus Gaussian noise on the
+translation (DART), while the stored action is the expert's clean answer to the state reached, so the
+data shows how to recover from small drifts. Only successful attempts are kept.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from dataclasses import dataclass
+from multiprocessing import get_context
+from pathlib import Path
+
+import numpy as np
+
+from ..evaluation.progress import Progress
+from .store import MANIFEST_FILE, FORMAT, Episode, append_attempt, episode_file, read_attempts, write_episode
+
+SEED_STRIDE = 100_000  # attempt k of task t uses placement seed seed + t * SEED_STRIDE + k
+
+
+@dataclass(frozen=True)
+class CollectConfig:
+    suite: str = "libero_object"
+    tasks: tuple[int, ...] = (0, 1, 2)
+    episodes: int = 50  # kept (successful) episodes per task
+    max_attempts: int = 0  # per task; 0 means 2 x episodes
+    noise: float = 0.1
+    seed: int = 0
+    max_steps: int = 0  # 0 means the suite's evaluation budget
+    workers: int = 1
+
+    def __post_init__(self) -> None:
+        if self.episodes < 1:
+            raise ValueError(f"episodes must be >= 1, got {self.episodes}")
+        if not self.tasks:
+            raise ValueError("tasks must name at least one task index")
+        if self.noise < 0:
+            raise ValueError(f"noise must be >= 0, got {self.noise}")
+        if self.workers < 1:
+            raise ValueError(f"workers must be >= 1, got {self.workers}")
+
+    @property
+    def attempt_cap(self) -> int:
+        return self.max_attempts or 2 * self.episodes
+
+    def manifest(self) -> dict:
+        return {"format": FORMAT, "suite": self.suite, "tasks": list(self.tasks), "noise": self.noise, "seed": self.seed,
+                "frames": "rotated 180, JPEG q95 round trip, Lanczos-3 to 224 (no centre crop)",
+                "actions": "expert's clean 7-D LIBERO action (OSC_POSE deltas; gripper -1 open, +1 close)"}
+
+
+_env_cache: dict = {}
+
+
+def _init_worker(threads: int) -> None:
+    os.environ.setdefault("LP_NUM_THREADS", str(threads))
+
+
+def run_attempt(root: str, suite: str, task: int, seed: int, noise: float, max_steps: int) -> dict:
+    """One attempt in this process (the env is kept while the task stays the same)."""
+    from ..envs.libero import LiberoEnv, max_steps as suite_steps
+    from ..envs.preprocess import preprocess_libero_frame
+    from .expert import ScriptedExpert, perturb
+
+    key = (suite, task)
+    if key not in _env_cache:
+        for env in _env_cache.values():
+            env.close()
+        _env_cache.clear()
+        _env_cache[key] = LiberoEnv(suite, task)
+    env = _env_cache[key]
+    budget = max_steps or suite_steps(suite)
+    start = time.perf_counter()
+    rng = np.random.default_rng(seed)
+    obs = env.reset_random(seed)
+    expert = ScriptedExpert(env)
+    expert.reset(obs)
+    frames, actions, done = [], [], False
+    for _ in range(budget):
+        frames.append(preprocess_libero_frame(env.frame(obs), center_crop=False))
+        action = expert.act(obs)
+        actions.append(action)
+        obs, done = env.step(perturb(action, rng, noise) if noise > 0 else action)
+        if done:
+            break
+    line = {"task": task, "seed": seed, "success": bool(done), "steps": len(actions), "kept": bool(done),
+            "instruction": env.instruction, "seconds": round(time.perf_counter() - start, 2)}
+    if done:
+        write_episode(root, Episode(np.stack(frames), np.stack(actions).astype(np.float32), env.instruction, task, seed))
+    return line
+
+
+def collect(config: CollectConfig, out: str | Path, stream=None) -> dict[int, dict]:
+    """Collect until every task has `episodes` kept episodes (or its attempt cap); resumable.
+
+    Returns per task: attempts, successes, kept, expert success rate, mean steps of kept episodes.
+    """
+    stream = stream or sys.stderr
+    root = Path(out)
+    root.mkdir(parents=True, exist_ok=True)
+    manifest = root / MANIFEST_FILE
+    if manifest.is_file():
+        old = json.loads(manifest.read_text())
+        for field in ("suite", "noise", "seed"):
+            if old.get(field) != config.manifest()[field]:
+                raise ValueError(f"{root} holds demos with {field}={old.get(field)!r}; this run asks {config.manifest()[field]!r}. Use another --out.")
+        tasks = sorted(set(old.get("tasks", [])) | set(config.tasks))
+        manifest.write_text(json.dumps({**old, "tasks": tasks}, indent=2))
+    else:
+        manifest.write_text(json.dumps(config.manifest(), indent=2))
+    done = {(a["task"], a["seed"]): a for a in read_attempts(root)}
+    # A kept attempt whose file is gone (deleted by hand) is run again.
+    done = {k: a for k, a in done.items() if not a["kept"] or episode_file(root, *k).is_file()}
+
+    def pending() -> list[tuple[int, int]]:
+        jobs = []
+        for task in config.tasks:
+            lines = [a for (t, _), a in done.items() if t == task]
+            need = config.episodes - sum(a["kept"] for a in lines)
+            tried = {a["seed"] for a in lines}
+            k = 0
+            while need > 0 and len(tried) < config.attempt_cap:
+                seed = config.seed + task * SEED_STRIDE + k
+                if seed not in tried:
+                    jobs.append((task, seed))
+                    tried.add(seed)
+                    need -= 1
+                k += 1
+        return jobs
+
+    total = len(config.tasks) * config.episodes
+    kept_now = sum(min(config.episodes, sum(a["kept"] for (t, _), a in done.items() if t == task)) for task in config.tasks)
+    progress = Progress(total, done=kept_now, successes=kept_now, stream=stream)
+    threads = max(1, (os.cpu_count() or 1) // config.workers)
+    jobs = pending()
+    while jobs:  # each round tops up the tasks whose attempts failed
+        _run(jobs, config, str(root), threads, lambda line: _record(root, done, line, progress))
+        jobs = pending()
+    progress.close()
+    return summarize(root, config.tasks)
+
+
+def _record(root: Path, done: dict, line: dict, progress: Progress) -> None:
+    append_attempt(root, line)
+    done[(line["task"], line["seed"])] = line
+    if line["kept"]:
+        progress.update(line, extra=f"task {line['task']} seed {line['seed']}: {line['steps']} steps")
+    else:
+        print(f"  task {line['task']} seed {line['seed']}: expert failed in {line['steps']} steps (not kept)", file=progress.stream)
+
+
+def _run(jobs, config: CollectConfig, root: str, threads: int, on_line) -> None:
+    args = lambda job: (root, config.suite, job[0], job[1], config.noise, config.max_steps)  # noqa: E731
+    if config.workers == 1:
+        for job in jobs:
+            on_line(run_attempt(*args(job)))
+        return
+    queue = list(jobs)
+    with ProcessPoolExecutor(config.workers, mp_context=get_context("spawn"), initializer=_init_worker, initargs=(threads,)) as pool:
+        running = {}
+        while queue or running:
+            while queue and len(running) < config.workers:
+                job = queue.pop(0)
+                running[pool.submit(run_attempt, *args(job))] = job
+            finished, _ = wait(running, return_when=FIRST_COMPLETED)
+            for future in finished:
+                running.pop(future)
+                on_line(future.result())
+
+
+def summarize(root: str | Path, tasks=None) -> dict[int, dict]:
+    """Per task: attempts, expert successes and rate, kept episodes, mean steps and frames of kept ones."""
+    out: dict[int, dict] = {}
+    for line in read_attempts(root):
+        if tasks is not None and line["task"] not in tasks:
+            continue
+        s = out.setdefault(line["task"], {"attempts": 0, "successes": 0, "kept": 0, "frames": 0, "instruction": line["instruction"]})
+        s["attempts"] += 1
+        s["successes"] += line["success"]
+        s["kept"] += line["kept"]
+        s["frames"] += line["steps"] if line["kept"] else 0
+    for s in out.values():
+        s["success_rate"] = s["successes"] / s["attempts"] if s["attempts"] else 0.0
+        s["mean_steps"] = s["frames"] / s["kept"] if s["kept"] else 0.0
+    return dict(sorted(out.items()))
+
+
+def summary_table(summary: dict[int, dict]) -> str:
+    rows = ["| task | instruction | attempts | expert success | kept | mean steps | frames |", "|---|---|---|---|---|---|---|"]
+    for task, s in summary.items():
+        rows.append(f"| {task} | {s['instruction']} | {s['attempts']} | {s['success_rate']:.0%} | {s['kept']} | {s['mean_steps']:.0f} | {s['frames']} |")
+    return "\n".join(rows)
+

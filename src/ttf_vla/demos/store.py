@@ -1,0 +1,97 @@
+"""Demonstrations on disk: one compressed `.npz` per kept episode, and one JSON line per attempt.
+
+    DIR/demos.json          what the set is (suite, frame view, action convention)
+    DIR/attempts.jsonl      every attempt, kept or not, written as it ends (a restart skips these)
+    DIR/episodes/*.npz      frames [T, 224, 224, 3] uint8 (the policy's view before the centre crop),
+                            actions [T, 7] float32 (LIBERO convention: gripper -1 open, +1 close)
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+MANIFEST_FILE = "demos.json"
+ATTEMPTS_FILE = "attempts.jsonl"
+EPISODES_DIR = "episodes"
+FORMAT = 1
+
+
+@dataclass
+class Episode:
+    frames: np.ndarray  # [T, H, W, 3] uint8
+    actions: np.ndarray  # [T, 7] float32, LIBERO convention
+    instruction: str
+    task: int
+    seed: int
+
+
+def episode_file(root: str | Path, task: int, seed: int) -> Path:
+    return Path(root) / EPISODES_DIR / f"task{task:02d}_seed{seed:06d}.npz"
+
+
+def write_episode(root: str | Path, episode: Episode) -> Path:
+    """Atomic: a killed write leaves no half file under the final name."""
+    path = episode_file(root, episode.task, episode.seed)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    partial = path.with_name(f"{path.stem}.partial-{os.getpid()}.npz")
+    np.savez_compressed(
+        partial,
+        frames=np.ascontiguousarray(episode.frames, dtype=np.uint8),
+        actions=np.asarray(episode.actions, dtype=np.float32),
+        instruction=np.array(episode.instruction),
+        task=np.array(episode.task),
+        seed=np.array(episode.seed),
+    )
+    partial.replace(path)
+    return path
+
+
+def read_episode(path: str | Path) -> Episode:
+    with np.load(path) as data:
+        missing = {"frames", "actions", "instruction", "task", "seed"} - set(data.files)
+        if missing:
+            raise ValueError(f"{path} is not a demo episode: missing {', '.join(sorted(missing))}")
+        episode = Episode(data["frames"], data["actions"], str(data["instruction"]), int(data["task"]), int(data["seed"]))
+    if episode.frames.ndim != 4 or episode.frames.shape[-1] != 3 or episode.frames.dtype != np.uint8:
+        raise ValueError(f"{path}: frames must be [T, H, W, 3] uint8, got {episode.frames.shape} {episode.frames.dtype}")
+    if episode.actions.shape != (episode.frames.shape[0], 7):
+        raise ValueError(f"{path}: actions must be [T, 7] for {episode.frames.shape[0]} frames, got {episode.actions.shape}")
+    return episode
+
+
+def read_attempts(root: str | Path) -> list[dict]:
+    """Every complete attempt line; a torn last line (a kill mid-write) is dropped."""
+    path = Path(root) / ATTEMPTS_FILE
+    if not path.is_file():
+        return []
+    lines = []
+    for text in path.read_text(encoding="utf-8").splitlines():
+        try:
+            lines.append(json.loads(text))
+        except json.JSONDecodeError:
+            continue
+    return lines
+
+
+def append_attempt(root: str | Path, line: dict) -> None:
+    with (Path(root) / ATTEMPTS_FILE).open("a", encoding="utf-8") as f:
+        f.write(json.dumps(line, sort_keys=True) + "\n")
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def kept_episodes(root: str | Path) -> list[Path]:
+    """The kept episodes that the attempts file vouches for, in (task, seed) order."""
+    root = Path(root)
+    if not (root / MANIFEST_FILE).is_file():
+        raise FileNotFoundError(f"{root} is not a demos folder: {MANIFEST_FILE} is missing (make one with `ttf-vla demos collect`)")
+    paths = sorted({episode_file(root, a["task"], a["seed"]) for a in read_attempts(root) if a.get("kept")})
+    missing = [p for p in paths if not p.is_file()]
+    if missing:
+        raise FileNotFoundError(f"{len(missing)} kept episodes are missing from {root / EPISODES_DIR}, e.g. {missing[0].name}")
+    return paths

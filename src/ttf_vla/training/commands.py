@@ -1,0 +1,90 @@
+"""`ttf-vla demos collect|summary` and `ttf-vla train`: scripted demonstrations and behaviour cloning."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+
+
+def _int_list(text: str) -> tuple[int, ...]:
+    try:
+        values = tuple(int(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise ValueError(f"--tasks takes comma-separated task indices such as 0,1,2; got {text!r}") from None
+    if not values:
+        raise ValueError("--tasks needs at least one task index")
+    return values
+
+
+def register(subparsers) -> None:
+    demos = subparsers.add_parser("demos", help="scripted LIBERO demonstrations for behaviour cloning")
+    demo_commands = demos.add_subparsers(dest="demos_command", required=True)
+    collect = demo_commands.add_parser(
+        "collect",
+        help="run the privileged-state expert on random placements and keep its successful episodes",
+        description="Example: ttf-vla demos collect --suite libero_object --tasks 0,1,2 --episodes 50 --out demos/object. "
+        "Resumable: rerun the same command after a kill.",
+    )
+    collect.add_argument("--suite", default="libero_object", help="only libero_object has an expert so far")
+    collect.add_argument("--tasks", default="0,1,2", help="comma-separated task indices (default 0,1,2)")
+    collect.add_argument("--episodes", type=int, default=50, help="successful episodes to keep per task")
+    collect.add_argument("--max-attempts", type=int, default=0, help="attempts per task before giving up (default 2 x --episodes)")
+    collect.add_argument("--noise", type=float, default=0.1, help="std of the Gaussian added to the executed translation (DART); the stored action is clean")
+    collect.add_argument("--seed", type=int, default=0, help="base of the placement seeds")
+    collect.add_argument("--workers", type=int, default=1, help="processes, each with its own env")
+    collect.add_argument("--out", required=True)
+    collect.set_defaults(run=_collect)
+
+    summary = demo_commands.add_parser("summary", help="the expert's success and the data size of a demos folder")
+    summary.add_argument("dir")
+    summary.set_defaults(run=_summary)
+
+    from .trainer import TrainConfig
+
+    defaults = TrainConfig()
+    train = subparsers.add_parser(
+        "train",
+        help="behaviour-clone a small OpenVLA on demos (CPU), writing an OpenVLA checkpoint",
+        description="Example: ttf-vla train --demos demos/object --out runs/object. Resumable: rerun the same command; "
+        "--max-minutes stops cleanly (state saved) so long runs fit time limits.",
+    )
+    train.add_argument("--demos", required=True, help="a `ttf-vla demos collect` folder")
+    train.add_argument("--out", required=True, help="run folder: train_state.pt, train_log.jsonl, checkpoint/")
+    for field in dataclasses.fields(TrainConfig):
+        flag = "--" + field.name.replace("_", "-")
+        train.add_argument(flag, type=type(getattr(defaults, field.name)), default=getattr(defaults, field.name),
+                           help=f"(default {getattr(defaults, field.name)})")
+    train.add_argument("--max-minutes", type=float, default=None, help="save and stop after this long (resume with the same command)")
+    train.set_defaults(run=_train)
+
+
+def _collect(args) -> int:
+    from ..demos import collect as demos
+
+    if args.suite != "libero_object":
+        raise ValueError(f"the scripted expert handles libero_object only, got --suite {args.suite}")
+    config = demos.CollectConfig(suite=args.suite, tasks=_int_list(args.tasks), episodes=args.episodes, max_attempts=args.max_attempts,
+                                 noise=args.noise, seed=args.seed, workers=args.workers)
+    summary = demos.collect(config, args.out)
+    print(demos.summary_table(summary))
+    short = [t for t, s in summary.items() if s["kept"] < args.episodes]
+    if short:
+        print(f"tasks {short} reached their attempt cap before {args.episodes} kept episodes", file=sys.stderr)
+    return 0
+
+
+def _summary(args) -> int:
+    from ..demos import collect as demos
+
+    print(demos.summary_table(demos.summarize(args.dir)))
+    return 0
+
+
+def _train(args) -> int:
+    from .trainer import TrainConfig, train
+
+    config = TrainConfig(**{f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)})
+    info = train(args.demos, args.out, config, max_minutes=args.max_minutes)
+    print(json.dumps({k: info[k] for k in ("step", "train_seconds", "parameters", "data")}, indent=2))
+    return 0

@@ -1,0 +1,255 @@
+"""Behaviour cloning of a small OpenVLA on scripted demonstrations, on the CPU, resumable.
+
+    OUT/train_state.pt   model, optimiser, sampler RNG and step: rerun the same command to continue
+    OUT/train_log.jsonl  one line per log interval (loss, token accuracy, samples/s), written as it goes
+    OUT/checkpoint/      the model in the OpenVLA checkpoint layout (bf16), rewritten at every save
+    OUT/train.json       how it was made: config, data, seeds, time, throughput
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import json
+import math
+import os
+import shutil
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from ..models.openvla.actions import ActionTokenizer
+from ..models.openvla.checkpoint import save_checkpoint
+from ..models.openvla.processor import ImageProcessor
+from ..models.openvla.tiny import SIZES, build_model, small_config
+from ..models.openvla.tokenizer import PromptTokenizer
+from .data import load_demos
+from .objective import action_logits, batch_sequences, crops, soft_token_loss
+
+STATE_FILE = "train_state.pt"
+LOG_FILE = "train_log.jsonl"
+INFO_FILE = "train.json"
+CHECKPOINT_DIR = "checkpoint"
+SHARD_BYTES = 16 * 1024**2  # git-friendly shard files
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    size: str = "libero-small"
+    steps: int = 3000
+    batch_size: int = 32
+    lr: float = 5e-4
+    min_lr_ratio: float = 0.1  # cosine decay ends at lr * this
+    warmup: int = 100
+    weight_decay: float = 0.05
+    grad_clip: float = 1.0
+    label_sigma: float = 1.0  # action bins; 0 = one-hot targets
+    crop_scale: float = 0.9  # random crops of this area; evaluation takes the centre one
+    seed: int = 0
+    save_every: int = 250
+    log_every: int = 25
+    val_every_nth_episode: int = 20  # every n-th episode is held out to measure generalisation; 0 = none
+    unnorm_key: str = "libero_object_no_noops"
+    threads: int = 2
+
+    def __post_init__(self) -> None:
+        if self.size not in SIZES:
+            raise ValueError(f"unknown size {self.size!r}; accepted: {', '.join(SIZES)}")
+        for name in ("steps", "batch_size", "save_every", "log_every", "threads"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not self.lr > 0:
+            raise ValueError(f"lr must be > 0, got {self.lr}")
+
+    def lr_at(self, step: int) -> float:
+        if step < self.warmup:
+            return self.lr * (step + 1) / self.warmup
+        progress = min(1.0, (step - self.warmup) / max(1, self.steps - self.warmup))
+        return self.lr * (self.min_lr_ratio + (1 - self.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * progress)))
+
+
+# What may differ when a run is resumed: anything else would silently train another model.
+RESUMABLE_FIELDS = {"steps", "save_every", "log_every", "threads"}
+
+
+class Trainer:
+    def __init__(self, demos: str | Path, out: str | Path, config: TrainConfig, stream=None):
+        self.config = config
+        self.out = Path(out)
+        self.stream = stream or sys.stderr
+        torch.set_num_threads(config.threads)
+        self.data = load_demos(demos, config.unnorm_key)
+        self.tokenizer = PromptTokenizer.tiny()
+        self.processor = ImageProcessor()
+        self.prompts = [self.tokenizer.prompt_ids(text) for text in self.data.instructions]
+        n = config.val_every_nth_episode
+        is_val = (self.data.episode_index % n == n - 1) if n else torch.zeros(len(self.data), dtype=torch.bool)
+        self.train_index = torch.nonzero(~is_val).squeeze(1)
+        self.val_index = torch.nonzero(is_val).squeeze(1)
+        base = small_config(config.size)
+        # TTF reads the 7B model's layer 15 of 32, a middle layer; this model states its own middle one.
+        model_config = base.replace(norm_stats=self.data.norm_stats, ttf_attention_layer=base.text.num_hidden_layers // 2)
+        self.model = build_model(model_config, seed=config.seed).train()
+        decay = [p for n, p in self.model.named_parameters() if p.ndim >= 2]
+        no_decay = [p for n, p in self.model.named_parameters() if p.ndim < 2]
+        self.optimizer = torch.optim.AdamW(
+            [{"params": decay, "weight_decay": config.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
+            lr=config.lr, betas=(0.9, 0.95),
+        )
+        self.generator = torch.Generator().manual_seed(config.seed)
+        self.step = 0
+        self.elapsed = 0.0
+        tokens = ActionTokenizer()
+        self.lowest_id = int(tokens.vocab_base - tokens.bin_centers.shape[0])
+        self.highest_id = int(tokens.vocab_base - 1)
+        self._resume()
+
+    # ----------------------------------------------------------------- state
+    def _resume(self) -> None:
+        path = self.out / STATE_FILE
+        if not path.is_file():
+            return
+        state = torch.load(path, map_location="cpu", weights_only=False)
+        old = state["config"]
+        changed = {k for k, v in dataclasses.asdict(self.config).items() if old.get(k) != v} - RESUMABLE_FIELDS
+        if changed:
+            raise ValueError(
+                f"{self.out} holds a run with different settings ({', '.join(f'{k}: {old.get(k)!r} -> {getattr(self.config, k)!r}' for k in sorted(changed))}); "
+                f"resume with the same settings or use another --out"
+            )
+        if state["data_digest"] != self.data.digest:
+            raise ValueError(f"{self.out} was trained on other demonstrations (digest {state['data_digest']}, these are {self.data.digest})")
+        self.model.load_state_dict(state["model"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.generator.set_state(state["generator"])
+        self.step, self.elapsed = state["step"], state["elapsed_s"]
+        print(f"resuming {self.out} at step {self.step}", file=self.stream)
+
+    def save(self) -> None:
+        self.out.mkdir(parents=True, exist_ok=True)
+        state = {
+            "config": dataclasses.asdict(self.config),
+            "data_digest": self.data.digest,
+            "model": self.model.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "generator": self.generator.get_state(),
+            "step": self.step,
+            "elapsed_s": self.elapsed,
+        }
+        partial = self.out / f"{STATE_FILE}.partial"
+        torch.save(state, partial)
+        partial.replace(self.out / STATE_FILE)  # a kill mid-save keeps the previous state
+        self.write_checkpoint()
+
+    def write_checkpoint(self) -> Path:
+        target = self.out / CHECKPOINT_DIR
+        partial = self.out / f"{CHECKPOINT_DIR}.partial"
+        save_checkpoint(copy.deepcopy(self.model).to(torch.bfloat16), partial, self.tokenizer, self.processor, self.data.norm_stats, max_shard_bytes=SHARD_BYTES)
+        if target.exists():
+            old = self.out / f"{CHECKPOINT_DIR}.old"
+            target.replace(old)
+            partial.replace(target)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            partial.replace(target)
+        return target
+
+    # ----------------------------------------------------------------- batches
+    def pixels(self, frames: torch.Tensor, augment: bool) -> torch.Tensor:
+        rgb = frames.permute(0, 3, 1, 2).float() / 255.0
+        return self.processor.normalize(crops(rgb, self.config.crop_scale, self.generator, centre=not augment))
+
+    def loss_on(self, index: torch.Tensor, augment: bool) -> tuple[torch.Tensor, torch.Tensor]:
+        targets = self.data.action_tokens[index]
+        rows, lengths = batch_sequences([self.prompts[i] for i in self.data.prompt_index[index].tolist()], targets, self.model.config.pad_token_id)
+        logits = action_logits(self.model, self.pixels(self.data.frames[index], augment), rows, lengths)
+        loss = soft_token_loss(logits, targets, self.config.label_sigma, self.lowest_id, self.highest_id)
+        accuracy = (logits.argmax(-1) == targets).float().mean()
+        return loss, accuracy
+
+    @torch.no_grad()
+    def validate(self, limit: int = 256) -> dict:
+        if self.val_index.numel() == 0:
+            return {}
+        self.model.eval()
+        index = self.val_index[torch.linspace(0, self.val_index.numel() - 1, min(limit, self.val_index.numel())).long()]
+        losses, accs = [], []
+        for chunk in index.split(self.config.batch_size):
+            loss, acc = self.loss_on(chunk, augment=False)
+            losses.append(float(loss) * len(chunk))
+            accs.append(float(acc) * len(chunk))
+        self.model.train()
+        return {"val_loss": round(sum(losses) / len(index), 4), "val_token_acc": round(sum(accs) / len(index), 4)}
+
+    # ----------------------------------------------------------------- loop
+    def train(self, max_minutes: float | None = None) -> dict:
+        c = self.config
+        if self.step >= c.steps:
+            print(f"{self.out} is already trained to step {self.step} (of {c.steps})", file=self.stream)
+            return self.write_info()
+        start = time.monotonic()
+        window_start, window_samples, window_loss, window_acc, window_n = time.monotonic(), 0, 0.0, 0.0, 0
+        log = self.out / LOG_FILE
+        self.out.mkdir(parents=True, exist_ok=True)
+        while self.step < c.steps:
+            for group in self.optimizer.param_groups:
+                group["lr"] = c.lr_at(self.step)
+            index = self.train_index[torch.randint(self.train_index.numel(), (c.batch_size,), generator=self.generator)]
+            loss, acc = self.loss_on(index, augment=True)
+            self.optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(self.model.parameters(), c.grad_clip)
+            self.optimizer.step()
+            self.step += 1
+            window_samples += c.batch_size
+            window_loss, window_acc, window_n = window_loss + loss.item(), window_acc + acc.item(), window_n + 1
+            saving = self.step % c.save_every == 0 or self.step == c.steps
+            if saving or self.step % c.log_every == 0:
+                now = time.monotonic()
+                self.elapsed += now - window_start
+                line = {"step": self.step, "loss": round(window_loss / window_n, 4), "token_acc": round(window_acc / window_n, 4),
+                        "lr": c.lr_at(self.step - 1), "samples_per_s": round(window_samples / (now - window_start), 2),
+                        "elapsed_s": round(self.elapsed, 1)}
+                out_of_time = max_minutes is not None and (now - start) / 60 >= max_minutes and self.step < c.steps
+                if saving or out_of_time:
+                    line.update(self.validate())
+                    self.save()
+                with log.open("a") as f:
+                    f.write(json.dumps(line) + "\n")
+                self._progress(line)
+                if out_of_time:
+                    print(f"\nstopped at step {self.step} after --max-minutes {max_minutes}; run the same command to resume", file=self.stream)
+                    return self.write_info()
+                window_start, window_samples, window_loss, window_acc, window_n = time.monotonic(), 0, 0.0, 0.0, 0
+        return self.write_info()
+
+    def _progress(self, line: dict) -> None:
+        c = self.config
+        eta = (c.steps - self.step) * c.batch_size / max(line["samples_per_s"], 1e-9)
+        val = f" | val acc {line['val_token_acc']:.3f}" if "val_token_acc" in line else ""
+        print(f"[{self.step}/{c.steps}] loss {line['loss']:.3f} | token acc {line['token_acc']:.3f}{val} | "
+              f"{line['samples_per_s']:.1f} samples/s | ETA {int(eta) // 60}m{int(eta) % 60:02d}s", file=self.stream, flush=True)
+
+    def write_info(self) -> dict:
+        info = {
+            "config": dataclasses.asdict(self.config),
+            "step": self.step,
+            "train_seconds": round(self.elapsed, 1),
+            "data": {"episodes": self.data.episodes, "samples": len(self.data), "train_samples": int(self.train_index.numel()),
+                     "val_samples": int(self.val_index.numel()), "instructions": self.data.instructions, "digest": self.data.digest},
+            "parameters": sum(p.numel() for p in self.model.parameters()),
+            "torch": torch.__version__,
+            "threads": self.config.threads,
+            "cpu_count": os.cpu_count(),
+        }
+        self.out.mkdir(parents=True, exist_ok=True)
+        (self.out / INFO_FILE).write_text(json.dumps(info, indent=2))
+        return info
+
+
+def train(demos: str | Path, out: str | Path, config: TrainConfig, max_minutes: float | None = None, stream=None) -> dict:
+    return Trainer(demos, out, config, stream).train(max_minutes)
+

@@ -1,0 +1,45 @@
+"""Rebuild heldout_demo_frames.npz: two frames from each held-out demo episode, as the policy sees them
+(centre crop), the expert's action, and the embedded model's tokens for them.
+
+    .venv/bin/python tests/data/make_heldout_demo_frames.py /work/data/demos-object
+"""
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ttf_vla.defaults import default_checkpoint
+from ttf_vla.demos.store import kept_episodes, read_episode
+from ttf_vla.envs.preprocess import center_crop_resize, policy_action
+from ttf_vla.models.openvla import load_checkpoint
+from ttf_vla.policy import OpenVLAPolicy
+
+EVERY_NTH = 20  # the training run's --val-every-nth-episode
+
+
+def main(demos: str) -> None:
+    torch.set_num_threads(1)
+    policy = OpenVLAPolicy(load_checkpoint(default_checkpoint(), dtype=torch.float32), ttf="off")
+    frames, instructions, experts, tokens = [], [], [], []
+    for i, path in enumerate(kept_episodes(demos)):
+        if i % EVERY_NTH != EVERY_NTH - 1:
+            continue
+        episode = read_episode(path)
+        for t in (len(episode.actions) // 4, 3 * len(episode.actions) // 4):
+            frame = center_crop_resize(episode.frames[t])
+            policy.reset()
+            policy.act(frame, episode.instruction, "libero_object_no_noops")
+            frames.append(frame)
+            instructions.append(episode.instruction)
+            experts.append(policy_action(episode.actions[t]))
+            tokens.append(policy.last.token_ids)
+    out = Path(__file__).with_name("heldout_demo_frames.npz")
+    np.savez_compressed(out, frames=np.stack(frames), instructions=np.array(instructions), expert_actions=np.stack(experts),
+                        tokens=np.array(tokens))
+    print(f"wrote {len(frames)} frames to {out} ({out.stat().st_size / 1e6:.1f} MB)")
+
+
+if __name__ == "__main__":
+    main(sys.argv[1])

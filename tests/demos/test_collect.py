@@ -1,0 +1,39 @@
+"""Collection on the real LIBERO env (slow: builds an env and runs one expert episode)."""
+
+import numpy as np
+import pytest
+
+from ttf_vla.demos import collect as C
+from ttf_vla.demos.store import kept_episodes, read_attempts, read_episode
+
+
+def test_config_is_checked():
+    with pytest.raises(ValueError, match="episodes"):
+        C.CollectConfig(episodes=0)
+    with pytest.raises(ValueError, match="noise"):
+        C.CollectConfig(noise=-1)
+    assert C.CollectConfig(episodes=7).attempt_cap == 14
+
+
+@pytest.mark.slow
+def test_expert_episode_is_kept_and_a_rerun_adds_nothing(tmp_path):
+    config = C.CollectConfig(tasks=(0,), episodes=1, noise=0.1)
+    summary = C.collect(config, tmp_path)
+    assert summary[0]["kept"] == 1 and summary[0]["success_rate"] == 1.0
+    (path,) = kept_episodes(tmp_path)
+    episode = read_episode(path)
+    assert episode.frames.shape[1:] == (224, 224, 3) and episode.frames.std() > 5
+    assert 50 < len(episode.actions) < 280
+    assert np.all(np.abs(episode.actions) <= 1) and np.all(episode.actions[:, 3:6] == 0)
+    assert set(np.unique(episode.actions[:, 6])) == {-1.0, 1.0}  # it opens, grasps, and lets go
+    assert episode.actions[0, 6] == -1.0 and episode.actions[-1, 6] == -1.0
+    C.collect(config, tmp_path)  # resumed: the task already has its episode
+    assert len(read_attempts(tmp_path)) == 1
+    with pytest.raises(ValueError, match="noise"):
+        C.collect(C.CollectConfig(tasks=(0,), episodes=1, noise=0.3), tmp_path)
+
+    env = C._env_cache[("libero_object", 0)]
+    target = f"{env.raw_env.env.obj_of_interest[0]}_pos"
+    first, again, other = (env.reset_random(s)[target] for s in (11, 11, 12))
+    np.testing.assert_array_equal(first, again)
+    assert not np.allclose(first, other)

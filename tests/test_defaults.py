@@ -1,0 +1,50 @@
+"""The embedded default model: a trained policy, checked against stored artifacts."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from ttf_vla.defaults import DEFAULT_TASKS, default_checkpoint
+from ttf_vla.envs.preprocess import postprocess_action
+from ttf_vla.models.openvla import inspect_checkpoint, load_checkpoint
+from ttf_vla.policy import OpenVLAPolicy
+
+HELD_OUT = Path(__file__).parent / "data" / "heldout_demo_frames.npz"
+
+
+@pytest.fixture(scope="module")
+def shipped():
+    torch.set_num_threads(1)
+    return load_checkpoint(default_checkpoint(), dtype=torch.float32)
+
+
+def test_the_shipped_checkpoint_is_small_and_complete():
+    path = default_checkpoint()
+    config = inspect_checkpoint(path)  # every tensor present with the architecture's shape
+    assert config.ttf_attention_layer == 1 and config.text.num_hidden_layers == 3
+    assert list(config.norm_stats) == ["libero_object_no_noops"]
+    shards = sorted(path.glob("*.safetensors"))
+    assert shards and max(p.stat().st_size for p in shards) < 20 * 1024**2  # git-friendly files
+    assert sum(p.stat().st_size for p in shards) < 40 * 1024**2
+    info = json.loads((path / "train.json").read_text())
+    assert info["step"] == info["config"]["steps"]
+    assert sorted({i for i in DEFAULT_TASKS}) == [0, 2, 7]
+
+
+def test_regression_on_held_out_demo_frames(shipped):
+    """Frames of demo episodes the model never trained on: the stored tokens, and agreement with the expert."""
+    data = np.load(HELD_OUT)
+    policy = OpenVLAPolicy(shipped, ttf="off")
+    tokens, gripper_agrees, errors = [], [], []
+    for frame, instruction, expert in zip(data["frames"], data["instructions"], data["expert_actions"]):
+        policy.reset()
+        action = policy.act(frame, str(instruction), "libero_object_no_noops")
+        tokens.append(policy.last.token_ids)
+        gripper_agrees.append(postprocess_action(action)[6] == postprocess_action(expert)[6])
+        errors.append(np.abs(action[:3] - expert[:3]).mean())
+    assert np.array_equal(np.array(tokens), data["tokens"])  # the model, bit for bit, as shipped
+    assert np.mean(gripper_agrees) >= 0.8
+    assert np.mean(errors) < 0.15  # action units (1 = a 5 cm command): 0.03 as shipped, 0.9 with random weights

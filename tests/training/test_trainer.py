@@ -1,0 +1,62 @@
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from ttf_vla.models.openvla import load_checkpoint
+from ttf_vla.policy import OpenVLAPolicy
+from ttf_vla.training import TrainConfig, Trainer, train
+from ttf_vla.training.trainer import CHECKPOINT_DIR, LOG_FILE
+
+CONFIG = TrainConfig(size="tiny", steps=4, batch_size=4, save_every=2, log_every=1, warmup=2, val_every_nth_episode=3, threads=1)
+
+
+def test_resuming_gives_the_same_model_as_one_run(fake_demos, tmp_path):
+    train(fake_demos, tmp_path / "whole", CONFIG)
+    half = TrainConfig(**{**CONFIG.__dict__, "steps": 4})
+    first = Trainer(fake_demos, tmp_path / "split", half)
+    first.train(max_minutes=0.0)  # stops (and saves) at the first log line
+    assert first.step == 1
+    resumed = Trainer(fake_demos, tmp_path / "split", half)
+    assert resumed.step == 1
+    resumed.train()
+    whole = torch.load(tmp_path / "whole" / "train_state.pt", weights_only=False)["model"]
+    split = torch.load(tmp_path / "split" / "train_state.pt", weights_only=False)["model"]
+    assert all(torch.equal(whole[k], split[k]) for k in whole)
+    lines = [json.loads(l) for l in (tmp_path / "split" / LOG_FILE).read_text().splitlines()]
+    assert [l["step"] for l in lines] == [1, 2, 3, 4] and "val_token_acc" in lines[1]
+
+
+def test_resume_refuses_other_settings(fake_demos, tmp_path):
+    train(fake_demos, tmp_path / "run", CONFIG)
+    with pytest.raises(ValueError, match="lr"):
+        Trainer(fake_demos, tmp_path / "run", TrainConfig(**{**CONFIG.__dict__, "lr": 1e-2}))
+
+
+def test_training_fits_a_small_set(fake_demos, tmp_path):
+    config = TrainConfig(size="tiny", steps=40, batch_size=8, lr=3e-3, warmup=5, save_every=40, log_every=10,
+                         val_every_nth_episode=0, crop_scale=1.0, threads=1)
+    trainer = Trainer(fake_demos, tmp_path / "fit", config)
+    trainer.train()
+    lines = [json.loads(l) for l in (tmp_path / "fit" / LOG_FILE).read_text().splitlines()]
+    assert lines[-1]["loss"] < 0.5 * lines[0]["loss"]
+    assert lines[-1]["token_acc"] > lines[0]["token_acc"]
+
+
+def test_checkpoint_loads_and_acts_with_the_data_statistics(fake_demos, tmp_path):
+    train(fake_demos, tmp_path / "run", CONFIG)
+    checkpoint = load_checkpoint(tmp_path / "run" / CHECKPOINT_DIR, dtype=torch.float32)
+    assert list(checkpoint.norm_stats) == ["libero_object_no_noops"]
+    assert next(iter(checkpoint.model.parameters())).dtype == torch.float32
+    action = OpenVLAPolicy(checkpoint, ttf="off").act(np.zeros((224, 224, 3), np.uint8), "pick up the butter and place it in the basket")
+    assert action.shape == (7,) and np.all(np.isfinite(action))
+    info = json.loads((tmp_path / "run" / "train.json").read_text())
+    assert info["step"] == 4 and info["data"]["episodes"] == 6 and info["data"]["val_samples"] > 0
+
+
+def test_config_is_checked():
+    with pytest.raises(ValueError, match="size"):
+        TrainConfig(size="huge")
+    with pytest.raises(ValueError, match="batch_size"):
+        TrainConfig(batch_size=0)
