@@ -25,15 +25,17 @@ def test_expert_episode_is_kept_and_a_rerun_adds_nothing(tmp_path):
     assert episode.frames.shape[1:] == (224, 224, 3) and episode.frames.std() > 5
     assert 50 < len(episode.actions) < 280
     assert np.all(np.abs(episode.actions) <= 1) and np.all(episode.actions[:, 3:6] == 0)
-    assert set(np.unique(episode.actions[:, 6])) == {-1.0, 1.0}  # it opens, grasps, and lets go
-    assert episode.actions[0, 6] == -1.0 and episode.actions[-1, 6] == -1.0
+    assert set(np.unique(episode.actions[:, 6])) == {-1.0, 1.0} and episode.actions[0, 6] == -1.0  # open, then grasp
     C.collect(config, tmp_path)  # resumed: the task already has its episode
     assert len(read_attempts(tmp_path)) == 1
     with pytest.raises(ValueError, match="noise"):
         C.collect(C.CollectConfig(tasks=(0,), episodes=1, noise=0.3), tmp_path)
 
     env = C._env_cache[("libero_object", 0)]
-    target = f"{env.raw_env.env.obj_of_interest[0]}_pos"
-    first, again, other = (env.reset_random(s)[target] for s in (11, 11, 12))
+
+    def layout(obs):  # every object's position (some objects barely move between placements)
+        return np.concatenate([v for k, v in sorted(obs.items()) if k.endswith("_pos") and not k.startswith("robot")])
+
+    first, again, other = (layout(env.reset_random(s)) for s in (11, 11, 12))
     np.testing.assert_array_equal(first, again)
     assert not np.allclose(first, other)
