@@ -60,8 +60,8 @@ class DemoData:
         return self.frames.shape[0]
 
 
-def load_demos(root: str | Path, unnorm_key: str, stats: dict | None = None) -> DemoData:
-    """Every kept episode of a demos folder; `stats` (from a checkpoint) is reused, else computed here."""
+def load_demos(root: str | Path, unnorm_key: str) -> DemoData:
+    """Every kept episode of a demos folder, with action statistics computed from them under `unnorm_key`."""
     paths = kept_episodes(root)
     if not paths:
         raise ValueError(f"{root} has no kept episodes; collect some with `ttf-vla demos collect`")
@@ -77,7 +77,7 @@ def load_demos(root: str | Path, unnorm_key: str, stats: dict | None = None) -> 
         prompts.append(np.full(len(episode.actions), instructions.index(episode.instruction)))
         episode_ids.append(np.full(len(episode.actions), i))
     actions_all = np.concatenate(actions)
-    stats = stats if stats is not None else {unnorm_key: action_statistics(actions_all, len(paths))}
+    stats = {unnorm_key: action_statistics(actions_all, len(paths))}
     tokens = ActionTokenizer().encode(normalize(actions_all, stats[unnorm_key]))
     return DemoData(
         frames=torch.from_numpy(np.concatenate(frames)),
