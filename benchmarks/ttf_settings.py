@@ -24,13 +24,14 @@ from ttf_vla.envs.preprocess import center_crop_resize, policy_action, postproce
 from ttf_vla.models.openvla import load_checkpoint
 from ttf_vla.policy import OpenVLAPolicy
 
+NO_MOTION = 0.01  # action units: |x|, |y|, |z| all below this is "stand still"
 SETTINGS = ["off", "libero", "pixel-only", "attention-only", "libero:layer=0", "libero:layer=2", "libero:k=120",
             "libero:tau=0.06", "attention-only:k=120", "libero:attention=action"]
 
 
 def replay(checkpoint, episodes, settings: list[str], unnorm_key: str) -> list[dict]:
     policies = [OpenVLAPolicy(checkpoint, ttf=s) for s in settings]
-    per = {s: dict(same_tokens=[], l1_baseline=[], l1_expert=[], gripper_expert=[]) for s in settings}
+    per = {s: dict(same_tokens=[], l1_baseline=[], l1_expert=[], gripper_expert=[], no_motion=[]) for s in settings}
     for episode in episodes:
         for policy in policies:
             policy.reset()
@@ -44,7 +45,10 @@ def replay(checkpoint, episodes, settings: list[str], unnorm_key: str) -> list[d
                 per[s]["l1_baseline"].append(float(np.abs(action[:3] - actions[0][:3]).mean()))
                 per[s]["l1_expert"].append(float(np.abs(action[:3] - expert[t, :3]).mean()))
                 per[s]["gripper_expert"].append(float(postprocess_action(action)[6] == postprocess_action(expert[t])[6]))
-    rows = []
+                per[s]["no_motion"].append(float(np.abs(action[:3]).max() < NO_MOTION))
+    rows = [dict(setting="expert", attention_layer=None, fusion_rate=0.0, same_tokens=float("nan"), l1_baseline=float("nan"),
+                 l1_expert=0.0, gripper_expert=1.0,
+                 no_motion=statistics.fmean(float(np.abs(a[:3]).max() < NO_MOTION) for e in episodes for a in e.actions))]
     for s, policy in zip(settings, policies):
         values = per[s]
         rows.append(dict(setting=s, attention_layer=None if policy.ttf_config is None else policy.ttf_config.attention_layer,
@@ -57,13 +61,16 @@ def format_table(rows: list[dict], frames: int, episodes: int) -> str:
     lines = [
         f"open-loop replay of {episodes} held-out demo episodes ({frames} frames); position error in action units (1 = 5 cm command)",
         "",
-        "| setting | layer | fusion rate | same 7 tokens as baseline | mean abs xyz diff to baseline | mean abs xyz error to expert | gripper = expert |",
-        "|---|---|---|---|---|---|---|",
+        "| setting | layer | fusion rate | same 7 tokens as baseline | mean abs xyz diff to baseline | mean abs xyz error to expert | gripper = expert | no motion |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
+        if r["setting"] == "expert":  # the labels themselves: only the no-motion share means anything
+            lines.append(f"| expert (the labels) | - | - | - | - | - | - | {r['no_motion']:.1%} |")
+            continue
         layer = "-" if r["attention_layer"] is None else r["attention_layer"]
         lines.append(f"| {r['setting']} | {layer} | {r['fusion_rate']:.1%} | {r['same_tokens']:.1%} | {r['l1_baseline']:.3f} | "
-                     f"{r['l1_expert']:.3f} | {r['gripper_expert']:.1%} |")
+                     f"{r['l1_expert']:.3f} | {r['gripper_expert']:.1%} | {r['no_motion']:.1%} |")
     return "\n".join(lines)
 
 

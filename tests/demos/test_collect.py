@@ -39,3 +39,22 @@ def test_expert_episode_is_kept_and_a_rerun_adds_nothing(tmp_path):
     first, again, other = (layout(env.reset_random(s)) for s in (11, 11, 12))
     np.testing.assert_array_equal(first, again)
     assert not np.allclose(first, other)
+
+
+@pytest.mark.slow
+def test_policy_driven_rollouts_are_kept_with_expert_labels(tmp_path, tiny_checkpoint_dir):
+    config = C.CollectConfig(tasks=(0,), episodes=1, noise=0.0, max_steps=6, policy=str(tiny_checkpoint_dir))
+    summary = C.collect(config, tmp_path / "dagger")
+    assert summary[0]["kept"] == 1 and summary[0]["success_rate"] == 0.0  # six random-policy steps: kept all the same
+    episode = read_episode(kept_episodes(tmp_path / "dagger")[0])
+    assert episode.frames.shape == (6, 224, 224, 3)
+    assert np.all(episode.actions[:, 6] == -1.0) and np.all(np.abs(episode.actions[:, :3]) <= 1)  # the expert's: open, approach
+    with pytest.raises(ValueError, match="policy"):
+        C.collect(C.CollectConfig(tasks=(0,), episodes=1, noise=0.0, max_steps=6), tmp_path / "dagger")
+    with pytest.raises(FileNotFoundError, match="checkpoint"):
+        C.collect(C.CollectConfig(tasks=(0,), policy=str(tmp_path / "nowhere")), tmp_path / "other")
+
+
+def test_gripper_noise_is_a_probability():
+    with pytest.raises(ValueError, match="gripper_noise"):
+        C.CollectConfig(gripper_noise=1.5)

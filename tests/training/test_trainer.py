@@ -60,3 +60,33 @@ def test_config_is_checked():
         TrainConfig(size="huge")
     with pytest.raises(ValueError, match="batch_size"):
         TrainConfig(batch_size=0)
+
+
+def test_init_starts_from_a_checkpoint_and_refuses_another_size(fake_demos, tmp_path):
+    train(fake_demos, tmp_path / "first", CONFIG)
+    start = load_checkpoint(tmp_path / "first" / CHECKPOINT_DIR, dtype=torch.float32).model.state_dict()
+    tuned = Trainer(fake_demos, tmp_path / "tuned", TrainConfig(**{**CONFIG.__dict__, "init": str(tmp_path / "first" / CHECKPOINT_DIR)}))
+    assert all(torch.equal(tuned.model.state_dict()[k], start[k]) for k in start)
+    fresh = Trainer(fake_demos, tmp_path / "fresh", CONFIG)
+    assert not all(torch.equal(fresh.model.state_dict()[k], start[k]) for k in start)
+    with pytest.raises(ValueError, match="libero-small"):
+        Trainer(fake_demos, tmp_path / "other", TrainConfig(**{**CONFIG.__dict__, "size": "libero-small", "init": str(tmp_path / "first" / CHECKPOINT_DIR)}))
+
+
+def test_several_demo_folders_train_together(tmp_path):
+    from .conftest import write_fake_demos
+
+    a = write_fake_demos(tmp_path / "a", episodes_per_task=2)
+    b = write_fake_demos(tmp_path / "b", episodes_per_task=1, steps=4, seed=1)
+    info = train([a, b], tmp_path / "run", CONFIG)
+    assert info["data"]["episodes"] == 6 and info["data"]["samples"] == 2 * 2 * 6 + 2 * 4
+    assert info["data"]["folders"] == [str(a), str(b)]
+
+
+def test_a_run_saved_before_a_setting_existed_still_resumes(fake_demos, tmp_path):
+    train(fake_demos, tmp_path / "run", CONFIG)
+    path = tmp_path / "run" / "train_state.pt"
+    state = torch.load(path, weights_only=False)
+    del state["config"]["init"]  # as written before --init was added
+    torch.save(state, path)
+    assert Trainer(fake_demos, tmp_path / "run", TrainConfig(**{**CONFIG.__dict__, "steps": 6})).step == 4

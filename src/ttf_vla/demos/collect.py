@@ -3,7 +3,9 @@
 Each attempt is one random placement (`LiberoEnv.reset_random(seed)`, never one of the 50 fixed
 evaluation states). With `noise` > 0 the executed action is the expert's plus Gaussian noise on the
 translation (DART), while the stored action is the expert's clean answer to the state reached, so the
-data shows how to recover from small drifts. Only successful attempts are kept.
+data shows how to recover from small drifts; `gripper_noise` adds bursts of inverted gripper commands.
+Only successful attempts are kept. With `policy` set, that checkpoint drives instead and the expert
+labels every state it reaches (DAgger); those rollouts are all kept.
 """
 
 from __future__ import annotations
@@ -32,6 +34,9 @@ class CollectConfig:
     episodes: int = 50  # kept (successful) episodes per task
     max_attempts: int = 0  # per task; 0 means 2 x episodes
     noise: float = 0.1
+    gripper_noise: float = 0.0  # per-step chance of a burst of inverted gripper commands
+    policy: str = ""  # a checkpoint that drives the robot (DAgger); the expert only labels
+    beta: float = 0.0  # with a policy: per-step chance that the expert's action is executed instead
     seed: int = 0
     max_steps: int = 0  # 0 means the suite's evaluation budget
     workers: int = 1
@@ -43,6 +48,12 @@ class CollectConfig:
             raise ValueError("tasks must name at least one task index")
         if self.noise < 0:
             raise ValueError(f"noise must be >= 0, got {self.noise}")
+        if not 0 <= self.beta <= 1:
+            raise ValueError(f"beta is a per-step probability in [0, 1], got {self.beta}")
+        if self.beta > 0 and not self.policy:
+            raise ValueError("beta mixes the policy's and the expert's actions; it needs a policy checkpoint")
+        if not 0 <= self.gripper_noise < 1:
+            raise ValueError(f"gripper_noise is a per-step probability in [0, 1), got {self.gripper_noise}")
         if self.workers < 1:
             raise ValueError(f"workers must be >= 1, got {self.workers}")
 
@@ -51,24 +62,52 @@ class CollectConfig:
         return self.max_attempts or 2 * self.episodes
 
     def manifest(self) -> dict:
-        return {"format": FORMAT, "suite": self.suite, "tasks": list(self.tasks), "noise": self.noise, "seed": self.seed,
+        return {"format": FORMAT, "suite": self.suite, "tasks": list(self.tasks), "noise": self.noise,
+                "gripper_noise": self.gripper_noise, "policy": self.policy, "beta": self.beta, "seed": self.seed,
                 "frames": "rotated 180, JPEG q95 round trip, Lanczos-3 to 224 (no centre crop)",
                 "actions": "expert's clean 7-D LIBERO action (OSC_POSE deltas; gripper -1 open, +1 close)"}
 
 
 _env_cache: dict = {}
+_policy_cache: dict = {}
 
 
 def _init_worker(threads: int) -> None:
     os.environ.setdefault("LP_NUM_THREADS", str(threads))
+    import torch
+
+    torch.set_num_threads(threads)
 
 
-def run_attempt(root: str, suite: str, task: int, seed: int, noise: float, max_steps: int) -> dict:
-    """One attempt in this process (the env is kept while the task stays the same)."""
+def _driving_policy(path: str, suite: str):
+    """The checkpoint at `path` as a policy (TTF off), with its statistics key for `suite`."""
+    if path not in _policy_cache:
+        import torch
+
+        from ..envs.libero import unnorm_key_for_suite
+        from ..models.openvla import load_checkpoint
+        from ..policy import OpenVLAPolicy
+
+        checkpoint = load_checkpoint(path, dtype=torch.float32)
+        _policy_cache.clear()
+        _policy_cache[path] = OpenVLAPolicy(checkpoint, ttf="off"), unnorm_key_for_suite(checkpoint.norm_stats, suite)
+    return _policy_cache[path]
+
+
+def run_attempt(root: str, suite: str, task: int, seed: int, noise: float, max_steps: int,
+                gripper_noise: float = 0.0, policy: str = "", beta: float = 0.0) -> dict:
+    """One attempt in this process (the env is kept while the task stays the same).
+
+    The expert drives and only its successes are kept; or, with `policy`, that checkpoint drives and
+    the expert labels every state it reaches, so every rollout is kept (DAgger). Either way the
+    executed action carries the `noise` and `gripper_noise` perturbations; the stored one is clean.
+    """
     from ..envs.libero import LiberoEnv, max_steps as suite_steps
-    from ..envs.preprocess import preprocess_libero_frame
-    from .expert import ScriptedExpert, perturb
+    from ..envs.preprocess import postprocess_action, preprocess_libero_frame
+    from .expert import Perturbation, ScriptedExpert
 
+    # The model first: importing timm/torchvision after MuJoCo's EGL context is up segfaults.
+    driver, unnorm_key = _driving_policy(policy, suite) if policy else (None, None)
     key = (suite, task)
     if key not in _env_cache:
         for env in _env_cache.values():
@@ -78,21 +117,28 @@ def run_attempt(root: str, suite: str, task: int, seed: int, noise: float, max_s
     env = _env_cache[key]
     budget = max_steps or suite_steps(suite)
     start = time.perf_counter()
-    rng = np.random.default_rng(seed)
+    perturbation = Perturbation(np.random.default_rng(seed), noise, gripper_noise)
+    mixing = np.random.default_rng([seed, 1])
     obs = env.reset_random(seed)
     expert = ScriptedExpert(env)
     expert.reset(obs)
+    if driver is not None:
+        driver.reset()
     frames, actions, done = [], [], False
     for _ in range(budget):
-        frames.append(preprocess_libero_frame(env.frame(obs), center_crop=False))
+        frame = env.frame(obs)
+        frames.append(preprocess_libero_frame(frame, center_crop=False))
         action = expert.act(obs)
         actions.append(action)
-        obs, done = env.step(perturb(action, rng, noise) if noise > 0 else action)
+        if driver is not None and not mixing.random() < beta:
+            action = postprocess_action(driver.act(preprocess_libero_frame(frame, center_crop=True), env.instruction, unnorm_key))
+        obs, done = env.step(perturbation(action))
         if done:
             break
-    line = {"task": task, "seed": seed, "success": bool(done), "steps": len(actions), "kept": bool(done),
+    kept = bool(done) or driver is not None
+    line = {"task": task, "seed": seed, "success": bool(done), "steps": len(actions), "kept": kept,
             "instruction": env.instruction, "seconds": round(time.perf_counter() - start, 2)}
-    if done:
+    if kept:
         write_episode(root, Episode(np.stack(frames), np.stack(actions).astype(np.float32), env.instruction, task, seed))
     return line
 
@@ -103,13 +149,15 @@ def collect(config: CollectConfig, out: str | Path, stream=None) -> dict[int, di
     Returns per task: attempts, successes, kept, expert success rate, mean steps of kept episodes.
     """
     stream = stream or sys.stderr
+    if config.policy and not (Path(config.policy) / "config.json").is_file():
+        raise FileNotFoundError(f"--policy {config.policy} is not a checkpoint folder (no config.json)")
     root = Path(out)
     root.mkdir(parents=True, exist_ok=True)
     manifest = root / MANIFEST_FILE
     if manifest.is_file():
         old = json.loads(manifest.read_text())
-        for field in ("suite", "noise", "seed"):
-            if old.get(field) != config.manifest()[field]:
+        for field in ("suite", "noise", "gripper_noise", "policy", "beta", "seed"):
+            if old.get(field, CollectConfig.__dataclass_fields__[field].default) != config.manifest()[field]:
                 raise ValueError(f"{root} holds demos with {field}={old.get(field)!r}; this run asks {config.manifest()[field]!r}. Use another --out.")
         tasks = sorted(set(old.get("tasks", [])) | set(config.tasks))
         manifest.write_text(json.dumps({**old, "tasks": tasks}, indent=2))
@@ -137,7 +185,8 @@ def collect(config: CollectConfig, out: str | Path, stream=None) -> dict[int, di
 
     total = len(config.tasks) * config.episodes
     kept_now = sum(min(config.episodes, sum(a["kept"] for (t, _), a in done.items() if t == task)) for task in config.tasks)
-    progress = Progress(total, done=kept_now, successes=kept_now, stream=stream)
+    successes_now = sum(min(config.episodes, sum(a["kept"] and a["success"] for (t, _), a in done.items() if t == task)) for task in config.tasks)
+    progress = Progress(total, done=kept_now, successes=successes_now, stream=stream)
     threads = max(1, (os.cpu_count() or 1) // config.workers)
     jobs = pending()
     while jobs:  # each round tops up the tasks whose attempts failed
@@ -157,7 +206,7 @@ def _record(root: Path, done: dict, line: dict, progress: Progress) -> None:
 
 
 def _run(jobs, config: CollectConfig, root: str, threads: int, on_line) -> None:
-    args = lambda job: (root, config.suite, job[0], job[1], config.noise, config.max_steps)  # noqa: E731
+    args = lambda job: (root, config.suite, job[0], job[1], config.noise, config.max_steps, config.gripper_noise, config.policy, config.beta)  # noqa: E731
     if config.workers == 1:
         for job in jobs:
             on_line(run_attempt(*args(job)))
@@ -192,8 +241,10 @@ def summarize(root: str | Path, tasks=None) -> dict[int, dict]:
     return dict(sorted(out.items()))
 
 
-def summary_table(summary: dict[int, dict]) -> str:
-    rows = ["| task | instruction | attempts | expert success | kept | mean steps | frames |", "|---|---|---|---|---|---|---|"]
+def summary_table(summary: dict[int, dict], policy_driven: bool = False) -> str:
+    """Markdown table of `summarize`; `policy_driven` for DAgger folders, whose success is the policy's."""
+    who = "rollout success" if policy_driven else "expert success"
+    rows = [f"| task | instruction | attempts | {who} | kept | mean steps | frames |", "|---|---|---|---|---|---|---|"]
     for task, s in summary.items():
         rows.append(f"| {task} | {s['instruction']} | {s['attempts']} | {s['success_rate']:.0%} | {s['kept']} | {s['mean_steps']:.0f} | {s['frames']} |")
     return "\n".join(rows)

@@ -1,9 +1,13 @@
 """A privileged-state pick-and-place expert for LIBERO's ``libero_object`` suite.
 
-It reads object poses from the observation and object extents from the MuJoCo model, and drives
-the OSC_POSE controller with clipped proportional position commands (orientation held: the
-default gripper points down). The motions are meant to be imitated from images, so they are
-smooth (rate-limited), deterministic and follow the same phase sequence every episode.
+It reads object poses and the finger joints from the observation and object extents from the
+MuJoCo model, and drives the OSC_POSE controller with clipped proportional position commands
+(orientation held: the default gripper points down).
+
+The expert is *memoryless*: every action is a function of the current state alone (no phase
+counter, no rate limiter). A policy that sees only the camera image can imitate such an expert,
+and the expert can label any state the policy reaches (recovery data, DAgger): with the gripper
+closed on nothing it opens and re-approaches; with the object dropped it picks it up again.
 """
 
 from __future__ import annotations
@@ -16,11 +20,15 @@ import numpy as np
 if TYPE_CHECKING:
     from ttf_vla.envs.libero import LiberoEnv
 
-__all__ = ["ScriptedExpert", "perturb"]
+__all__ = ["ScriptedExpert", "Perturbation", "perturb"]
 
 OPEN, CLOSE = -1.0, 1.0
 ACTION_SCALE = 0.05  # metres per unit of position action (OSC_POSE output_max)
 RELEASE_CLEARANCE = 0.04  # object bottom above the basket floor when it is let go
+OPENING_FULL = 0.072  # finger opening (m) above which the hand counts as open (max ~0.0775)
+OPENING_EMPTY = 0.006  # opening below which the fingers closed on nothing
+FINGERS_STILL = 0.015  # opening speed (m/s) below which the fingers have stopped
+FINGERS_OPENING = 0.03  # opening speed above which the hand is opening (a contact bounce is ~0.02)
 
 
 def perturb(action: np.ndarray, rng: np.random.Generator, scale: float) -> np.ndarray:
@@ -30,6 +38,28 @@ def perturb(action: np.ndarray, rng: np.random.Generator, scale: float) -> np.nd
     if scale > 0:
         out[:3] = np.clip(out[:3] + rng.normal(0.0, scale, size=3), -1.0, 1.0)
     return out
+
+
+class Perturbation:
+    """What is executed instead of the expert's action during collection.
+
+    Gaussian noise of std ``noise`` on the translation every step, and with probability
+    ``gripper_noise`` per step a burst of 5-15 steps with the gripper command inverted: the hand
+    closes in the air or lets go, and the demonstration shows the recovery.
+    """
+
+    def __init__(self, rng: np.random.Generator, noise: float, gripper_noise: float = 0.0):
+        self.rng, self.noise, self.gripper_noise = rng, noise, gripper_noise
+        self._burst = 0
+
+    def __call__(self, action: np.ndarray) -> np.ndarray:
+        out = perturb(action, self.rng, self.noise)
+        if self._burst == 0 and self.gripper_noise > 0 and self.rng.random() < self.gripper_noise:
+            self._burst = int(self.rng.integers(5, 16))
+        if self._burst:
+            out[6] = -out[6]
+            self._burst -= 1
+        return out
 
 
 def _z_extent(env: Any, name: str) -> tuple[float, float]:
@@ -50,86 +80,93 @@ def _z_extent(env: Any, name: str) -> tuple[float, float]:
     return float(min(zs)), float(max(zs))
 
 
+def _ramp(x: float, lo: float, hi: float) -> float:
+    """0 below ``lo``, 1 above ``hi``, linear between."""
+    return float(np.clip((x - lo) / (hi - lo), 0.0, 1.0))
+
+
 class ScriptedExpert:
-    """Pick-and-place expert for libero_object from privileged object poses."""
+    """Memoryless pick-and-place expert for libero_object from privileged state.
 
-    # (phase, gripper) in order; each phase ends when its target is reached or it times out.
-    PHASES = ("approach", "descend", "grasp", "lift", "transport", "lower", "release", "retreat")
-    TIMEOUT = {"approach": 60, "descend": 30, "grasp": 10, "lift": 60, "transport": 80, "lower": 25, "release": 8, "retreat": 10**9}
+    ``phase`` names the branch the last action came from (for logs and tests): approach, grasp,
+    lift, transport, lower, release, retreat, or recover (approach while opening a hand that holds nothing).
+    """
 
-    def __init__(self, env: "LiberoEnv", max_speed: float = 1.0, gain: float = 1.0, max_accel: float = 0.2):
+    def __init__(self, env: "LiberoEnv", max_speed: float = 1.0, gain: float = 1.0):
         self._env = env
         raw = env.raw_env.env
         target, container = raw.obj_of_interest[:2]  # libero_object: [object, basket]
         self.target_key, self.basket_key = f"{target}_pos", f"{container}_pos"
         self._target, self._basket = target, container
-        self.max_speed, self.gain, self.max_accel = max_speed, gain, max_accel
+        self.max_speed, self.gain = max_speed, gain
         self.phase = "approach"
 
-    # ----------------------------------------------------------------- episode
     def reset(self, obs: dict) -> None:
-        """Start a new episode: measure the object and basket heights in the settled scene."""
+        """Measure the object and the basket in the settled scene (geometry only, no episode state)."""
         raw = self._env.raw_env.env
         lo, hi = _z_extent(raw, self._target)
         z = float(obs[self.target_key][2])
         self._bottom, self._top = lo - z, hi - z  # extents relative to the body origin
+        self._rest_z = z
         height = hi - lo
         # Fingers close around the middle of short objects (at least 12 mm up, off the table);
         # on tall bottles the hand (~33 mm above the grip site) must stay above the cap.
         self._grasp_rel = lo - z + max(0.5 * height, height - 0.03, 0.012)
         self._basket_floor, self._basket_top = _z_extent(raw, self._basket)
         self.phase = "approach"
-        self._t = 0
-        self._prev = np.zeros(3)
 
-    def _next(self) -> None:
-        self.phase = self.PHASES[self.PHASES.index(self.phase) + 1]
-        self._t = 0
-
-    # ----------------------------------------------------------------- control
     def act(self, obs: dict) -> np.ndarray:
         eef = np.asarray(obs["robot0_eef_pos"], dtype=np.float64)
         obj = np.asarray(obs[self.target_key], dtype=np.float64)
         bsk = np.asarray(obs[self.basket_key], dtype=np.float64)
-        grasp_z = obj[2] + self._grasp_rel
+        fingers = np.asarray(obs["robot0_gripper_qpos"], dtype=np.float64)
+        opening = float(fingers[0] - fingers[1])
+        speeds = np.asarray(obs["robot0_gripper_qvel"], dtype=np.float64)
+        finger_speed = float(speeds[0] - speeds[1])  # > 0 while opening
+        grip = obj + np.array([0.0, 0.0, self._grasp_rel])  # where the grip site should be
+        to_grip = grip - eef
+        hold = self._grasp_rel - self._bottom  # grip site height above the object's bottom
         hover_z = obj[2] + self._top + 0.06
-        # Carry the object with its bottom clear of the basket rim; release it low enough to drop
-        # in upright, but with the (wide) hand still above the rim.
-        hold = self._grasp_rel - self._bottom  # eef height above the object's bottom
-        carry_z = self._basket_top + hold + 0.02
+        carry_z = self._basket_top + hold + 0.02  # object bottom clear of the basket rim
+        # Released low enough to drop in upright, with the (wide) hand still above the rim.
         release_z = max(self._basket_floor + hold + RELEASE_CLEARANCE, self._basket_top - 0.015)
 
-        for _ in range(3):  # a reached target moves straight on to the next phase
-            p, gripper, speed = self.phase, OPEN, self.max_speed
-            if p == "approach":
-                goal, tol = np.array([obj[0], obj[1], max(hover_z, eef[2] - 0.02)]), (0.01, 0.03)
-            elif p == "descend":
-                goal, tol, speed = np.array([obj[0], obj[1], grasp_z]), (0.01, 0.008), 0.6 * speed
-            elif p == "grasp":
-                goal, tol, gripper = np.array([obj[0], obj[1], grasp_z]), None, CLOSE
-            elif p == "lift":
-                goal, tol, gripper = np.array([eef[0], eef[1], carry_z]), (1.0, 0.015), CLOSE
-                goal[:2] = self._lift_xy
-            elif p == "transport":
-                goal, tol, gripper = np.array([bsk[0], bsk[1], carry_z]), (0.015, 0.03), CLOSE
-            elif p == "lower":
-                goal, tol, gripper = np.array([bsk[0], bsk[1], release_z]), (0.02, 0.01), CLOSE
-            elif p == "release":
-                goal, tol = np.array([bsk[0], bsk[1], release_z]), None
-            else:  # retreat: back up and wait
-                goal, tol = np.array([bsk[0], bsk[1], carry_z + 0.05]), None
-            err = goal - eef
-            reached = tol is not None and np.linalg.norm(err[:2]) < tol[0] and abs(err[2]) < tol[1]
-            if (reached or self._t >= self.TIMEOUT[p]) and p != "retreat":
-                if p == "grasp":
-                    self._lift_xy = eef[:2].copy()
-                self._next()
-                continue
-            break
-        self._t += 1
-        # Proportional command, speed-clipped, then rate-limited so consecutive actions are smooth.
+        between = OPENING_EMPTY < opening < OPENING_FULL  # something stops the fingers
+        near = np.linalg.norm(to_grip[:2]) < 0.03 and abs(to_grip[2]) < 0.04
+        lifted = obj[2] > self._rest_z + 0.01 and np.linalg.norm(obj[:2] - eef[:2]) < 0.05
+        held = between and abs(finger_speed) < FINGERS_STILL and (near or lifted)
+        over_basket = np.linalg.norm(obj[:2] - bsk[:2]) < 0.06 and obj[2] + self._bottom < self._basket_top + 0.03
+
+        gripper, speed = CLOSE, self.max_speed
+        if held:
+            off = np.linalg.norm((bsk - eef)[:2])
+            if eef[2] < carry_z - 0.03 and off > 0.04:
+                self.phase, goal = "lift", np.array([eef[0], eef[1], carry_z])
+            elif off > 0.02:
+                # Funnel: full carry height far from the basket, down towards release over it.
+                z = release_z + _ramp(off, 0.02, 0.04) * (carry_z - release_z)
+                self.phase, goal = "transport", np.array([bsk[0], bsk[1], max(z, min(eef[2], carry_z))])
+            elif eef[2] > release_z + 0.01:
+                self.phase, goal = "lower", np.array([bsk[0], bsk[1], release_z])
+            else:
+                self.phase, goal, gripper = "release", np.array([bsk[0], bsk[1], release_z]), OPEN
+        elif over_basket:
+            self.phase, goal, gripper = "retreat", np.array([bsk[0], bsk[1], carry_z + 0.05]), OPEN
+        elif near and between and finger_speed <= FINGERS_OPENING:
+            self.phase, goal = "grasp", grip  # fingers closing on the object: keep closing
+        else:
+            # Approach with the hand open. A hand that is closed, or closing on nothing, opens on the
+            # way: its motion is the approach's, so closed and open hands in the air never disagree.
+            xy = float(np.linalg.norm(to_grip[:2]))
+            # Funnel: hover height away from the object, descending as the hand centres over it.
+            z = grip[2] + _ramp(xy, 0.008, 0.03) * (hover_z - grip[2])
+            goal = np.array([grip[0], grip[1], max(z, eef[2] - 0.02) if xy > 0.03 else z])
+            if opening >= OPENING_FULL and xy < 0.012 and abs(to_grip[2]) < 0.008:
+                self.phase = "grasp"
+            else:
+                self.phase, gripper = ("approach" if opening >= OPENING_FULL else "recover"), OPEN
+                speed = 0.6 * speed if xy < 0.03 else speed
+        err = goal - eef
         cmd = np.clip(self.gain * err / ACTION_SCALE, -speed, speed)
-        cmd = self._prev + np.clip(cmd - self._prev, -self.max_accel, self.max_accel)
         cmd[np.abs(err) < 0.002] *= 0.5  # dead-band: settle instead of dithering
-        self._prev = cmd
         return np.concatenate([cmd, np.zeros(3), [gripper]]).astype(np.float64)

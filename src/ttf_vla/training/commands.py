@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import sys
+from pathlib import Path
 
 
 def _int_list(text: str) -> tuple[int, ...]:
@@ -31,6 +32,13 @@ def register(subparsers) -> None:
     collect.add_argument("--episodes", type=int, default=50, help="successful episodes to keep per task")
     collect.add_argument("--max-attempts", type=int, default=0, help="attempts per task before giving up (default 2 x --episodes)")
     collect.add_argument("--noise", type=float, default=0.1, help="std of the Gaussian added to the executed translation (DART); the stored action is clean")
+    collect.add_argument("--gripper-noise", type=float, default=0.0,
+                         help="per-step chance of a 5-15 step burst of inverted gripper commands, so the demos show recoveries")
+    collect.add_argument("--policy", default="", metavar="CHECKPOINT",
+                         help="DAgger: this checkpoint drives (TTF off) and the expert labels each state; every rollout is kept")
+    collect.add_argument("--beta", type=float, default=0.0,
+                         help="with --policy: per-step chance of executing the expert's action instead of the policy's")
+    collect.add_argument("--max-steps", type=int, default=0, help="steps per attempt (default: the suite's evaluation budget)")
     collect.add_argument("--seed", type=int, default=0, help="base of the placement seeds")
     collect.add_argument("--workers", type=int, default=1, help="processes, each with its own env")
     collect.add_argument("--out", required=True)
@@ -49,12 +57,13 @@ def register(subparsers) -> None:
         description="Example: ttf-vla train --demos demos/object --out runs/object. Resumable: rerun the same command; "
         "--max-minutes stops cleanly (state saved) so long runs fit time limits.",
     )
-    train.add_argument("--demos", required=True, help="a `ttf-vla demos collect` folder")
+    train.add_argument("--demos", required=True, help="`ttf-vla demos collect` folders, comma-separated (expert demos, DAgger rollouts)")
     train.add_argument("--out", required=True, help="run folder: train_state.pt, train_log.jsonl, checkpoint/")
+    helps = {"init": "a checkpoint folder of the same --size to start from (fine-tuning; default: random weights)"}
     for field in dataclasses.fields(TrainConfig):
         flag = "--" + field.name.replace("_", "-")
         train.add_argument(flag, type=type(getattr(defaults, field.name)), default=getattr(defaults, field.name),
-                           help=f"(default {getattr(defaults, field.name)})")
+                           help=helps.get(field.name, f"(default {getattr(defaults, field.name)})"))
     train.add_argument("--max-minutes", type=float, default=None, help="save and stop after this long (resume with the same command)")
     train.set_defaults(run=_train)
 
@@ -65,9 +74,11 @@ def _collect(args) -> int:
     if args.suite != "libero_object":
         raise ValueError(f"the scripted expert handles libero_object only, got --suite {args.suite}")
     config = demos.CollectConfig(suite=args.suite, tasks=_int_list(args.tasks), episodes=args.episodes, max_attempts=args.max_attempts,
-                                 noise=args.noise, seed=args.seed, workers=args.workers)
+                                 noise=args.noise, gripper_noise=args.gripper_noise, policy=args.policy, beta=args.beta,
+                                 max_steps=args.max_steps, seed=args.seed,
+                                 workers=args.workers)
     summary = demos.collect(config, args.out)
-    print(demos.summary_table(summary))
+    print(demos.summary_table(summary, policy_driven=bool(args.policy)))
     short = [t for t, s in summary.items() if s["kept"] < args.episodes]
     if short:
         print(f"tasks {short} reached their attempt cap before {args.episodes} kept episodes", file=sys.stderr)
@@ -77,7 +88,9 @@ def _collect(args) -> int:
 def _summary(args) -> int:
     from ..demos import collect as demos
 
-    print(demos.summary_table(demos.summarize(args.dir)))
+    manifest = Path(args.dir) / demos.MANIFEST_FILE
+    policy = json.loads(manifest.read_text()).get("policy") if manifest.is_file() else None
+    print(demos.summary_table(demos.summarize(args.dir), policy_driven=bool(policy)))
     return 0
 
 
@@ -85,6 +98,7 @@ def _train(args) -> int:
     from .trainer import TrainConfig, train
 
     config = TrainConfig(**{f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)})
-    info = train(args.demos, args.out, config, max_minutes=args.max_minutes)
+    folders = [d for d in args.demos.split(",") if d.strip()]
+    info = train(folders, args.out, config, max_minutes=args.max_minutes)
     print(json.dumps({k: info[k] for k in ("step", "train_seconds", "parameters", "data")}, indent=2))
     return 0

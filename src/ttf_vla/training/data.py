@@ -60,11 +60,13 @@ class DemoData:
         return self.frames.shape[0]
 
 
-def load_demos(root: str | Path, unnorm_key: str) -> DemoData:
-    """Every kept episode of a demos folder, with action statistics computed from them under `unnorm_key`."""
-    paths = kept_episodes(root)
+def load_demos(roots: str | Path | list, unnorm_key: str) -> DemoData:
+    """Every kept episode of one or more demos folders (expert demos, DAgger rollouts), with action
+    statistics computed from all of them under `unnorm_key`."""
+    roots = [roots] if isinstance(roots, (str, Path)) else list(roots)
+    paths = [p for root in roots for p in kept_episodes(root)]
     if not paths:
-        raise ValueError(f"{root} has no kept episodes; collect some with `ttf-vla demos collect`")
+        raise ValueError(f"{', '.join(map(str, roots))} hold no kept episodes; collect some with `ttf-vla demos collect`")
     frames, actions, prompts, episode_ids, instructions = [], [], [], [], []
     digest = hashlib.sha256()
     for i, path in enumerate(paths):

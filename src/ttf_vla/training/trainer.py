@@ -22,7 +22,7 @@ from pathlib import Path
 import torch
 
 from ..models.openvla.actions import ActionTokenizer
-from ..models.openvla.checkpoint import save_checkpoint
+from ..models.openvla.checkpoint import load_checkpoint, save_checkpoint
 from ..models.openvla.processor import ImageProcessor
 from ..models.openvla.tiny import SIZES, build_model, small_config
 from ..models.openvla.tokenizer import PromptTokenizer
@@ -54,6 +54,7 @@ class TrainConfig:
     val_every_nth_episode: int = 20  # every n-th episode is held out to measure generalisation; 0 = none
     unnorm_key: str = "libero_object_no_noops"
     threads: int = 2
+    init: str = ""  # a checkpoint of the same size to start from (fine-tuning); "" = random weights
 
     def __post_init__(self) -> None:
         if self.size not in SIZES:
@@ -76,12 +77,13 @@ RESUMABLE_FIELDS = {"steps", "save_every", "log_every", "threads"}
 
 
 class Trainer:
-    def __init__(self, demos: str | Path, out: str | Path, config: TrainConfig, stream=None):
+    def __init__(self, demos: str | Path | list, out: str | Path, config: TrainConfig, stream=None):
         self.config = config
         self.out = Path(out)
         self.stream = stream or sys.stderr
         torch.set_num_threads(config.threads)
-        self.data = load_demos(demos, config.unnorm_key)
+        self.demos = [demos] if isinstance(demos, (str, Path)) else list(demos)
+        self.data = load_demos(self.demos, config.unnorm_key)
         self.tokenizer = PromptTokenizer.tiny()
         self.processor = ImageProcessor()
         self.prompts = [self.tokenizer.prompt_ids(text) for text in self.data.instructions]
@@ -93,6 +95,8 @@ class Trainer:
         # TTF reads the 7B model's layer 15 of 32, a middle layer; this model states its own middle one.
         model_config = base.replace(norm_stats=self.data.norm_stats, ttf_attention_layer=base.text.num_hidden_layers // 2)
         self.model = build_model(model_config, seed=config.seed).train()
+        if config.init:
+            self._load_init(config.init)
         decay = [p for n, p in self.model.named_parameters() if p.ndim >= 2]
         no_decay = [p for n, p in self.model.named_parameters() if p.ndim < 2]
         self.optimizer = torch.optim.AdamW(
@@ -108,13 +112,22 @@ class Trainer:
         self._resume()
 
     # ----------------------------------------------------------------- state
+    def _load_init(self, path: str) -> None:
+        start = load_checkpoint(path, dtype=torch.float32)
+        ours, theirs = self.model.state_dict(), start.model.state_dict()
+        wrong = sorted(k for k in ours if k not in theirs or theirs[k].shape != ours[k].shape)
+        if wrong or set(theirs) - set(ours):
+            raise ValueError(f"--init {path} is not a {self.config.size!r} checkpoint: {len(wrong)} tensors differ, e.g. {(wrong or sorted(set(theirs) - set(ours)))[0]}")
+        self.model.load_state_dict(theirs)
+
     def _resume(self) -> None:
         path = self.out / STATE_FILE
         if not path.is_file():
             return
         state = torch.load(path, map_location="cpu", weights_only=False)
         old = state["config"]
-        changed = {k for k, v in dataclasses.asdict(self.config).items() if old.get(k) != v} - RESUMABLE_FIELDS
+        defaults = dataclasses.asdict(TrainConfig())  # fields added since the run started keep their defaults
+        changed = {k for k, v in dataclasses.asdict(self.config).items() if old.get(k, defaults[k]) != v} - RESUMABLE_FIELDS
         if changed:
             raise ValueError(
                 f"{self.out} holds a run with different settings ({', '.join(f'{k}: {old.get(k)!r} -> {getattr(self.config, k)!r}' for k in sorted(changed))}); "
@@ -238,7 +251,7 @@ class Trainer:
             "config": dataclasses.asdict(self.config),
             "step": self.step,
             "train_seconds": round(self.elapsed, 1),
-            "data": {"episodes": self.data.episodes, "samples": len(self.data), "train_samples": int(self.train_index.numel()),
+            "data": {"folders": [str(d) for d in self.demos], "episodes": self.data.episodes, "samples": len(self.data), "train_samples": int(self.train_index.numel()),
                      "val_samples": int(self.val_index.numel()), "instructions": self.data.instructions, "digest": self.data.digest},
             "parameters": sum(p.numel() for p in self.model.parameters()),
             "torch": torch.__version__,
@@ -250,6 +263,6 @@ class Trainer:
         return info
 
 
-def train(demos: str | Path, out: str | Path, config: TrainConfig, max_minutes: float | None = None, stream=None) -> dict:
+def train(demos: str | Path | list, out: str | Path, config: TrainConfig, max_minutes: float | None = None, stream=None) -> dict:
     return Trainer(demos, out, config, stream).train(max_minutes)
 
