@@ -5,6 +5,7 @@ import pytest
 
 from ttf_vla.demos import collect as C
 from ttf_vla.demos.store import kept_episodes, read_attempts, read_episode
+from ttf_vla.models.openvla.checkpoint import CheckpointError
 
 
 def test_config_is_checked():
@@ -51,7 +52,7 @@ def test_policy_driven_rollouts_are_kept_with_expert_labels(tmp_path, tiny_check
     assert np.all(episode.actions[:, 6] == -1.0) and np.all(np.abs(episode.actions[:, :3]) <= 1)  # the expert's: open, approach
     with pytest.raises(ValueError, match="policy"):
         C.collect(C.CollectConfig(tasks=(0,), episodes=1, noise=0.0, max_steps=6), tmp_path / "dagger")
-    with pytest.raises(FileNotFoundError, match="checkpoint"):
+    with pytest.raises(CheckpointError, match="checkpoint"):
         C.collect(C.CollectConfig(tasks=(0,), policy=str(tmp_path / "nowhere")), tmp_path / "other")
 
 

@@ -72,11 +72,13 @@ _env_cache: dict = {}
 _policy_cache: dict = {}
 
 
-def _init_worker(threads: int) -> None:
-    os.environ.setdefault("LP_NUM_THREADS", str(threads))
-    import torch
+_worker_threads = 0  # set in each worker; applied to torch when a policy is loaded (expert-only runs skip torch)
 
-    torch.set_num_threads(threads)
+
+def _init_worker(threads: int) -> None:
+    global _worker_threads
+    os.environ.setdefault("LP_NUM_THREADS", str(threads))
+    _worker_threads = threads
 
 
 def _driving_policy(path: str, suite: str):
@@ -88,6 +90,8 @@ def _driving_policy(path: str, suite: str):
         from ..models.openvla import load_checkpoint
         from ..policy import OpenVLAPolicy
 
+        if _worker_threads:
+            torch.set_num_threads(_worker_threads)
         checkpoint = load_checkpoint(path, dtype=torch.float32)
         _policy_cache.clear()
         _policy_cache[path] = OpenVLAPolicy(checkpoint, ttf="off"), unnorm_key_for_suite(checkpoint.norm_stats, suite)
@@ -149,8 +153,10 @@ def collect(config: CollectConfig, out: str | Path, stream=None) -> dict[int, di
     Returns per task: attempts, successes, kept, expert success rate, mean steps of kept episodes.
     """
     stream = stream or sys.stderr
-    if config.policy and not (Path(config.policy) / "config.json").is_file():
-        raise FileNotFoundError(f"--policy {config.policy} is not a checkpoint folder (no config.json)")
+    if config.policy:  # fail here, not in every worker
+        from ..models.openvla.checkpoint import inspect_checkpoint
+
+        inspect_checkpoint(config.policy)
     root = Path(out)
     root.mkdir(parents=True, exist_ok=True)
     manifest = root / MANIFEST_FILE
