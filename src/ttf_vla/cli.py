@@ -103,11 +103,12 @@ def _demo(args) -> int:
     except ImportError:
         print("\nLIBERO is not installed: skipping the closed-loop part (pip install 'ttf-vla[libero]')", file=sys.stderr)
         return 0
+    from .defaults import DEMO_INIT, DEMO_TASK
     from .demo import run_libero_demo
 
     out = Path(args.out) / "libero"
     budget = f"up to {args.libero_steps}" if args.libero_steps else "up to 280"
-    print(f"\nA real LIBERO closed loop: libero_object task 0, initial state 0, {budget} policy steps, baseline and {args.ttf}:\n")
+    print(f"\nA real LIBERO closed loop: libero_object task {DEMO_TASK}, initial state {DEMO_INIT}, {budget} policy steps, baseline and {args.ttf}:\n")
     store = run_libero_demo(out, max_steps=args.libero_steps, ttf=args.ttf)
     _print_report(str(out))
     videos = [line["video"] for line in store.lines if line.get("video")]

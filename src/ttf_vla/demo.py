@@ -113,12 +113,12 @@ def format_table(rows: list[dict]) -> str:
 
 
 def run_libero_demo(out_dir: str | Path = "out/demo/libero", max_steps: int | None = None, checkpoint: str | None = None,
-                    ttf: str = "libero"):
-    """A real LIBERO closed loop: one libero_object episode (task 0, init state 0), baseline and TTF, with mask
-    videos; `max_steps` None runs the suite's whole budget."""
+                    ttf: str = "libero", task: int | None = None):
+    """A real LIBERO closed loop: one libero_object episode (initial state `DEMO_INIT` of `task`, default
+    `DEMO_TASK`), baseline and TTF, with mask videos; `max_steps` None runs the suite's whole budget."""
     import shutil
 
-    from .defaults import default_checkpoint
+    from .defaults import DEMO_INIT, DEMO_TASK, default_checkpoint
     from .evaluation.libero_eval import EvalConfig, evaluate
 
     out_dir = Path(out_dir)
@@ -129,7 +129,8 @@ def run_libero_demo(out_dir: str | Path = "out/demo/libero", max_steps: int | No
         settings=[f"off,{ttf}"],
         out=str(out_dir),
         trials=1,
-        tasks=[0],
+        first_init=DEMO_INIT,
+        tasks=[DEMO_TASK if task is None else task],
         max_steps=max_steps,
         video=True,
     )

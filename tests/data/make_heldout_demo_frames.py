@@ -1,7 +1,7 @@
 """Rebuild heldout_demo_frames.npz: two frames from each held-out demo episode, as the policy sees them
 (centre crop), the expert's action, and the embedded model's tokens for them.
 
-    .venv/bin/python tests/data/make_heldout_demo_frames.py /work/data/demos-object
+    .venv/bin/python tests/data/make_heldout_demo_frames.py /work/data/demos-v4
 """
 
 import sys

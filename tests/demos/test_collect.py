@@ -59,3 +59,19 @@ def test_policy_driven_rollouts_are_kept_with_expert_labels(tmp_path, tiny_check
 def test_gripper_noise_is_a_probability():
     with pytest.raises(ValueError, match="gripper_noise"):
         C.CollectConfig(gripper_noise=1.5)
+
+
+def test_expert_progress_reports_success_over_all_attempts(tmp_path):
+    import io
+
+    from ttf_vla.evaluation.progress import Progress
+
+    stream = io.StringIO()
+    progress = Progress(4, stream=stream, show_success=False)
+    done = {}
+    for seed, success in enumerate([True, False, True]):
+        line = {"task": 0, "seed": seed, "success": success, "steps": 99 if success else 280, "kept": success}
+        C._record(tmp_path, done, line, progress)
+    last = stream.getvalue().splitlines()[-1]
+    assert last.startswith("[2/4] |") and "expert success 2/3 attempts (67%)" in last  # not the kept-only 100%
+    assert "expert failed in 280 steps" in stream.getvalue()

@@ -45,6 +45,24 @@ def test_open_hand_at_the_grip_point_closes(expert):
     assert expert.phase == "grasp" and action[6] == E.CLOSE
 
 
+def test_closing_starts_just_above_the_grip_point_and_the_hand_keeps_descending(expert):
+    # the last centimetres before the grip look alike from the camera: closing early must still grip
+    action = expert.act(_obs(eef=_grip(expert) + [0.0, 0.0, 0.9 * expert._close_above]))
+    assert expert.phase == "grasp" and action[6] == E.CLOSE and action[2] < 0
+    action = expert.act(_obs(eef=_grip(expert) + [0.0, 0.0, expert._close_above + 0.005]))
+    assert expert.phase == "approach" and action[6] == E.OPEN and action[2] < 0
+    # on the test object (top 4 cm above the grip point) the window is 2.5 cm, at most
+    assert 0.008 <= expert._close_above <= 0.025
+
+
+def test_the_lift_is_slow_until_the_object_leaves_the_table(expert):
+    grip = _grip(expert)
+    slow = expert.act(_obs(eef=grip, opening=ON_OBJECT))
+    raised = OBJ + [0.0, 0.0, 0.04]
+    fast = expert.act(_obs(eef=_grip(expert, raised), obj=raised, opening=ON_OBJECT))
+    assert expert.phase == "lift" and slow[2] == pytest.approx(0.3) and fast[2] == pytest.approx(1.0)
+
+
 def test_closing_on_the_object_keeps_closing_despite_a_contact_bounce(expert):
     expert.act(_obs(eef=_grip(expert), opening=0.055, finger_speed=0.02))
     assert expert.phase == "grasp"

@@ -60,6 +60,23 @@ def test_config_is_checked():
         TrainConfig(size="huge")
     with pytest.raises(ValueError, match="batch_size"):
         TrainConfig(batch_size=0)
+    with pytest.raises(ValueError, match="precision must be one of fp32, bf16"):
+        TrainConfig(precision="fp16")
+
+
+def test_bf16_autocast_trains_fp32_weights_close_to_fp32_and_may_change_on_resume(fake_demos, tmp_path):
+    bf16 = TrainConfig(**{**CONFIG.__dict__, "precision": "bf16"})
+    first = Trainer(fake_demos, tmp_path / "bf16", bf16)
+    same_weights = Trainer(fake_demos, tmp_path / "fp32", CONFIG)
+    with torch.no_grad():
+        loss16, _ = first.loss_on(first.train_index[:4], augment=False)
+        loss32, _ = same_weights.loss_on(first.train_index[:4], augment=False)
+    assert loss16.dtype == torch.float32 and 0 < abs(float(loss16) - float(loss32)) < 0.05 * float(loss32)
+    first.train(max_minutes=0.0)
+    assert all(p.dtype == torch.float32 for p in first.model.parameters())
+    resumed = Trainer(fake_demos, tmp_path / "bf16", CONFIG)  # a compute setting, like threads
+    resumed.train()
+    assert resumed.step == CONFIG.steps
 
 
 def test_init_starts_from_a_checkpoint_and_refuses_another_size(fake_demos, tmp_path):

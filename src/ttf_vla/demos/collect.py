@@ -192,7 +192,9 @@ def collect(config: CollectConfig, out: str | Path, stream=None) -> dict[int, di
     total = len(config.tasks) * config.episodes
     kept_now = sum(min(config.episodes, sum(a["kept"] for (t, _), a in done.items() if t == task)) for task in config.tasks)
     successes_now = sum(min(config.episodes, sum(a["kept"] and a["success"] for (t, _), a in done.items() if t == task)) for task in config.tasks)
-    progress = Progress(total, done=kept_now, successes=successes_now, stream=stream)
+    # Expert runs keep only successes, so the bar's own rate would read 100%: the expert's rate over
+    # all attempts goes in the line instead. Policy rollouts are all kept, so there the bar's rate is right.
+    progress = Progress(total, done=kept_now, successes=successes_now, stream=stream, show_success=bool(config.policy))
     threads = max(1, (os.cpu_count() or 1) // config.workers)
     jobs = pending()
     while jobs:  # each round tops up the tasks whose attempts failed
@@ -206,7 +208,11 @@ def _record(root: Path, done: dict, line: dict, progress: Progress) -> None:
     append_attempt(root, line)
     done[(line["task"], line["seed"])] = line
     if line["kept"]:
-        progress.update(line, extra=f"task {line['task']} seed {line['seed']}: {line['steps']} steps")
+        rate = ""
+        if not progress.show_success:
+            successes = sum(a["success"] for a in done.values())
+            rate = f" | expert success {successes}/{len(done)} attempts ({successes / len(done):.0%})"
+        progress.update(line, extra=f"task {line['task']} seed {line['seed']}: {line['steps']} steps{rate}")
     else:
         print(f"  task {line['task']} seed {line['seed']}: expert failed in {line['steps']} steps (not kept)", file=progress.stream)
 

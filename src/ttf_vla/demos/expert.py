@@ -113,6 +113,10 @@ class ScriptedExpert:
         # on tall bottles the hand (~33 mm above the grip site) must stay above the cap.
         self._grasp_rel = lo - z + max(0.5 * height, height - 0.03, 0.012)
         self._basket_floor, self._basket_top = _z_extent(raw, self._basket)
+        # Closing starts up to this far above the grip point and the hand keeps descending while the
+        # fingers close: a policy that closes a few frames early (the hand hides the object from the
+        # camera, so the last centimetres look alike) still grips, with the fingertips below the top.
+        self._close_above = float(np.clip(self._top - self._grasp_rel - 0.015, 0.008, 0.025))
         self.phase = "approach"
 
     def act(self, obs: dict) -> np.ndarray:
@@ -142,6 +146,9 @@ class ScriptedExpert:
             off = np.linalg.norm((bsk - eef)[:2])
             if eef[2] < carry_z - 0.03 and off > 0.04:
                 self.phase, goal = "lift", np.array([eef[0], eef[1], carry_z])
+                # Slow while the object leaves the table: the first lift frames look like the last
+                # closing ones, so their labels should not differ much.
+                speed = 0.3 + 0.7 * _ramp(obj[2] - self._rest_z, 0.005, 0.03)
             elif off > 0.02:
                 # Funnel: full carry height far from the basket, down towards release over it.
                 z = release_z + _ramp(off, 0.02, 0.04) * (carry_z - release_z)
@@ -159,9 +166,9 @@ class ScriptedExpert:
             # way: its motion is the approach's, so closed and open hands in the air never disagree.
             xy = float(np.linalg.norm(to_grip[:2]))
             # Funnel: hover height away from the object, descending as the hand centres over it.
-            z = grip[2] + _ramp(xy, 0.008, 0.03) * (hover_z - grip[2])
+            z = grip[2] + _ramp(xy, 0.01, 0.04) * (hover_z - grip[2])
             goal = np.array([grip[0], grip[1], max(z, eef[2] - 0.02) if xy > 0.03 else z])
-            if opening >= OPENING_FULL and xy < 0.012 and abs(to_grip[2]) < 0.008:
+            if opening >= OPENING_FULL and xy < 0.012 and -self._close_above < to_grip[2] < 0.008:
                 self.phase = "grasp"
             else:
                 self.phase, gripper = ("approach" if opening >= OPENING_FULL else "recover"), OPEN

@@ -21,6 +21,7 @@ class EvalConfig:
     settings: list[str]
     out: str
     trials: int = 20
+    first_init: int = 0  # trials are initial states first_init .. first_init + trials - 1
     tasks: list[int] | None = None  # None = every task of the suite
     workers: int = 1
     max_steps: int | None = None  # cap below the suite's budget, for quick runs
@@ -57,6 +58,8 @@ def plan(config: EvalConfig) -> list[EpisodeSpec]:
         raise ValueError(f"--ttf lists a setting twice: {settings}")
     if config.trials < 1:
         raise ValueError(f"--trials must be >= 1, got {config.trials}")
+    if config.first_init < 0:
+        raise ValueError(f"first_init must be >= 0, got {config.first_init}")
     model_config = inspect_checkpoint(config.checkpoint)
     known = libero.list_suites()
     specs = []
@@ -71,11 +74,12 @@ def plan(config: EvalConfig) -> list[EpisodeSpec]:
         for task in chosen:
             if not 0 <= task < len(tasks):
                 raise ValueError(f"task {task} is out of range for {suite} (0..{len(tasks) - 1})")
-            if tasks[task].num_init_states < config.trials:
+            if tasks[task].num_init_states < config.first_init + config.trials:
                 raise ValueError(
                     f"{suite} task {task} has {tasks[task].num_init_states} initial states, fewer than --trials {config.trials}"
+                    + (f" from initial state {config.first_init}" if config.first_init else "")
                 )
-            for init in range(config.trials):
+            for init in range(config.first_init, config.first_init + config.trials):
                 for setting in settings:
                     specs.append(
                         EpisodeSpec(suite, task, init, setting, steps, unnorm_key, config.center_crop, config.seed, config.resolution)

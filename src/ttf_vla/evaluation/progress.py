@@ -8,8 +8,10 @@ from typing import TextIO
 
 
 class Progress:
-    def __init__(self, total: int, done: int = 0, successes: int = 0, errors: int = 0, stream: TextIO | None = None):
+    def __init__(self, total: int, done: int = 0, successes: int = 0, errors: int = 0, stream: TextIO | None = None,
+                 show_success: bool = True):
         self.total, self.done, self.successes, self.errors = total, done, successes, errors
+        self.show_success = show_success  # off where every counted item succeeds by construction
         self.resumed = done
         self.stream = stream or sys.stderr
         self.start = time.monotonic()
@@ -32,7 +34,8 @@ class Progress:
         eta = _duration(elapsed / ran * (self.total - self.done)) if ran else "?"
         per_hour = f"{ran / elapsed * 3600:.0f}/h" if ran and elapsed > 0 else "-"
         errors = f" | ERRORS {self.errors}" if self.errors else ""
-        return f"[{self.done}/{self.total}] success {rate}{errors} | {per_hour} | ETA {eta}{' | ' + extra if extra else ''}"
+        success = f" success {rate}" if self.show_success else ""
+        return f"[{self.done}/{self.total}]{success}{errors} | {per_hour} | ETA {eta}{' | ' + extra if extra else ''}"
 
     def close(self) -> None:
         if self.tty:

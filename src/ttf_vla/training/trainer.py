@@ -36,6 +36,9 @@ CHECKPOINT_DIR = "checkpoint"
 SHARD_BYTES = 16 * 1024**2  # git-friendly shard files
 
 
+PRECISIONS = ("fp32", "bf16")
+
+
 @dataclass(frozen=True)
 class TrainConfig:
     size: str = "libero-small"
@@ -55,6 +58,7 @@ class TrainConfig:
     unnorm_key: str = "libero_object_no_noops"
     threads: int = 2
     init: str = ""  # a checkpoint of the same size to start from (fine-tuning); "" = random weights
+    precision: str = "fp32"  # "bf16": bfloat16 autocast for the forward pass (weights and optimizer stay fp32)
 
     def __post_init__(self) -> None:
         if self.size not in SIZES:
@@ -64,6 +68,8 @@ class TrainConfig:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if not self.lr > 0:
             raise ValueError(f"lr must be > 0, got {self.lr}")
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
 
     def lr_at(self, step: int) -> float:
         if step < self.warmup:
@@ -73,7 +79,7 @@ class TrainConfig:
 
 
 # What may differ when a run is resumed: anything else would silently train another model.
-RESUMABLE_FIELDS = {"steps", "save_every", "log_every", "threads"}
+RESUMABLE_FIELDS = {"steps", "save_every", "log_every", "threads", "precision"}
 
 
 class Trainer:
@@ -178,7 +184,8 @@ class Trainer:
     def loss_on(self, index: torch.Tensor, augment: bool) -> tuple[torch.Tensor, torch.Tensor]:
         targets = self.data.action_tokens[index]
         rows, lengths = batch_sequences([self.prompts[i] for i in self.data.prompt_index[index].tolist()], targets, self.model.config.pad_token_id)
-        logits = action_logits(self.model, self.pixels(self.data.frames[index], augment), rows, lengths)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.config.precision == "bf16"):
+            logits = action_logits(self.model, self.pixels(self.data.frames[index], augment), rows, lengths)
         loss = soft_token_loss(logits, targets, self.config.label_sigma, self.lowest_id, self.highest_id)
         accuracy = (logits.argmax(-1) == targets).float().mean()
         return loss, accuracy
