@@ -113,9 +113,9 @@ def format_table(rows: list[dict]) -> str:
 
 
 def run_libero_demo(out_dir: str | Path = "out/demo/libero", max_steps: int | None = None, checkpoint: str | None = None,
-                    ttf: str = "libero", task: int | None = None):
-    """A real LIBERO closed loop: one libero_object episode (initial state `DEMO_INIT` of `task`, default
-    `DEMO_TASK`), baseline and TTF, with mask videos; `max_steps` None runs the suite's whole budget."""
+                    ttf: str = "libero"):
+    """A real LIBERO closed loop: one libero_object episode (task `DEMO_TASK`, initial state `DEMO_INIT`),
+    baseline and TTF, with mask videos; `max_steps` None runs the suite's whole budget."""
     import shutil
 
     from .defaults import DEMO_INIT, DEMO_TASK, default_checkpoint
@@ -130,7 +130,7 @@ def run_libero_demo(out_dir: str | Path = "out/demo/libero", max_steps: int | No
         out=str(out_dir),
         trials=1,
         first_init=DEMO_INIT,
-        tasks=[DEMO_TASK if task is None else task],
+        tasks=[DEMO_TASK],
         max_steps=max_steps,
         video=True,
     )
