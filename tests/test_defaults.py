@@ -31,7 +31,8 @@ def test_the_shipped_checkpoint_is_small_and_complete():
     assert sum(p.stat().st_size for p in shards) < 40 * 1024**2
     info = json.loads((path / "train.json").read_text())
     assert info["step"] == info["config"]["steps"]
-    assert sorted({i for i in DEFAULT_TASKS}) == [0, 2, 7]
+    # What `ttf-vla eval libero` runs by default is what the model was trained on.
+    assert DEFAULT_TASKS == tuple(int(t) for t in info["config"]["tasks"].split(","))
 
 
 def test_regression_on_held_out_demo_frames(shipped):
@@ -47,7 +48,7 @@ def test_regression_on_held_out_demo_frames(shipped):
         errors.append(np.abs(action[:3] - expert[:3]).mean())
     assert np.array_equal(np.array(tokens), data["tokens"])  # the model, bit for bit, as shipped
     # Two frames per episode, at 1/4 and 3/4 of it. At 1/4 the expert is grasping, the model's known weak
-    # spot (docs/training.md section 5: 2 of 6 gripper commands agree there); at 3/4 it carries the object.
+    # spot (docs/training.md sections 5-6: 3 of 6 gripper commands agree there); at 3/4 it carries the object.
     gripper_agrees, errors = np.array(gripper_agrees), np.array(errors)
-    assert gripper_agrees[1::2].all() and errors[1::2].mean() < 0.1  # 0.02 as shipped
-    assert errors.mean() < 0.4  # action units (1 = a 5 cm command): 0.20 as shipped, 0.9 with random weights
+    assert gripper_agrees[1::2].all() and errors[1::2].mean() < 0.1  # 0.04 as shipped
+    assert errors.mean() < 0.4  # action units (1 = a 5 cm command): 0.23 as shipped, 0.9 with random weights

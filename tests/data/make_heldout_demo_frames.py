@@ -1,17 +1,21 @@
-"""Rebuild heldout_demo_frames.npz: two frames from each held-out demo episode, as the policy sees them
-(centre crop), the expert's action, and the embedded model's tokens for them.
+"""Rebuild heldout_demo_frames.npz: two frames from each held-out expert demo episode, as the policy sees
+them (centre crop), the expert's action, and the embedded model's tokens for them.
 
-    .venv/bin/python tests/data/make_heldout_demo_frames.py /work/data/demos-v4
+    .venv/bin/python tests/data/make_heldout_demo_frames.py
+
+The demos folders and tasks are the shipped run's (its train.json); episodes are numbered as the trainer
+numbers them, so "held out" means what it meant in training. DAgger folders count for the numbering but
+give no frames: their frames show the policy's own states.
 """
 
-import sys
+import json
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from ttf_vla.defaults import default_checkpoint
-from ttf_vla.demos.store import kept_episodes, read_episode
+from ttf_vla.demos.store import MANIFEST_FILE, kept_episodes, read_episode
 from ttf_vla.envs.preprocess import center_crop_resize, policy_action
 from ttf_vla.models.openvla import load_checkpoint
 from ttf_vla.policy import OpenVLAPolicy
@@ -19,12 +23,17 @@ from ttf_vla.policy import OpenVLAPolicy
 EVERY_NTH = 20  # the training run's --val-every-nth-episode
 
 
-def main(demos: str) -> None:
+def main() -> None:
     torch.set_num_threads(1)
+    run = json.loads((default_checkpoint() / "train.json").read_text())
+    tasks = [int(t) for t in run["config"].get("tasks", "").split(",") if t.strip()] or None
+    assert run["config"]["val_every_nth_episode"] == EVERY_NTH
     policy = OpenVLAPolicy(load_checkpoint(default_checkpoint(), dtype=torch.float32), ttf="off")
     frames, instructions, experts, tokens = [], [], [], []
-    for i, path in enumerate(kept_episodes(demos)):
-        if i % EVERY_NTH != EVERY_NTH - 1:
+    numbered = [(root, p) for root in run["data"]["folders"] for p in kept_episodes(root, tasks)]
+    for i, (root, path) in enumerate(numbered):
+        expert_only = not json.loads((Path(root) / MANIFEST_FILE).read_text()).get("policy")
+        if i % EVERY_NTH != EVERY_NTH - 1 or not expert_only:
             continue
         episode = read_episode(path)
         for t in (len(episode.actions) // 4, 3 * len(episode.actions) // 4):
@@ -42,4 +51,4 @@ def main(demos: str) -> None:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1])
+    main()

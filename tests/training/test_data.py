@@ -47,3 +47,14 @@ def test_statistics_follow_openvla_format():
 def test_load_demos_needs_a_demos_folder(tmp_path):
     with pytest.raises(FileNotFoundError, match="demos.json"):
         load_demos(tmp_path, "libero_object_no_noops")
+
+
+def test_load_demos_keeps_only_the_chosen_tasks(fake_demos):
+    everything = load_demos(fake_demos, "libero_object_no_noops")
+    ketchup = load_demos(fake_demos, "libero_object_no_noops", tasks=[1])
+    assert ketchup.instructions == ["pick up the ketchup and place it in the basket"]
+    assert ketchup.episodes == 3 and len(ketchup) == len(everything) // 2
+    # The statistics are those of the chosen tasks' actions only.
+    assert ketchup.norm_stats["libero_object_no_noops"]["num_transitions"] == len(ketchup)
+    with pytest.raises(ValueError, match=r"no kept episodes of tasks \[5\]; they hold tasks \[0, 1\]"):
+        load_demos(fake_demos, "libero_object_no_noops", tasks=[5])

@@ -62,6 +62,14 @@ def test_config_is_checked():
         TrainConfig(batch_size=0)
     with pytest.raises(ValueError, match="precision must be one of fp32, bf16"):
         TrainConfig(precision="fp16")
+    with pytest.raises(ValueError, match="comma-separated task indices"):
+        TrainConfig(tasks="ketchup")
+    assert TrainConfig(tasks="2, 4,9").task_list() == (2, 4, 9) and TrainConfig().task_list() is None
+
+
+def test_training_on_chosen_tasks_sees_only_their_instructions(fake_demos, tmp_path):
+    trainer = Trainer(fake_demos, tmp_path / "one", TrainConfig(**{**CONFIG.__dict__, "tasks": "0"}))
+    assert trainer.data.instructions == ["pick up the butter and place it in the basket"]
 
 
 def test_bf16_autocast_trains_fp32_weights_close_to_fp32_and_may_change_on_resume(fake_demos, tmp_path):

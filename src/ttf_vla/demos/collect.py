@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..evaluation.workers import die_with_parent
 from ..evaluation.progress import Progress
 from .store import MANIFEST_FILE, FORMAT, Episode, append_attempt, episode_file, read_attempts, write_episode
 
@@ -76,6 +77,7 @@ _worker_threads = 0  # set in each worker; applied to torch when a policy is loa
 
 
 def _init_worker(threads: int) -> None:
+    die_with_parent()
     global _worker_threads
     os.environ.setdefault("LP_NUM_THREADS", str(threads))
     _worker_threads = threads

@@ -12,6 +12,7 @@ import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Iterable
 
 import numpy as np
 
@@ -85,12 +86,14 @@ def append_attempt(root: str | Path, line: dict) -> None:
         os.fsync(f.fileno())
 
 
-def kept_episodes(root: str | Path) -> list[Path]:
-    """The kept episodes that the attempts file vouches for, in (task, seed) order."""
+def kept_episodes(root: str | Path, tasks: Iterable[int] | None = None) -> list[Path]:
+    """The kept episodes that the attempts file vouches for, in (task, seed) order; only those of `tasks` if given."""
     root = Path(root)
     if not (root / MANIFEST_FILE).is_file():
         raise FileNotFoundError(f"{root} is not a demos folder: {MANIFEST_FILE} is missing (make one with `ttf-vla demos collect`)")
-    paths = sorted({episode_file(root, a["task"], a["seed"]) for a in read_attempts(root) if a.get("kept")})
+    wanted = None if tasks is None else set(tasks)
+    paths = sorted({episode_file(root, a["task"], a["seed"]) for a in read_attempts(root)
+                    if a.get("kept") and (wanted is None or a["task"] in wanted)})
     missing = [p for p in paths if not p.is_file()]
     if missing:
         raise FileNotFoundError(f"{len(missing)} kept episodes are missing from {root / EPISODES_DIR}, e.g. {missing[0].name}")

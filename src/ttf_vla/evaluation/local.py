@@ -10,6 +10,7 @@ from multiprocessing import get_context
 from typing import Callable, Iterable
 
 from .episode import EpisodeSpec, ModelSource, WorkerContext, run_episode
+from .workers import die_with_parent
 
 MAX_ATTEMPTS = 2  # an episode whose worker process dies is run once more, then recorded as an error
 
@@ -17,6 +18,7 @@ _context: WorkerContext | None = None  # one per worker process
 
 
 def _init_worker(source: ModelSource, video_dir: str | None, threads: int) -> None:
+    die_with_parent()
     import torch
 
     torch.set_num_threads(threads)

@@ -59,7 +59,8 @@ def register(subparsers) -> None:
     )
     train.add_argument("--demos", required=True, help="`ttf-vla demos collect` folders, comma-separated (expert demos, DAgger rollouts)")
     train.add_argument("--out", required=True, help="run folder: train_state.pt, train_log.jsonl, checkpoint/")
-    helps = {"init": "a checkpoint folder of the same --size to start from (fine-tuning; default: random weights)",
+    helps = {"tasks": "comma-separated task indices to train on (default: every task in the --demos folders)",
+             "init": "a checkpoint folder of the same --size to start from (fine-tuning; default: random weights)",
              "precision": "fp32 (default) or bf16: bfloat16 autocast for the forward pass, weights and AdamW stay fp32 "
                           "(1.4x samples/s on a CPU with avx512_bf16)"}
     for field in dataclasses.fields(TrainConfig):

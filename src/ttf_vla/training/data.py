@@ -5,11 +5,12 @@ from __future__ import annotations
 import hashlib
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Iterable
 
 import numpy as np
 import torch
 
-from ..demos.store import kept_episodes, read_episode
+from ..demos.store import kept_episodes, read_attempts, read_episode
 from ..envs.preprocess import policy_action
 from ..models.openvla.actions import ActionTokenizer
 
@@ -60,12 +61,16 @@ class DemoData:
         return self.frames.shape[0]
 
 
-def load_demos(roots: str | Path | list, unnorm_key: str) -> DemoData:
-    """Every kept episode of one or more demos folders (expert demos, DAgger rollouts), with action
-    statistics computed from all of them under `unnorm_key`."""
+def load_demos(roots: str | Path | list, unnorm_key: str, tasks: Iterable[int] | None = None) -> DemoData:
+    """Every kept episode of one or more demos folders (expert demos, DAgger rollouts), or only those of
+    `tasks`, with action statistics computed from all of them under `unnorm_key`."""
     roots = [roots] if isinstance(roots, (str, Path)) else list(roots)
-    paths = [p for root in roots for p in kept_episodes(root)]
+    tasks = None if tasks is None else sorted(set(tasks))
+    paths = [p for root in roots for p in kept_episodes(root, tasks)]
     if not paths:
+        held = sorted({a["task"] for root in roots for a in read_attempts(root) if a.get("kept")})
+        if tasks is not None and held:
+            raise ValueError(f"{', '.join(map(str, roots))} hold no kept episodes of tasks {tasks}; they hold tasks {held}")
         raise ValueError(f"{', '.join(map(str, roots))} hold no kept episodes; collect some with `ttf-vla demos collect`")
     frames, actions, prompts, episode_ids, instructions = [], [], [], [], []
     digest = hashlib.sha256()

@@ -59,6 +59,7 @@ class TrainConfig:
     threads: int = 2
     init: str = ""  # a checkpoint of the same size to start from (fine-tuning); "" = random weights
     precision: str = "fp32"  # "bf16": bfloat16 autocast for the forward pass (weights and optimizer stay fp32)
+    tasks: str = ""  # comma-separated task indices to train on; "" = every task in the demos folders
 
     def __post_init__(self) -> None:
         if self.size not in SIZES:
@@ -70,6 +71,19 @@ class TrainConfig:
             raise ValueError(f"lr must be > 0, got {self.lr}")
         if self.precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
+        self.task_list()  # validates
+
+    def task_list(self) -> tuple[int, ...] | None:
+        """The tasks to train on, or None for all."""
+        if not self.tasks.strip():
+            return None
+        try:
+            values = tuple(int(v) for v in self.tasks.split(",") if v.strip())
+        except ValueError:
+            raise ValueError(f"tasks takes comma-separated task indices such as 0,2,7 (or nothing for all); got {self.tasks!r}") from None
+        if any(v < 0 for v in values):
+            raise ValueError(f"task indices are >= 0, got {self.tasks!r}")
+        return values
 
     def lr_at(self, step: int) -> float:
         if step < self.warmup:
@@ -89,7 +103,7 @@ class Trainer:
         self.stream = stream or sys.stderr
         torch.set_num_threads(config.threads)
         self.demos = [demos] if isinstance(demos, (str, Path)) else list(demos)
-        self.data = load_demos(self.demos, config.unnorm_key)
+        self.data = load_demos(self.demos, config.unnorm_key, config.task_list())
         self.tokenizer = PromptTokenizer.tiny()
         self.processor = ImageProcessor()
         self.prompts = [self.tokenizer.prompt_ids(text) for text in self.data.instructions]
