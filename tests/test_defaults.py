@@ -11,6 +11,7 @@ from ttf_vla.defaults import DEFAULT_TASKS, default_checkpoint
 from ttf_vla.envs.preprocess import postprocess_action
 from ttf_vla.models.openvla import inspect_checkpoint, load_checkpoint
 from ttf_vla.policy import OpenVLAPolicy
+from ttf_vla.training import TrainConfig
 
 HELD_OUT = Path(__file__).parent / "data" / "heldout_demo_frames.npz"
 
@@ -32,7 +33,7 @@ def test_the_shipped_checkpoint_is_small_and_complete():
     info = json.loads((path / "train.json").read_text())
     assert info["step"] == info["config"]["steps"]
     # What `ttf-vla eval libero` runs by default is what the model was trained on.
-    assert DEFAULT_TASKS == tuple(int(t) for t in info["config"]["tasks"].split(","))
+    assert DEFAULT_TASKS == TrainConfig(tasks=info["config"]["tasks"]).task_list()
 
 
 def test_regression_on_held_out_demo_frames(shipped):

@@ -19,6 +19,7 @@ from ttf_vla.demos.store import MANIFEST_FILE, kept_episodes, read_episode
 from ttf_vla.envs.preprocess import center_crop_resize, policy_action
 from ttf_vla.models.openvla import load_checkpoint
 from ttf_vla.policy import OpenVLAPolicy
+from ttf_vla.training import TrainConfig
 
 EVERY_NTH = 20  # the training run's --val-every-nth-episode
 
@@ -26,14 +27,15 @@ EVERY_NTH = 20  # the training run's --val-every-nth-episode
 def main() -> None:
     torch.set_num_threads(1)
     run = json.loads((default_checkpoint() / "train.json").read_text())
-    tasks = [int(t) for t in run["config"].get("tasks", "").split(",") if t.strip()] or None
+    tasks = TrainConfig(tasks=run["config"].get("tasks", "")).task_list()
     assert run["config"]["val_every_nth_episode"] == EVERY_NTH
     policy = OpenVLAPolicy(load_checkpoint(default_checkpoint(), dtype=torch.float32), ttf="off")
     frames, instructions, experts, tokens = [], [], [], []
-    numbered = [(root, p) for root in run["data"]["folders"] for p in kept_episodes(root, tasks)]
+    folders = run["data"]["folders"]
+    expert_only = {root: not json.loads((Path(root) / MANIFEST_FILE).read_text()).get("policy") for root in folders}
+    numbered = [(root, p) for root in folders for p in kept_episodes(root, tasks)]
     for i, (root, path) in enumerate(numbered):
-        expert_only = not json.loads((Path(root) / MANIFEST_FILE).read_text()).get("policy")
-        if i % EVERY_NTH != EVERY_NTH - 1 or not expert_only:
+        if i % EVERY_NTH != EVERY_NTH - 1 or not expert_only[root]:
             continue
         episode = read_episode(path)
         for t in (len(episode.actions) // 4, 3 * len(episode.actions) // 4):

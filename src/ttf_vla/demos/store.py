@@ -86,6 +86,17 @@ def append_attempt(root: str | Path, line: dict) -> None:
         os.fsync(f.fileno())
 
 
+def parse_task_indices(text: str) -> tuple[int, ...]:
+    """`--tasks` of `demos collect` and `train`: comma-separated task indices, at least one."""
+    try:
+        values = tuple(int(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise ValueError(f"--tasks takes comma-separated task indices such as 0,1,2; got {text!r}") from None
+    if not values:
+        raise ValueError("--tasks needs at least one task index")
+    return values
+
+
 def kept_episodes(root: str | Path, tasks: Iterable[int] | None = None) -> list[Path]:
     """The kept episodes that the attempts file vouches for, in (task, seed) order; only those of `tasks` if given."""
     root = Path(root)

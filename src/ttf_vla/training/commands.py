@@ -7,15 +7,7 @@ import json
 import sys
 from pathlib import Path
 
-
-def _int_list(text: str) -> tuple[int, ...]:
-    try:
-        values = tuple(int(v) for v in text.split(",") if v.strip())
-    except ValueError:
-        raise ValueError(f"--tasks takes comma-separated task indices such as 0,1,2; got {text!r}") from None
-    if not values:
-        raise ValueError("--tasks needs at least one task index")
-    return values
+from ..demos.store import parse_task_indices
 
 
 def register(subparsers) -> None:
@@ -76,7 +68,7 @@ def _collect(args) -> int:
 
     if args.suite != "libero_object":
         raise ValueError(f"the scripted expert handles libero_object only, got --suite {args.suite}")
-    config = demos.CollectConfig(suite=args.suite, tasks=_int_list(args.tasks), episodes=args.episodes, max_attempts=args.max_attempts,
+    config = demos.CollectConfig(suite=args.suite, tasks=parse_task_indices(args.tasks), episodes=args.episodes, max_attempts=args.max_attempts,
                                  noise=args.noise, gripper_noise=args.gripper_noise, policy=args.policy, beta=args.beta,
                                  max_steps=args.max_steps, seed=args.seed,
                                  workers=args.workers)

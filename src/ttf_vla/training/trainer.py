@@ -26,6 +26,7 @@ from ..models.openvla.checkpoint import load_checkpoint, save_checkpoint
 from ..models.openvla.processor import ImageProcessor
 from ..models.openvla.tiny import SIZES, build_model, small_config
 from ..models.openvla.tokenizer import PromptTokenizer
+from ..demos.store import parse_task_indices
 from .data import load_demos
 from .objective import action_logits, batch_sequences, crops, soft_token_loss
 
@@ -77,10 +78,7 @@ class TrainConfig:
         """The tasks to train on, or None for all."""
         if not self.tasks.strip():
             return None
-        try:
-            values = tuple(int(v) for v in self.tasks.split(",") if v.strip())
-        except ValueError:
-            raise ValueError(f"tasks takes comma-separated task indices such as 0,2,7 (or nothing for all); got {self.tasks!r}") from None
+        values = parse_task_indices(self.tasks)
         if any(v < 0 for v in values):
             raise ValueError(f"task indices are >= 0, got {self.tasks!r}")
         return values
