@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .defaults import DEFAULT_TASKS
 from .placement import add_placement_args, resolve_placement
 
 
@@ -50,7 +51,8 @@ def main(argv: list[str] | None = None) -> int:
     libero.add_argument("--suite", default="libero_object", help="one or more suites, comma-separated (libero_spatial, libero_object, libero_goal, libero_10, or a LIBERO-PRO variant)")
     libero.add_argument("--ttf", default="off,libero", help="comma-separated settings: off, presets, vla-cache, vla-cache+ttf, ttf-kqv, each with :key=value (default: off,libero)")
     libero.add_argument("--trials", type=int, default=20, help="initial states per task: the first N (paper: 20, OpenVLA: 50)")
-    libero.add_argument("--tasks", default=None, help="task indices: 0-9, 0,3,5, or all (default: all; with the embedded model, the tasks it was trained on: 2,4,9)")
+    libero.add_argument("--tasks", default=None, help="task indices: 0-9, 0,3,5, or all (default: all; with the embedded model, the tasks it was trained on: "
+        + ",".join(map(str, DEFAULT_TASKS)) + ")")
     libero.add_argument("--workers", type=int, default=1, help="worker processes (local) or Ray actors (ray), each with its own env and model")
     libero.add_argument("--executor", choices=("local", "ray"), default="local", help="local: worker processes on this machine; ray: Ray actors on a cluster (pip install 'ttf-vla[ray]', docs/ray.md)")
     libero.add_argument("--ray-address", default=None, help="with --executor ray: HOST:PORT or auto to join a running cluster (default: a local Ray instance for the run)")
@@ -121,7 +123,7 @@ def _eval_libero(args) -> int:
 
     checkpoint, tasks = args.checkpoint, parse_tasks(args.tasks)
     if checkpoint is None:
-        from .defaults import DEFAULT_LABEL, DEFAULT_TASKS, default_checkpoint
+        from .defaults import DEFAULT_LABEL, default_checkpoint
 
         print(f"model: {DEFAULT_LABEL}", file=sys.stderr)
         checkpoint = str(default_checkpoint())

@@ -55,6 +55,18 @@ def test_closing_starts_just_above_the_grip_point_and_the_hand_keeps_descending(
     assert 0.008 <= expert._close_above <= 0.025
 
 
+def test_an_off_centre_hand_keeps_its_fingers_above_the_top_and_a_centred_one_goes_down(expert):
+    # the grip point is 3 cm below the test object's top: landing on the top would stall the hand there
+    top = OBJ[2] + expert._top
+    off = [1.5 * E.CENTRED, 0.0, 0.0]
+    beside = expert.act(_obs(eef=_grip(expert) + off))  # slid off the object at grip height: rise first
+    assert expert.phase == "approach" and beside[2] > 0 and beside[0] < 0
+    above = expert.act(_obs(eef=[OBJ[0] + off[0], OBJ[1], top + E.TOP_CLEARANCE]))
+    assert abs(above[2]) < 0.05 and above[0] < 0  # centres at that height
+    centred = expert.act(_obs(eef=[OBJ[0] + 0.5 * E.CENTRED, OBJ[1], top + E.TOP_CLEARANCE]))
+    assert centred[2] < -0.5  # then passes the top towards the grip point
+
+
 def test_the_lift_is_slow_until_the_object_leaves_the_table(expert):
     grip = _grip(expert)
     slow = expert.act(_obs(eef=grip, opening=ON_OBJECT))

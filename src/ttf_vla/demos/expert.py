@@ -29,6 +29,8 @@ OPENING_FULL = 0.072  # finger opening (m) above which the hand counts as open (
 OPENING_EMPTY = 0.006  # opening below which the fingers closed on nothing
 FINGERS_STILL = 0.015  # opening speed (m/s) below which the fingers have stopped
 FINGERS_OPENING = 0.03  # opening speed above which the hand is opening (a contact bounce is ~0.02)
+CENTRED = 0.008  # horizontal distance (m) to the grip point under which the hand may pass the object's top
+TOP_CLEARANCE = 0.01  # grip site above the object's top while the hand is off centre
 
 
 def perturb(action: np.ndarray, rng: np.random.Generator, scale: float) -> np.ndarray:
@@ -167,6 +169,10 @@ class ScriptedExpert:
             xy = float(np.linalg.norm(to_grip[:2]))
             # Funnel: hover height away from the object, descending as the hand centres over it.
             z = grip[2] + _ramp(xy, 0.01, 0.04) * (hover_z - grip[2])
+            if xy > CENTRED:
+                # Off centre, the fingers stay above the top: a hand that lands on a cap (grip point below
+                # it, as on mid-height bottles) is pressed there and its sideways correction stalls.
+                z = max(z, obj[2] + self._top + TOP_CLEARANCE)
             goal = np.array([grip[0], grip[1], max(z, eef[2] - 0.02) if xy > 0.03 else z])
             if opening >= OPENING_FULL and xy < 0.012 and -self._close_above < to_grip[2] < 0.008:
                 self.phase = "grasp"
