@@ -132,7 +132,8 @@ class ScriptedExpert:
         grip = obj + np.array([0.0, 0.0, self._grasp_rel])  # where the grip site should be
         to_grip = grip - eef
         hold = self._grasp_rel - self._bottom  # grip site height above the object's bottom
-        hover_z = obj[2] + self._top + 0.06
+        top_z = obj[2] + self._top
+        hover_z = top_z + 0.06
         carry_z = self._basket_top + hold + 0.02  # object bottom clear of the basket rim
         # Released low enough to drop in upright, with the (wide) hand still above the rim.
         release_z = max(self._basket_floor + hold + RELEASE_CLEARANCE, self._basket_top - 0.015)
@@ -172,7 +173,7 @@ class ScriptedExpert:
             if xy > CENTRED:
                 # Off centre, the fingers stay above the top: a hand that lands on a cap (grip point below
                 # it, as on mid-height bottles) is pressed there and its sideways correction stalls.
-                z = max(z, obj[2] + self._top + TOP_CLEARANCE)
+                z = max(z, top_z + TOP_CLEARANCE)
             goal = np.array([grip[0], grip[1], max(z, eef[2] - 0.02) if xy > 0.03 else z])
             if opening >= OPENING_FULL and xy < 0.012 and -self._close_above < to_grip[2] < 0.008:
                 self.phase = "grasp"
