@@ -132,3 +132,39 @@ def test_perturbation_noises_translation_and_inverts_gripper_in_bursts():
     flipped = np.array([bursts(action)[6] == E.CLOSE for _ in range(2000)])
     runs = np.diff(np.flatnonzero(np.diff(np.r_[0, flipped.astype(int), 0])))[::2]  # lengths of inverted stretches
     assert 0.05 < flipped.mean() < 0.6 and runs.min() >= 5
+
+
+DOWN = np.array([np.sqrt(0.5), np.sqrt(0.5), 0.0, 0.0])  # xyzw: OSC's default hand, pointing down
+
+
+def _turned(quat, angle):
+    """``quat`` (xyzw) turned by ``angle`` about the world's vertical."""
+    x, y, z, w = quat
+    c, s = np.cos(angle / 2), np.sin(angle / 2)  # (0, 0, s, c) * quat
+    return np.array([c * x - s * y, c * y + s * x, c * z + s * w, c * w - s * z])
+
+
+def test_yaw_reads_the_heading_of_a_hand_pointing_down():
+    assert E._yaw(DOWN) == pytest.approx(np.pi / 2)
+    assert E._yaw(_turned(DOWN, 0.3)) == pytest.approx(np.pi / 2 + 0.3)
+    assert E._wrap(1.5 * np.pi) == pytest.approx(-0.5 * np.pi)
+
+
+def test_carry_yaw_turns_the_hand_while_it_holds_the_object_and_back_when_it_does_not(expert):
+    env = expert._env
+    yawing = E.ScriptedExpert(env, carry_yaw=np.radians(45))
+    with_quat = lambda quat, **kw: {**_obs(**kw), "robot0_eef_quat": quat}  # noqa: E731
+    yawing.reset(with_quat(DOWN, eef=[0.0, 0.0, 0.9]))
+    assert np.all(expert.act(_obs(eef=[0.3, 0.3, 0.8]))[3:6] == 0)  # carry_yaw 0: the orientation is held
+    approach = yawing.act(with_quat(DOWN, eef=[0.3, 0.3, 0.8]))
+    assert yawing.phase == "approach" and np.all(approach[3:6] == 0)
+    at_table = yawing.act(with_quat(DOWN, eef=_grip(yawing), opening=ON_OBJECT))
+    assert yawing.phase == "lift" and at_table[5] == 0  # no turn until the object is off the table
+    raised = OBJ + [0.0, 0.0, 0.04]
+    lifting = yawing.act(with_quat(DOWN, eef=_grip(yawing, raised), obj=raised, opening=ON_OBJECT))
+    assert lifting[5] == pytest.approx(1.0) and np.all(lifting[3:5] == 0)  # 45 degrees to go: full speed
+    high = OBJ + [0.0, 0.0, 0.2]
+    carried = yawing.act(with_quat(_turned(DOWN, np.radians(45)), eef=_grip(yawing, high), obj=high, opening=ON_OBJECT))
+    assert yawing.phase == "transport" and carried[5] == 0  # turned: holds it
+    empty = yawing.act(with_quat(_turned(DOWN, np.radians(45)), eef=[0.2, 0.2, 0.6], opening=EMPTY_HAND))
+    assert yawing.phase == "recover" and empty[5] == pytest.approx(-1.0)  # nothing held: turns back

@@ -31,6 +31,7 @@ FINGERS_STILL = 0.015  # opening speed (m/s) below which the fingers have stoppe
 FINGERS_OPENING = 0.03  # opening speed above which the hand is opening (a contact bounce is ~0.02)
 CENTRED = 0.008  # horizontal distance (m) to the grip point under which the hand may pass the object's top
 TOP_CLEARANCE = 0.01  # grip site above the object's top while the hand is off centre
+ROTATION_SCALE = 0.5  # radians per unit of rotation action (OSC_POSE output_max)
 
 
 def perturb(action: np.ndarray, rng: np.random.Generator, scale: float) -> np.ndarray:
@@ -82,6 +83,16 @@ def _z_extent(env: Any, name: str) -> tuple[float, float]:
     return float(min(zs)), float(max(zs))
 
 
+def _yaw(quat_xyzw: np.ndarray) -> float:
+    """Heading (rad) of the hand's x axis in the world's horizontal plane."""
+    x, y, z, w = (float(v) for v in quat_xyzw)
+    return float(np.arctan2(2 * (x * y + w * z), 1 - 2 * (y * y + z * z)))
+
+
+def _wrap(angle: float) -> float:
+    return float((angle + np.pi) % (2 * np.pi) - np.pi)
+
+
 def _ramp(x: float, lo: float, hi: float) -> float:
     """0 below ``lo``, 1 above ``hi``, linear between."""
     return float(np.clip((x - lo) / (hi - lo), 0.0, 1.0))
@@ -94,8 +105,12 @@ class ScriptedExpert:
     lift, transport, lower, release, retreat, or recover (approach while opening a hand that holds nothing).
     """
 
-    def __init__(self, env: "LiberoEnv", max_speed: float = 1.0, gain: float = 1.0):
+    def __init__(self, env: "LiberoEnv", max_speed: float = 1.0, gain: float = 1.0, carry_yaw: float = 0.0):
+        """``carry_yaw`` (radians): turn the hand about the vertical by this much while it holds the object.
+        Descending onto an object and rising with it follow one vertical line, and on mid-height objects
+        the two look alike in the camera; a turned hand tells them apart. 0 keeps the orientation."""
         self._env = env
+        self.carry_yaw = float(carry_yaw)
         raw = env.raw_env.env
         target, container = raw.obj_of_interest[:2]  # libero_object: [object, basket]
         self.target_key, self.basket_key = f"{target}_pos", f"{container}_pos"
@@ -110,6 +125,7 @@ class ScriptedExpert:
         z = float(obs[self.target_key][2])
         self._bottom, self._top = lo - z, hi - z  # extents relative to the body origin
         self._rest_z = z
+        self._home_yaw = _yaw(obs["robot0_eef_quat"]) if self.carry_yaw else 0.0
         height = hi - lo
         # Fingers close around the middle of short objects (at least 12 mm up, off the table);
         # on tall bottles the hand (~33 mm above the grip site) must stay above the cap.
@@ -144,14 +160,16 @@ class ScriptedExpert:
         held = between and abs(finger_speed) < FINGERS_STILL and (near or lifted)
         over_basket = np.linalg.norm(obj[:2] - bsk[:2]) < 0.06 and obj[2] + self._bottom < self._basket_top + 0.03
 
-        gripper, speed = CLOSE, self.max_speed
+        gripper, speed, turned = CLOSE, self.max_speed, 0.0
         if held:
+            turned = 1.0
             off = np.linalg.norm((bsk - eef)[:2])
             if eef[2] < carry_z - 0.03 and off > 0.04:
                 self.phase, goal = "lift", np.array([eef[0], eef[1], carry_z])
                 # Slow while the object leaves the table: the first lift frames look like the last
                 # closing ones, so their labels should not differ much.
                 speed = 0.3 + 0.7 * _ramp(obj[2] - self._rest_z, 0.005, 0.03)
+                turned = _ramp(obj[2] - self._rest_z, 0.005, 0.03)  # turn once clear of the table
             elif off > 0.02:
                 # Funnel: full carry height far from the basket, down towards release over it.
                 z = release_z + _ramp(off, 0.02, 0.04) * (carry_z - release_z)
@@ -183,4 +201,8 @@ class ScriptedExpert:
         err = goal - eef
         cmd = np.clip(self.gain * err / ACTION_SCALE, -speed, speed)
         cmd[np.abs(err) < 0.002] *= 0.5  # dead-band: settle instead of dithering
-        return np.concatenate([cmd, np.zeros(3), [gripper]]).astype(np.float64)
+        rotation = np.zeros(3)
+        if self.carry_yaw:
+            yaw_err = _wrap(self._home_yaw + turned * self.carry_yaw - _yaw(obs["robot0_eef_quat"]))
+            rotation[2] = 0.0 if abs(yaw_err) < 0.02 else np.clip(yaw_err / ROTATION_SCALE, -1.0, 1.0)
+        return np.concatenate([cmd, rotation, [gripper]]).astype(np.float64)
