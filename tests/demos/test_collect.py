@@ -15,6 +15,8 @@ def test_config_is_checked():
         C.CollectConfig(noise=-1)
     with pytest.raises(ValueError, match="carry_yaw"):
         C.CollectConfig(carry_yaw=120)
+    with pytest.raises(ValueError, match="descent_slant"):
+        C.CollectConfig(descent_slant=-0.01)
     assert C.CollectConfig(episodes=7).attempt_cap == 14
 
 

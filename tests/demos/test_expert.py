@@ -168,3 +168,19 @@ def test_carry_yaw_turns_the_hand_while_it_holds_the_object_and_back_when_it_doe
     assert yawing.phase == "transport" and carried[5] == 0  # turned: holds it
     empty = yawing.act(with_quat(_turned(DOWN, np.radians(45)), eef=[0.2, 0.2, 0.6], opening=EMPTY_HAND))
     assert yawing.phase == "recover" and empty[5] == pytest.approx(-1.0)  # nothing held: turns back
+
+
+def test_descent_slant_comes_down_beside_the_object_and_centres_at_its_top(expert):
+    slanted = E.ScriptedExpert(expert._env, descent_slant=0.05)
+    slanted.reset(_obs(eef=[0.0, 0.0, 0.9]))
+    top = OBJ[2] + slanted._top
+    hover = top + 0.06
+    straight = expert.act(_obs(eef=[OBJ[0], OBJ[1], hover]))
+    assert straight[2] < -0.5 and abs(straight[1]) < 0.05  # the vertical path: straight down
+    above = slanted.act(_obs(eef=[OBJ[0], OBJ[1], hover]))
+    assert above[1] > 0.5 and abs(above[2]) < 0.05  # above the object, high: first out to the side
+    half_way = (top + E.TOP_CLEARANCE + hover) / 2
+    on_path = slanted.act(_obs(eef=[OBJ[0], OBJ[1] + 0.03, half_way]))  # the line is 2.5 cm out here
+    assert on_path[2] < -0.4 and on_path[1] < 0  # near the line: down and towards the axis
+    at_top = slanted.act(_obs(eef=[OBJ[0], OBJ[1], top + E.TOP_CLEARANCE]))
+    assert at_top[2] < -0.5 and abs(at_top[1]) < 0.05  # centred at the top: the last part is vertical

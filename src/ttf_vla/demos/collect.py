@@ -39,6 +39,7 @@ class CollectConfig:
     policy: str = ""  # a checkpoint that drives the robot (DAgger); the expert only labels
     beta: float = 0.0  # with a policy: per-step chance that the expert's action is executed instead
     carry_yaw: float = 0.0  # degrees the expert turns the hand while it holds the object (`ScriptedExpert`)
+    descent_slant: float = 0.0  # metres to the side (+y) at the hover height from which the expert comes down
     seed: int = 0
     max_steps: int = 0  # 0 means the suite's evaluation budget
     workers: int = 1
@@ -58,6 +59,8 @@ class CollectConfig:
             raise ValueError(f"gripper_noise is a per-step probability in [0, 1), got {self.gripper_noise}")
         if not -90 <= self.carry_yaw <= 90:
             raise ValueError(f"carry_yaw is in degrees, within [-90, 90], got {self.carry_yaw}")
+        if not 0 <= self.descent_slant <= 0.1:
+            raise ValueError(f"descent_slant is in metres, within [0, 0.1], got {self.descent_slant}")
         if self.workers < 1:
             raise ValueError(f"workers must be >= 1, got {self.workers}")
 
@@ -68,7 +71,7 @@ class CollectConfig:
     def manifest(self) -> dict:
         return {"format": FORMAT, "suite": self.suite, "tasks": list(self.tasks), "noise": self.noise,
                 "gripper_noise": self.gripper_noise, "policy": self.policy, "beta": self.beta, "seed": self.seed,
-                "carry_yaw": self.carry_yaw,
+                "carry_yaw": self.carry_yaw, "descent_slant": self.descent_slant,
                 "frames": "rotated 180, JPEG q95 round trip, Lanczos-3 to 224 (no centre crop)",
                 "actions": "expert's clean 7-D LIBERO action (OSC_POSE deltas; gripper -1 open, +1 close)"}
 
@@ -105,7 +108,8 @@ def _driving_policy(path: str, suite: str):
 
 
 def run_attempt(root: str, suite: str, task: int, seed: int, noise: float, max_steps: int,
-                gripper_noise: float = 0.0, policy: str = "", beta: float = 0.0, carry_yaw: float = 0.0) -> dict:
+                gripper_noise: float = 0.0, policy: str = "", beta: float = 0.0, carry_yaw: float = 0.0,
+                descent_slant: float = 0.0) -> dict:
     """One attempt in this process (the env is kept while the task stays the same).
 
     The expert drives and only its successes are kept; or, with `policy`, that checkpoint drives and
@@ -130,7 +134,7 @@ def run_attempt(root: str, suite: str, task: int, seed: int, noise: float, max_s
     perturbation = Perturbation(np.random.default_rng(seed), noise, gripper_noise)
     mixing = np.random.default_rng([seed, 1])
     obs = env.reset_random(seed)
-    expert = ScriptedExpert(env, carry_yaw=np.radians(carry_yaw))
+    expert = ScriptedExpert(env, carry_yaw=np.radians(carry_yaw), descent_slant=descent_slant)
     expert.reset(obs)
     if driver is not None:
         driver.reset()
@@ -168,7 +172,7 @@ def collect(config: CollectConfig, out: str | Path, stream=None) -> dict[int, di
     manifest = root / MANIFEST_FILE
     if manifest.is_file():
         old = json.loads(manifest.read_text())
-        for field in ("suite", "noise", "gripper_noise", "policy", "beta", "seed", "carry_yaw"):
+        for field in ("suite", "noise", "gripper_noise", "policy", "beta", "seed", "carry_yaw", "descent_slant"):
             if old.get(field, CollectConfig.__dataclass_fields__[field].default) != config.manifest()[field]:
                 raise ValueError(f"{root} holds demos with {field}={old.get(field)!r}; this run asks {config.manifest()[field]!r}. Use another --out.")
         tasks = sorted(set(old.get("tasks", [])) | set(config.tasks))
@@ -224,7 +228,7 @@ def _record(root: Path, done: dict, line: dict, progress: Progress) -> None:
 
 
 def _run(jobs, config: CollectConfig, root: str, threads: int, on_line) -> None:
-    args = lambda job: (root, config.suite, job[0], job[1], config.noise, config.max_steps, config.gripper_noise, config.policy, config.beta, config.carry_yaw)  # noqa: E731
+    args = lambda job: (root, config.suite, job[0], job[1], config.noise, config.max_steps, config.gripper_noise, config.policy, config.beta, config.carry_yaw, config.descent_slant)  # noqa: E731
     if config.workers == 1:
         for job in jobs:
             on_line(run_attempt(*args(job)))

@@ -105,12 +105,15 @@ class ScriptedExpert:
     lift, transport, lower, release, retreat, or recover (approach while opening a hand that holds nothing).
     """
 
-    def __init__(self, env: "LiberoEnv", max_speed: float = 1.0, gain: float = 1.0, carry_yaw: float = 0.0):
-        """``carry_yaw`` (radians): turn the hand about the vertical by this much while it holds the object.
-        Descending onto an object and rising with it follow one vertical line, and on mid-height objects
-        the two look alike in the camera; a turned hand tells them apart. 0 keeps the orientation."""
+    def __init__(self, env: "LiberoEnv", max_speed: float = 1.0, gain: float = 1.0, carry_yaw: float = 0.0,
+                 descent_slant: float = 0.0):
+        """Descending onto an object and rising with it follow one vertical line, and on mid-height objects
+        the two look alike in the camera. Two options tell them apart: ``carry_yaw`` (radians) turns the
+        hand about the vertical while it holds the object; ``descent_slant`` (m) comes down on a slant, from
+        this far to the side (+y) at the hover height to the object's axis at its top, so that only the lift
+        has the hand above the object. 0 (both) keeps the vertical path and the orientation."""
         self._env = env
-        self.carry_yaw = float(carry_yaw)
+        self.carry_yaw, self.descent_slant = float(carry_yaw), float(descent_slant)
         raw = env.raw_env.env
         target, container = raw.obj_of_interest[:2]  # libero_object: [object, basket]
         self.target_key, self.basket_key = f"{target}_pos", f"{container}_pos"
@@ -186,18 +189,21 @@ class ScriptedExpert:
             # Approach with the hand open. A hand that is closed, or closing on nothing, opens on the
             # way: its motion is the approach's, so closed and open hands in the air never disagree.
             xy = float(np.linalg.norm(to_grip[:2]))
-            # Funnel: hover height away from the object, descending as the hand centres over it.
-            z = grip[2] + _ramp(xy, 0.01, 0.04) * (hover_z - grip[2])
+            # With a slant, the way down is a line that reaches the object's axis only at its top.
+            path = grip[:2] + [0.0, self.descent_slant * _ramp(eef[2], top_z + TOP_CLEARANCE, hover_z)]
+            to_path = float(np.linalg.norm(path - eef[:2]))
+            # Funnel: hover height away from the path, descending as the hand reaches it.
+            z = grip[2] + _ramp(to_path, 0.01, 0.04) * (hover_z - grip[2])
             if xy > CENTRED:
                 # Off centre, the fingers stay above the top: a hand that lands on a cap (grip point below
                 # it, as on mid-height bottles) is pressed there and its sideways correction stalls.
                 z = max(z, top_z + TOP_CLEARANCE)
-            goal = np.array([grip[0], grip[1], max(z, eef[2] - 0.02) if xy > 0.03 else z])
+            goal = np.array([path[0], path[1], max(z, eef[2] - 0.02) if to_path > 0.03 else z])
             if opening >= OPENING_FULL and xy < 0.012 and -self._close_above < to_grip[2] < 0.008:
                 self.phase = "grasp"
             else:
                 self.phase, gripper = ("approach" if opening >= OPENING_FULL else "recover"), OPEN
-                speed = 0.6 * speed if xy < 0.03 else speed
+                speed = 0.6 * speed if to_path < 0.03 else speed
         err = goal - eef
         cmd = np.clip(self.gain * err / ACTION_SCALE, -speed, speed)
         cmd[np.abs(err) < 0.002] *= 0.5  # dead-band: settle instead of dithering
