@@ -2,7 +2,8 @@
 
 It reads object poses and the finger joints from the observation and object extents from the
 MuJoCo model, and drives the OSC_POSE controller with clipped proportional position commands
-(orientation held: the default gripper points down).
+(orientation held: the default gripper points down;
+``carry_yaw`` turns it about the vertical while it holds the object).
 
 The expert is *memoryless*: every action is a function of the current state alone (no phase
 counter, no rate limiter). A policy that sees only the camera image can imitate such an expert,
