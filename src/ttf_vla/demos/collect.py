@@ -171,10 +171,12 @@ def collect(config: CollectConfig, out: str | Path, stream=None) -> dict[int, di
     root.mkdir(parents=True, exist_ok=True)
     manifest = root / MANIFEST_FILE
     if manifest.is_file():
-        old = json.loads(manifest.read_text())
-        for field in ("suite", "noise", "gripper_noise", "policy", "beta", "seed", "carry_yaw", "descent_slant"):
-            if old.get(field, CollectConfig.__dataclass_fields__[field].default) != config.manifest()[field]:
-                raise ValueError(f"{root} holds demos with {field}={old.get(field)!r}; this run asks {config.manifest()[field]!r}. Use another --out.")
+        old, wanted = json.loads(manifest.read_text()), config.manifest()
+        fields = CollectConfig.__dataclass_fields__
+        # Every recorded setting but the task list (which a rerun may extend) must match.
+        for field in (f for f in wanted if f in fields and f != "tasks"):
+            if old.get(field, fields[field].default) != wanted[field]:
+                raise ValueError(f"{root} holds demos with {field}={old.get(field)!r}; this run asks {wanted[field]!r}. Use another --out.")
         tasks = sorted(set(old.get("tasks", [])) | set(config.tasks))
         manifest.write_text(json.dumps({**old, "tasks": tasks}, indent=2))
     else:
