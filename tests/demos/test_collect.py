@@ -17,6 +17,10 @@ def test_config_is_checked():
         C.CollectConfig(carry_yaw=120)
     with pytest.raises(ValueError, match="descent_slant"):
         C.CollectConfig(descent_slant=-0.01)
+    with pytest.raises(ValueError, match="side_approach"):
+        C.CollectConfig(side_approach=0.2)
+    with pytest.raises(ValueError, match="set one"):
+        C.CollectConfig(descent_slant=0.05, side_approach=0.06)
     assert C.CollectConfig(episodes=7).attempt_cap == 14
 
 
@@ -56,6 +60,34 @@ def test_carry_yaw_turns_the_held_object_and_settles(tmp_path):
     assert turn.max() > 0.5 and np.all(turn >= -0.1)  # turns one way while it holds the object
     # and converges: a wrong sign would keep the command saturated for the whole carry
     assert 3 < np.count_nonzero(turn) < 40
+
+
+@pytest.mark.slow
+def test_side_approach_keeps_the_hand_off_the_top_of_the_object_until_it_closes():
+    from ttf_vla.demos.expert import ScriptedExpert
+    from ttf_vla.envs.libero import LiberoEnv
+
+    env = LiberoEnv("libero_object", 3)  # bbq sauce: the grip point is below the cap
+    try:
+        obs = env.reset_random(80001)
+        expert = ScriptedExpert(env, side_approach=0.06)
+        expert.reset(obs)
+        closed_at, success = None, False
+        for step in range(200):
+            action = expert.act(obs)
+            if closed_at is None:
+                if action[6] > 0:
+                    closed_at = step
+                else:  # open hand over the object: only at the grip height, never higher
+                    eef, obj = obs["robot0_eef_pos"], obs[expert.target_key]
+                    if np.linalg.norm(eef[:2] - obj[:2]) < 0.02:
+                        assert eef[2] < obj[2] + expert._grasp_rel + 0.015, step
+            obs, success = env.step(action)
+            if success:
+                break
+    finally:
+        env.close()
+    assert closed_at is not None and success
 
 
 @pytest.mark.slow

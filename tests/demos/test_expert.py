@@ -184,3 +184,26 @@ def test_descent_slant_comes_down_beside_the_object_and_centres_at_its_top(exper
     assert on_path[2] < -0.4 and on_path[1] < 0  # near the line: down and towards the axis
     at_top = slanted.act(_obs(eef=[OBJ[0], OBJ[1], top + E.TOP_CLEARANCE]))
     assert at_top[2] < -0.5 and abs(at_top[1]) < 0.05  # centred at the top: the last part is vertical
+
+
+def test_side_approach_comes_down_behind_the_object_and_slides_in_at_the_grip_height(expert):
+    side = E.ScriptedExpert(expert._env, side_approach=0.06)
+    side.reset(_obs(eef=[0.0, 0.0, 0.9]))
+    top = OBJ[2] + side._top
+    assert side._grasp_rel == pytest.approx(side._top - E.SIDE_GRIP_BELOW_TOP)  # higher than the vertical grip
+    grip = _grip(side)
+    above = side.act(_obs(eef=[OBJ[0], OBJ[1], top + 0.06]))
+    assert above[0] < -0.5 and abs(above[2]) < 0.05  # above the object: first back, not down
+    beside = side.act(_obs(eef=[OBJ[0] - 0.06, OBJ[1], top + 0.06]))
+    assert beside[2] < -0.5 and abs(beside[0]) < 0.05  # behind it: straight down
+    low = side.act(_obs(eef=grip - [0.05, 0.0, 0.0]))
+    assert side.phase == "approach" and low[0] > 0.2 and abs(low[2]) < 0.05 and low[6] == E.OPEN  # in the slot: in along x
+    at_grip = side.act(_obs(eef=grip - [0.005, 0.0, 0.0]))
+    assert side.phase == "grasp" and at_grip[6] == E.CLOSE
+    off_slot = side.act(_obs(eef=grip - [0.02, 0.03, 0.0]))  # low, near, but a finger would hit it
+    assert off_slot[2] > 0.1 and off_slot[6] == E.OPEN  # up above the top first
+
+
+def test_side_approach_and_descent_slant_exclude_each_other(expert):
+    with pytest.raises(ValueError, match="choose one"):
+        E.ScriptedExpert(expert._env, descent_slant=0.05, side_approach=0.06)

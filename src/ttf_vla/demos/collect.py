@@ -40,6 +40,7 @@ class CollectConfig:
     beta: float = 0.0  # with a policy: per-step chance that the expert's action is executed instead
     carry_yaw: float = 0.0  # degrees the expert turns the hand while it holds the object (`ScriptedExpert`)
     descent_slant: float = 0.0  # metres to the side (+y) at the hover height from which the expert comes down
+    side_approach: float = 0.0  # metres behind the object (-x) where the expert comes down, to slide in at grip height
     seed: int = 0
     max_steps: int = 0  # 0 means the suite's evaluation budget
     workers: int = 1
@@ -61,6 +62,10 @@ class CollectConfig:
             raise ValueError(f"carry_yaw is in degrees, within [-90, 90], got {self.carry_yaw}")
         if not 0 <= self.descent_slant <= 0.1:
             raise ValueError(f"descent_slant is in metres, within [0, 0.1], got {self.descent_slant}")
+        if not 0 <= self.side_approach <= 0.1:
+            raise ValueError(f"side_approach is in metres, within [0, 0.1], got {self.side_approach}")
+        if self.descent_slant and self.side_approach:
+            raise ValueError("descent_slant and side_approach are two ways down; set one of them")
         if self.workers < 1:
             raise ValueError(f"workers must be >= 1, got {self.workers}")
 
@@ -71,7 +76,7 @@ class CollectConfig:
     def manifest(self) -> dict:
         return {"format": FORMAT, "suite": self.suite, "tasks": list(self.tasks), "noise": self.noise,
                 "gripper_noise": self.gripper_noise, "policy": self.policy, "beta": self.beta, "seed": self.seed,
-                "carry_yaw": self.carry_yaw, "descent_slant": self.descent_slant,
+                "carry_yaw": self.carry_yaw, "descent_slant": self.descent_slant, "side_approach": self.side_approach,
                 "frames": "rotated 180, JPEG q95 round trip, Lanczos-3 to 224 (no centre crop)",
                 "actions": "expert's clean 7-D LIBERO action (OSC_POSE deltas; gripper -1 open, +1 close)"}
 
@@ -109,7 +114,7 @@ def _driving_policy(path: str, suite: str):
 
 def run_attempt(root: str, suite: str, task: int, seed: int, noise: float, max_steps: int,
                 gripper_noise: float = 0.0, policy: str = "", beta: float = 0.0, carry_yaw: float = 0.0,
-                descent_slant: float = 0.0) -> dict:
+                descent_slant: float = 0.0, side_approach: float = 0.0) -> dict:
     """One attempt in this process (the env is kept while the task stays the same).
 
     The expert drives and only its successes are kept; or, with `policy`, that checkpoint drives and
@@ -134,7 +139,7 @@ def run_attempt(root: str, suite: str, task: int, seed: int, noise: float, max_s
     perturbation = Perturbation(np.random.default_rng(seed), noise, gripper_noise)
     mixing = np.random.default_rng([seed, 1])
     obs = env.reset_random(seed)
-    expert = ScriptedExpert(env, carry_yaw=np.radians(carry_yaw), descent_slant=descent_slant)
+    expert = ScriptedExpert(env, carry_yaw=np.radians(carry_yaw), descent_slant=descent_slant, side_approach=side_approach)
     expert.reset(obs)
     if driver is not None:
         driver.reset()
@@ -230,7 +235,7 @@ def _record(root: Path, done: dict, line: dict, progress: Progress) -> None:
 
 
 def _run(jobs, config: CollectConfig, root: str, threads: int, on_line) -> None:
-    args = lambda job: (root, config.suite, job[0], job[1], config.noise, config.max_steps, config.gripper_noise, config.policy, config.beta, config.carry_yaw, config.descent_slant)  # noqa: E731
+    args = lambda job: (root, config.suite, job[0], job[1], config.noise, config.max_steps, config.gripper_noise, config.policy, config.beta, config.carry_yaw, config.descent_slant, config.side_approach)  # noqa: E731
     if config.workers == 1:
         for job in jobs:
             on_line(run_attempt(*args(job)))

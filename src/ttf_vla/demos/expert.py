@@ -32,6 +32,8 @@ FINGERS_STILL = 0.015  # opening speed (m/s) below which the fingers have stoppe
 FINGERS_OPENING = 0.03  # opening speed above which the hand is opening (a contact bounce is ~0.02)
 CENTRED = 0.008  # horizontal distance (m) to the grip point under which the hand may pass the object's top
 TOP_CLEARANCE = 0.01  # grip site above the object's top while the hand is off centre
+SLOT_WIDTH = 0.015  # side approach: y offset (m) within which the fingers straddle the object as it slides in
+SIDE_GRIP_BELOW_TOP = 0.02  # side approach: grip site at most this far below the top (palm ~33 mm above it)
 ROTATION_SCALE = 0.5  # radians per unit of rotation action (OSC_POSE output_max)
 
 
@@ -107,14 +109,19 @@ class ScriptedExpert:
     """
 
     def __init__(self, env: "LiberoEnv", max_speed: float = 1.0, gain: float = 1.0, carry_yaw: float = 0.0,
-                 descent_slant: float = 0.0):
+                 descent_slant: float = 0.0, side_approach: float = 0.0):
         """Descending onto an object and rising with it follow one vertical line, and on mid-height objects
         the two look alike in the camera. Two options tell them apart: ``carry_yaw`` (radians) turns the
         hand about the vertical while it holds the object; ``descent_slant`` (m) comes down on a slant, from
         this far to the side (+y) at the hover height to the object's axis at its top, so that only the lift
-        has the hand above the object. 0 (both) keeps the vertical path and the orientation."""
+        has the hand above the object; ``side_approach`` (m) comes down this far behind the object (-x, the
+        robot's side) and slides in at the grip height, the fingers straddling it along y, so that the hand
+        is never above the object before it holds it. 0 (all) keeps the vertical path and the orientation."""
+        if descent_slant and side_approach:
+            raise ValueError("descent_slant and side_approach are two ways down; choose one")
         self._env = env
         self.carry_yaw, self.descent_slant = float(carry_yaw), float(descent_slant)
+        self.side_approach = float(side_approach)
         raw = env.raw_env.env
         target, container = raw.obj_of_interest[:2]  # libero_object: [object, basket]
         self.target_key, self.basket_key = f"{target}_pos", f"{container}_pos"
@@ -134,6 +141,8 @@ class ScriptedExpert:
         # Fingers close around the middle of short objects (at least 12 mm up, off the table);
         # on tall bottles the hand (~33 mm above the grip site) must stay above the cap.
         self._grasp_rel = lo - z + max(0.5 * height, height - 0.03, 0.012)
+        if self.side_approach:  # the hand slides in over the top: its palm must clear the cap by 1 cm
+            self._grasp_rel = max(self._grasp_rel, self._top - SIDE_GRIP_BELOW_TOP)
         self._basket_floor, self._basket_top = _z_extent(raw, self._basket)
         # Closing starts up to this far above the grip point and the hand keeps descending while the
         # fingers close: a policy that closes a few frames early (the hand hides the object from the
@@ -190,21 +199,15 @@ class ScriptedExpert:
             # Approach with the hand open. A hand that is closed, or closing on nothing, opens on the
             # way: its motion is the approach's, so closed and open hands in the air never disagree.
             xy = float(np.linalg.norm(to_grip[:2]))
-            # With a slant, the way down is a line that reaches the object's axis only at its top.
-            path = grip[:2] + [0.0, self.descent_slant * _ramp(eef[2], top_z + TOP_CLEARANCE, hover_z)]
-            to_path = float(np.linalg.norm(path - eef[:2]))
-            # Funnel: hover height away from the path, descending as the hand reaches it.
-            z = grip[2] + _ramp(to_path, 0.01, 0.04) * (hover_z - grip[2])
-            if xy > CENTRED:
-                # Off centre, the fingers stay above the top: a hand that lands on a cap (grip point below
-                # it, as on mid-height bottles) is pressed there and its sideways correction stalls.
-                z = max(z, top_z + TOP_CLEARANCE)
-            goal = np.array([path[0], path[1], max(z, eef[2] - 0.02) if to_path > 0.03 else z])
+            if self.side_approach:
+                goal, slow = self._side_goal(eef, grip, top_z, hover_z)
+            else:
+                goal, slow = self._top_goal(eef, grip, top_z, hover_z, xy)
             if opening >= OPENING_FULL and xy < 0.012 and -self._close_above < to_grip[2] < 0.008:
                 self.phase = "grasp"
             else:
                 self.phase, gripper = ("approach" if opening >= OPENING_FULL else "recover"), OPEN
-                speed = 0.6 * speed if to_path < 0.03 else speed
+                speed *= slow
         err = goal - eef
         cmd = np.clip(self.gain * err / ACTION_SCALE, -speed, speed)
         cmd[np.abs(err) < 0.002] *= 0.5  # dead-band: settle instead of dithering
@@ -213,3 +216,35 @@ class ScriptedExpert:
             yaw_err = _wrap(self._home_yaw + turned * self.carry_yaw - _yaw(obs["robot0_eef_quat"]))
             rotation[2] = 0.0 if abs(yaw_err) < 0.02 else np.clip(yaw_err / ROTATION_SCALE, -1.0, 1.0)
         return np.concatenate([cmd, rotation, [gripper]]).astype(np.float64)
+
+    def _top_goal(self, eef: np.ndarray, grip: np.ndarray, top_z: float, hover_z: float,
+                  xy: float) -> tuple[np.ndarray, float]:
+        """Down onto the object from above (or on ``descent_slant``'s line), then to the grip point.
+        Returns the goal and the speed factor for an open hand."""
+        # With a slant, the way down is a line that reaches the object's axis only at its top.
+        path = grip[:2] + [0.0, self.descent_slant * _ramp(eef[2], top_z + TOP_CLEARANCE, hover_z)]
+        to_path = float(np.linalg.norm(path - eef[:2]))
+        # Funnel: hover height away from the path, descending as the hand reaches it.
+        z = grip[2] + _ramp(to_path, 0.01, 0.04) * (hover_z - grip[2])
+        if xy > CENTRED:
+            # Off centre, the fingers stay above the top: a hand that lands on a cap (grip point below
+            # it, as on mid-height bottles) is pressed there and its sideways correction stalls.
+            z = max(z, top_z + TOP_CLEARANCE)
+        goal = np.array([path[0], path[1], max(z, eef[2] - 0.02) if to_path > 0.03 else z])
+        return goal, (0.6 if to_path < 0.03 else 1.0)
+
+    def _side_goal(self, eef: np.ndarray, grip: np.ndarray, top_z: float,
+                   hover_z: float) -> tuple[np.ndarray, float]:
+        """Down beside the object (``side_approach`` behind it), then in along x at the grip height."""
+        back = eef[:2] - grip[:2]
+        behind = -back[0]  # how far behind the object's axis the hand is (the robot's side)
+        low = eef[2] < grip[2] + 0.015
+        if low and abs(back[1]) < SLOT_WIDTH and -0.005 < behind < self.side_approach + 0.015:
+            return grip.copy(), 0.5  # in the slot: slide in, the object passing between the fingers
+        start = grip[:2] - [self.side_approach, 0.0]
+        to_start = float(np.linalg.norm(start - eef[:2]))
+        z = grip[2] + _ramp(to_start, 0.01, 0.04) * (hover_z - grip[2])
+        if float(np.linalg.norm(back)) < self.side_approach - 0.02:
+            z = max(z, top_z + TOP_CLEARANCE)  # near the object but not in the slot: stay above it
+        goal = np.array([start[0], start[1], max(z, eef[2] - 0.02) if to_start > 0.03 else z])
+        return goal, (0.6 if to_start < 0.03 else 1.0)

@@ -36,6 +36,9 @@ def register(subparsers) -> None:
     collect.add_argument("--descent-slant", type=float, default=0.0, metavar="METRES",
                          help="the expert comes down on a slant from this far to the side (+y) at the hover height to "
                               "the object's axis at its top, so only the lift has the hand above the object (default 0)")
+    collect.add_argument("--side-approach", type=float, default=0.0, metavar="METRES",
+                         help="the expert comes down this far behind the object (the robot's side) and slides in at the "
+                              "grip height, so the hand is above the object only once it holds it (default 0)")
     collect.add_argument("--max-steps", type=int, default=0, help="steps per attempt (default: the suite's evaluation budget)")
     collect.add_argument("--seed", type=int, default=0, help="base of the placement seeds")
     collect.add_argument("--workers", type=int, default=1, help="processes, each with its own env")
@@ -76,7 +79,8 @@ def _collect(args) -> int:
         raise ValueError(f"the scripted expert handles libero_object only, got --suite {args.suite}")
     config = demos.CollectConfig(suite=args.suite, tasks=parse_task_indices(args.tasks), episodes=args.episodes, max_attempts=args.max_attempts,
                                  noise=args.noise, gripper_noise=args.gripper_noise, policy=args.policy, beta=args.beta,
-                                 carry_yaw=args.carry_yaw, descent_slant=args.descent_slant, max_steps=args.max_steps, seed=args.seed,
+                                 carry_yaw=args.carry_yaw, descent_slant=args.descent_slant,
+                                 side_approach=args.side_approach, max_steps=args.max_steps, seed=args.seed,
                                  workers=args.workers)
     summary = demos.collect(config, args.out)
     print(demos.summary_table(summary, policy_driven=bool(args.policy)))
