@@ -108,6 +108,14 @@ def test_held_object_is_lifted_then_carried_then_released(expert):
     assert expert.phase == "release" and action[6] == E.OPEN
 
 
+def test_an_object_that_slipped_in_the_fingers_is_carried_higher(expert):
+    hand = np.array([OBJ[0], OBJ[1], 0.60])  # 1 cm above the carry height of an object held where planned
+    where_planned = expert.act(_obs(eef=hand, obj=hand - [0, 0, expert._grasp_rel], opening=ON_OBJECT))
+    assert expert.phase == "transport" and where_planned[2] < 0
+    slipped = expert.act(_obs(eef=hand, obj=hand - [0, 0, expert._grasp_rel + 0.03], opening=ON_OBJECT))
+    assert expert.phase == "transport" and slipped[2] > 0  # it hangs 3 cm lower: up, to clear the rim
+
+
 def test_a_dropped_object_in_the_basket_means_retreat(expert):
     action = expert.act(_obs(eef=[BASKET[0], BASKET[1], 0.62], obj=BASKET + [0, 0, 0.03], opening=0.06, finger_speed=0.1))
     assert expert.phase == "retreat" and action[6] == E.OPEN and action[2] > 0

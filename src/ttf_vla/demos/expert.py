@@ -161,6 +161,9 @@ class ScriptedExpert:
         grip = obj + np.array([0.0, 0.0, self._grasp_rel])  # where the grip site should be
         to_grip = grip - eef
         hold = self._grasp_rel - self._bottom  # grip site height above the object's bottom
+        lifted = obj[2] > self._rest_z + 0.01 and np.linalg.norm(obj[:2] - eef[:2]) < 0.05
+        if lifted:  # an object that slipped in the fingers hangs lower: carry and release it by where it is
+            hold = max(hold, float(eef[2] - obj[2] - self._bottom))
         top_z = obj[2] + self._top
         hover_z = top_z + 0.06
         carry_z = self._basket_top + hold + 0.02  # object bottom clear of the basket rim
@@ -169,7 +172,6 @@ class ScriptedExpert:
 
         between = OPENING_EMPTY < opening < OPENING_FULL  # something stops the fingers
         near = np.linalg.norm(to_grip[:2]) < 0.03 and abs(to_grip[2]) < 0.04
-        lifted = obj[2] > self._rest_z + 0.01 and np.linalg.norm(obj[:2] - eef[:2]) < 0.05
         held = between and abs(finger_speed) < FINGERS_STILL and (near or lifted)
         over_basket = np.linalg.norm(obj[:2] - bsk[:2]) < 0.06 and obj[2] + self._bottom < self._basket_top + 0.03
 
