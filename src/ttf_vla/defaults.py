@@ -13,11 +13,11 @@ DEFAULT_NAME = "libero-object-small"
 DEFAULT_CHECKPOINT = Path(__file__).parent / "assets" / DEFAULT_NAME
 DEFAULT_LABEL = (
     f"{DEFAULT_NAME} (the embedded default: a 15M-parameter OpenVLA trained on CPU by behaviour cloning on scripted "
-    "demos and DAgger rollouts; its last run trained on libero_object tasks 2, 3 and 9. In closed loop it solves "
-    "tasks 2 and 9 in 85% of the episodes and not yet task 3: see docs/training.md)"
+    "demos and DAgger rollouts; its last run trained on libero_object tasks 2, 3 and 9. In closed loop, at baseline, "
+    "it solves tasks 2 and 9 in 20 of 20 episodes and task 3 in 14 of 20: see docs/training.md)"
 )
 DEFAULT_TASKS = (2, 3, 9)  # the libero_object tasks it was trained on (train.json)
-DEMO_TASK = 9  # the task `make demo` runs (orange juice; solved in 85% of the episodes, as task 2)
+DEMO_TASK = 9  # the task `make demo` runs (orange juice; solved in 20 of 20 episodes, as task 2)
 DEMO_INIT = 8  # an initial state where the baseline and `libero` both succeed (the 20-episode evaluation, README)
 
 
