@@ -112,15 +112,14 @@ def _driving_policy(path: str, suite: str):
     return _policy_cache[path]
 
 
-def run_attempt(root: str, suite: str, task: int, seed: int, noise: float, max_steps: int,
-                gripper_noise: float = 0.0, policy: str = "", beta: float = 0.0, carry_yaw: float = 0.0,
-                descent_slant: float = 0.0, side_approach: float = 0.0) -> dict:
+def run_attempt(root: str, config: CollectConfig, task: int, seed: int) -> dict:
     """One attempt in this process (the env is kept while the task stays the same).
 
-    The expert drives and only its successes are kept; or, with `policy`, that checkpoint drives and
-    the expert labels every state it reaches, so every rollout is kept (DAgger). Either way the
+    The expert drives and only its successes are kept; or, with `config.policy`, that checkpoint drives
+    and the expert labels every state it reaches, so every rollout is kept (DAgger). Either way the
     executed action carries the `noise` and `gripper_noise` perturbations; the stored one is clean.
     """
+    suite, policy = config.suite, config.policy
     from ..envs.libero import LiberoEnv, max_steps as suite_steps
     from ..envs.preprocess import postprocess_action, preprocess_libero_frame
     from .expert import Perturbation, ScriptedExpert
@@ -134,12 +133,13 @@ def run_attempt(root: str, suite: str, task: int, seed: int, noise: float, max_s
         _env_cache.clear()
         _env_cache[key] = LiberoEnv(suite, task)
     env = _env_cache[key]
-    budget = max_steps or suite_steps(suite)
+    budget = config.max_steps or suite_steps(suite)
     start = time.perf_counter()
-    perturbation = Perturbation(np.random.default_rng(seed), noise, gripper_noise)
+    perturbation = Perturbation(np.random.default_rng(seed), config.noise, config.gripper_noise)
     mixing = np.random.default_rng([seed, 1])
     obs = env.reset_random(seed)
-    expert = ScriptedExpert(env, carry_yaw=np.radians(carry_yaw), descent_slant=descent_slant, side_approach=side_approach)
+    expert = ScriptedExpert(env, carry_yaw=np.radians(config.carry_yaw), descent_slant=config.descent_slant,
+                            side_approach=config.side_approach)
     expert.reset(obs)
     if driver is not None:
         driver.reset()
@@ -149,7 +149,7 @@ def run_attempt(root: str, suite: str, task: int, seed: int, noise: float, max_s
         frames.append(preprocess_libero_frame(frame, center_crop=False))
         action = expert.act(obs)
         actions.append(action)
-        if driver is not None and not mixing.random() < beta:
+        if driver is not None and not mixing.random() < config.beta:
             action = postprocess_action(driver.act(preprocess_libero_frame(frame, center_crop=True), env.instruction, unnorm_key))
         obs, done = env.step(perturbation(action))
         if done:
@@ -235,10 +235,9 @@ def _record(root: Path, done: dict, line: dict, progress: Progress) -> None:
 
 
 def _run(jobs, config: CollectConfig, root: str, threads: int, on_line) -> None:
-    args = lambda job: (root, config.suite, job[0], job[1], config.noise, config.max_steps, config.gripper_noise, config.policy, config.beta, config.carry_yaw, config.descent_slant, config.side_approach)  # noqa: E731
     if config.workers == 1:
-        for job in jobs:
-            on_line(run_attempt(*args(job)))
+        for task, seed in jobs:
+            on_line(run_attempt(root, config, task, seed))
         return
     queue = list(jobs)
     with ProcessPoolExecutor(config.workers, mp_context=get_context("spawn"), initializer=_init_worker, initargs=(threads,)) as pool:
@@ -246,7 +245,7 @@ def _run(jobs, config: CollectConfig, root: str, threads: int, on_line) -> None:
         while queue or running:
             while queue and len(running) < config.workers:
                 job = queue.pop(0)
-                running[pool.submit(run_attempt, *args(job))] = job
+                running[pool.submit(run_attempt, root, config, *job)] = job
             finished, _ = wait(running, return_when=FIRST_COMPLETED)
             for future in finished:
                 running.pop(future)
