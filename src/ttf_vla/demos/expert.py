@@ -225,15 +225,10 @@ class ScriptedExpert:
         Returns the goal and the speed factor for an open hand."""
         # With a slant, the way down is a line that reaches the object's axis only at its top.
         path = grip[:2] + [0.0, self.descent_slant * _ramp(eef[2], top_z + TOP_CLEARANCE, hover_z)]
-        to_path = float(np.linalg.norm(path - eef[:2]))
-        # Funnel: hover height away from the path, descending as the hand reaches it.
-        z = grip[2] + _ramp(to_path, 0.01, 0.04) * (hover_z - grip[2])
-        if xy > CENTRED:
-            # Off centre, the fingers stay above the top: a hand that lands on a cap (grip point below
-            # it, as on mid-height bottles) is pressed there and its sideways correction stalls.
-            z = max(z, top_z + TOP_CLEARANCE)
-        goal = np.array([path[0], path[1], max(z, eef[2] - 0.02) if to_path > 0.03 else z])
-        return goal, (0.6 if to_path < 0.03 else 1.0)
+        # Off centre, the fingers stay above the top: a hand that lands on a cap (grip point below
+        # it, as on mid-height bottles) is pressed there and its sideways correction stalls.
+        floor = top_z + TOP_CLEARANCE if xy > CENTRED else -np.inf
+        return _funnel(eef, path, grip[2], hover_z, floor)
 
     def _side_goal(self, eef: np.ndarray, grip: np.ndarray, top_z: float,
                    hover_z: float) -> tuple[np.ndarray, float]:
@@ -244,9 +239,16 @@ class ScriptedExpert:
         if low and abs(back[1]) < SLOT_WIDTH and -0.005 < behind < self.side_approach + 0.015:
             return grip.copy(), 0.5  # in the slot: slide in, the object passing between the fingers
         start = grip[:2] - [self.side_approach, 0.0]
-        to_start = float(np.linalg.norm(start - eef[:2]))
-        z = grip[2] + _ramp(to_start, 0.01, 0.04) * (hover_z - grip[2])
-        if float(np.linalg.norm(back)) < self.side_approach - 0.02:
-            z = max(z, top_z + TOP_CLEARANCE)  # near the object but not in the slot: stay above it
-        goal = np.array([start[0], start[1], max(z, eef[2] - 0.02) if to_start > 0.03 else z])
-        return goal, (0.6 if to_start < 0.03 else 1.0)
+        # Near the object but not in the slot: stay above it.
+        floor = top_z + TOP_CLEARANCE if float(np.linalg.norm(back)) < self.side_approach - 0.02 else -np.inf
+        return _funnel(eef, start, grip[2], hover_z, floor)
+
+
+def _funnel(eef: np.ndarray, path: np.ndarray, grip_z: float, hover_z: float,
+            floor_z: float) -> tuple[np.ndarray, float]:
+    """The open hand's goal on its way down at ``path`` (x, y): the hover height away from it, descending
+    to ``grip_z`` as the hand reaches it, never below ``floor_z``; and the speed factor (slower near it)."""
+    to_path = float(np.linalg.norm(path - eef[:2]))
+    z = max(grip_z + _ramp(to_path, 0.01, 0.04) * (hover_z - grip_z), floor_z)
+    goal = np.array([path[0], path[1], max(z, eef[2] - 0.02) if to_path > 0.03 else z])
+    return goal, (0.6 if to_path < 0.03 else 1.0)
