@@ -1,4 +1,5 @@
 import pytest
+import timm  # noqa: F401  (first: importing timm/torchvision after a MuJoCo EGL context is up segfaults)
 import torch
 
 

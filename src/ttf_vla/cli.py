@@ -14,6 +14,16 @@ from .placement import add_placement_args, resolve_placement
 
 
 def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.run(args)
+    except (ValueError, FileNotFoundError, TypeError, RuntimeError) as error:
+        print(f"ttf-vla {args.command}: error: {error}", file=sys.stderr)
+        return 2
+
+
+def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="ttf-vla", description="Temporal Token Fusion for VLA policies.")
     commands = parser.add_subparsers(dest="command", required=True)
 
@@ -64,6 +74,8 @@ def main(argv: list[str] | None = None) -> int:
     libero.add_argument("--seed", type=int, default=7)
     libero.add_argument("--video", action="store_true", help="save each episode as a GIF with the recompute mask drawn over it")
     libero.add_argument("--allow-errors", action="store_true", help="exit 0 even when episodes raised")
+    libero.add_argument("--allow-sim-drift", action="store_true",
+                        help="run on a simulator stack that is not the benchmark's (MuJoCo 3.3.2); the report marks every table with it")
     add_placement_args(libero)
     libero.set_defaults(run=_eval_libero)
 
@@ -72,6 +84,11 @@ def main(argv: list[str] | None = None) -> int:
     report.add_argument("--baseline", default="off", help="the setting the others are compared with")
     report.set_defaults(run=_report)
 
+    doctor = commands.add_parser("doctor", help="is the installed simulator stack the LIBERO benchmark's? (exit 1 if not)")
+    doctor.add_argument("--simulate", action="store_true",
+                        help="also render and simulate the reference scenes and compare them with the stored reference (about a minute)")
+    doctor.set_defaults(run=_doctor)
+
     from .serving.commands import register as register_serving
 
     register_serving(commands)
@@ -79,13 +96,7 @@ def main(argv: list[str] | None = None) -> int:
     from .training.commands import register as register_training
 
     register_training(commands)
-
-    args = parser.parse_args(argv)
-    try:
-        return args.run(args)
-    except (ValueError, FileNotFoundError, TypeError, RuntimeError) as error:
-        print(f"ttf-vla {args.command}: error: {error}", file=sys.stderr)
-        return 2
+    return parser
 
 
 def _demo(args) -> int:
@@ -118,6 +129,32 @@ def _demo(args) -> int:
     return 0
 
 
+def _doctor(args) -> int:
+    from .envs.simulator import BENCHMARK_STACK, WHY, FIX, simulator_stack, stack_drift
+
+    stack = simulator_stack()
+    for name, expected in BENCHMARK_STACK.items():
+        found = stack[name]
+        print(f"{name:22s} {found or 'not installed':12s} {'ok' if found == expected else 'DIFFERS: the benchmark has ' + expected}")
+    print(f"{'MUJOCO_GL':22s} {stack['MUJOCO_GL'] or '(unset)'}")
+    drift = stack_drift(stack)
+    if drift:
+        print(f"\nThis is not the LIBERO benchmark's simulator stack. {WHY}.\nTo fix it, {FIX}.")
+    else:
+        print("\nThis is the LIBERO benchmark's simulator stack.")
+    if args.simulate:
+        from .envs.fidelity import compare, measure
+
+        print("\nrendering and simulating the reference scenes...", file=sys.stderr, flush=True)
+        problems = compare(measure())
+        for problem in problems:
+            print(f"- {problem}")
+        print("The reference scenes differ from the benchmark's." if problems else
+              "The reference scenes match the benchmark's: reset frames, the bowl's seating and the open-loop sequence.")
+        drift = drift or problems
+    return 1 if drift else 0
+
+
 def _eval_libero(args) -> int:
     from .evaluation.libero_eval import EvalConfig, evaluate, parse_tasks
 
@@ -145,6 +182,7 @@ def _eval_libero(args) -> int:
         device=str(device),
         video=args.video,
         allow_errors=args.allow_errors,
+        allow_sim_drift=args.allow_sim_drift,
     )
     executor = None
     if args.executor == "ray":

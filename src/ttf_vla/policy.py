@@ -14,6 +14,8 @@ from . import flops
 from .fusion import FusionStats, TemporalFusion, TTFConfig
 from .models.openvla.actions import ActionTokenizer, resolve_unnorm_key, unnormalize
 from .models.openvla.checkpoint import Checkpoint
+from .models.openvla.config import OpenVLAConfig
+from .models.openvla.model import check_setting_fits
 from .models.openvla.reuse import ReuseState
 from .models.openvla.vision import TOWERS
 from .reuse import ImportanceFusion, InferenceSetting, parse_setting, with_default_layer
@@ -55,6 +57,15 @@ class StepRecord:
         }
 
 
+def setting_for(ttf: TTFConfig | InferenceSetting | str | None, config: OpenVLAConfig) -> InferenceSetting:
+    """What `ttf` means on a model of `config`: a label that leaves out the attention layer or VLA-Cache's
+    reuse layers gets the checkpoint's own (models not 32 layers deep state them). A clear error if the
+    setting does not fit the model; needs only the config, so evaluations check settings up front."""
+    setting = parse_setting(with_default_layer(ttf, config.ttf_attention_layer, config.vla_cache_reuse_layers))
+    check_setting_fits(config, setting)
+    return setting
+
+
 class OpenVLAPolicy:
     """OpenVLA with optional TTF, VLA-Cache, or both, or ttf-kqv. Several policies can share one loaded
     checkpoint (same weights); each keeps its own episode state.
@@ -68,8 +79,7 @@ class OpenVLAPolicy:
     ):
         self.checkpoint = checkpoint
         self.model = checkpoint.model
-        # A label without a layer reads the checkpoint's own (models not 32 layers deep state one).
-        self.setting = parse_setting(with_default_layer(ttf, self.model.config.ttf_attention_layer))
+        self.setting = setting_for(ttf, self.model.config)
         s = self.setting
         if s.ttf is None:
             self.fusion = None
@@ -77,9 +87,6 @@ class OpenVLAPolicy:
             self.fusion = ImportanceFusion(s.ttf, s.vla_cache, keep_history=keep_history)
         else:
             self.fusion = TemporalFusion(s.ttf, keep_history=keep_history)
-        if self.fusion is not None:
-            self.model.check_fusion(self.fusion)
-        self.model.check_setting(s)
         self.reuse = ReuseState(s) if s.reuses_kv else None
         self.profile = False  # True: phase times wait for the GPU at phase boundaries (costs syncs)
         self.actions = ActionTokenizer(self.model.config.n_action_bins, vocab_base=self.model.config.pad_token_id)

@@ -131,3 +131,12 @@ def test_a_killed_worker_loses_no_episode_and_writes_none_twice(tiny_checkpoint_
     assert sorted(keys) == sorted((s.init_state, s.setting) for s in specs) and len(set(keys)) == len(keys)
     assert all(l["error"] is None for l in lines)
     assert killed[0] not in {l["worker"] for l in lines[1:]}  # the killed worker finished nothing more
+
+
+def test_a_setting_that_does_not_fit_the_checkpoint_fails_before_the_first_episode(tmp_path):
+    from ttf_vla.models.openvla import make_checkpoint
+
+    shallow = make_checkpoint(tmp_path / "shallow", size="libero-small")  # 3 layers, states no layers of its own
+    with pytest.raises(ValueError, match="--ttf vla-cache: VLA-Cache .* 3 layers"):
+        evaluate(config(shallow, tmp_path / "out", settings=["off,vla-cache"]))
+    assert not (tmp_path / "out" / "episodes.jsonl").exists()

@@ -238,3 +238,27 @@ def test_write_report_without_matplotlib_keeps_the_tables(tmp_path, monkeypatch)
 def test_write_report_needs_the_episode_log(tmp_path):
     with pytest.raises(FileNotFoundError, match="episodes.jsonl"):
         write_report(tmp_path)
+
+
+def test_episodes_off_the_benchmarks_simulator_mark_every_table():
+    from ttf_vla.envs.simulator import BENCHMARK_STACK
+
+    pinned = {**BENCHMARK_STACK, "MUJOCO_GL": "egl"}
+    clean = [episode(s, init_state=i, simulator=pinned) for i in range(3) for s in ("off", "libero")]
+    summary = summarize(clean)
+    assert summary["simulator"] == {"stacks": [pinned], "drift": []}
+    assert "drift" not in format_markdown(summary).lower()
+
+    drifted = [episode(s, init_state=i, simulator={**pinned, "mujoco": "3.17.0"}) for i in range(3) for s in ("off", "libero")]
+    summary = summarize(drifted)
+    assert summary["simulator"]["drift"] == ["mujoco 3.17.0 (benchmark: 3.3.2)"]
+    text = format_markdown(summary)
+    tables = text.count("| setting |")
+    assert tables >= 2 and text.count("**Simulator drift: mujoco 3.17.0 (benchmark: 3.3.2).**") == tables
+    # Before every table, not only once at the top.
+    lines = text.splitlines()
+    for i, line in enumerate(lines):
+        if line.startswith("| setting |"):
+            assert lines[i - 2].startswith("**Simulator drift")
+    # Episodes from before stacks were recorded are marked too: nobody can vouch for their simulator.
+    assert summarize([episode()])["simulator"]["drift"] == ["simulator stack not recorded"]

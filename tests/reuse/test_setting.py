@@ -129,3 +129,29 @@ def test_a_checkpoint_layer_fills_in_labels_that_leave_it_out():
     assert with_default_layer("off", 1) == "off"
     assert parse_setting(with_default_layer("ttf-kqv:towers=1", 1)).ttf.attention_layer == 1
     assert parse_setting(with_default_layer("vla-cache+ttf", 1)).vla_cache.attention_layer == 1
+
+
+def test_a_checkpoints_reuse_layers_fill_in_vla_cache_labels_that_leave_them_out():
+    from ttf_vla.reuse import with_default_layer
+
+    assert with_default_layer("vla-cache", 1, (1,)) == "vla-cache:attention_layer=1,reuse_layers=1"
+    assert parse_setting(with_default_layer("vla-cache+ttf:rate=0.5", 1, (1, 2))).vla_cache.reuse_layers == (1, 2)
+    assert with_default_layer("vla-cache:layers=2", 1, (1,)) == "vla-cache:layers=2,attention_layer=1"  # stated: kept
+    assert with_default_layer("libero", 1, (1,)) == "libero:attention_layer=1"  # no VLA-Cache: no reuse layers
+    assert with_default_layer("vla-cache", None, None) == "vla-cache"
+
+
+def test_settings_are_checked_against_the_model_config_alone(tiny_checkpoint):
+    from ttf_vla.policy import setting_for
+
+    import dataclasses
+
+    config = tiny_checkpoint.model.config
+    shallow = config.replace(text=dataclasses.replace(config.text, num_hidden_layers=3), ttf_attention_layer=1)
+    with pytest.raises(ValueError, match="VLA-Cache reuse_layers has layer 6 but this decoder has 3 layers.*ttf_vla_reuse_layers"):
+        setting_for("vla-cache", shallow)
+    stated = shallow.replace(vla_cache_reuse_layers=(1,))
+    assert setting_for("vla-cache", stated).vla_cache.reuse_layers == (1,)
+    assert setting_for("libero", stated).ttf.attention_layer == 1
+    with pytest.raises(ValueError, match="attention_layer=5 but this decoder has 3 layers"):
+        setting_for("libero:layer=5", stated)

@@ -18,6 +18,7 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
+from ..envs.simulator import simulator_stack
 from ..models.openvla import Checkpoint, load_checkpoint
 from ..policy import OpenVLAPolicy
 
@@ -117,7 +118,7 @@ def run_episode(spec: EpisodeSpec, context: WorkerContext) -> dict:
     from ..envs.preprocess import postprocess_action, preprocess_libero_frame
 
     start = time.perf_counter()
-    result: dict[str, Any] = {**spec.to_dict(), "success": False, "steps": 0, "error": None}
+    result: dict[str, Any] = {**spec.to_dict(), "success": False, "steps": 0, "error": None, "simulator": simulator_stack()}
     policy_ms = env_ms = 0.0
     frames: list[np.ndarray] = []
     policy = None

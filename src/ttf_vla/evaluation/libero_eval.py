@@ -5,8 +5,10 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from ..envs.simulator import check_simulator, describe_stack
 from ..fusion import parse_ttf_list
 from ..models.openvla import inspect_checkpoint
+from ..policy import setting_for
 from .episode import SEED, EpisodeSpec, ModelSource
 from .progress import Progress
 from .store import ResultsStore, episode_key
@@ -32,6 +34,7 @@ class EvalConfig:
     device: str = "cpu"
     video: bool = False
     allow_errors: bool = False
+    allow_sim_drift: bool = False  # run on a simulator stack that is not the benchmark's (the report marks it)
     extra: dict = field(default_factory=dict)
 
 
@@ -61,6 +64,11 @@ def plan(config: EvalConfig) -> list[EpisodeSpec]:
     if config.first_init < 0:
         raise ValueError(f"first_init must be >= 0, got {config.first_init}")
     model_config = inspect_checkpoint(config.checkpoint)
+    for label in settings:  # a setting that cannot run on this model fails here, not in every episode
+        try:
+            setting_for(label, model_config)
+        except ValueError as error:
+            raise ValueError(f"--ttf {label}: {error}") from None
     known = libero.list_suites()
     specs = []
     for suite in config.suites:
@@ -87,8 +95,9 @@ def plan(config: EvalConfig) -> list[EpisodeSpec]:
     return specs
 
 
-def protocol(config: EvalConfig) -> dict:
+def protocol(config: EvalConfig, simulator: dict | None = None) -> dict:
     return {
+        "simulator": simulator,
         "checkpoint": str(Path(config.checkpoint).resolve()),
         "dtype": config.dtype,
         "max_steps": config.max_steps,
@@ -108,9 +117,10 @@ def evaluate(config: EvalConfig, executor=None) -> ResultsStore:
     """Run every planned episode not already in `out/episodes.jsonl`; return the store."""
     from .local import run_local
 
+    simulator = check_simulator(config.allow_sim_drift)  # before anything else: every figure depends on it
     specs = plan(config)
     store = ResultsStore(config.out)
-    store.check_protocol(protocol(config))
+    store.check_protocol(protocol(config, simulator))
     done = store.done()
     pending = [s for s in specs if s.key not in done]
     planned = {s.key for s in specs}
@@ -126,6 +136,10 @@ def evaluate(config: EvalConfig, executor=None) -> ResultsStore:
     progress.render("starting" if pending else "nothing left to run")
 
     def on_result(line: dict) -> None:
+        if line.get("simulator") != simulator and not line.get("error"):
+            # A worker elsewhere (a Ray node) on another stack: its episode is not this run's benchmark.
+            line.update(success=False, error=f"SimulatorDrift: the worker ran {describe_stack(line.get('simulator'))}, "
+                        f"not this run's {describe_stack(simulator)}")
         store.append(line)
         label = f"{line['suite']} t{line['task']} i{line['init_state']} {line['setting']}"
         describe = getattr(executor, "describe", None)  # e.g. the Ray executor's "actors 2/2 alive"

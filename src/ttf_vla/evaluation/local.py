@@ -9,6 +9,7 @@ from concurrent.futures.process import BrokenProcessPool
 from multiprocessing import get_context
 from typing import Callable, Iterable
 
+from ..envs.simulator import simulator_stack
 from .episode import EpisodeSpec, ModelSource, WorkerContext, run_episode
 from .workers import die_with_parent
 
@@ -101,6 +102,7 @@ def _run_pool(specs: list[EpisodeSpec], workers: int, on_result, initargs) -> tu
 def _died(spec: EpisodeSpec, attempts: int) -> dict:
     return {
         **spec.to_dict(),
+        "simulator": simulator_stack(),
         "success": False,
         "steps": 0,
         "error": f"WorkerDied: the worker process died {attempts} times while running this episode",

@@ -314,6 +314,7 @@ def summarize(episodes: Sequence[Episode], baseline: str = "off", confidence: fl
     ]
     return {
         "episodes": len(episodes),
+        "simulator": _simulator(episodes),
         "errors": len(errors),
         "error_episodes": errors,
         "settings": settings,
@@ -335,6 +336,15 @@ def summarize(episodes: Sequence[Episode], baseline: str = "off", confidence: fl
             "pairs": "same (suite, task, init_state), both episodes without error",
         },
     }
+
+
+def _simulator(episodes: Sequence[Episode]) -> dict:
+    """The simulator stacks the episodes ran on and how they drift from the benchmark's (envs.simulator)."""
+    from ..envs.simulator import stack_drift
+
+    stacks = {json.dumps(e.get("simulator"), sort_keys=True) for e in episodes}
+    drift = sorted({phrase for stack in stacks for phrase in stack_drift(json.loads(stack))})
+    return {"stacks": [json.loads(stack) for stack in sorted(stacks)], "drift": drift}
 
 
 # ---------------------------------------------------------------------------------------------- markdown
@@ -377,6 +387,13 @@ def format_markdown(summary: dict) -> str:
     lines = ["# TTF evaluation", ""]
     if not settings:
         return "\n".join([*lines, "No finished episodes.", ""])
+    drift = summary.get("simulator", {}).get("drift", [])
+    mark = [f"**Simulator drift: {'; '.join(drift)}.** Not the LIBERO benchmark's simulator: these figures do not "
+            "compare with published ones (docs/simulator.md).", ""] if drift else []
+
+    def table(header: Sequence[str], rows: Iterable[Sequence[str]]) -> list[str]:
+        return [*mark, *_table(header, rows)]
+
     lines += [
         f"{summary['episodes']} episodes; settings: {', '.join(f'`{s}`' for s in settings)}; "
         f"suites: {', '.join(suites)}.",
@@ -441,7 +458,7 @@ def format_markdown(summary: dict) -> str:
                     _p(c["p_value"]),
                 ]
         rows.append(row)
-    lines += _table(header, rows)
+    lines += table(header, rows)
     lines.append("")
     notes = [
         "Success % = successes / (episodes - errors). Fusion % = reused / total visual-token slots over all "
@@ -477,7 +494,7 @@ def format_markdown(summary: dict) -> str:
                     _p(c["p_value"]),
                 ])
         lines += ["## Paired comparison per suite", ""]
-        lines += _table(
+        lines += table(
             ["setting", "suite", "pairs", f"`{baseline}` %", "setting %", "Δ pp [95% CI]", "+/-", "p"], per_rows
         )
         lines.append("")
@@ -496,7 +513,7 @@ def format_markdown(summary: dict) -> str:
             policy = t["policy_ms_per_step"]
             row.append("-" if policy is None else f"{policy / base_policy:.3f}")
         timing_rows.append(row)
-    lines += _table(timing_header, timing_rows)
+    lines += table(timing_header, timing_rows)
     lines += ["", "Per step = summed over the scored episodes, divided by their policy steps.", ""]
 
     sweep = summary.get("keyframe_sweep")
@@ -518,7 +535,7 @@ def format_markdown(summary: dict) -> str:
                 row.append("-" if entry is None else _pct(entry[2]))
             sweep_rows.append(row)
         lines += ["## Keyframe sweep", ""]
-        lines += _table(header, sweep_rows)
+        lines += table(header, sweep_rows)
         lines.append("")
     return "\n".join(lines)
 
@@ -539,6 +556,10 @@ def _figure_class():
             f"drawing the report figures needs matplotlib, which is not installed: {MATPLOTLIB_HINT}"
         ) from exc
     return Figure
+
+
+def _drift_title(summary: dict) -> str:
+    return "\nSIMULATOR DRIFT: " + "; ".join(summary["simulator"]["drift"]) if summary.get("simulator", {}).get("drift") else ""
 
 
 def _plot_summary(summary: dict, path: Path) -> None:
@@ -581,7 +602,7 @@ def _plot_summary(summary: dict, path: Path) -> None:
     success_axes.set_xticks(range(len(groups)), names)
     success_axes.set_ylabel("success %")
     success_axes.set_ylim(0, 105)
-    success_axes.set_title("Success rate (95% Wilson interval)")
+    success_axes.set_title("Success rate (95% Wilson interval)" + _drift_title(summary))
     figure.legend(loc="outside lower center", ncols=min(len(settings), 4), fontsize="small")
     if fused:
         fusion_width = 0.8 / len(fused)
@@ -627,7 +648,7 @@ def _plot_sweep(summary: dict, path: Path) -> None:
     handles = success_axes.get_legend_handles_labels()
     more = fusion_axes.get_legend_handles_labels()
     success_axes.legend(handles[0] + more[0], handles[1] + more[1], fontsize="small", loc="lower left")
-    success_axes.set_title("Keyframe sweep")
+    success_axes.set_title("Keyframe sweep" + _drift_title(summary))
     figure.savefig(path, dpi=120)
 
 

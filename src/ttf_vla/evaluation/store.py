@@ -45,7 +45,10 @@ class ResultsStore:
             log.write(message.rstrip() + "\n")
 
     def check_protocol(self, run: dict) -> None:
-        """Record the run's protocol, or refuse to resume a run whose protocol differs."""
+        """Record the run's protocol, or refuse to resume a run whose protocol differs or whose episodes
+        ran on another simulator stack (`run["simulator"]`; see `envs.simulator`)."""
+        if "simulator" in run:
+            self.check_simulator(run["simulator"])
         file = self.dir / RUN_FILE
         if file.is_file():
             previous = json.loads(file.read_text())
@@ -56,6 +59,18 @@ class ResultsStore:
                     f"{self.dir} holds episodes of a run with a different protocol ({details}); use another --out"
                 )
         file.write_text(json.dumps(run, indent=2, sort_keys=True))
+
+    def check_simulator(self, stack: dict | None) -> None:
+        """Refuse to add episodes of `stack` to episodes of another stack (or of an unrecorded one)."""
+        from ..envs.simulator import describe_stack
+
+        others = {json.dumps(line.get("simulator"), sort_keys=True) for line in self.lines} - {json.dumps(stack, sort_keys=True)}
+        if others:
+            found = "; ".join(describe_stack(json.loads(o)) for o in sorted(others))
+            raise ValueError(
+                f"{self.dir} holds episodes simulated on another stack ({found}); this run is on {describe_stack(stack)}. "
+                "One run directory holds one simulator stack, or its paired comparisons would mix simulators: use another --out"
+            )
 
     def close(self) -> None:
         if self._file is not None:

@@ -252,21 +252,28 @@ def parse_setting(spec: str | TTFConfig | InferenceSetting | None) -> InferenceS
     return InferenceSetting(ttf=ttf, vla_cache=vla, label=label)
 
 
-def with_default_layer(spec, layer: int | None):
-    """`spec` reading attention at decoder `layer` unless it names a layer itself.
+def with_default_layer(spec, layer: int | None, reuse_layers: tuple[int, ...] | None = None):
+    """`spec` reading attention at decoder `layer` unless it names a layer itself, and for VLA-Cache
+    settings dropping tokens at `reuse_layers` unless it names those.
 
-    The presets' layer 15 is the 7B model's (of 32); a checkpoint of another depth states its own
-    (`OpenVLAConfig.ttf_attention_layer`), and labels that leave the layer out get that one.
-    Non-string specs (configs the caller built) and `off` are returned unchanged.
+    The presets' layer 15 and VLA-Cache's layers 2/6/9/11 are the 7B model's (of 32); a checkpoint of
+    another depth states its own (`OpenVLAConfig.ttf_attention_layer`, `.vla_cache_reuse_layers`), and
+    labels that leave them out get those. Non-string specs (configs the caller built) and `off` are
+    returned unchanged.
     """
-    if layer is None or not isinstance(spec, str) or spec.strip() == OFF:
+    if not isinstance(spec, str) or spec.strip() == OFF:
         return spec
     label = spec.strip()
     overrides = label.partition(":")[2]
     keys = {ALIASES.get(k, _VLA_ALIASES.get(k, k)) for k, _ in _split_overrides(overrides, label)}
-    if "attention_layer" in keys:
+    added = []
+    if layer is not None and "attention_layer" not in keys:
+        added.append(f"attention_layer={layer}")
+    if reuse_layers is not None and "reuse_layers" not in keys and label.partition(":")[0].strip() in (VLA_CACHE, VLA_CACHE_TTF):
+        added.append("reuse_layers=" + "/".join(map(str, reuse_layers)))
+    if not added:
         return spec
-    return f"{label}{',' if overrides.strip() else ':'}attention_layer={layer}"
+    return f"{label}{',' if overrides.strip() else ':'}{','.join(added)}"
 
 
 def _split_overrides(overrides: str, label: str) -> list[tuple[str, str]]:

@@ -28,6 +28,7 @@ HF_LLAMA_DEFAULTS = dict(
 # decoder layer that TTF settings read on a model whose depth is not the 7B model's 32 layers.
 TOWER_OVERRIDES_KEY = "ttf_vla_timm_overrides"
 ATTENTION_LAYER_KEY = "ttf_vla_attention_layer"
+REUSE_LAYERS_KEY = "ttf_vla_reuse_layers"
 
 
 @dataclass
@@ -43,6 +44,8 @@ class OpenVLAConfig:
     norm_stats: dict = field(default_factory=dict)
     # Where TTF reads attention when a setting does not say (None: the presets' layer 15, the 7B model's).
     ttf_attention_layer: int | None = None
+    # Where VLA-Cache drops reusable tokens when a setting does not say (None: its layers 2/6/9/11 of 32).
+    vla_cache_reuse_layers: tuple[int, ...] | None = None
 
     def __post_init__(self) -> None:
         if len(self.timm_model_ids) != 2:
@@ -56,6 +59,12 @@ class OpenVLAConfig:
         layer = self.ttf_attention_layer
         if layer is not None and not 0 <= layer < self.text.num_hidden_layers:
             raise ValueError(f"{ATTENTION_LAYER_KEY}={layer} is not a layer of this {self.text.num_hidden_layers}-layer decoder")
+        layers = self.vla_cache_reuse_layers
+        if layers is not None:
+            self.vla_cache_reuse_layers = layers = tuple(int(v) for v in layers)
+            if not layers or any(not 0 <= v < self.text.num_hidden_layers for v in layers) or list(layers) != sorted(set(layers)):
+                raise ValueError(f"{REUSE_LAYERS_KEY}={list(layers)} is not an increasing list of layers of this "
+                                 f"{self.text.num_hidden_layers}-layer decoder")
 
     @property
     def num_patches(self) -> int:
@@ -80,6 +89,7 @@ class OpenVLAConfig:
             pad_token_id=int(d.get("pad_token_id", 32000)),
             norm_stats=d.get("norm_stats") or {},
             ttf_attention_layer=d.get(ATTENTION_LAYER_KEY),
+            vla_cache_reuse_layers=d.get(REUSE_LAYERS_KEY),
         )
 
     def to_hf_dict(self) -> dict:
@@ -105,6 +115,8 @@ class OpenVLAConfig:
             d[TOWER_OVERRIDES_KEY] = [dict(o) for o in self.tower_overrides]
         if self.ttf_attention_layer is not None:
             d[ATTENTION_LAYER_KEY] = self.ttf_attention_layer
+        if self.vla_cache_reuse_layers is not None:
+            d[REUSE_LAYERS_KEY] = list(self.vla_cache_reuse_layers)
         return d
 
     def replace(self, **changes) -> "OpenVLAConfig":

@@ -36,6 +36,35 @@ class StepOutput:
     reuse: "ReuseStep | None" = None  # what VLA-Cache / ttf-kqv reused (None without reuse)
 
 
+def check_ttf_fits(config: OpenVLAConfig, ttf) -> None:
+    """A clear error when a TTF config cannot apply to a model of `config`."""
+    layers, patches = config.text.num_hidden_layers, config.num_patches
+    if ttf.uses_attention and ttf.attention_layer >= layers:
+        raise ValueError(f"TTF attention_layer={ttf.attention_layer} but this decoder has {layers} layers (0..{layers - 1})")
+    if ttf.num_patches != patches:
+        raise ValueError(f"TTF num_patches={ttf.num_patches} but this model has {patches} patches")
+
+
+def check_setting_fits(config: OpenVLAConfig, setting: "InferenceSetting") -> None:
+    """A clear error when a setting's TTF or VLA-Cache part cannot apply to a model of `config` (checked
+    from the config alone, so an evaluation can check every setting before its first episode)."""
+    if setting.ttf is not None:
+        check_ttf_fits(config, setting.ttf)
+    v = setting.vla_cache
+    if v is None:
+        return
+    layers = config.text.num_hidden_layers
+    for name, layer in [("attention_layer", v.attention_layer)] + [("reuse_layers", l) for l in v.reuse_layers]:
+        if layer >= layers:
+            raise ValueError(f"VLA-Cache {name} has layer {layer} but this decoder has {layers} layers (0..{layers - 1}); "
+                             f"name layers that fit (e.g. vla-cache:layers=1/2) or use a checkpoint that states its own "
+                             f"(config.json ttf_vla_reuse_layers)")
+    if v.num_patches != config.num_patches:
+        raise ValueError(f"VLA-Cache num_patches={v.num_patches} but this model has {config.num_patches} patches")
+    if config.image_size % v.patch_size:
+        raise ValueError(f"VLA-Cache patch_size={v.patch_size} does not tile the {config.image_size}-pixel image")
+
+
 class OpenVLA(nn.Module):
     def __init__(self, config: OpenVLAConfig):
         super().__init__()
@@ -54,26 +83,11 @@ class OpenVLA(nn.Module):
 
     def check_fusion(self, fusion: TemporalFusion) -> None:
         """Fail early when a TTF config cannot apply to this architecture."""
-        c = fusion.config
-        layers = self.config.text.num_hidden_layers
-        if c.uses_attention and c.attention_layer >= layers:
-            raise ValueError(f"TTF attention_layer={c.attention_layer} but this decoder has {layers} layers (0..{layers - 1})")
-        if c.num_patches != self.num_patches:
-            raise ValueError(f"TTF num_patches={c.num_patches} but this model has {self.num_patches} patches")
+        check_ttf_fits(self.config, fusion.config)
 
     def check_setting(self, setting: "InferenceSetting") -> None:
-        """Fail early when VLA-Cache's layers or patch grid do not fit this architecture."""
-        v = setting.vla_cache
-        if v is None:
-            return
-        layers = self.config.text.num_hidden_layers
-        for name, layer in [("attention_layer", v.attention_layer)] + [("reuse_layers", l) for l in v.reuse_layers]:
-            if layer >= layers:
-                raise ValueError(f"VLA-Cache {name} has layer {layer} but this decoder has {layers} layers (0..{layers - 1})")
-        if v.num_patches != self.num_patches:
-            raise ValueError(f"VLA-Cache num_patches={v.num_patches} but this model has {self.num_patches} patches")
-        if self.config.image_size % v.patch_size:
-            raise ValueError(f"VLA-Cache patch_size={v.patch_size} does not tile the {self.config.image_size}-pixel image")
+        """Fail early when a setting's TTF or VLA-Cache layers or patch grid do not fit this architecture."""
+        check_setting_fits(self.config, setting)
 
     @torch.inference_mode()
     def step(
