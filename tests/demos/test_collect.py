@@ -35,6 +35,13 @@ def test_expert_episode_is_kept_and_a_rerun_adds_nothing(tmp_path):
     assert 50 < len(episode.actions) < 280
     assert np.all(np.abs(episode.actions) <= 1) and np.all(episode.actions[:, 3:6] == 0)
     assert set(np.unique(episode.actions[:, 6])) == {-1.0, 1.0} and episode.actions[0, 6] == -1.0  # open, then grasp
+    # The wrist view and the proprio of every frame (OpenVLA-OFT's inputs): the hand moves, the fingers close.
+    assert episode.wrist_frames.shape == episode.frames.shape and episode.wrist_frames.std() > 5
+    assert not np.array_equal(episode.wrist_frames[0], episode.frames[0])
+    assert episode.proprio.shape == (len(episode.actions), 8) and episode.proprio.dtype == np.float32
+    travel = np.linalg.norm(episode.proprio[-1, :3] - episode.proprio[0, :3])
+    assert travel > 0.1 and episode.proprio[0, 6] - episode.proprio[0, 7] > 0.07  # moved 10+ cm; fingers open at first
+    assert np.allclose(np.linalg.norm(episode.proprio[:, 3:6], axis=1), np.pi, atol=0.2)  # pointing down: ~180 degrees
     C.collect(config, tmp_path)  # resumed: the task already has its episode
     assert len(read_attempts(tmp_path)) == 1
     with pytest.raises(ValueError, match="noise"):

@@ -32,6 +32,34 @@ def test_episode_round_trip(tmp_path):
     assert (back.instruction, back.task, back.seed) == (episode.instruction, 0, 3)
 
 
+def test_wrist_frames_and_proprio_round_trip_and_can_be_left_unread(tmp_path):
+    episode = _episode()
+    rng = np.random.default_rng(9)
+    episode.wrist_frames = rng.integers(0, 256, episode.frames.shape, dtype=np.uint8)
+    episode.proprio = rng.normal(size=(4, 8)).astype(np.float32)
+    path = write_episode(tmp_path, episode)
+    back = read_episode(path)
+    assert np.array_equal(back.wrist_frames, episode.wrist_frames) and np.array_equal(back.proprio, episode.proprio)
+    assert read_episode(path, wrist=False).wrist_frames is None
+    assert read_episode(write_episode(tmp_path / "old", _episode())).proprio is None  # a format-1 episode still reads
+    np.savez(tmp_path / "bad.npz", frames=episode.frames, actions=episode.actions, instruction=np.array("a"), task=np.array(0),
+             seed=np.array(0), wrist_frames=episode.wrist_frames[:2], proprio=episode.proprio)
+    with pytest.raises(ValueError, match="wrist_frames must be"):
+        read_episode(tmp_path / "bad.npz")
+    np.savez(tmp_path / "bad2.npz", frames=episode.frames, actions=episode.actions, instruction=np.array("a"), task=np.array(0),
+             seed=np.array(0), proprio=episode.proprio[:, :7])
+    with pytest.raises(ValueError, match=r"proprio must be \[T, 8\]"):
+        read_episode(tmp_path / "bad2.npz")
+
+
+def test_collect_refuses_to_extend_a_folder_of_another_format(tmp_path):
+    from ttf_vla.demos.collect import CollectConfig, collect
+
+    (tmp_path / MANIFEST_FILE).write_text(json.dumps({"format": 1, "suite": "libero_object", "tasks": [0]}))
+    with pytest.raises(ValueError, match="format 1 .*format 2"):
+        collect(CollectConfig(tasks=(0,), episodes=1), tmp_path)
+
+
 def test_bad_episode_files_are_named(tmp_path):
     np.savez(tmp_path / "x.npz", frames=np.zeros((2, 8, 8, 3), np.uint8))
     with pytest.raises(ValueError, match="missing actions"):

@@ -68,6 +68,16 @@ def test_suite_without_init_states_fails_clearly():
         L.init_states("libero_object_env", 0)
 
 
+def test_proprio_is_position_axis_angle_and_fingers():
+    half = np.sqrt(0.5)
+    assert np.allclose(L.quat_to_axis_angle([0, 0, half, half]), [0, 0, np.pi / 2])  # (x, y, z, w): 90 degrees about z
+    assert np.array_equal(L.quat_to_axis_angle([0, 0, 0, 1]), np.zeros(3))
+    assert np.allclose(L.quat_to_axis_angle([1, 0, 0, 0]), [np.pi, 0, 0])
+    obs = {"robot0_eef_pos": [0.1, 0.2, 0.3], "robot0_eef_quat": [0, 0, half, half], "robot0_gripper_qpos": [0.04, -0.04]}
+    state = L.proprio(obs)
+    assert state.dtype == np.float32 and np.allclose(state, [0.1, 0.2, 0.3, 0, 0, np.pi / 2, 0.04, -0.04])
+
+
 @pytest.mark.slow
 def test_env_reset_step_and_quiet_stdout(capfd):
     t0 = time.perf_counter()

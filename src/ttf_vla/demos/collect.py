@@ -77,7 +77,8 @@ class CollectConfig:
         return {"format": FORMAT, "suite": self.suite, "tasks": list(self.tasks), "noise": self.noise,
                 "gripper_noise": self.gripper_noise, "policy": self.policy, "beta": self.beta, "seed": self.seed,
                 "carry_yaw": self.carry_yaw, "descent_slant": self.descent_slant, "side_approach": self.side_approach,
-                "frames": "rotated 180, JPEG q95 round trip, Lanczos-3 to 224 (no centre crop)",
+                "frames": "rotated 180, JPEG q95 round trip, Lanczos-3 to 224 (no centre crop); wrist_frames the same",
+                "proprio": "eef position (3), eef orientation as axis-angle (3), finger joints (2)",
                 "actions": "expert's clean 7-D LIBERO action (OSC_POSE deltas; gripper -1 open, +1 close)"}
 
 
@@ -120,7 +121,7 @@ def run_attempt(root: str, config: CollectConfig, task: int, seed: int) -> dict:
     executed action carries the `noise` and `gripper_noise` perturbations; the stored one is clean.
     """
     suite, policy = config.suite, config.policy
-    from ..envs.libero import LiberoEnv, max_steps as suite_steps
+    from ..envs.libero import LiberoEnv, max_steps as suite_steps, proprio
     from ..envs.preprocess import postprocess_action, preprocess_libero_frame
     from .expert import Perturbation, ScriptedExpert
 
@@ -131,7 +132,7 @@ def run_attempt(root: str, config: CollectConfig, task: int, seed: int) -> dict:
         for env in _env_cache.values():
             env.close()
         _env_cache.clear()
-        _env_cache[key] = LiberoEnv(suite, task)
+        _env_cache[key] = LiberoEnv(suite, task, wrist=True)  # the wrist view is stored for OpenVLA-OFT
     env = _env_cache[key]
     budget = config.max_steps or suite_steps(suite)
     start = time.perf_counter()
@@ -143,10 +144,12 @@ def run_attempt(root: str, config: CollectConfig, task: int, seed: int) -> dict:
     expert.reset(obs)
     if driver is not None:
         driver.reset()
-    frames, actions, done = [], [], False
+    frames, wrist_frames, states, actions, done = [], [], [], [], False
     for _ in range(budget):
         frame = env.frame(obs)
         frames.append(preprocess_libero_frame(frame, center_crop=False))
+        wrist_frames.append(preprocess_libero_frame(env.wrist_frame(obs), center_crop=False))
+        states.append(proprio(obs))
         action = expert.act(obs)
         actions.append(action)
         if driver is not None and not mixing.random() < config.beta:
@@ -158,7 +161,8 @@ def run_attempt(root: str, config: CollectConfig, task: int, seed: int) -> dict:
     line = {"task": task, "seed": seed, "success": bool(done), "steps": len(actions), "kept": kept,
             "instruction": env.instruction, "seconds": round(time.perf_counter() - start, 2)}
     if kept:
-        write_episode(root, Episode(np.stack(frames), np.stack(actions).astype(np.float32), env.instruction, task, seed))
+        write_episode(root, Episode(np.stack(frames), np.stack(actions).astype(np.float32), env.instruction, task, seed,
+                                    wrist_frames=np.stack(wrist_frames), proprio=np.stack(states)))
     return line
 
 
@@ -177,6 +181,9 @@ def collect(config: CollectConfig, out: str | Path, stream=None) -> dict[int, di
     manifest = root / MANIFEST_FILE
     if manifest.is_file():
         old, wanted = json.loads(manifest.read_text()), config.manifest()
+        if old.get("format") != FORMAT:
+            raise ValueError(f"{root} holds demos of format {old.get('format')} (this version writes format {FORMAT}, "
+                             "with wrist frames and proprio); collect into another --out")
         fields = CollectConfig.__dataclass_fields__
         # Every recorded setting but the task list (which a rerun may extend) must match.
         for field in (f for f in wanted if f in fields and f != "tasks"):

@@ -3,7 +3,9 @@
     DIR/demos.json          what the set is (suite, frame view, action convention)
     DIR/attempts.jsonl      every attempt, kept or not, written as it ends (a restart skips these)
     DIR/episodes/*.npz      frames [T, 224, 224, 3] uint8 (the policy's view before the centre crop),
-                            actions [T, 7] float32 (LIBERO convention: gripper -1 open, +1 close)
+                            actions [T, 7] float32 (LIBERO convention: gripper -1 open, +1 close),
+                            and from format 2 on wrist_frames [T, 224, 224, 3] uint8 (the wrist camera, the
+                            same preprocessing) and proprio [T, 8] float32 (eef position, axis-angle, fingers)
 """
 
 from __future__ import annotations
@@ -19,7 +21,8 @@ import numpy as np
 MANIFEST_FILE = "demos.json"
 ATTEMPTS_FILE = "attempts.jsonl"
 EPISODES_DIR = "episodes"
-FORMAT = 1
+FORMAT = 2  # 2: wrist frames and proprio in every episode
+PROPRIO_DIM = 8
 
 
 @dataclass
@@ -29,6 +32,8 @@ class Episode:
     instruction: str
     task: int
     seed: int
+    wrist_frames: np.ndarray | None = None  # [T, H, W, 3] uint8; None in format-1 folders
+    proprio: np.ndarray | None = None  # [T, 8] float32; None in format-1 folders
 
 
 def episode_file(root: str | Path, task: int, seed: int) -> Path:
@@ -40,6 +45,11 @@ def write_episode(root: str | Path, episode: Episode) -> Path:
     path = episode_file(root, episode.task, episode.seed)
     path.parent.mkdir(parents=True, exist_ok=True)
     partial = path.with_name(f"{path.stem}.partial-{os.getpid()}.npz")
+    extra = {}
+    if episode.wrist_frames is not None:
+        extra["wrist_frames"] = np.ascontiguousarray(episode.wrist_frames, dtype=np.uint8)
+    if episode.proprio is not None:
+        extra["proprio"] = np.asarray(episode.proprio, dtype=np.float32)
     np.savez_compressed(
         partial,
         frames=np.ascontiguousarray(episode.frames, dtype=np.uint8),
@@ -47,21 +57,31 @@ def write_episode(root: str | Path, episode: Episode) -> Path:
         instruction=np.array(episode.instruction),
         task=np.array(episode.task),
         seed=np.array(episode.seed),
+        **extra,
     )
     partial.replace(path)
     return path
 
 
-def read_episode(path: str | Path) -> Episode:
+def read_episode(path: str | Path, wrist: bool = True) -> Episode:
+    """One stored episode; `wrist=False` leaves the wrist frames unread (they double the memory)."""
     with np.load(path) as data:
         missing = {"frames", "actions", "instruction", "task", "seed"} - set(data.files)
         if missing:
             raise ValueError(f"{path} is not a demo episode: missing {', '.join(sorted(missing))}")
-        episode = Episode(data["frames"], data["actions"], str(data["instruction"]), int(data["task"]), int(data["seed"]))
+        episode = Episode(data["frames"], data["actions"], str(data["instruction"]), int(data["task"]), int(data["seed"]),
+                          wrist_frames=data["wrist_frames"] if wrist and "wrist_frames" in data.files else None,
+                          proprio=data["proprio"] if "proprio" in data.files else None)
+    steps = episode.frames.shape[0]
     if episode.frames.ndim != 4 or episode.frames.shape[-1] != 3 or episode.frames.dtype != np.uint8:
         raise ValueError(f"{path}: frames must be [T, H, W, 3] uint8, got {episode.frames.shape} {episode.frames.dtype}")
-    if episode.actions.shape != (episode.frames.shape[0], 7):
-        raise ValueError(f"{path}: actions must be [T, 7] for {episode.frames.shape[0]} frames, got {episode.actions.shape}")
+    if episode.actions.shape != (steps, 7):
+        raise ValueError(f"{path}: actions must be [T, 7] for {steps} frames, got {episode.actions.shape}")
+    if episode.wrist_frames is not None and (episode.wrist_frames.shape != episode.frames.shape or episode.wrist_frames.dtype != np.uint8):
+        raise ValueError(f"{path}: wrist_frames must be {list(episode.frames.shape)} uint8 like frames, got "
+                         f"{list(episode.wrist_frames.shape)} {episode.wrist_frames.dtype}")
+    if episode.proprio is not None and episode.proprio.shape != (steps, PROPRIO_DIM):
+        raise ValueError(f"{path}: proprio must be [T, {PROPRIO_DIM}] for {steps} frames, got {episode.proprio.shape}")
     return episode
 
 

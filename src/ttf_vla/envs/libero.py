@@ -46,6 +46,9 @@ __all__ = [
     "suite_tasks",
     "init_states",
     "unnorm_key_for_suite",
+    "proprio",
+    "quat_to_axis_angle",
+    "WRIST_CAMERA",
 ]
 
 MAX_STEPS: dict[str, int] = {
@@ -252,14 +255,37 @@ def suite_tasks(suite: str) -> list[TaskInfo]:
 # --------------------------------------------------------------------------- environment
 
 
+WRIST_CAMERA = "robot0_eye_in_hand"
+"""LIBERO's wrist camera (OpenVLA-OFT's second image)."""
+
+
+def proprio(obs: dict[str, Any]) -> np.ndarray:
+    """The 8-D proprioceptive state OpenVLA-OFT reads: end-effector position (3), its orientation as an
+    axis-angle vector (3) and the two finger joints (2), float32."""
+    return np.concatenate(
+        [np.asarray(obs["robot0_eef_pos"], np.float64), quat_to_axis_angle(obs["robot0_eef_quat"]),
+         np.asarray(obs["robot0_gripper_qpos"], np.float64)]
+    ).astype(np.float32)
+
+
+def quat_to_axis_angle(quat_xyzw) -> np.ndarray:
+    """An (x, y, z, w) unit quaternion as an axis-angle vector (axis times angle in radians), as robosuite's."""
+    q = np.asarray(quat_xyzw, dtype=np.float64)
+    w = float(np.clip(q[3], -1.0, 1.0))
+    sine = np.sqrt(1.0 - w * w)
+    if np.isclose(sine, 0.0):
+        return np.zeros(3)
+    return q[:3] * 2.0 * np.arccos(w) / sine
+
+
 class LiberoEnv:
     """One LIBERO task rendered off-screen, with OpenVLA's reset protocol.
 
     Only ``camera`` is rendered (the policy reads the ``agentview`` image alone), at
-    ``resolution`` x ``resolution``.
+    ``resolution`` x ``resolution``; ``wrist=True`` renders the wrist camera too (`wrist_frame`).
     """
 
-    def __init__(self, suite: str, task_index: int, resolution: int = 256, camera: str = "agentview"):
+    def __init__(self, suite: str, task_index: int, resolution: int = 256, camera: str = "agentview", wrist: bool = False):
         name = suite.lower()
         task_index = _check_task_index(name, task_index)
         if isinstance(resolution, bool) or not isinstance(resolution, (int, np.integer)) or resolution < 1:
@@ -268,6 +294,7 @@ class LiberoEnv:
         self.task_index = task_index
         self.resolution = int(resolution)
         self.camera = str(camera)
+        self.wrist = bool(wrist)
         self._states = _load_states(name, task_index)
         task = _suite(name).get_task(task_index)
         self.task_name: str = task.name
@@ -283,7 +310,7 @@ class LiberoEnv:
                 bddl_file_name=self.bddl_file,
                 camera_heights=self.resolution,
                 camera_widths=self.resolution,
-                camera_names=[self.camera],
+                camera_names=[self.camera, WRIST_CAMERA] if self.wrist else [self.camera],
             )
             env.seed(0)
         self._env = env
@@ -357,12 +384,18 @@ class LiberoEnv:
             obs, _reward, done, _info = self._env.step(action)
         return obs, bool(done)
 
-    def frame(self, obs: dict[str, Any]) -> np.ndarray:
+    def frame(self, obs: dict[str, Any], camera: str | None = None) -> np.ndarray:
         """The camera image of ``obs`` as rendered (HxWx3 uint8, upside down: rotate before use)."""
-        key = f"{self.camera}_image"
+        key = f"{camera or self.camera}_image"
         if key not in obs:
             raise KeyError(f"observation has no {key!r}; keys: {sorted(obs)}")
         return np.asarray(obs[key])
+
+    def wrist_frame(self, obs: dict[str, Any]) -> np.ndarray:
+        """The wrist camera's image (an env built with ``wrist=True``), as rendered."""
+        if not self.wrist:
+            raise RuntimeError("this LiberoEnv renders no wrist camera; build it with wrist=True")
+        return self.frame(obs, WRIST_CAMERA)
 
     # ----------------------------------------------------------------- lifetime
     def close(self) -> None:
@@ -381,5 +414,5 @@ class LiberoEnv:
         state = "closed" if self._env is None else "open"
         return (
             f"LiberoEnv(suite={self.suite!r}, task_index={self.task_index}, "
-            f"resolution={self.resolution}, camera={self.camera!r}, {state})"
+            f"resolution={self.resolution}, camera={self.camera!r}, wrist={self.wrist}, {state})"
         )

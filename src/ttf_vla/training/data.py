@@ -75,7 +75,7 @@ def load_demos(roots: str | Path | list, unnorm_key: str, tasks: Iterable[int] |
     frames, actions, prompts, episode_ids, instructions = [], [], [], [], []
     digest = hashlib.sha256()
     for i, path in enumerate(paths):
-        episode = read_episode(path)
+        episode = read_episode(path, wrist=False)  # training reads the third-person view alone
         digest.update(f"{path.name}:{path.stat().st_size};".encode())
         if episode.instruction not in instructions:
             instructions.append(episode.instruction)
