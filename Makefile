@@ -7,7 +7,10 @@ BIN := $(VENV)/bin
 TORCH ?= torch==2.14.1 torchvision==0.29.1
 PIP := $(BIN)/python -m pip install --quiet --disable-pip-version-check
 
-.PHONY: demo test bench clean
+# Where `make embedded-model` keeps its demos, runs and evaluation (rerun the target to resume).
+WORK ?= /work/data/embedded
+
+.PHONY: demo test bench embedded-model clean
 
 demo: $(VENV)/.core
 	$(BIN)/ttf-vla demo
@@ -17,6 +20,11 @@ test: $(VENV)/.dev
 
 bench: $(VENV)/.core
 	$(BIN)/python benchmarks/step_time.py
+
+# Rebuild the embedded model from nothing (docs/training.md: about 6 h on 2 CPU cores, resumable), then
+# `$(BIN)/ttf-vla recipe --work $(WORK) --ship` puts it into the package.
+embedded-model: $(VENV)/.core
+	$(BIN)/ttf-vla recipe --work $(WORK)
 
 $(VENV)/.torch:
 	$(PYTHON) -m venv $(VENV)

@@ -115,3 +115,39 @@ def test_a_run_saved_before_a_setting_existed_still_resumes(fake_demos, tmp_path
     del state["config"]["init"]  # as written before --init was added
     torch.save(state, path)
     assert Trainer(fake_demos, tmp_path / "run", TrainConfig(**{**CONFIG.__dict__, "steps": 6})).step == 4
+
+
+def test_photometric_augmentation_is_on_by_default_and_recorded(fake_demos, tmp_path):
+    info = train(fake_demos, tmp_path / "run", CONFIG)
+    assert {k: info["config"][k] for k in ("brightness", "contrast", "saturation", "hue")} == \
+        {"brightness": 0.2, "contrast": 0.2, "saturation": 0.2, "hue": 0.05}
+    trainer = Trainer(fake_demos, tmp_path / "other", CONFIG)
+    frames = trainer.data.frames[:4]
+    augmented, plain = trainer.pixels(frames, augment=True), trainer.pixels(frames, augment=False)
+    unjittered = Trainer(fake_demos, tmp_path / "plain", TrainConfig(**{**CONFIG.__dict__, "brightness": 0.0, "contrast": 0.0,
+                                                                         "saturation": 0.0, "hue": 0.0}))
+    assert not torch.equal(augmented, plain)
+    assert torch.equal(unjittered.pixels(frames, augment=False), plain)  # evaluation's view is never jittered
+
+
+def test_a_run_from_before_the_jitter_resumes_only_without_it(fake_demos, tmp_path):
+    train(fake_demos, tmp_path / "run", TrainConfig(**{**CONFIG.__dict__, "steps": 2}))
+    state_path = tmp_path / "run" / "train_state.pt"
+    state = torch.load(state_path, weights_only=False)
+    for name in ("brightness", "contrast", "saturation", "hue"):
+        del state["config"][name]  # what a run saved before these fields existed holds
+    torch.save(state, state_path)
+    with pytest.raises(ValueError, match="brightness: 0.0 -> 0.2"):
+        Trainer(fake_demos, tmp_path / "run", CONFIG)
+    off = TrainConfig(**{**CONFIG.__dict__, "brightness": 0.0, "contrast": 0.0, "saturation": 0.0, "hue": 0.0})
+    assert Trainer(fake_demos, tmp_path / "run", off).step == 2
+
+
+def test_trained_checkpoints_state_their_ttf_and_vla_cache_layers(fake_demos, tmp_path):
+    from ttf_vla.models.openvla import inspect_checkpoint
+    from ttf_vla.training.trainer import scaled_reuse_layers
+
+    assert scaled_reuse_layers(32) == (2, 6, 9, 11) and scaled_reuse_layers(12) == (1, 2, 3, 4) and scaled_reuse_layers(3) == (1,)
+    train(fake_demos, tmp_path / "run", CONFIG)
+    config = inspect_checkpoint(tmp_path / "run" / CHECKPOINT_DIR)
+    assert config.ttf_attention_layer == 16 and config.vla_cache_reuse_layers == (2, 6, 9, 11)

@@ -62,6 +62,10 @@ def register(subparsers) -> None:
     train.add_argument("--out", required=True, help="run folder: train_state.pt, train_log.jsonl, checkpoint/")
     helps = {"tasks": "comma-separated task indices to train on (default: every task in the --demos folders)",
              "init": "a checkpoint folder of the same --size to start from (fine-tuning; default: random weights)",
+             "brightness": "photometric jitter as OpenVLA's fine-tuning: max added brightness delta (default 0.2; 0 = off)",
+             "contrast": "contrast factor in [1 - c, 1 + c] (default 0.2; 0 = off)",
+             "saturation": "saturation factor in [1 - s, 1 + s] (default 0.2; 0 = off)",
+             "hue": "max hue shift in turns of the hue circle (default 0.05; 0 = off)",
              "precision": "fp32 (default) or bf16: bfloat16 autocast for the forward pass, weights and AdamW stay fp32 "
                           "(1.4x samples/s on a CPU with avx512_bf16)"}
     for field in dataclasses.fields(TrainConfig):
@@ -70,6 +74,21 @@ def register(subparsers) -> None:
                            help=helps.get(field.name, f"(default {getattr(defaults, field.name)})"))
     train.add_argument("--max-minutes", type=float, default=None, help="save and stop after this long (resume with the same command)")
     train.set_defaults(run=_train)
+
+    from .recipe import DEFAULT_WORK, stage_names
+
+    recipe = subparsers.add_parser(
+        "recipe",
+        help="rebuild the embedded model from nothing: demos, training, DAgger rounds, evaluation (resumable)",
+        description="Runs every command of the embedded model's recipe in order; rerun it to resume. "
+        "Example: ttf-vla recipe --work /work/data/embedded, then ttf-vla recipe --work /work/data/embedded --ship.",
+    )
+    recipe.add_argument("--work", default=DEFAULT_WORK, help=f"folder for the demos, runs and evaluation (default {DEFAULT_WORK})")
+    recipe.add_argument("--until", default=None, choices=stage_names(), help="stop after this stage")
+    recipe.add_argument("--list", action="store_true", help="print the commands and their expected wall time, run nothing")
+    recipe.add_argument("--ship", action="store_true",
+                        help="run nothing; copy the finished model into the package's embedded checkpoint folder")
+    recipe.set_defaults(run=_recipe)
 
 
 def _collect(args) -> int:
@@ -106,4 +125,21 @@ def _train(args) -> int:
     folders = [d for d in args.demos.split(",") if d.strip()]
     info = train(folders, args.out, config, max_minutes=args.max_minutes)
     print(json.dumps({k: info[k] for k in ("step", "train_seconds", "parameters", "data")}, indent=2))
+    return 0
+
+
+def _recipe(args) -> int:
+    from ..defaults import DEFAULT_CHECKPOINT
+    from .recipe import EMBEDDED, run_recipe, ship
+
+    if args.list:
+        for stage in EMBEDDED:
+            print(f"# {stage.name}: {stage.what} (about {stage.minutes:.0f} min)\nttf-vla {' '.join(stage.argv(args.work))}")
+        print(f"# total: about {sum(s.minutes for s in EMBEDDED) / 60:.1f} h on a 2-core CPU")
+        return 0
+    if args.ship:
+        path = ship(args.work, DEFAULT_CHECKPOINT)
+        print(f"shipped {path}; regenerate the regression frames with .venv/bin/python tests/data/make_heldout_demo_frames.py")
+        return 0
+    run_recipe(args.work, until=args.until)
     return 0

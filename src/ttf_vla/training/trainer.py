@@ -27,6 +27,8 @@ from ..models.openvla.processor import ImageProcessor
 from ..models.openvla.tiny import SIZES, build_model, small_config
 from ..models.openvla.tokenizer import PromptTokenizer
 from ..demos.store import parse_task_indices
+from ..reuse import VLACacheConfig
+from .augment import OPENVLA, Photometric, photometric
 from .data import load_demos
 from .objective import action_logits, batch_sequences, crops, soft_token_loss
 
@@ -52,6 +54,11 @@ class TrainConfig:
     grad_clip: float = 1.0
     label_sigma: float = 1.0  # action bins; 0 = one-hot targets
     crop_scale: float = 0.9  # random crops of this area; evaluation takes the centre one
+    # Photometric jitter of OpenVLA's fine-tuning (training.augment), applied after the crop; 0 turns one off.
+    brightness: float = OPENVLA.brightness
+    contrast: float = OPENVLA.contrast
+    saturation: float = OPENVLA.saturation
+    hue: float = OPENVLA.hue
     seed: int = 0
     save_every: int = 250
     log_every: int = 25
@@ -73,6 +80,11 @@ class TrainConfig:
         if self.precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
         self.task_list()  # validates
+        self.photometric  # validates
+
+    @property
+    def photometric(self) -> Photometric:
+        return Photometric(self.brightness, self.contrast, self.saturation, self.hue)
 
     def task_list(self) -> tuple[int, ...] | None:
         """The tasks to train on, or None for all."""
@@ -92,6 +104,15 @@ class TrainConfig:
 
 # What may differ when a run is resumed: anything else would silently train another model.
 RESUMABLE_FIELDS = {"steps", "save_every", "log_every", "threads", "precision"}
+# What a run saved before a field existed did; other new fields did what their default does.
+BEFORE_FIELD = {"brightness": 0.0, "contrast": 0.0, "saturation": 0.0, "hue": 0.0}
+
+
+def scaled_reuse_layers(depth: int) -> tuple[int, ...]:
+    """VLA-Cache's layers 2/6/9/11 of 32 at the same relative depths of a `depth`-layer decoder; layer 0
+    always recomputes, as layers 0-1 do in the 7B model (3 layers: (1,); 12 layers: (1, 2, 3, 4))."""
+    base = VLACacheConfig().reuse_layers
+    return tuple(sorted({min(depth - 1, max(1, round(layer * depth / 32))) for layer in base}))
 
 
 class Trainer:
@@ -110,8 +131,11 @@ class Trainer:
         self.train_index = torch.nonzero(~is_val).squeeze(1)
         self.val_index = torch.nonzero(is_val).squeeze(1)
         base = small_config(config.size)
-        # TTF reads the 7B model's layer 15 of 32, a middle layer; this model states its own middle one.
-        model_config = base.replace(norm_stats=self.data.norm_stats, ttf_attention_layer=base.text.num_hidden_layers // 2)
+        # TTF reads the 7B model's layer 15 of 32, a middle layer, and VLA-Cache drops tokens at its layers
+        # 2/6/9/11: this model states its own, at the same relative depths.
+        depth = base.text.num_hidden_layers
+        model_config = base.replace(norm_stats=self.data.norm_stats, ttf_attention_layer=depth // 2,
+                                    vla_cache_reuse_layers=scaled_reuse_layers(depth))
         self.model = build_model(model_config, seed=config.seed).train()
         if config.init:
             self._load_init(config.init)
@@ -144,11 +168,11 @@ class Trainer:
             return
         state = torch.load(path, map_location="cpu", weights_only=False)
         old = state["config"]
-        defaults = dataclasses.asdict(TrainConfig())  # fields added since the run started keep their defaults
+        defaults = {**dataclasses.asdict(TrainConfig()), **BEFORE_FIELD}  # for fields added since the run started
         changed = {k for k, v in dataclasses.asdict(self.config).items() if old.get(k, defaults[k]) != v} - RESUMABLE_FIELDS
         if changed:
             raise ValueError(
-                f"{self.out} holds a run with different settings ({', '.join(f'{k}: {old.get(k)!r} -> {getattr(self.config, k)!r}' for k in sorted(changed))}); "
+                f"{self.out} holds a run with different settings ({', '.join(f'{k}: {old.get(k, defaults[k])!r} -> {getattr(self.config, k)!r}' for k in sorted(changed))}); "
                 f"resume with the same settings or use another --out"
             )
         if state["data_digest"] != self.data.digest:
@@ -191,7 +215,10 @@ class Trainer:
     # ----------------------------------------------------------------- batches
     def pixels(self, frames: torch.Tensor, augment: bool) -> torch.Tensor:
         rgb = frames.permute(0, 3, 1, 2).float() / 255.0
-        return self.processor.normalize(crops(rgb, self.config.crop_scale, self.generator, centre=not augment))
+        rgb = crops(rgb, self.config.crop_scale, self.generator, centre=not augment)
+        if augment and self.config.photometric.enabled:
+            rgb = photometric(rgb, self.config.photometric, self.generator)
+        return self.processor.normalize(rgb)
 
     def loss_on(self, index: torch.Tensor, augment: bool) -> tuple[torch.Tensor, torch.Tensor]:
         targets = self.data.action_tokens[index]

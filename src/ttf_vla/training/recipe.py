@@ -1,0 +1,114 @@
+"""The embedded model's recipe: every command that rebuilds it from nothing, in order, resumable.
+
+Each stage is one `ttf-vla` command line, run as a subprocess exactly as a user would type it. Every
+command resumes where it stopped (demo collection skips finished attempts, training reloads its state,
+evaluation skips finished episodes), so rerunning the recipe after a kill, or on another day, picks up
+where it was. `{work}` in a command is the work folder; nothing is written outside it until `ship`.
+
+    make embedded-model                       # = ttf-vla recipe --work /work/data/embedded
+    ttf-vla recipe --work DIR --list          # the commands, with their expected wall time here
+    ttf-vla recipe --work DIR --ship          # then copy the result into the package (assets/)
+
+The DAgger rollouts depend on the checkpoint that drives them, so a rebuild gives a close model, not the
+same bits. Minutes are measured on this project's 2-core CPU machine (docs/training.md).
+"""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TextIO
+
+DEFAULT_WORK = "/work/data/embedded"
+TASKS = "1,2,3,5,9"  # the libero_object targets that stand in front of the arm (docs/training.md)
+EXPERT = ["--suite", "libero_object", "--side-approach", "0.06", "--workers", "2"]
+TRAIN = ["--precision", "bf16", "--tasks", TASKS]
+
+
+@dataclass(frozen=True)
+class Stage:
+    name: str
+    args: tuple[str, ...]  # `ttf-vla` arguments; `{work}` is the work folder
+    minutes: float  # expected wall time on the 2-core machine
+    what: str
+
+    def argv(self, work: str | Path) -> list[str]:
+        return [a.replace("{work}", str(work)) for a in self.args]
+
+
+def _dagger(round_: int, driver: str, beta: float, noise: float, seed: int, demos: str, minutes: tuple[float, float]) -> list[Stage]:
+    """One DAgger round: `driver` runs the robot (the expert's action executed on a share `beta` of the
+    steps), the expert labels every state reached; then a fine-tune on everything so far."""
+    folder = f"{{work}}/dagger{round_}"
+    return [
+        Stage(f"dagger{round_}", ("demos", "collect", *EXPERT, "--tasks", TASKS, "--episodes", "10", "--policy",
+                                  f"{{work}}/{driver}/checkpoint", "--beta", str(beta), "--noise", str(noise),
+                                  "--max-steps", "200", "--seed", str(seed), "--out", folder),
+              minutes[0], f"rollouts of {driver}, labelled by the expert"),
+        Stage(f"run{round_ + 1}", ("train", "--demos", f"{demos},{folder}", "--out", f"{{work}}/run{round_ + 1}",
+                                   "--init", f"{{work}}/{driver}/checkpoint", "--steps", "800", "--lr", "2e-4",
+                                   "--warmup", "30", "--save-every", "400", *TRAIN),
+              minutes[1], f"fine-tune {driver} on the demos and rollouts so far"),
+    ]
+
+
+EMBEDDED: tuple[Stage, ...] = (
+    Stage("demos", ("demos", "collect", *EXPERT, "--tasks", TASKS, "--episodes", "40", "--noise", "0.1",
+                    "--gripper-noise", "0.01", "--out", "{work}/demos"),
+          45, "40 expert demonstrations per task, with DART and gripper-burst noise"),
+    Stage("run1", ("train", "--demos", "{work}/demos", "--out", "{work}/run1", "--steps", "5000", "--save-every", "500",
+                   *TRAIN),
+          90, "behaviour cloning from random weights, with OpenVLA's crop and photometric augmentation"),
+    *_dagger(1, "run1", 0.3, 0.05, 5000, "{work}/demos", (10, 15)),
+    *_dagger(2, "run2", 0.0, 0.03, 6000, "{work}/demos,{work}/dagger1", (12, 15)),
+    Stage("eval", ("eval", "libero", "--checkpoint", "{work}/run3/checkpoint", "--tasks", TASKS,
+                   "--ttf", "off,libero,pixel-only,attention-only", "--trials", "20", "--workers", "2",
+                   "--out", "{work}/eval"),
+          120, "the README's closed-loop table: 20 initial states per task, four settings, paired"),
+)
+FINAL_RUN = "run3"
+
+
+def stage_names(stages=EMBEDDED) -> list[str]:
+    return [s.name for s in stages]
+
+
+def run_recipe(work: str | Path, stages=EMBEDDED, until: str | None = None, stream: TextIO | None = None) -> None:
+    """Run the stages in order (each resumes itself) up to and including `until`."""
+    stream = stream or sys.stderr
+    names = stage_names(stages)
+    if until is not None and until not in names:
+        raise ValueError(f"unknown stage {until!r}; the recipe's stages: {', '.join(names)}")
+    Path(work).mkdir(parents=True, exist_ok=True)
+    for stage in stages:
+        argv = stage.argv(work)
+        print(f"\n== stage {stage.name}: {stage.what} (about {stage.minutes:.0f} min here)\n   ttf-vla {' '.join(argv)}",
+              file=stream, flush=True)
+        start = time.monotonic()
+        code = subprocess.call([sys.executable, "-m", "ttf_vla.cli", *argv])
+        if code != 0:
+            raise RuntimeError(f"stage {stage.name} failed (exit {code}); fix the cause and rerun the recipe to resume")
+        print(f"== stage {stage.name} done in {(time.monotonic() - start) / 60:.1f} min", file=stream, flush=True)
+        if stage.name == until:
+            return
+
+
+def ship(work: str | Path, assets: str | Path, run: str = FINAL_RUN) -> Path:
+    """Copy the final run's checkpoint, train.json and train_log.jsonl into `assets` (replacing it)."""
+    source = Path(work) / run
+    checkpoint = source / "checkpoint"
+    if not (checkpoint / "config.json").is_file() or not (source / "train.json").is_file():
+        raise FileNotFoundError(f"{source} holds no finished run (checkpoint/config.json, train.json); run the recipe first")
+    assets = Path(assets)
+    partial = assets.with_name(assets.name + ".partial")
+    shutil.rmtree(partial, ignore_errors=True)
+    shutil.copytree(checkpoint, partial)
+    for name in ("train.json", "train_log.jsonl"):
+        shutil.copy2(source / name, partial / name)
+    shutil.rmtree(assets, ignore_errors=True)
+    partial.replace(assets)
+    return assets

@@ -1,0 +1,71 @@
+"""The embedded model's recipe: its commands are valid `ttf-vla` command lines that chain, and it runs and resumes."""
+
+import json
+import sys
+
+import pytest
+
+from ttf_vla.cli import build_parser
+from ttf_vla.training import recipe
+from ttf_vla.training.recipe import EMBEDDED, FINAL_RUN, Stage, run_recipe, ship
+
+
+def test_every_stage_is_a_command_line_the_cli_accepts():
+    parser = build_parser()
+    for stage in EMBEDDED:
+        args = parser.parse_args(stage.argv("/w"))
+        assert callable(args.run), stage.name
+    assert len({s.name for s in EMBEDDED}) == len(EMBEDDED)
+
+
+def test_stages_read_only_what_earlier_stages_wrote():
+    written = set()
+    parser = build_parser()
+    for stage in EMBEDDED:
+        args = parser.parse_args(stage.argv("/w"))
+        reads = [getattr(args, "init", ""), getattr(args, "policy", ""), getattr(args, "checkpoint", "") or ""]
+        reads += (getattr(args, "demos", "") or "").split(",")
+        for path in filter(None, reads):
+            assert path.removesuffix("/checkpoint") in written, f"stage {stage.name} reads {path} before any stage writes it"
+        written.add(args.out)
+    assert f"/w/{FINAL_RUN}" in written
+    final_eval = parser.parse_args(EMBEDDED[-1].argv("/w"))
+    assert final_eval.checkpoint == f"/w/{FINAL_RUN}/checkpoint" and final_eval.trials == 20
+
+
+def test_the_recipe_runs_its_commands_in_order_stops_and_names_a_failing_stage(tmp_path, capsys):
+    stages = (
+        Stage("first", ("make-tiny-checkpoint", "{work}/first"), 0.1, "a checkpoint"),
+        Stage("broken", ("report", "{work}/nothing-here"), 0.1, "fails: no episodes"),
+    )
+    run_recipe(tmp_path, stages, until="first")
+    assert (tmp_path / "first" / "config.json").is_file()
+    with pytest.raises(RuntimeError, match="stage broken failed"):
+        run_recipe(tmp_path, stages)
+    with pytest.raises(ValueError, match="unknown stage 'nope'.*first, broken"):
+        run_recipe(tmp_path, stages, until="nope")
+    assert "== stage first" in capsys.readouterr().err
+
+
+def test_ship_copies_the_final_run_into_the_assets_folder(tmp_path, tiny_checkpoint_dir):
+    import shutil
+
+    run = tmp_path / "work" / FINAL_RUN
+    shutil.copytree(tiny_checkpoint_dir, run / "checkpoint")
+    (run / "train.json").write_text(json.dumps({"step": 1}))
+    (run / "train_log.jsonl").write_text("{}\n")
+    assets = tmp_path / "assets" / "model"
+    assets.mkdir(parents=True)
+    (assets / "stale.txt").write_text("from the model before")
+    ship(tmp_path / "work", assets)
+    assert (assets / "config.json").is_file() and (assets / "train.json").is_file() and not (assets / "stale.txt").exists()
+    with pytest.raises(FileNotFoundError, match="no finished run"):
+        ship(tmp_path / "empty", assets)
+
+
+def test_the_recipe_is_listed_with_its_wall_time(capsys):
+    from ttf_vla.cli import main
+
+    assert main(["recipe", "--work", "/w", "--list"]) == 0
+    out = capsys.readouterr().out
+    assert out.count("\nttf-vla ") + out.startswith("ttf-vla ") == len(EMBEDDED) and "total: about" in out
