@@ -13,14 +13,8 @@ def test_config_is_checked():
         C.CollectConfig(episodes=0)
     with pytest.raises(ValueError, match="noise"):
         C.CollectConfig(noise=-1)
-    with pytest.raises(ValueError, match="carry_yaw"):
-        C.CollectConfig(carry_yaw=120)
-    with pytest.raises(ValueError, match="descent_slant"):
-        C.CollectConfig(descent_slant=-0.01)
     with pytest.raises(ValueError, match="side_approach"):
         C.CollectConfig(side_approach=0.2)
-    with pytest.raises(ValueError, match="set one"):
-        C.CollectConfig(descent_slant=0.05, side_approach=0.06)
     assert C.CollectConfig(episodes=7).attempt_cap == 14
 
 
@@ -46,8 +40,8 @@ def test_expert_episode_is_kept_and_a_rerun_adds_nothing(tmp_path):
     assert len(read_attempts(tmp_path)) == 1
     with pytest.raises(ValueError, match="noise"):
         C.collect(C.CollectConfig(tasks=(0,), episodes=1, noise=0.3), tmp_path)
-    with pytest.raises(ValueError, match="carry_yaw"):
-        C.collect(C.CollectConfig(tasks=(0,), episodes=1, noise=0.1, carry_yaw=45), tmp_path)
+    with pytest.raises(ValueError, match="side_approach"):
+        C.collect(C.CollectConfig(tasks=(0,), episodes=1, noise=0.1, side_approach=0.06), tmp_path)
 
     env = C._env_cache[("libero_object", 0)]
 
@@ -57,16 +51,6 @@ def test_expert_episode_is_kept_and_a_rerun_adds_nothing(tmp_path):
     first, again, other = (layout(env.reset_random(s)) for s in (11, 11, 12))
     np.testing.assert_array_equal(first, again)
     assert not np.allclose(first, other)
-
-
-@pytest.mark.slow
-def test_carry_yaw_turns_the_held_object_and_settles(tmp_path):
-    summary = C.collect(C.CollectConfig(tasks=(0,), episodes=1, noise=0.0, carry_yaw=45), tmp_path)
-    assert summary[0]["kept"] == 1
-    turn = read_episode(kept_episodes(tmp_path)[0]).actions[:, 5]
-    assert turn.max() > 0.5 and np.all(turn >= -0.1)  # turns one way while it holds the object
-    # and converges: a wrong sign would keep the command saturated for the whole carry
-    assert 3 < np.count_nonzero(turn) < 40
 
 
 @pytest.mark.slow

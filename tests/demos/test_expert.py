@@ -142,58 +142,6 @@ def test_perturbation_noises_translation_and_inverts_gripper_in_bursts():
     assert 0.05 < flipped.mean() < 0.6 and runs.min() >= 5
 
 
-DOWN = np.array([np.sqrt(0.5), np.sqrt(0.5), 0.0, 0.0])  # xyzw: OSC's default hand, pointing down
-
-
-def _turned(quat, angle):
-    """``quat`` (xyzw) turned by ``angle`` about the world's vertical."""
-    x, y, z, w = quat
-    c, s = np.cos(angle / 2), np.sin(angle / 2)  # (0, 0, s, c) * quat
-    return np.array([c * x - s * y, c * y + s * x, c * z + s * w, c * w - s * z])
-
-
-def test_yaw_reads_the_heading_of_a_hand_pointing_down():
-    assert E._yaw(DOWN) == pytest.approx(np.pi / 2)
-    assert E._yaw(_turned(DOWN, 0.3)) == pytest.approx(np.pi / 2 + 0.3)
-    assert E._wrap(1.5 * np.pi) == pytest.approx(-0.5 * np.pi)
-
-
-def test_carry_yaw_turns_the_hand_while_it_holds_the_object_and_back_when_it_does_not(expert):
-    env = expert._env
-    yawing = E.ScriptedExpert(env, carry_yaw=np.radians(45))
-    with_quat = lambda quat, **kw: {**_obs(**kw), "robot0_eef_quat": quat}  # noqa: E731
-    yawing.reset(with_quat(DOWN, eef=[0.0, 0.0, 0.9]))
-    assert np.all(expert.act(_obs(eef=[0.3, 0.3, 0.8]))[3:6] == 0)  # carry_yaw 0: the orientation is held
-    approach = yawing.act(with_quat(DOWN, eef=[0.3, 0.3, 0.8]))
-    assert yawing.phase == "approach" and np.all(approach[3:6] == 0)
-    at_table = yawing.act(with_quat(DOWN, eef=_grip(yawing), opening=ON_OBJECT))
-    assert yawing.phase == "lift" and at_table[5] == 0  # no turn until the object is off the table
-    raised = OBJ + [0.0, 0.0, 0.04]
-    lifting = yawing.act(with_quat(DOWN, eef=_grip(yawing, raised), obj=raised, opening=ON_OBJECT))
-    assert lifting[5] == pytest.approx(1.0) and np.all(lifting[3:5] == 0)  # 45 degrees to go: full speed
-    high = OBJ + [0.0, 0.0, 0.2]
-    carried = yawing.act(with_quat(_turned(DOWN, np.radians(45)), eef=_grip(yawing, high), obj=high, opening=ON_OBJECT))
-    assert yawing.phase == "transport" and carried[5] == 0  # turned: holds it
-    empty = yawing.act(with_quat(_turned(DOWN, np.radians(45)), eef=[0.2, 0.2, 0.6], opening=EMPTY_HAND))
-    assert yawing.phase == "recover" and empty[5] == pytest.approx(-1.0)  # nothing held: turns back
-
-
-def test_descent_slant_comes_down_beside_the_object_and_centres_at_its_top(expert):
-    slanted = E.ScriptedExpert(expert._env, descent_slant=0.05)
-    slanted.reset(_obs(eef=[0.0, 0.0, 0.9]))
-    top = OBJ[2] + slanted._top
-    hover = top + 0.06
-    straight = expert.act(_obs(eef=[OBJ[0], OBJ[1], hover]))
-    assert straight[2] < -0.5 and abs(straight[1]) < 0.05  # the vertical path: straight down
-    above = slanted.act(_obs(eef=[OBJ[0], OBJ[1], hover]))
-    assert above[1] > 0.5 and abs(above[2]) < 0.05  # above the object, high: first out to the side
-    half_way = (top + E.TOP_CLEARANCE + hover) / 2
-    on_path = slanted.act(_obs(eef=[OBJ[0], OBJ[1] + 0.03, half_way]))  # the line is 2.5 cm out here
-    assert on_path[2] < -0.4 and on_path[1] < 0  # near the line: down and towards the axis
-    at_top = slanted.act(_obs(eef=[OBJ[0], OBJ[1], top + E.TOP_CLEARANCE]))
-    assert at_top[2] < -0.5 and abs(at_top[1]) < 0.05  # centred at the top: the last part is vertical
-
-
 def test_side_approach_comes_down_behind_the_object_and_slides_in_at_the_grip_height(expert):
     side = E.ScriptedExpert(expert._env, side_approach=0.06)
     side.reset(_obs(eef=[0.0, 0.0, 0.9]))
@@ -210,8 +158,3 @@ def test_side_approach_comes_down_behind_the_object_and_slides_in_at_the_grip_he
     assert side.phase == "grasp" and at_grip[6] == E.CLOSE
     off_slot = side.act(_obs(eef=grip - [0.02, 0.03, 0.0]))  # low, near, but a finger would hit it
     assert off_slot[2] > 0.1 and off_slot[6] == E.OPEN  # up above the top first
-
-
-def test_side_approach_and_descent_slant_exclude_each_other(expert):
-    with pytest.raises(ValueError, match="choose one"):
-        E.ScriptedExpert(expert._env, descent_slant=0.05, side_approach=0.06)

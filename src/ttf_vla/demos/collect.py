@@ -38,8 +38,6 @@ class CollectConfig:
     gripper_noise: float = 0.0  # per-step chance of a burst of inverted gripper commands
     policy: str = ""  # a checkpoint that drives the robot (DAgger); the expert only labels
     beta: float = 0.0  # with a policy: per-step chance that the expert's action is executed instead
-    carry_yaw: float = 0.0  # degrees the expert turns the hand while it holds the object (`ScriptedExpert`)
-    descent_slant: float = 0.0  # metres to the side (+y) at the hover height from which the expert comes down
     side_approach: float = 0.0  # metres behind the object (-x) where the expert comes down, to slide in at grip height
     seed: int = 0
     max_steps: int = 0  # 0 means the suite's evaluation budget
@@ -58,14 +56,8 @@ class CollectConfig:
             raise ValueError("beta mixes the policy's and the expert's actions; it needs a policy checkpoint")
         if not 0 <= self.gripper_noise < 1:
             raise ValueError(f"gripper_noise is a per-step probability in [0, 1), got {self.gripper_noise}")
-        if not -90 <= self.carry_yaw <= 90:
-            raise ValueError(f"carry_yaw is in degrees, within [-90, 90], got {self.carry_yaw}")
-        if not 0 <= self.descent_slant <= 0.1:
-            raise ValueError(f"descent_slant is in metres, within [0, 0.1], got {self.descent_slant}")
         if not 0 <= self.side_approach <= 0.1:
             raise ValueError(f"side_approach is in metres, within [0, 0.1], got {self.side_approach}")
-        if self.descent_slant and self.side_approach:
-            raise ValueError("descent_slant and side_approach are two ways down; set one of them")
         if self.workers < 1:
             raise ValueError(f"workers must be >= 1, got {self.workers}")
 
@@ -76,7 +68,7 @@ class CollectConfig:
     def manifest(self) -> dict:
         return {"format": FORMAT, "suite": self.suite, "tasks": list(self.tasks), "noise": self.noise,
                 "gripper_noise": self.gripper_noise, "policy": self.policy, "beta": self.beta, "seed": self.seed,
-                "carry_yaw": self.carry_yaw, "descent_slant": self.descent_slant, "side_approach": self.side_approach,
+                "side_approach": self.side_approach,
                 "frames": "rotated 180, JPEG q95 round trip, Lanczos-3 to 224 (no centre crop); wrist_frames the same",
                 "proprio": "eef position (3), eef orientation as axis-angle (3), finger joints (2)",
                 "actions": "expert's clean 7-D LIBERO action (OSC_POSE deltas; gripper -1 open, +1 close)"}
@@ -139,8 +131,7 @@ def run_attempt(root: str, config: CollectConfig, task: int, seed: int) -> dict:
     perturbation = Perturbation(np.random.default_rng(seed), config.noise, config.gripper_noise)
     mixing = np.random.default_rng([seed, 1])
     obs = env.reset_random(seed)
-    expert = ScriptedExpert(env, carry_yaw=np.radians(config.carry_yaw), descent_slant=config.descent_slant,
-                            side_approach=config.side_approach)
+    expert = ScriptedExpert(env, side_approach=config.side_approach)
     expert.reset(obs)
     if driver is not None:
         driver.reset()

@@ -2,8 +2,7 @@
 
 It reads object poses and the finger joints from the observation and object extents from the
 MuJoCo model, and drives the OSC_POSE controller with clipped proportional position commands
-(orientation held: the default gripper points down;
-``carry_yaw`` turns it about the vertical while it holds the object).
+(orientation held: the default gripper points down).
 
 The expert is *memoryless*: every action is a function of the current state alone (no phase
 counter, no rate limiter). A policy that sees only the camera image can imitate such an expert,
@@ -34,7 +33,6 @@ CENTRED = 0.008  # horizontal distance (m) to the grip point under which the han
 TOP_CLEARANCE = 0.01  # grip site above the object's top while the hand is off centre
 SLOT_WIDTH = 0.015  # side approach: y offset (m) within which the fingers straddle the object as it slides in
 SIDE_GRIP_BELOW_TOP = 0.02  # side approach: grip site at most this far below the top (palm ~33 mm above it)
-ROTATION_SCALE = 0.5  # radians per unit of rotation action (OSC_POSE output_max)
 
 
 def perturb(action: np.ndarray, rng: np.random.Generator, scale: float) -> np.ndarray:
@@ -86,16 +84,6 @@ def _z_extent(env: Any, name: str) -> tuple[float, float]:
     return float(min(zs)), float(max(zs))
 
 
-def _yaw(quat_xyzw: np.ndarray) -> float:
-    """Heading (rad) of the hand's x axis in the world's horizontal plane."""
-    x, y, z, w = (float(v) for v in quat_xyzw)
-    return float(np.arctan2(2 * (x * y + w * z), 1 - 2 * (y * y + z * z)))
-
-
-def _wrap(angle: float) -> float:
-    return float((angle + np.pi) % (2 * np.pi) - np.pi)
-
-
 def _ramp(x: float, lo: float, hi: float) -> float:
     """0 below ``lo``, 1 above ``hi``, linear between."""
     return float(np.clip((x - lo) / (hi - lo), 0.0, 1.0))
@@ -108,19 +96,12 @@ class ScriptedExpert:
     lift, transport, lower, release, retreat, or recover (approach while opening a hand that holds nothing).
     """
 
-    def __init__(self, env: "LiberoEnv", max_speed: float = 1.0, gain: float = 1.0, carry_yaw: float = 0.0,
-                 descent_slant: float = 0.0, side_approach: float = 0.0):
-        """Descending onto an object and rising with it follow one vertical line, and on mid-height objects
-        the two look alike in the camera. Two options tell them apart: ``carry_yaw`` (radians) turns the
-        hand about the vertical while it holds the object; ``descent_slant`` (m) comes down on a slant, from
-        this far to the side (+y) at the hover height to the object's axis at its top, so that only the lift
-        has the hand above the object; ``side_approach`` (m) comes down this far behind the object (-x, the
-        robot's side) and slides in at the grip height, the fingers straddling it along y, so that the hand
-        is never above the object before it holds it. 0 (all) keeps the vertical path and the orientation."""
-        if descent_slant and side_approach:
-            raise ValueError("descent_slant and side_approach are two ways down; choose one")
+    def __init__(self, env: "LiberoEnv", max_speed: float = 1.0, gain: float = 1.0, side_approach: float = 0.0):
+        """Descending onto an object and rising with it follow one vertical line, and the two look alike in
+        the camera. ``side_approach`` (m) tells them apart: the hand comes down this far behind the object
+        (-x, the robot's side) and slides in at the grip height, the fingers straddling it along y, so that
+        it is never above the object before it holds it. 0 keeps the vertical path."""
         self._env = env
-        self.carry_yaw, self.descent_slant = float(carry_yaw), float(descent_slant)
         self.side_approach = float(side_approach)
         raw = env.raw_env.env
         target, container = raw.obj_of_interest[:2]  # libero_object: [object, basket]
@@ -136,7 +117,6 @@ class ScriptedExpert:
         z = float(obs[self.target_key][2])
         self._bottom, self._top = lo - z, hi - z  # extents relative to the body origin
         self._rest_z = z
-        self._home_yaw = _yaw(obs["robot0_eef_quat"]) if self.carry_yaw else 0.0
         height = hi - lo
         # Fingers close around the middle of short objects (at least 12 mm up, off the table);
         # on tall bottles the hand (~33 mm above the grip site) must stay above the cap.
@@ -175,16 +155,14 @@ class ScriptedExpert:
         held = between and abs(finger_speed) < FINGERS_STILL and (near or lifted)
         over_basket = np.linalg.norm(obj[:2] - bsk[:2]) < 0.06 and obj[2] + self._bottom < self._basket_top + 0.03
 
-        gripper, speed, turned = CLOSE, self.max_speed, 0.0
+        gripper, speed = CLOSE, self.max_speed
         if held:
-            turned = 1.0
             off = np.linalg.norm((bsk - eef)[:2])
             if eef[2] < carry_z - 0.03 and off > 0.04:
                 self.phase, goal = "lift", np.array([eef[0], eef[1], carry_z])
                 # Slow while the object leaves the table: the first lift frames look like the last
                 # closing ones, so their labels should not differ much.
                 speed = 0.3 + 0.7 * _ramp(obj[2] - self._rest_z, 0.005, 0.03)
-                turned = _ramp(obj[2] - self._rest_z, 0.005, 0.03)  # turn once clear of the table
             elif off > 0.02:
                 # Funnel: full carry height far from the basket, down towards release over it.
                 z = release_z + _ramp(off, 0.02, 0.04) * (carry_z - release_z)
@@ -213,18 +191,13 @@ class ScriptedExpert:
         err = goal - eef
         cmd = np.clip(self.gain * err / ACTION_SCALE, -speed, speed)
         cmd[np.abs(err) < 0.002] *= 0.5  # dead-band: settle instead of dithering
-        rotation = np.zeros(3)
-        if self.carry_yaw:
-            yaw_err = _wrap(self._home_yaw + turned * self.carry_yaw - _yaw(obs["robot0_eef_quat"]))
-            rotation[2] = 0.0 if abs(yaw_err) < 0.02 else np.clip(yaw_err / ROTATION_SCALE, -1.0, 1.0)
-        return np.concatenate([cmd, rotation, [gripper]]).astype(np.float64)
+        return np.concatenate([cmd, np.zeros(3), [gripper]]).astype(np.float64)
 
     def _top_goal(self, eef: np.ndarray, grip: np.ndarray, top_z: float, hover_z: float,
                   xy: float) -> tuple[np.ndarray, float]:
-        """Down onto the object from above (or on ``descent_slant``'s line), then to the grip point.
-        Returns the goal and the speed factor for an open hand."""
-        # With a slant, the way down is a line that reaches the object's axis only at its top.
-        path = grip[:2] + [0.0, self.descent_slant * _ramp(eef[2], top_z + TOP_CLEARANCE, hover_z)]
+        """Down onto the object from above, then to the grip point. Returns the goal and the speed factor
+        for an open hand."""
+        path = grip[:2]
         # Off centre, the fingers stay above the top: a hand that lands on a cap (grip point below
         # it, as on mid-height bottles) is pressed there and its sideways correction stalls.
         floor = top_z + TOP_CLEARANCE if xy > CENTRED else -np.inf

@@ -30,12 +30,6 @@ def register(subparsers) -> None:
                          help="DAgger: this checkpoint drives (TTF off) and the expert labels each state; every rollout is kept")
     collect.add_argument("--beta", type=float, default=0.0,
                          help="with --policy: per-step chance of executing the expert's action instead of the policy's")
-    collect.add_argument("--carry-yaw", type=float, default=0.0, metavar="DEGREES",
-                         help="the expert turns the hand about the vertical by this much while it holds the object, "
-                              "so that rising with it looks unlike descending onto it (default 0)")
-    collect.add_argument("--descent-slant", type=float, default=0.0, metavar="METRES",
-                         help="the expert comes down on a slant from this far to the side (+y) at the hover height to "
-                              "the object's axis at its top, so only the lift has the hand above the object (default 0)")
     collect.add_argument("--side-approach", type=float, default=0.0, metavar="METRES",
                          help="the expert comes down this far behind the object (the robot's side) and slides in at the "
                               "grip height, so the hand is above the object only once it holds it (default 0)")
@@ -98,7 +92,6 @@ def _collect(args) -> int:
         raise ValueError(f"the scripted expert handles libero_object only, got --suite {args.suite}")
     config = demos.CollectConfig(suite=args.suite, tasks=parse_task_indices(args.tasks), episodes=args.episodes, max_attempts=args.max_attempts,
                                  noise=args.noise, gripper_noise=args.gripper_noise, policy=args.policy, beta=args.beta,
-                                 carry_yaw=args.carry_yaw, descent_slant=args.descent_slant,
                                  side_approach=args.side_approach, max_steps=args.max_steps, seed=args.seed,
                                  workers=args.workers)
     summary = demos.collect(config, args.out)
