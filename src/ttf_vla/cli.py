@@ -124,6 +124,8 @@ def _demo(args) -> int:
     print(f"\nA real LIBERO closed loop: libero_object task {DEMO_TASK}, initial state {DEMO_INIT}, {budget} policy steps, baseline and {args.ttf}:\n")
     store = run_libero_demo(out, max_steps=args.libero_steps, ttf=args.ttf)
     _print_report(str(out))
+    print("\nThe two episodes ran one after the other in this process, so their policy ms/step compare; each follows "
+          "its own trajectory, and one pair on a shared CPU is a rough figure (benchmarks/step_time.py measures the ratio).")
     videos = [line["video"] for line in store.lines if line.get("video")]
     print(f"\nepisode videos with the recompute mask: {', '.join(videos)}")
     return 0
@@ -244,11 +246,11 @@ def load_frames(path: str | Path) -> np.ndarray:
 
 
 def _act(args) -> int:
-    from .fusion import parse_ttf_list
+    from .settings import parse_setting_list
     from .models.openvla import load_checkpoint
     from .policy import OpenVLAPolicy
 
-    settings = parse_ttf_list(args.ttf)  # a bad setting fails before the (slow) model load
+    settings = parse_setting_list(args.ttf)  # a bad setting fails before the (slow) model load
     if len(settings) != 1:
         raise ValueError(f"act takes one setting, got {len(settings)}: {[label for label, _ in settings]}")
     ttf = settings[0][0]

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .fusion import parse_ttf
+from .settings import parse_setting
 from .models.openvla import load_checkpoint
 from .policy import OpenVLAPolicy
 from .visualize import mask_grid, overlay_masks, save_png
@@ -55,7 +55,7 @@ def run_demo(
     loaded = load_checkpoint(checkpoint or default_checkpoint(), dtype=torch.float32)
     frames = moving_object_frames(num_frames, seed=seed)
 
-    parse_ttf(ttf)  # a bad label fails here, before any step
+    parse_setting(ttf)  # a bad label fails here, before any step
     baseline = OpenVLAPolicy(loaded, ttf=None)
     fused = OpenVLAPolicy(loaded, ttf=ttf, keep_history=True)
     base_records, ttf_records = [], []
@@ -133,5 +133,6 @@ def run_libero_demo(out_dir: str | Path = "out/demo/libero", max_steps: int | No
         tasks=[DEMO_TASK],
         max_steps=max_steps,
         video=True,
+        workers=1,  # one after the other in this process: their policy times compare (concurrent ones would not)
     )
     return evaluate(config)

@@ -18,7 +18,8 @@ from .models.openvla.config import OpenVLAConfig
 from .models.openvla.model import check_setting_fits
 from .models.openvla.reuse import ReuseState
 from .models.openvla.vision import TOWERS
-from .reuse import ImportanceFusion, InferenceSetting, parse_setting, with_default_layer
+from .reuse import ImportanceFusion, InferenceSetting
+from .settings import parse_setting, with_checkpoint_defaults
 
 
 class Policy(Protocol):
@@ -61,7 +62,7 @@ def setting_for(ttf: TTFConfig | InferenceSetting | str | None, config: OpenVLAC
     """What `ttf` means on a model of `config`: a label that leaves out the attention layer or VLA-Cache's
     reuse layers gets the checkpoint's own (models not 32 layers deep state them). A clear error if the
     setting does not fit the model; needs only the config, so evaluations check settings up front."""
-    setting = parse_setting(with_default_layer(ttf, config.ttf_attention_layer, config.vla_cache_reuse_layers))
+    setting = parse_setting(with_checkpoint_defaults(ttf, config.ttf_attention_layer, config.vla_cache_reuse_layers))
     check_setting_fits(config, setting)
     return setting
 

@@ -14,7 +14,7 @@ from ttf_vla.evaluation.report import (
     wilson_interval,
     write_report,
 )
-from ttf_vla.fusion.config import parse_ttf
+from ttf_vla.settings import parse_ttf
 
 
 def episode(setting="off", suite="libero_object", task=0, init_state=0, success=True, error=None, **extra):

@@ -1,6 +1,6 @@
 import pytest
 
-from ttf_vla.fusion import PRESETS, TTFConfig, parse_ttf, parse_ttf_list, preset
+from ttf_vla.fusion import PRESETS, TTFConfig, preset
 
 
 def test_presets_hold_the_paper_values():
@@ -33,25 +33,6 @@ def test_invalid_values_raise_at_construction(changes, message):
         TTFConfig(**changes)
 
 
-def test_parse_specs():
-    assert parse_ttf("off") is None
-    assert parse_ttf("libero") == preset("libero")
-    config = parse_ttf("libero:keyframe=5,topk=100")
-    assert (config.keyframe, config.topk, config.tau) == (5, 100, 0.03)
-    assert parse_ttf("pixel-only:K=7,tau=0.05").keyframe == 7
-    assert parse_ttf("libero:attention=action").attention_source == "action"
-    assert parse_ttf("libero:max_text_rows=none").max_text_rows is None
-    with pytest.raises(ValueError, match="unknown TTF preset 'nope'"):
-        parse_ttf("nope")
-    with pytest.raises(ValueError, match="bad TTF override"):
-        parse_ttf("libero:speed=9")
-    with pytest.raises(ValueError, match="expected an integer"):
-        parse_ttf("libero:keyframe=x")
-    with pytest.raises(ValueError, match="keyframe"):
-        parse_ttf("libero:keyframe=0")
-
-
-def test_parse_list_keeps_overrides_with_their_preset():
-    settings = parse_ttf_list("off,libero,libero:keyframe=5,topk=100,pixel-only")
-    assert [label for label, _ in settings] == ["off", "libero", "libero:keyframe=5,topk=100", "pixel-only"]
-    assert settings[2][1].topk == 100 and settings[0][1] is None
+def test_preset_names_what_exists():
+    with pytest.raises(ValueError, match="unknown TTF preset 'nope'; accepted: libero, real-robot"):
+        preset("nope")

@@ -19,7 +19,7 @@ def pair(**changes):
 
 
 def test_default_target_is_ttf_attention_only_with_k_n_minus_rate_n():
-    fusion, v = pair(fusion_rate=0.25)
+    fusion, v = pair(fused_share=0.25)
     reference = TemporalFusion(importance_ttf_config(v, keyframe=3))
     assert reference.config.mode == "attention" and reference.config.topk == N - 4
     g = torch.Generator().manual_seed(3)
@@ -39,7 +39,7 @@ def test_default_target_is_ttf_attention_only_with_k_n_minus_rate_n():
 
 
 def test_cap_fuses_only_reusable_patches_least_important_first():
-    fusion, _ = pair(fusion_rate=0.25, fusion_limit="cap")
+    fusion, _ = pair(fused_share=0.25, fusion_limit="cap")
     fusion.fuse(tokens(0))
     scores = torch.arange(N, dtype=torch.float32)[None].flip(1)  # patch 0 most important
     fusion.observe_attention(scores)
@@ -55,7 +55,7 @@ def test_cap_fuses_only_reusable_patches_least_important_first():
 
 
 def test_similarity_ranking_fuses_the_most_similar_first():
-    fusion, _ = pair(fusion_rate=0.125, fusion_rank="similarity")
+    fusion, _ = pair(fused_share=0.125, fusion_rank="similarity")
     fusion.fuse(tokens(0))
     fusion.observe_attention(torch.rand(1, N))
     similarity = torch.linspace(0.0, 1.0, N)[None]

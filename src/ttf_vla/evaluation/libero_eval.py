@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..envs.simulator import check_simulator, describe_stack
-from ..fusion import parse_ttf_list
+from ..settings import parse_setting_list
 from ..models.openvla import inspect_checkpoint
 from ..policy import setting_for
 from .episode import SEED, EpisodeSpec, ModelSource
@@ -56,7 +56,7 @@ def plan(config: EvalConfig) -> list[EpisodeSpec]:
     """Every (suite, task, init state, setting), checked against the benchmark and the checkpoint first."""
     from ..envs import libero
 
-    settings = [label for label, _ in parse_ttf_list(",".join(config.settings))]
+    settings = [label for label, _ in parse_setting_list(",".join(config.settings))]
     if len(set(settings)) != len(settings):
         raise ValueError(f"--ttf lists a setting twice: {settings}")
     if config.trials < 1:

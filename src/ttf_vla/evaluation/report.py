@@ -29,7 +29,7 @@ from pathlib import Path
 from statistics import NormalDist
 from typing import Any, Iterable, Optional, Sequence
 
-from ..fusion.config import parse_ttf
+from ..settings import parse_ttf
 from .store import episode_key, read_lines
 
 Episode = dict[str, Any]
@@ -659,10 +659,10 @@ def _in_plan_order(episodes: list[dict], run: dict | None) -> list[dict]:
     """Suites and settings in the order the run named them, not the order parallel workers finished in."""
     if not run:
         return episodes
-    from ..fusion import parse_ttf_list
+    from ..settings import parse_setting_list
 
     try:
-        settings = [label for label, _ in parse_ttf_list(",".join(run.get("settings") or []))]
+        settings = [label for label, _ in parse_setting_list(",".join(run.get("settings") or []))]
     except ValueError:
         settings = []
     suites = list(run.get("suites") or [])

@@ -1,6 +1,6 @@
-"""Temporal Token Fusion core: configuration, detectors and per-episode state. No model imports."""
+"""Temporal Token Fusion core: configuration, detectors and per-episode state. Imports only torch and itself."""
 
-from .config import PRESETS, TTFConfig, parse_ttf, parse_ttf_list, preset
+from .config import PRESETS, TTFConfig, preset
 from .detectors import (
     combine_masks,
     fuse_tokens,
@@ -16,8 +16,6 @@ from .state import FusionStats, FusionStep, TemporalFusion
 __all__ = [
     "PRESETS",
     "TTFConfig",
-    "parse_ttf",
-    "parse_ttf_list",
     "preset",
     "combine_masks",
     "fuse_tokens",

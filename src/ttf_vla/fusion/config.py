@@ -1,4 +1,4 @@
-"""TTF configuration: one validated dataclass, named presets, and the `preset:key=value` syntax."""
+"""TTF configuration: one validated dataclass and its named presets (labels are read by `ttf_vla.settings`)."""
 
 from __future__ import annotations
 
@@ -55,19 +55,19 @@ class TTFConfig:
             fail(f"attention_source {self.attention_source!r} is unknown; accepted: {', '.join(ATTENTION_SOURCES)}")
         if self.pixel_space not in PIXEL_SPACES:
             fail(f"pixel_space {self.pixel_space!r} is unknown; accepted: {', '.join(PIXEL_SPACES)}")
-        if not _is_int(self.keyframe) or self.keyframe < 1:
+        if not is_int(self.keyframe) or self.keyframe < 1:
             fail(f"keyframe (K) must be an integer >= 1, got {self.keyframe!r}")
-        if not _is_int(self.num_patches) or self.num_patches < 1:
+        if not is_int(self.num_patches) or self.num_patches < 1:
             fail(f"num_patches must be an integer >= 1, got {self.num_patches!r}")
-        if not _is_int(self.topk) or not 0 <= self.topk <= self.num_patches:
+        if not is_int(self.topk) or not 0 <= self.topk <= self.num_patches:
             fail(f"topk (k) must be an integer in [0, num_patches={self.num_patches}], got {self.topk!r}")
         if isinstance(self.tau, bool) or not isinstance(self.tau, (int, float)) or not self.tau >= 0:
             fail(f"tau must be a number >= 0, got {self.tau!r}")
-        if not _is_int(self.attention_layer) or self.attention_layer < 0:
+        if not is_int(self.attention_layer) or self.attention_layer < 0:
             fail(f"attention_layer must be an integer >= 0, got {self.attention_layer!r}")
-        if self.max_text_rows is not None and (not _is_int(self.max_text_rows) or self.max_text_rows < 1):
+        if self.max_text_rows is not None and (not is_int(self.max_text_rows) or self.max_text_rows < 1):
             fail(f"max_text_rows must be None or an integer >= 1, got {self.max_text_rows!r}")
-        if not _is_int(self.patch_size) or self.patch_size < 1:
+        if not is_int(self.patch_size) or self.patch_size < 1:
             fail(f"patch_size must be an integer >= 1, got {self.patch_size!r}")
 
     @property
@@ -85,7 +85,7 @@ class TTFConfig:
         return dataclasses.asdict(self)
 
 
-def _is_int(value) -> bool:
+def is_int(value) -> bool:
     return isinstance(value, int) and not isinstance(value, bool)
 
 
@@ -102,103 +102,9 @@ PRESETS: dict[str, TTFConfig] = {
     "paper-literal": _LIBERO.replace(pixel_space="rgb"),
 }
 
-# Short names accepted in overrides, e.g. `libero:K=5,k=100`.
-ALIASES = {"K": "keyframe", "k": "topk", "layer": "attention_layer", "attention": "attention_source"}
-OFF = "off"
-
-
-# Inference settings built on TTF (ttf_vla.reuse): valid in `parse_ttf_list` and `OpenVLAPolicy(ttf=...)`,
-# but not TTF presets, so `parse_ttf` refuses them rather than return a config that would silently drop
-# the reuse part.
-SETTING_NAMES = ("vla-cache", "vla-cache+ttf", "ttf-kqv")
-
 
 def preset(name: str) -> TTFConfig:
     try:
         return PRESETS[name]
     except KeyError:
-        if name in SETTING_NAMES:
-            raise ValueError(
-                f"{name!r} is an inference setting (TTF/VLA-Cache with K/V reuse), not a TTF preset: pass the label to "
-                f"OpenVLAPolicy(checkpoint, ttf={name!r}) or parse it with ttf_vla.reuse.parse_setting"
-            ) from None
-        raise ValueError(
-            f"unknown TTF preset {name!r}; accepted: {', '.join(PRESETS)} (or 'off'; "
-            f"settings: {', '.join(SETTING_NAMES)})"
-        ) from None
-
-
-def parse_ttf(spec: str) -> TTFConfig | None:
-    """Parse `off`, a preset name, or `preset:key=value,...` (e.g. `libero:keyframe=5,topk=100`)."""
-    spec = spec.strip()
-    if spec == OFF:
-        return None
-    name, _, overrides = spec.partition(":")
-    config = preset(name.strip())
-    if not overrides.strip():
-        return config
-    fields = {f.name: f for f in dataclasses.fields(TTFConfig)}
-    changes = {}
-    for item in overrides.split(","):
-        key, sep, raw = item.partition("=")
-        key = ALIASES.get(key.strip(), key.strip())
-        if not sep or key not in fields:
-            raise ValueError(
-                f"bad TTF override {item.strip()!r} in {spec!r}; write key=value with key one of: "
-                f"{', '.join(fields)} (aliases: {', '.join(f'{a}={b}' for a, b in ALIASES.items())})"
-            )
-        changes[key] = parse_value(key, raw.strip(), getattr(config, key))
-    return config.replace(**changes)
-
-
-def parse_value(key: str, raw: str, current, what: str = "TTF override"):
-    """One override value, typed like the field's current value (`none`/`all` for max_text_rows)."""
-    if key == "max_text_rows" and raw.lower() in ("none", "all"):
-        return None
-    if isinstance(current, bool):
-        return raw.lower() in ("1", "true", "yes")
-    if isinstance(current, int) or key == "max_text_rows":
-        try:
-            return int(raw)
-        except ValueError:
-            raise ValueError(f"{what} {key}={raw!r}: expected an integer") from None
-    if isinstance(current, float):
-        try:
-            return float(raw)
-        except ValueError:
-            raise ValueError(f"{what} {key}={raw!r}: expected a number") from None
-    return raw
-
-
-def is_setting_name(spec: str) -> bool:
-    """Whether a label names one of SETTING_NAMES (with or without overrides)."""
-    return spec.strip().partition(":")[0].strip() in SETTING_NAMES
-
-
-def parse_ttf_list(spec: str) -> list[tuple[str, "TTFConfig | InferenceSetting | None"]]:
-    """Parse a comma-separated list of settings, where each preset may carry `:overrides`.
-
-    `off,libero,libero:keyframe=5,topk=100,pixel-only` -> four settings; a bare `key=value` item continues
-    the overrides of the setting before it. Off and TTF presets give a TTFConfig (or None); the settings
-    `vla-cache`, `vla-cache+ttf` and `ttf-kqv` (with overrides) give a `ttf_vla.reuse.InferenceSetting`.
-    Every label is valid for `OpenVLAPolicy(checkpoint, ttf=label)`.
-    """
-    settings: list[str] = []
-    for item in (part.strip() for part in spec.split(",")):
-        if not item:
-            continue
-        if "=" in item and ":" not in item and settings:
-            settings[-1] += "," + item
-        else:
-            settings.append(item)
-    if not settings:
-        raise ValueError("no TTF setting given; accepted: off, a preset name, or preset:key=value")
-    return [(label, _parse_label(label)) for label in settings]
-
-
-def _parse_label(label: str):
-    if is_setting_name(label):
-        from ..reuse.config import parse_setting  # the reuse package builds on this module
-
-        return parse_setting(label)
-    return parse_ttf(label)
+        raise ValueError(f"unknown TTF preset {name!r}; accepted: {', '.join(PRESETS)}") from None

@@ -1,4 +1,4 @@
-"""Reuse across steps, model-free: VLA-Cache's selection rules, TTF on VLA-Cache, and inference settings.
+"""Reuse across steps, model-free: VLA-Cache's selection rules, TTF on VLA-Cache, and the setting configs.
 
 The model side (the prefill loop that drops rows, the per-episode caches, ttf-kqv) lives in
 `ttf_vla.models.openvla.reuse`.
@@ -12,9 +12,6 @@ from .config import (
     InferenceSetting,
     VLACacheConfig,
     importance_ttf_config,
-    is_setting_name,
-    parse_setting,
-    with_default_layer,
 )
 from .fusion import ImportanceFusion
 from .vla_cache import (
@@ -36,9 +33,6 @@ __all__ = [
     "InferenceSetting",
     "VLACacheConfig",
     "importance_ttf_config",
-    "is_setting_name",
-    "parse_setting",
-    "with_default_layer",
     "ImportanceFusion",
     "attention_entropy",
     "drop_counts",

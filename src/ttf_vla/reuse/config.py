@@ -1,14 +1,7 @@
 """Inference settings beyond plain TTF: VLA-Cache, TTF on VLA-Cache, and direct K/V reuse (ttf-kqv).
 
-An `InferenceSetting` is what one `--ttf` label means: a TTF config (or none), a VLA-Cache config (or
-none), and whether fused tokens skip the decoder (ttf-kqv). Labels:
-
-    off | <TTF preset>[:overrides]        plain OpenVLA / TTF (see ttf_vla.fusion.config)
-    vla-cache[:overrides]                 VLA-Cache
-    vla-cache+ttf[:overrides]             TTF fusion on VLA-Cache, mask from VLA-Cache's importance
-    ttf-kqv[:overrides]                   the `libero` TTF preset + direct K/V reuse of fused tokens
-
-Overrides are `key=value` pairs, e.g. `vla-cache+ttf:rate=0.5`, `ttf-kqv:keyframe=5,towers=1`.
+An `InferenceSetting` is what one `--ttf` label means (the labels are read by `ttf_vla.settings`): a TTF
+config (or none), a VLA-Cache config (or none), and whether fused tokens skip the decoder (ttf-kqv).
 """
 
 from __future__ import annotations
@@ -16,9 +9,11 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 
-from ..fusion.config import ALIASES, OFF, PRESETS, SETTING_NAMES, TTFConfig, _is_int, is_setting_name, parse_ttf, parse_value
+from ..fusion.config import PRESETS, TTFConfig, is_int
 
-VLA_CACHE, VLA_CACHE_TTF, TTF_KQV = SETTING_NAMES  # "vla-cache", "vla-cache+ttf", "ttf-kqv"
+# The settings beyond plain TTF, by the names their labels start with (`InferenceSetting.kind`).
+VLA_CACHE, VLA_CACHE_TTF, TTF_KQV = "vla-cache", "vla-cache+ttf", "ttf-kqv"
+SETTING_NAMES = (VLA_CACHE, VLA_CACHE_TTF, TTF_KQV)
 
 FUSION_LIMITS = ("target", "cap")
 FUSION_RANKS = ("importance", "similarity")
@@ -39,11 +34,12 @@ class VLACacheConfig:
     reuse_layers: decoder layers at which reusable positions are dropped from the prefill (layers
         before the first one always recompute everything).
     growth_factor: damping of increases in the entropy-based layer schedule.
-    fusion_rate: vla-cache+ttf only: fraction of the patches fused (previous token kept) at each
-        non-keyframe step (the paper: 0.3 for LIBERO Object/Spatial/Long, 0.5 for Goal).
-    fusion_limit: ``target`` = exactly round(rate * N) patches are fused, chosen among all patches;
+    fused_share: vla-cache+ttf only: the share of the patches fused (previous token kept) at each
+        non-keyframe step, a target set in advance (the paper's task-adaptive "fusion rates": 0.3 for
+        LIBERO Object/Spatial/Long, 0.5 for Goal); the fusion rate is what a run then measures.
+    fusion_limit: ``target`` = exactly round(fused_share * N) patches are fused, chosen among all patches;
         ``cap`` = only VLA-Cache's reusable patches (static, not task-relevant) may be fused, at most
-        round(rate * N) of them.
+        round(fused_share * N) of them.
     fusion_rank: which candidates are fused first: ``importance`` (lowest importance first) or
         ``similarity`` (highest raw-patch cosine similarity first).
     """
@@ -57,7 +53,7 @@ class VLACacheConfig:
     growth_factor: float = 0.55
     patch_size: int = 14
     num_patches: int = 256
-    fusion_rate: float = 0.3
+    fused_share: float = 0.3
     fusion_limit: str = "target"
     fusion_rank: str = "importance"
 
@@ -67,30 +63,30 @@ class VLACacheConfig:
 
         if not _is_number(self.static_threshold) or not -1.0 <= self.static_threshold <= 1.0:
             fail(f"static_threshold must be a cosine similarity in [-1, 1], got {self.static_threshold!r}")
-        if not _is_int(self.num_patches) or self.num_patches < 1:
+        if not is_int(self.num_patches) or self.num_patches < 1:
             fail(f"num_patches must be an integer >= 1, got {self.num_patches!r}")
         for name in ("static_topk", "evict_topk"):
             value = getattr(self, name)
-            if not _is_int(value) or not 0 <= value <= self.num_patches:
+            if not is_int(value) or not 0 <= value <= self.num_patches:
                 fail(f"{name} must be an integer in [0, num_patches={self.num_patches}], got {value!r}")
-        if not _is_int(self.attention_layer) or self.attention_layer < 0:
+        if not is_int(self.attention_layer) or self.attention_layer < 0:
             fail(f"attention_layer must be an integer >= 0, got {self.attention_layer!r}")
-        if self.max_text_rows is not None and (not _is_int(self.max_text_rows) or self.max_text_rows < 1):
+        if self.max_text_rows is not None and (not is_int(self.max_text_rows) or self.max_text_rows < 1):
             fail(f"max_text_rows must be None or an integer >= 1, got {self.max_text_rows!r}")
         layers = self.reuse_layers
         if (
             not isinstance(layers, tuple)
             or not layers
-            or not all(_is_int(layer) and layer >= 0 for layer in layers)
+            or not all(is_int(layer) and layer >= 0 for layer in layers)
             or any(b <= a for a, b in zip(layers, layers[1:]))
         ):
             fail(f"reuse_layers must be a non-empty, strictly increasing tuple of layer indices >= 0, got {layers!r}")
         if not _is_number(self.growth_factor) or not 0.0 <= self.growth_factor <= 1.0:
             fail(f"growth_factor must be a number in [0, 1], got {self.growth_factor!r}")
-        if not _is_int(self.patch_size) or self.patch_size < 1:
+        if not is_int(self.patch_size) or self.patch_size < 1:
             fail(f"patch_size must be an integer >= 1, got {self.patch_size!r}")
-        if not _is_number(self.fusion_rate) or not 0.0 <= self.fusion_rate <= 1.0:
-            fail(f"fusion_rate must be a number in [0, 1], got {self.fusion_rate!r}")
+        if not _is_number(self.fused_share) or not 0.0 <= self.fused_share <= 1.0:
+            fail(f"fused_share must be a number in [0, 1], got {self.fused_share!r}")
         if self.fusion_limit not in FUSION_LIMITS:
             fail(f"fusion_limit {self.fusion_limit!r} is unknown; accepted: {', '.join(FUSION_LIMITS)}")
         if self.fusion_rank not in FUSION_RANKS:
@@ -99,7 +95,7 @@ class VLACacheConfig:
     @property
     def fused_per_step(self) -> int:
         """Patches fused at a non-keyframe step under `target` (at most this many under `cap`)."""
-        return round(self.fusion_rate * self.num_patches)
+        return round(self.fused_share * self.num_patches)
 
     def replace(self, **changes) -> "VLACacheConfig":
         return dataclasses.replace(self, **changes)
@@ -162,7 +158,7 @@ class InferenceSetting:
             if self.ttf != expected:
                 fail(
                     "with VLA-Cache, TTF's fusion follows VLA-Cache's importance scores: build the TTF config with "
-                    "importance_ttf_config(vla_cache, keyframe) (set the fused share with fusion_rate, not topk)"
+                    "importance_ttf_config(vla_cache, keyframe) (set the fused share with fused_share, not topk)"
                 )
 
     @property
@@ -187,124 +183,3 @@ class InferenceSetting:
             reuse_towers=self.reuse_towers,
         )
         return d
-
-
-# Short names accepted in overrides of the new settings.
-_VLA_ALIASES = {
-    "layer": "attention_layer",
-    "sim": "static_threshold",
-    "static": "static_topk",
-    "evict": "evict_topk",
-    "layers": "reuse_layers",
-    "growth": "growth_factor",
-    "rate": "fusion_rate",
-    "limit": "fusion_limit",
-    "rank": "fusion_rank",
-}
-_FUSION_FIELDS = ("fusion_rate", "fusion_limit", "fusion_rank")
-
-
-def parse_setting(spec: str | TTFConfig | InferenceSetting | None) -> InferenceSetting:
-    """Any `--ttf` label (or a TTFConfig / InferenceSetting / None) -> InferenceSetting."""
-    if isinstance(spec, InferenceSetting):
-        return spec
-    if spec is None or isinstance(spec, TTFConfig):
-        return InferenceSetting(ttf=spec)
-    if not isinstance(spec, str):
-        raise TypeError(f"a setting must be a label, a TTFConfig, an InferenceSetting or None, got {type(spec).__name__}")
-    label = spec.strip()
-    name, _, overrides = label.partition(":")
-    name = name.strip()
-    if name not in SETTING_NAMES:
-        return InferenceSetting(ttf=parse_ttf(label), label=label)
-    items = _split_overrides(overrides, label)
-    if name == TTF_KQV:
-        towers = False
-        ttf_items = []
-        for key, raw in items:
-            if key in ("towers", "reuse_towers"):
-                towers = _parse_bool(key, raw)
-            else:
-                ttf_items.append(f"{key}={raw}")
-        ttf = parse_ttf("libero" + (":" + ",".join(ttf_items) if ttf_items else ""))
-        return InferenceSetting(ttf=ttf, kv_reuse=True, reuse_towers=towers, label=label)
-
-    keyframe = PRESETS["libero"].keyframe
-    changes = {}
-    fields = {f.name: f for f in dataclasses.fields(VLACacheConfig)}
-    for key, raw in items:
-        if name == VLA_CACHE_TTF and ALIASES.get(key, key) == "keyframe":
-            keyframe = _parse_int(key, raw)
-            continue
-        full = _VLA_ALIASES.get(key, key)
-        if full not in fields:
-            accepted = list(fields) + (["keyframe (K)"] if name == VLA_CACHE_TTF else [])
-            raise ValueError(
-                f"bad override {key}={raw!r} in {label!r}; {name} accepts: {', '.join(accepted)} "
-                f"(aliases: {', '.join(f'{a}={b}' for a, b in _VLA_ALIASES.items())})"
-                + ("; VLA-Cache has no keyframes" if name == VLA_CACHE and ALIASES.get(key, key) == "keyframe" else "")
-            )
-        if name == VLA_CACHE and full in _FUSION_FIELDS:
-            raise ValueError(f"{key} in {label!r} sets how TTF fuses on VLA-Cache; it applies to {VLA_CACHE_TTF} only")
-        changes[full] = _parse_field(full, raw, getattr(VLACacheConfig(), full))
-    vla = VLACacheConfig(**changes)
-    ttf = importance_ttf_config(vla, keyframe) if name == VLA_CACHE_TTF else None
-    return InferenceSetting(ttf=ttf, vla_cache=vla, label=label)
-
-
-def with_default_layer(spec, layer: int | None, reuse_layers: tuple[int, ...] | None = None):
-    """`spec` reading attention at decoder `layer` unless it names a layer itself, and for VLA-Cache
-    settings dropping tokens at `reuse_layers` unless it names those.
-
-    The presets' layer 15 and VLA-Cache's layers 2/6/9/11 are the 7B model's (of 32); a checkpoint of
-    another depth states its own (`OpenVLAConfig.ttf_attention_layer`, `.vla_cache_reuse_layers`), and
-    labels that leave them out get those. Non-string specs (configs the caller built) and `off` are
-    returned unchanged.
-    """
-    if not isinstance(spec, str) or spec.strip() == OFF:
-        return spec
-    label = spec.strip()
-    overrides = label.partition(":")[2]
-    keys = {ALIASES.get(k, _VLA_ALIASES.get(k, k)) for k, _ in _split_overrides(overrides, label)}
-    added = []
-    if layer is not None and "attention_layer" not in keys:
-        added.append(f"attention_layer={layer}")
-    if reuse_layers is not None and "reuse_layers" not in keys and label.partition(":")[0].strip() in (VLA_CACHE, VLA_CACHE_TTF):
-        added.append("reuse_layers=" + "/".join(map(str, reuse_layers)))
-    if not added:
-        return spec
-    return f"{label}{',' if overrides.strip() else ':'}{','.join(added)}"
-
-
-def _split_overrides(overrides: str, label: str) -> list[tuple[str, str]]:
-    items = []
-    for item in overrides.split(","):
-        if not item.strip():
-            continue
-        key, sep, raw = item.partition("=")
-        if not sep or not key.strip():
-            raise ValueError(f"bad override {item.strip()!r} in {label!r}; write key=value")
-        items.append((key.strip(), raw.strip()))
-    return items
-
-
-def _parse_field(key: str, raw: str, current):
-    if key == "reuse_layers":
-        try:
-            return tuple(int(part) for part in raw.replace("+", "/").split("/") if part.strip())
-        except ValueError:
-            raise ValueError(f"override {key}={raw!r}: expected layer indices separated by '/', e.g. 2/6/9/11") from None
-    return parse_value(key, raw, current, what="override")
-
-
-def _parse_int(key: str, raw: str) -> int:
-    return parse_value(key, raw, 0, what="override")
-
-
-def _parse_bool(key: str, raw: str) -> bool:
-    value = raw.lower()
-    if value in ("1", "true", "yes", "on"):
-        return True
-    if value in ("0", "false", "no", "off"):
-        return False
-    raise ValueError(f"override {key}={raw!r}: expected 1/0, true/false or yes/no")

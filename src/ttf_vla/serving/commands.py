@@ -59,11 +59,11 @@ def _serve(args) -> int:
         raise RuntimeError(f"the serve command needs the 'serve' extra ({error}): pip install 'ttf-vla[serve]'") from None
     import torch
 
-    from ..fusion import parse_ttf_list
+    from ..settings import parse_setting_list
     from ..models.openvla import load_checkpoint
     from .server import serve
 
-    settings = parse_ttf_list(args.ttf)  # a bad setting fails before the (slow) model load
+    settings = parse_setting_list(args.ttf)  # a bad setting fails before the (slow) model load
     if len(settings) != 1:
         raise ValueError(f"serve takes one TTF setting, got {len(settings)}: {[label for label, _ in settings]}")
     ttf = settings[0][0]
