@@ -16,7 +16,7 @@ from .models.openvla.actions import ActionTokenizer, resolve_unnorm_key, unnorma
 from .models.openvla.checkpoint import Checkpoint
 from .models.openvla.config import OpenVLAConfig
 from .models.openvla.model import check_setting_fits
-from .models.openvla.reuse import ReuseState
+from .models.openvla.reuse import ReuseState, reuse_step
 from .models.openvla.vision import TOWERS
 from .reuse import ImportanceFusion, InferenceSetting
 from .settings import parse_setting, with_checkpoint_defaults
@@ -131,10 +131,12 @@ class OpenVLAPolicy:
         meter = flops.Meter(sync=self.profile)
         fusion_step = fusion.step if fusion is not None else None
         try:
+            pixel_values = processed.pixel_values.to(self.model.device)
             with flops.metering(meter):
-                out = self.model.step(
-                    processed.pixel_values.to(self.model.device), input_ids, fusion=fusion, rgb=processed.rgb, reuse=reuse
-                )
+                if reuse is None:
+                    out = self.model.step(pixel_values, input_ids, fusion=fusion, rgb=processed.rgb)
+                else:
+                    out = reuse_step(self.model, pixel_values, input_ids, fusion, processed.rgb, reuse)
         except Exception:
             # A failure after TTF advanced leaves half a step (fused tokens stored, no attention yet):
             # restart the episode state, so the next query is a keyframe rather than built on a broken one.

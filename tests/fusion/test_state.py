@@ -53,13 +53,17 @@ def test_hybrid_recomputes_changed_or_attended_patches_and_reuses_the_rest():
             moved["dino"][:, :, 0:14, 28:42] += 0.5  # patch 2 changes in the DINO view only
         return moved
 
-    records = run(fusion, 2, pixels_at, scores=scores_favouring([10, 20]))
-    step1 = records[1]
+    first, _ = fusion.fuse(tokens(0), pixels_at(0))
+    fusion.observe_attention(scores_favouring([10, 20]))
+    second, step1 = fusion.fuse(tokens(1), pixels_at(1))
     assert torch.nonzero(step1.recompute["dino"][0]).flatten().tolist() == [2, 10, 20]
     assert torch.nonzero(step1.recompute["siglip"][0]).flatten().tolist() == [10, 20]
     # A reused token is the previous fused token; a recomputed one is fresh.
-    fused, _ = TemporalFusion(preset("libero")).fuse(tokens(0), base)
-    assert fused["dino"].shape == (1, N, 8)
+    for tower in TOWERS:
+        fresh = step1.recompute[tower][0]
+        assert torch.equal(second[tower][0, fresh], tokens(1)[tower][0, fresh])
+        assert torch.equal(second[tower][0, ~fresh], first[tower][0, ~fresh])
+        assert not torch.equal(second[tower][0, ~fresh], tokens(1)[tower][0, ~fresh])
 
 
 def test_fused_tokens_carry_over_from_the_previous_fused_output():

@@ -7,7 +7,7 @@ argument and stay stateless; `reset()` starts a new episode.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Mapping
+from typing import Mapping, Sequence
 
 import torch
 
@@ -82,7 +82,10 @@ class TemporalFusion:
     """TTF for one episode stream over named token groups ("towers").
 
     Each step: `fuse(tokens, pixels)` with the current frame's tokens; then, once the language model has
-    run, `observe_attention(scores)` with the relevance scores the next step will use.
+    run, `observe_attention(scores)` with the relevance scores the next step will use. `fuse` is two
+    steps a caller may also take apart: `plan(pixels, towers)` decides which patches are recomputed
+    (from the pixels and the state alone, before any token exists, so a model can skip computing the
+    others), and `apply(tokens, step, pixels)` fuses the tokens by that plan and ends the step.
 
     tokens: {tower: [B, N, D_tower]}. pixels: either {tower: [B, 3, H, W]} (one mask per tower, the
     reference) or a single [B, 3, H, W] tensor (one mask shared by all towers, the paper's equations).
@@ -115,35 +118,47 @@ class TemporalFusion:
     def fuse(
         self, tokens: Mapping[str, torch.Tensor], pixels: Mapping[str, torch.Tensor] | torch.Tensor
     ) -> tuple[dict[str, torch.Tensor], FusionStep]:
-        self._check_inputs(tokens, pixels)
-        keyframe = self.next_is_keyframe
+        step = self.plan(pixels, list(tokens))
+        return self.apply(tokens, step, pixels), step
+
+    def plan(self, pixels: Mapping[str, torch.Tensor] | torch.Tensor, towers: Sequence[str]) -> FusionStep:
+        """This step's recompute masks ([B, N] bool per tower, True = fresh token), from the current
+        pixels, the previous step's pixels and attention scores. Changes no state."""
+        batch, device = self._check_pixels(pixels, towers)
+        if self.next_is_keyframe:
+            recompute = {t: torch.ones(batch, self.config.num_patches, dtype=torch.bool, device=device) for t in towers}
+            return FusionStep(self.step, True, recompute)
         pixel_changed = attention_topk = None
-        if keyframe:
-            recompute = {t: torch.ones(x.shape[:2], dtype=torch.bool, device=x.device) for t, x in tokens.items()}
+        if self.config.uses_pixels:
+            pixel_changed = self._pixel_masks(towers, pixels)
+        if self.config.uses_attention:
+            if self._scores is None:
+                raise RuntimeError(
+                    "TTF needs the previous step's attention scores, but none were observed; the model must "
+                    "capture attention at the configured layer (no silent fallback to full recomputation)"
+                )
+            attention_topk = topk_mask(self._scores, self.config.topk)
+        recompute = {
+            t: combine_masks(self.config.mode, None if pixel_changed is None else pixel_changed[t], attention_topk)
+            for t in towers
+        }
+        return FusionStep(self.step, False, recompute, pixel_changed, attention_topk)
+
+    def apply(
+        self, tokens: Mapping[str, torch.Tensor], step: FusionStep, pixels: Mapping[str, torch.Tensor] | torch.Tensor
+    ) -> dict[str, torch.Tensor]:
+        """Fuse `tokens` by `step` (this step's `plan`): the fresh token where recompute, else the previous
+        fused one. The fused tokens and `pixels` become the previous ones; the step is counted."""
+        if step.step != self.step or set(step.recompute) != set(tokens):
+            raise ValueError(f"the plan is for step {step.step} and towers {sorted(step.recompute)}; this is step "
+                             f"{self.step} with towers {sorted(tokens)}: plan and apply one step at a time")
+        self._check_tokens(tokens, step)
+        if step.keyframe:
             fused = dict(tokens)
         else:
-            if self.config.uses_pixels:
-                pixel_changed = self._pixel_masks(tokens, pixels)
-            if self.config.uses_attention:
-                if self._scores is None:
-                    raise RuntimeError(
-                        "TTF needs the previous step's attention scores, but none were observed; the model must "
-                        "capture attention at the configured layer (no silent fallback to full recomputation)"
-                    )
-                attention_topk = topk_mask(self._scores, self.config.topk)
-            recompute = {
-                t: combine_masks(
-                    self.config.mode,
-                    None if pixel_changed is None else pixel_changed[t],
-                    attention_topk,
-                )
-                for t in tokens
-            }
-            fused = {t: fuse_tokens(x, self._tokens[t], recompute[t]) for t, x in tokens.items()}
-
-        record = FusionStep(self.step, keyframe, recompute, pixel_changed, attention_topk)
-        self._commit(record, fused, dict(pixels) if isinstance(pixels, Mapping) else pixels)
-        return fused, record
+            fused = {t: fuse_tokens(x, self._tokens[t], step.recompute[t]) for t, x in tokens.items()}
+        self._commit(step, fused, dict(pixels) if isinstance(pixels, Mapping) else pixels)
+        return fused
 
     def _commit(self, record: FusionStep, fused: dict[str, torch.Tensor], pixels=None) -> None:
         """End a step: its fused tokens (and pixels) become the previous ones; the step is counted."""
@@ -163,36 +178,39 @@ class TemporalFusion:
             raise ValueError(f"attention scores must be [B, {n}], got shape {tuple(scores.shape)}")
         self._scores = scores.detach()
 
-    def _pixel_masks(self, tokens, pixels) -> dict[str, torch.Tensor]:
+    def _pixel_masks(self, towers, pixels) -> dict[str, torch.Tensor]:
         c = self.config
         if isinstance(pixels, torch.Tensor):
             shared = pixel_change_mask(pixels, self._pixels, c.tau, c.patch_size)
-            return {t: shared for t in tokens}
-        return {t: pixel_change_mask(pixels[t], self._pixels[t], c.tau, c.patch_size) for t in tokens}
+            return {t: shared for t in towers}
+        return {t: pixel_change_mask(pixels[t], self._pixels[t], c.tau, c.patch_size) for t in towers}
 
-    def _check_inputs(self, tokens, pixels) -> None:
-        if not tokens:
+    def _check_pixels(self, pixels, towers) -> tuple[int, torch.device]:
+        if not towers:
             raise ValueError("tokens must name at least one tower")
-        n = self.config.num_patches
-        batch = None
-        for tower, x in tokens.items():
-            if x.dim() != 3 or x.shape[1] != n:
-                raise ValueError(f"tokens[{tower!r}] must be [B, {n}, D], got shape {tuple(x.shape)}")
-            batch = x.shape[0] if batch is None else batch
-            if x.shape[0] != batch:
-                raise ValueError("all towers must have the same batch size")
         if isinstance(pixels, Mapping):
-            if set(pixels) != set(tokens):
-                raise ValueError(f"pixels name towers {sorted(pixels)}, tokens name {sorted(tokens)}")
+            if set(pixels) != set(towers):
+                raise ValueError(f"pixels name towers {sorted(pixels)}, tokens name {sorted(towers)}")
             views = list(pixels.values())
         else:
             views = [pixels]
+        batch = views[0].shape[0] if views[0].dim() == 4 else None
         for view in views:
             if view.dim() != 4 or view.shape[0] != batch or view.shape[1] != 3:
-                raise ValueError(f"pixels must be [B={batch}, 3, H, W], got shape {tuple(view.shape)}")
+                raise ValueError(f"pixels must be [B, 3, H, W] with one batch size, got shape {tuple(view.shape)}")
         if self._tokens is not None:
             previous = next(iter(self._tokens.values()))
-            if previous.shape[0] != batch or set(self._tokens) != set(tokens):
+            if previous.shape[0] != batch or set(self._tokens) != set(towers):
                 raise ValueError("batch size or towers changed within an episode; call reset() first")
             if isinstance(pixels, Mapping) != isinstance(self._pixels, Mapping):
                 raise ValueError("pixels switched between per-tower and shared within an episode; call reset() first")
+        return batch, views[0].device
+
+    def _check_tokens(self, tokens, step: FusionStep) -> None:
+        n = self.config.num_patches
+        batch = next(iter(step.recompute.values())).shape[0]
+        for tower, x in tokens.items():
+            if x.dim() != 3 or x.shape[1] != n:
+                raise ValueError(f"tokens[{tower!r}] must be [B, {n}, D], got shape {tuple(x.shape)}")
+            if x.shape[0] != batch:
+                raise ValueError(f"tokens[{tower!r}] has batch {x.shape[0]}, the pixels batch {batch}")

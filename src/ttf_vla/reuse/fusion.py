@@ -23,7 +23,7 @@ from typing import Mapping
 
 import torch
 
-from ..fusion import FusionStep, TemporalFusion, TTFConfig, fuse_tokens, topk_mask
+from ..fusion import FusionStep, TemporalFusion, TTFConfig, topk_mask
 from .config import VLACacheConfig
 
 
@@ -77,15 +77,11 @@ class ImportanceFusion(TemporalFusion):
         if len(shapes) != 1 or next(iter(shapes))[1] != n:
             raise ValueError(f"tokens must all be [B, {n}, D], got {[tuple(x.shape) for x in tokens.values()]}")
         batch = next(iter(shapes))[0]
-        keyframe = self.next_is_keyframe
-        if keyframe:
+        if self.next_is_keyframe:
             mask = torch.ones(batch, n, dtype=torch.bool, device=next(iter(tokens.values())).device)
-            fused = dict(tokens)
         else:
             if set(self._tokens) != set(tokens):
                 raise ValueError("towers changed within an episode; call reset() first")
             mask = self.recompute_mask(batch, similarity, reusable)
-            fused = {t: fuse_tokens(x, self._tokens[t], mask) for t, x in tokens.items()}
-        record = FusionStep(self.step, keyframe, {t: mask for t in tokens})
-        self._commit(record, fused)
-        return fused, record
+        step = FusionStep(self.step, self.next_is_keyframe, {t: mask for t in tokens})
+        return self.apply(tokens, step, None), step

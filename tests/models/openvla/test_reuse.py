@@ -10,8 +10,7 @@ from torch.utils.flop_counter import FlopCounterMode
 from ttf_vla.demo import DEMO_INSTRUCTION as INSTRUCTION
 from ttf_vla.demo import DEMO_UNNORM_KEY as KEY
 from ttf_vla.models.openvla.llama import KVCache, LlamaConfig, LlamaForCausalLM
-from ttf_vla.models.openvla.reuse import prefill_with_drops, tower_features_with_reuse
-from ttf_vla.models.openvla.vision import tower_features
+from ttf_vla.models.openvla.reuse import prefill_with_drops
 from ttf_vla.policy import OpenVLAPolicy
 
 SETTINGS = ["vla-cache", "vla-cache+ttf", "ttf-kqv", "ttf-kqv:towers=1"]
@@ -220,7 +219,8 @@ def test_ttf_disabled_leaves_the_reuse_state_alone(tiny_checkpoint, moving_frame
     cache = policy.reuse.cache
     with policy.ttf_disabled():
         off = run(policy, moving_frames[1:2])
-    assert_identical(off[0], baseline[1]) and policy.reuse.cache is cache and policy.fusion.step == 1
+    assert_identical(off[0], baseline[1])
+    assert policy.reuse.cache is cache and policy.fusion.step == 1
     reference = run(OpenVLAPolicy(tiny_checkpoint, ttf="ttf-kqv"), moving_frames[:2])
     resumed = run(policy, moving_frames[1:2])
     assert_identical(resumed[0], reference[1])
@@ -240,21 +240,3 @@ def test_settings_that_do_not_fit_the_model_fail_at_construction(tiny_checkpoint
         OpenVLAPolicy(tiny_checkpoint, ttf="vla-cache+ttf:layers=2/33")
     with pytest.raises(ValueError, match="attention_layer=40"):
         OpenVLAPolicy(tiny_checkpoint, ttf="ttf-kqv:layer=40")
-
-
-def test_tower_block_loop_is_timm_bit_for_bit(tiny_checkpoint):
-    backbone = tiny_checkpoint.model.vision_backbone
-    images = torch.randn(1, 3, 224, 224, generator=torch.Generator().manual_seed(0))
-    with torch.inference_mode():
-        for tower in (backbone.featurizer, backbone.fused_featurizer):
-            kv = []
-            ours, rows = tower_features_with_reuse(tower, images, None, kv)
-            assert torch.equal(ours, tower_features(tower, images))
-            assert len(kv) == len(tower.blocks) - 1 and rows == 256 + tower.num_prefix_tokens
-            # Reusing every patch's K/V unchanged (same image) recomputes the kept rows exactly.
-            keep = torch.zeros(256, dtype=torch.bool)
-            keep[::3] = True
-            partial, rows = tower_features_with_reuse(tower, images, keep, kv)
-            assert rows == int(keep.sum()) + tower.num_prefix_tokens
-            torch.testing.assert_close(partial[:, keep], ours[:, keep], atol=1e-5, rtol=0)
-            assert not partial[:, ~keep].any()

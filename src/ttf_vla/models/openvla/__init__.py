@@ -3,7 +3,8 @@
 from .actions import ActionTokenizer, resolve_unnorm_key, unnormalize
 from .checkpoint import Checkpoint, CheckpointError, inspect_checkpoint, load_checkpoint, save_checkpoint
 from .config import OpenVLAConfig
-from .model import OpenVLA, StepOutput
+from .model import OpenVLA
+from .records import StepOutput
 from .processor import ImageProcessor
 from .tiny import build_model, make_checkpoint, small_config
 from .tokenizer import PromptTokenizer

@@ -19,13 +19,9 @@ baseline's computation (bit-identical outputs).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import torch
-import torch.nn.functional as F
 
 from ... import flops
-from ...fusion import combine_masks, pixel_change_mask, topk_mask
 from ...reuse import (
     ImportanceFusion,
     InferenceSetting,
@@ -38,26 +34,11 @@ from ...reuse import (
     static_patch_mask,
 )
 from .actions import ACTION_DIM
+from .adapter import attention_capture, decoder_rows, fusion_pixels, relevance
 from .llama import AttentionCapture, KVCache, LlamaForCausalLM, attention_plan, attention_probs, decode_greedy
-from .vision import TOWERS
-
-VISION_START = 1  # as in model.py: [BOS] + patches + prompt
-
-
-@dataclass
-class ReuseStep:
-    """What was reused at one step (batch of one)."""
-
-    drops: dict[int, list[int]]  # layer -> sequence positions not computed from that layer on
-    prefill_rows: int  # rows that entered the decoder's first layer
-    sequence: int  # prefill length S
-    tower_rows: dict[str, int] | None = None  # rows each tower computed (reuse_towers only)
-    schedule: list[float] | None = None  # VLA-Cache's per-layer reuse ratios used at this step
-
-    @property
-    def kv_positions(self) -> list[int]:
-        """Positions whose K/V came from the previous step at one layer or more."""
-        return sorted(set().union(*self.drops.values())) if self.drops else []
+from .records import VISION_START, ReuseStep, StepOutput
+from .tower_reuse import tower_features_with_reuse
+from .vision import TOWERS, split_towers
 
 
 class ReuseState:
@@ -74,8 +55,6 @@ class ReuseState:
         self.frame: torch.Tensor | None = None  # VLA-Cache: previous raw frame (uint8 values), [1, 3, H, W]
         self.importance: torch.Tensor | None = None  # VLA-Cache: previous importance scores [1, N]
         self.entropies: torch.Tensor | None = None  # VLA-Cache: previous per-layer attention entropy [L]
-        self.pixels = None  # reuse_towers: previous TTF pixel input, to plan the towers before fusing
-        self.scores: torch.Tensor | None = None  # reuse_towers: previous TTF relevance scores
         self.towers: dict[str, list[tuple[torch.Tensor, torch.Tensor]]] | None = None  # per block K/V
         self.last: ReuseStep | None = None
 
@@ -133,22 +112,22 @@ def prefill_with_drops(
     return lm.logits(h[:, -1:] if logits_for == "last" else h), positions
 
 
-def reuse_step(model, pixel_values: torch.Tensor, input_ids: torch.Tensor, fusion, rgb, state: ReuseState):
+@torch.inference_mode()
+def reuse_step(model, pixel_values: torch.Tensor, input_ids: torch.Tensor, fusion, rgb, state: ReuseState) -> StepOutput:
     """One policy query of `model` (an OpenVLA) under a VLA-Cache or ttf-kqv setting."""
-    from .model import StepOutput  # model.py imports this module lazily
-
     setting, v = state.setting, state.setting.vla_cache
+    pixel_values = model._check_inputs(pixel_values, input_ids)
     _check_step(model, input_ids, fusion, state)
     n = model.num_patches
     seq = VISION_START + n + input_ids.shape[1] - 1
-    ttf_pixels = model._fusion_pixels(fusion, pixel_values, rgb) if setting.kv_reuse else None
+    ttf_pixels = fusion_pixels(fusion.config, pixel_values, rgb) if setting.kv_reuse else None
 
-    # 1. vision towers (with their own K/V reuse for ttf-kqv:towers=1)
-    planned = tower_rows = None
+    # 1. vision towers (with their own K/V reuse for ttf-kqv:towers=1, by TTF's plan for this step)
+    plan = tower_rows = None
     with flops.phase("vision"):
         if setting.reuse_towers:
-            planned = _plan_recompute(fusion, ttf_pixels, state)
-            features, tower_rows = _towers(model, pixel_values, planned, state)
+            plan = fusion.plan(ttf_pixels, TOWERS)
+            features, tower_rows = _towers(model, pixel_values, plan, state)
         else:
             features = model.vision_backbone(pixel_values)
 
@@ -165,19 +144,19 @@ def reuse_step(model, pixel_values: torch.Tensor, input_ids: torch.Tensor, fusio
     record = None
     if isinstance(fusion, ImportanceFusion):
         features, record = fusion.fuse(features, similarity, reusable)
+    elif plan is not None:
+        features, record = fusion.apply(features, plan, ttf_pixels), plan
     elif fusion is not None:
         features, record = fusion.fuse(features, ttf_pixels)
-        if planned is not None and any(not torch.equal(planned[t], record.recompute[t]) for t in TOWERS):
-            raise RuntimeError("internal error: the towers' reuse plan differs from TTF's recompute mask")
 
     # 4. which positions keep the cache's K/V, from which layer on
     drops, schedule = _drops(setting, reusable, record, state)
 
     # 5. the rows that enter the decoder; prefill into the episode's cache, decode, crop
-    embeds, positions = _decoder_inputs(model, features, input_ids, drops.get(0))
+    embeds, positions = decoder_rows(model, features, input_ids, drops.get(0))
     cache = _episode_cache(state, model.language_model, seq, n, embeds.dtype, embeds.device)
     layer, source, rows = _attention_request(setting, fusion)
-    capture = AttentionCapture(layer=layer, query_start=VISION_START + n) if layer is not None else None
+    capture = attention_capture(model, layer) if layer is not None else None
     probe = ReuseProbe(capture, entropy=v is not None)
     later = {layer: p for layer, p in drops.items() if layer > 0}
     lm = model.language_model
@@ -192,16 +171,13 @@ def reuse_step(model, pixel_values: torch.Tensor, input_ids: torch.Tensor, fusio
 
     # 6. what the next step compares with
     if capture is not None:
-        scores = model.relevance(capture.probs, source, rows)
+        scores = relevance(model, capture.probs, source, rows)
         if fusion is not None:
             fusion.observe_attention(scores)  # vla-cache+ttf: VLA-Cache's importance itself
         state.importance = scores if v is not None else None
-        state.scores = scores if setting.reuse_towers else None
     if v is not None:
         state.entropies = torch.stack([e[0] for e in probe.entropies])
         state.frame = frame
-    if setting.reuse_towers:
-        state.pixels = ttf_pixels
     state.last = ReuseStep(
         drops={layer: p.tolist() for layer, p in drops.items()},
         prefill_rows=int(positions.numel()),
@@ -244,26 +220,6 @@ def _drops(setting: InferenceSetting, reusable, record, state: ReuseState) -> tu
     return {}, None
 
 
-def _decoder_inputs(model, features: dict[str, torch.Tensor], input_ids: torch.Tensor, skipped: torch.Tensor | None):
-    """Embeddings and positions of the rows that enter the decoder: all of them, or all but `skipped`
-    (whose patches then need no projector either)."""
-    n = model.num_patches
-    with flops.phase("projector"):
-        tokens = torch.cat([features[t] for t in TOWERS], dim=-1)
-        if skipped is not None:
-            kept = torch.ones(n, dtype=torch.bool, device=tokens.device)
-            kept[skipped.to(tokens.device) - VISION_START] = False
-            tokens = tokens[:, kept]
-        patches = model.projector(tokens)
-    embeds = model.embed_sequence(input_ids, patches)
-    seq = VISION_START + n + input_ids.shape[1] - 1
-    if skipped is None:
-        return embeds, torch.arange(seq, device=embeds.device)
-    device = embeds.device
-    vision = kept.nonzero().flatten().to(device) + VISION_START
-    return embeds, torch.cat([torch.zeros(1, dtype=torch.long, device=device), vision, torch.arange(VISION_START + n, seq, device=device)])
-
-
 def _attention_request(setting: InferenceSetting, fusion) -> tuple[int | None, str, int | None]:
     """(layer, rows source, max text rows) of the one captured layer, or layer None when nobody needs it."""
     if setting.vla_cache is not None:
@@ -304,102 +260,16 @@ def _episode_cache(state: ReuseState, lm: LlamaForCausalLM, seq: int, num_patche
     return new
 
 
-# --- ttf-kqv inside the vision towers ------------------------------------------------------------
-
-
-def _plan_recompute(fusion, pixels, state: ReuseState) -> dict[str, torch.Tensor] | None:
-    """TTF's recompute masks for this step, before the towers run (None on a keyframe). The same rules as
-    `TemporalFusion.fuse`, on the same inputs; the step checks that fusion then agrees."""
-    if fusion.next_is_keyframe:
-        return None
-    c = fusion.config
-    if state.pixels is None or state.towers is None:
-        raise RuntimeError("ttf-kqv: a non-keyframe step without the previous step's pixels or tower K/V (no silent fallback)")
-    pixel_changed = {t: None for t in TOWERS}
-    if c.uses_pixels:
-        if isinstance(pixels, torch.Tensor):
-            shared = pixel_change_mask(pixels, state.pixels, c.tau, c.patch_size)
-            pixel_changed = {t: shared for t in TOWERS}
-        else:
-            pixel_changed = {t: pixel_change_mask(pixels[t], state.pixels[t], c.tau, c.patch_size) for t in TOWERS}
-    attention = None
-    if c.uses_attention:
-        if state.scores is None:
-            raise RuntimeError("ttf-kqv: a non-keyframe step without the previous step's attention (no silent fallback)")
-        attention = topk_mask(state.scores, c.topk)
-    return {t: combine_masks(c.mode, pixel_changed[t], attention) for t in TOWERS}
-
-
-def _towers(model, pixel_values: torch.Tensor, planned, state: ReuseState):
-    backbone = model.vision_backbone
-    inputs = {"dino": (backbone.featurizer, pixel_values[:, :3]), "siglip": (backbone.fused_featurizer, pixel_values[:, 3:])}
-    if planned is None:
-        state.towers = {}
+def _towers(model, pixel_values: torch.Tensor, plan, state: ReuseState):
+    """ttf-kqv:towers=1: each tower computes only the patches TTF's plan recomputes (all on a keyframe,
+    storing every block's K/V for the next steps)."""
+    if not plan.keyframe and state.towers is None:
+        raise RuntimeError("ttf-kqv: a non-keyframe step without the towers' K/V of a previous step (no silent fallback)")
+    if plan.keyframe:
+        state.towers = {name: [] for name in TOWERS}
+    inputs = split_towers(pixel_values)
     features, rows = {}, {}
-    for name, (tower, images) in inputs.items():
-        keep = None if planned is None else planned[name][0]
-        if planned is None:
-            state.towers[name] = []
-        features[name], rows[name] = tower_features_with_reuse(tower, images, keep, state.towers[name])
+    for name, tower in model.vision_backbone.towers.items():
+        keep = None if plan.keyframe else plan.recompute[name][0]
+        features[name], rows[name] = tower_features_with_reuse(tower, inputs[name], keep, state.towers[name])
     return features, rows
-
-
-def check_tower(tower) -> None:
-    """The towers' K/V reuse re-implements timm's ViT block; refuse anything else."""
-    blocks = getattr(tower, "blocks", None)
-    if blocks is None or len(blocks) < 2:
-        raise ValueError("K/V reuse in a tower needs a timm VisionTransformer with at least 2 blocks")
-    for block in blocks:
-        attn = getattr(block, "attn", None)
-        if type(block).__name__ != "Block" or type(attn).__name__ != "Attention" or getattr(attn, "gate", None) is not None:
-            raise ValueError(f"K/V reuse in a tower supports timm's plain ViT Block/Attention, got {type(block).__name__}")
-        if not attn.fused_attn:
-            raise ValueError("K/V reuse in a tower needs timm's fused attention (TIMM_FUSED_ATTN must not disable it)")
-
-
-def tower_features_with_reuse(tower, images: torch.Tensor, keep: torch.Tensor | None, kv: list) -> tuple[torch.Tensor, int]:
-    """Second-to-last block features [B, N, D] (prefix tokens dropped), as `vision.tower_features`.
-
-    keep None: every row is computed (bit-identical to timm) and each block's K/V are stored in `kv`.
-    keep [N] bool: only the prefix tokens and the kept patches are computed; the other patches' K/V
-    come from `kv` (the last step that computed them) and their output rows are zero (TTF replaces
-    them by the previous fused token). The discarded last block is not run.
-    """
-    check_tower(tower)
-    x = tower.norm_pre(tower.patch_drop(tower._pos_embed(tower.patch_embed(images))))
-    prefix = tower.num_prefix_tokens
-    rows = None
-    if keep is not None:
-        if len(kv) != len(tower.blocks) - 1:
-            raise RuntimeError("ttf-kqv: the tower has no K/V from a previous step (no silent fallback)")
-        rows = torch.cat([torch.arange(prefix, device=x.device), keep.nonzero().flatten().to(x.device) + prefix])
-        x = x[:, rows]
-    for i, block in enumerate(tower.blocks[:-1]):
-        x = _block(block, x, rows, kv, i)
-    if rows is None:
-        return x[:, prefix:], x.shape[1]
-    out = x.new_zeros(x.shape[0], keep.numel(), x.shape[-1])
-    out[:, keep.to(x.device)] = x[:, prefix:]
-    return out, x.shape[1]
-
-
-def _block(block, x: torch.Tensor, rows: torch.Tensor | None, kv: list, index: int) -> torch.Tensor:
-    """timm's Block.forward with the attention's K/V read from / written to the per-episode store."""
-    attn = block.attn
-    h = block.norm1(x)
-    b, t, _ = h.shape
-    qkv = attn.qkv(h).reshape(b, t, 3, attn.num_heads, attn.head_dim).permute(2, 0, 3, 1, 4)
-    q, k, v = qkv.unbind(0)
-    q, k = attn.q_norm(q), attn.k_norm(k)
-    if rows is None:
-        kv.append((k.clone(), v.clone()))  # all rows: attend exactly as timm does
-        keys, values = k, v
-    else:
-        keys, values = kv[index]
-        keys[:, :, rows] = k
-        values[:, :, rows] = v
-    flops.add(flops.attention_flops(b, attn.num_heads, t, keys.shape[2], attn.head_dim))
-    o = F.scaled_dot_product_attention(q, keys, values)
-    o = attn.proj_drop(attn.proj(attn.norm(o.transpose(1, 2).reshape(b, t, attn.attn_dim))))
-    x = x + block.drop_path1(block.ls1(o))
-    return x + block.drop_path2(block.ls2(block.mlp(block.norm2(x))))

@@ -11,6 +11,13 @@ from .config import OpenVLAConfig
 TOWERS = ("dino", "siglip")
 
 
+def split_towers(pixel_values: torch.Tensor) -> dict[str, torch.Tensor]:
+    """`pixel_values` [B, 6, H, W] -> each tower's own normalised input: DINOv2 channels 0-2, SigLIP 3-5."""
+    if pixel_values.dim() != 4 or pixel_values.shape[1] != 6:
+        raise ValueError(f"pixel_values must be [B, 6, H, W] (DINO + SigLIP channels), got {tuple(pixel_values.shape)}")
+    return {"dino": pixel_values[:, :3], "siglip": pixel_values[:, 3:]}
+
+
 def create_tower(model_id: str, image_size: int, overrides: dict) -> nn.Module:
     return timm.create_model(model_id, pretrained=False, num_classes=0, img_size=image_size, **overrides)
 
@@ -49,13 +56,13 @@ class FusedVisionBackbone(nn.Module):
     def embed_dims(self) -> dict[str, int]:
         return {"dino": self.featurizer.embed_dim, "siglip": self.fused_featurizer.embed_dim}
 
+    @property
+    def towers(self) -> dict[str, nn.Module]:
+        return {"dino": self.featurizer, "siglip": self.fused_featurizer}
+
     def forward(self, pixel_values: torch.Tensor) -> dict[str, torch.Tensor]:
-        if pixel_values.dim() != 4 or pixel_values.shape[1] != 6:
-            raise ValueError(f"pixel_values must be [B, 6, H, W] (DINO + SigLIP channels), got {tuple(pixel_values.shape)}")
-        return {
-            "dino": tower_features(self.featurizer, pixel_values[:, :3]),
-            "siglip": tower_features(self.fused_featurizer, pixel_values[:, 3:]),
-        }
+        inputs = split_towers(pixel_values)
+        return {name: tower_features(tower, inputs[name]) for name, tower in self.towers.items()}
 
 
 class Projector(nn.Module):
