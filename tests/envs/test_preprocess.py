@@ -12,6 +12,7 @@ import importlib.util
 
 import numpy as np
 import pytest
+from PIL import Image
 
 from ttf_vla.envs import preprocess as P
 
@@ -136,14 +137,14 @@ def test_resize_matches_tensorflow_libero_size():
     assert _sha(out) == "9a9f8b5c0ce2f0d92521458990893428abe004326228e002fc9a910385d1453e"
 
 
-def test_resize_pil_close_to_tf():
+def test_resize_is_close_to_pils_lanczos():
+    # Both are antialiased Lanczos-3; PIL's fixed-point weights and uint8 pass between rows and columns
+    # put it within one grey level of TensorFlow's float32 kernel.
     img = _smooth(256, 256)
-    a = P.resize_lanczos3(img, 224, method="tf")
-    b = P.resize_lanczos3(img, 224, method="pil")
-    assert b.shape == a.shape and b.dtype == np.uint8
-    assert np.abs(a.astype(int) - b.astype(int)).max() <= 1
-    with pytest.raises(ValueError):
-        P.resize_lanczos3(img, 224, method="cubic")
+    ours = P.resize_lanczos3(img, 224)
+    pil = np.asarray(Image.fromarray(img).resize((224, 224), Image.Resampling.LANCZOS))
+    assert ours.shape == pil.shape and ours.dtype == np.uint8
+    assert np.abs(ours.astype(int) - pil.astype(int)).max() <= 1
 
 
 # --------------------------------------------------------------------------- dtype conversion

@@ -6,7 +6,6 @@ import pytest
 
 from ttf_vla.evaluation.report import (
     format_markdown,
-    keyframe_sweep,
     newcombe_paired_interval,
     read_episodes,
     sign_test_p,
@@ -168,13 +167,13 @@ def test_keyframe_sweep_detected_and_sorted():
         for init in range(4):
             success = init < 2 + (label == "libero")
             episodes.append(episode(label, init_state=init, success=success, reused_slots=10 * init, total_slots=100))
-    sweep = keyframe_sweep(episodes)
-    assert sweep is not None and list(sweep) == ["libero_object"]
+    summary = summarize(episodes)
+    sweep = summary["keyframe_sweep"]["suites"]
+    assert list(sweep) == ["libero_object"]
     rows = sweep["libero_object"]
     assert [row[0] for row in rows] == [2, 3, 10]
-    assert rows[1] == (3, pytest.approx(0.75), pytest.approx(60 / 400), 4)
+    assert rows[1] == [3, pytest.approx(0.75), pytest.approx(60 / 400), 4]
     assert rows[0][1] == pytest.approx(0.5)
-    summary = summarize(episodes)
     expected = [[2, ["libero:keyframe=2"]], [3, ["libero"]], [10, ["libero:keyframe=10"]]]
     assert summary["keyframe_sweep"]["settings"] == expected
     assert "## Keyframe sweep" in format_markdown(summary)
@@ -182,7 +181,6 @@ def test_keyframe_sweep_detected_and_sorted():
 
 def test_no_keyframe_sweep_for_different_modes():
     episodes = [episode(label, init_state=0) for label in ("off", "libero", "pixel-only")]
-    assert keyframe_sweep(episodes) is None
     assert summarize(episodes)["keyframe_sweep"] is None
     assert "Keyframe sweep" not in format_markdown(summarize(episodes))
 

@@ -256,25 +256,16 @@ def _gather_axis(data: np.ndarray, axis: int, starts: np.ndarray, weights: np.nd
     return np.moveaxis(out, 0, axis)
 
 
-def resize_lanczos3(img: np.ndarray, size: int | tuple[int, int] = IMAGE_SIZE, method: str = "tf") -> np.ndarray:
+def resize_lanczos3(img: np.ndarray, size: int | tuple[int, int] = IMAGE_SIZE) -> np.ndarray:
     """Resize like ``tf.image.resize(img, size, "lanczos3", antialias=True)`` + round/clip/uint8.
 
-    ``method="tf"`` (default) is a float32 re-implementation of TensorFlow's ``ScaleAndTranslate``
-    kernel: rows first, then columns, float32 accumulation in TensorFlow's order; the result is
-    rounded half to even like ``tf.round``. ``method="pil"`` uses PIL's LANCZOS filter (also an
-    antialiased Lanczos-3, but with fixed-point weights and a uint8 image between its two passes).
+    A float32 re-implementation of TensorFlow's ``ScaleAndTranslate`` kernel: rows first, then columns,
+    float32 accumulation in TensorFlow's order; the result is rounded half to even like ``tf.round``.
     """
     img = _check_uint8(img)
     out_h, out_w = (size, size) if isinstance(size, (int, np.integer)) else (int(size[0]), int(size[1]))
     if out_h < 1 or out_w < 1:
         raise ValueError(f"size must be positive, got {size}")
-    if method == "pil":
-        if img.shape[2] == 1:
-            pil = Image.fromarray(img[:, :, 0])
-            return np.asarray(pil.resize((out_w, out_h), Image.Resampling.LANCZOS))[:, :, None].copy()
-        return np.array(Image.fromarray(img).resize((out_w, out_h), Image.Resampling.LANCZOS), copy=True)
-    if method != "tf":
-        raise ValueError(f"method must be 'tf' or 'pil', got {method!r}")
     h, w = img.shape[:2]
     row_starts, row_weights = lanczos3_weights(h, out_h)
     col_starts, col_weights = lanczos3_weights(w, out_w)

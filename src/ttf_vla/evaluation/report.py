@@ -239,19 +239,6 @@ def _sweep_table(episodes: Sequence[Episode], confidence: float = 0.95) -> dict 
     return {"settings": [[k, labels] for k, labels in sweep], "suites": table}
 
 
-def keyframe_sweep(episodes: Sequence[Episode]) -> dict[str, list[SweepRow]] | None:
-    """Detect a keyframe (K) sweep and tabulate it per suite, as the paper's keyframe figure does.
-
-    A sweep is a group of settings whose TTF configs differ only in `keyframe`, with at least 2 K values.
-    Returns {suite: [(K, success rate, fusion rate, n), ...] sorted by K}, n being the scored (non-error)
-    episodes; settings that share one K are pooled. None when there is no sweep.
-    """
-    table = _sweep_table(episodes)
-    if table is None:
-        return None
-    return {suite: [tuple(row) for row in rows] for suite, rows in table["suites"].items()}
-
-
 def summarize(episodes: Sequence[Episode], baseline: str = "off", confidence: float = 0.95) -> dict:
     """Per-cell rates, per-setting averages and paired comparisons with the baseline (JSON-serialisable).
 

@@ -15,6 +15,7 @@ from ttf_vla.models.openvla.llama import (
     KVCache,
     LlamaConfig,
     LlamaForCausalLM,
+    attention_plan,
     decode_greedy,
     generate_greedy,
 )
@@ -125,25 +126,23 @@ def test_capture_matches_transformers_eager(kv_heads: int, layer: int, query_sta
     cap = AttentionCapture(layer=layer, query_start=query_start)
     with_cap = ours(x, pos, capture=cap, logits_for="all")
     assert cap.probs.dtype == torch.float32 and cap.probs.shape == (2, HEADS, 13 - query_start, 13)
-    assert torch.equal(cap.query_positions, torch.arange(query_start, 13))
     torch.testing.assert_close(cap.probs, ref, atol=ATOL, rtol=0)
     assert torch.all(cap.probs.triu(query_start + 1) == 0)  # masked keys: exactly zero
     assert torch.equal(with_cap, ours(x, pos, logits_for="all"))
 
 
 @torch.no_grad()
-def test_capture_never_changes_logits_with_cache_and_partial_rows() -> None:
+def test_capture_never_changes_logits_with_cache_and_partial_rows(copy_cache) -> None:
     model = random_model()
     x, pos = embeds(1, 20), torch.arange(20)
     cache = KVCache.for_config(model.config, 1, 24)
     model(x, pos, cache)
     sub = torch.tensor([2, 3, 4, 15, 16, 19])
-    plain = model(x[:, sub], sub, cache.clone(), logits_for="all")
+    plain = model(x[:, sub], sub, copy_cache(cache), logits_for="all")
     cap = AttentionCapture(layer=1, query_start=10)
-    captured = model(x[:, sub], sub, cache.clone(), capture=cap, logits_for="all")
+    captured = model(x[:, sub], sub, copy_cache(cache), capture=cap, logits_for="all")
     assert torch.equal(plain, captured)
-    assert torch.equal(cap.query_positions, torch.tensor([15, 16, 19]))
-    assert cap.probs.shape == (1, HEADS, 3, 20)
+    assert cap.probs.shape == (1, HEADS, 3, 20)  # the rows of positions 15, 16 and 19
     torch.testing.assert_close(cap.probs.sum(-1), torch.ones(1, HEADS, 3))
     assert torch.all(cap.probs[:, :, 0, 16:] == 0) and torch.all(cap.probs[:, :, 1, 17:] == 0)
     # generate_greedy applies the capture to the prefill only.
@@ -204,13 +203,13 @@ def test_partial_positions_against_cache_match_full_forward(kv_heads: int) -> No
 
 
 @torch.no_grad()
-def test_cache_crop_clone_and_rewrite() -> None:
+def test_cache_crop_and_rewrite(copy_cache) -> None:
     model = random_model()
     x = embeds(1, 12)
     full = model(x, torch.arange(12), logits_for="all")
     cache = KVCache.for_config(model.config, 1, 16)
     model(x[:, :12], torch.arange(12), cache)
-    snapshot = cache.clone()
+    snapshot = copy_cache(cache)
     cache.crop(8)
     assert cache.length == 8 and snapshot.length == 12
     out = model(x[:, 8:], torch.arange(8, 12), cache, logits_for="all")
@@ -264,8 +263,9 @@ def test_layer_callable_on_its_own() -> None:
     model = random_model()
     x, pos = embeds(1, 9), torch.arange(9)
     h = x
+    plan = attention_plan(pos, model.config.head_dim, model.config.rope_theta, x.dtype, cached=False)
     for layer in model.model.layers:
-        h = layer(h, pos)  # builds its own plan from positions
+        h = layer(h, pos, None, None, plan)
     torch.testing.assert_close(model.lm_head(model.model.norm(h)), model(x, pos, logits_for="all"),
                                atol=ATOL, rtol=0)
 

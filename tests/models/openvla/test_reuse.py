@@ -50,7 +50,7 @@ def small_decoder() -> LlamaForCausalLM:
 
 
 @torch.no_grad()
-def test_dropped_rows_keep_the_true_positions_of_the_others_with_exact_reused_kv():
+def test_dropped_rows_keep_the_true_positions_of_the_others_with_exact_reused_kv(copy_cache):
     model = small_decoder()
     x = torch.randn(1, 12, 32, generator=torch.Generator().manual_seed(1))
     positions = torch.arange(12)
@@ -58,13 +58,13 @@ def test_dropped_rows_keep_the_true_positions_of_the_others_with_exact_reused_kv
     reference = model(x, positions, previous, logits_for="all")  # "last step": identical frame
 
     # VLA-Cache style: rows leave at layers 1 and 2 (monotone), their K/V are the cache's from there on.
-    cache = previous.clone()
+    cache = copy_cache(previous)
     drops = {1: torch.tensor([3, 4]), 2: torch.tensor([3, 4, 7])}
     logits, kept = prefill_with_drops(model, x, positions, cache, drops, logits_for="all")
     assert kept.tolist() == [0, 1, 2, 5, 6, 8, 9, 10, 11]
     torch.testing.assert_close(logits, reference[:, kept], atol=1e-5, rtol=0)
     # The dropped rows' K/V really come from the cache: other K/V there change the kept rows' logits.
-    stale = previous.clone()
+    stale = copy_cache(previous)
     for layer in range(1, 4):
         stale.k[layer][:, :, [3, 4, 7]] += 1.0
     changed, _ = prefill_with_drops(model, x, positions, stale, drops, logits_for="all")
@@ -72,11 +72,11 @@ def test_dropped_rows_keep_the_true_positions_of_the_others_with_exact_reused_kv
 
     # ttf-kqv style: rows that never enter (layer 0), gapped true positions against the cache.
     keep = torch.tensor([0, 1, 2, 5, 6, 8, 9, 10, 11])
-    cache = previous.clone()
+    cache = copy_cache(previous)
     torch.testing.assert_close(model(x[:, keep], keep, cache, logits_for="all"), reference[:, keep], atol=1e-5, rtol=0)
 
     with pytest.raises(ValueError, match="last prefill row"):
-        prefill_with_drops(model, x, positions, previous.clone(), {1: torch.tensor([11])})
+        prefill_with_drops(model, x, positions, copy_cache(previous), {1: torch.tensor([11])})
 
 
 # --- nothing reusable: bit-identical to the baseline ------------------------------------------

@@ -11,7 +11,6 @@ nothing when no meter is active).
 
 from __future__ import annotations
 
-import copy
 from dataclasses import asdict, dataclass, fields
 from typing import Any, Literal, Mapping, NamedTuple
 
@@ -131,11 +130,6 @@ class KVCache:
             raise ValueError(f"crop length must be >= 0, got {length}")
         self.length = min(self.length, length)
 
-    def clone(self) -> KVCache:
-        new = copy.copy(self)
-        new.k, new.v = [t.clone() for t in self.k], [t.clone() for t in self.v]
-        return new
-
 
 def attention_probs(q: torch.Tensor, k: torch.Tensor, query_positions: torch.Tensor,
                     key_positions: torch.Tensor, scale: float) -> torch.Tensor:
@@ -151,7 +145,7 @@ def attention_probs(q: torch.Tensor, k: torch.Tensor, query_positions: torch.Ten
 @dataclass
 class AttentionCapture:
     """Request fp32 head-resolved softmax probabilities of one layer for query rows with
-    position >= query_start. Filled by forward: ``probs`` [B, H, Q, K], ``query_positions`` [Q].
+    position >= query_start. Filled by forward: ``probs`` [B, H, Q, K], the rows in position order.
 
     Any object with the same ``check(num_layers, end)`` and ``observe(layer_idx, q, k, positions,
     key_positions, scale)`` methods can be passed as ``capture`` (e.g. a probe of every layer)."""
@@ -159,7 +153,6 @@ class AttentionCapture:
     layer: int
     query_start: int = 0
     probs: torch.Tensor | None = None
-    query_positions: torch.Tensor | None = None
 
     def check(self, num_layers: int, end: int) -> None:
         if not 0 <= self.layer < num_layers:
@@ -177,9 +170,7 @@ class AttentionCapture:
         rows = (positions >= self.query_start).nonzero().squeeze(1)
         if rows.numel() == 0:
             raise ValueError(f"no query row has position >= query_start={self.query_start}")
-        qpos = positions[rows]
-        self.probs = attention_probs(q[:, :, rows], k, qpos, key_positions, scale)
-        self.query_positions = qpos
+        self.probs = attention_probs(q[:, :, rows], k, positions[rows], key_positions, scale)
 
 
 class AttentionPlan(NamedTuple):
@@ -293,24 +284,19 @@ class LlamaMLP(nn.Module):
 
 class LlamaDecoderLayer(nn.Module):
     """Pre-norm block, callable on its own: ``layer(hidden [B,S,D], positions [S], cache, capture,
-    plan)``. ``plan`` (from ``attention_plan``) is built from positions when omitted; a custom loop
-    that drops rows between layers passes the surviving rows' positions and rebuilds the plan."""
+    plan)``, with ``plan`` from ``attention_plan`` of the same positions; a custom loop that drops rows
+    between layers passes the surviving rows' positions and rebuilds the plan."""
 
     def __init__(self, config: LlamaConfig, layer_idx: int) -> None:
         super().__init__()
         self.layer_idx = layer_idx
-        self.rope_theta = config.rope_theta
         self.self_attn = LlamaAttention(config, layer_idx)
         self.mlp = LlamaMLP(config)
         self.input_layernorm = LlamaRMSNorm(config.hidden_size, config.rms_norm_eps)
         self.post_attention_layernorm = LlamaRMSNorm(config.hidden_size, config.rms_norm_eps)
 
-    def forward(self, hidden: torch.Tensor, positions: torch.Tensor, cache: KVCache | None = None,
-                capture: AttentionCapture | None = None,
-                plan: AttentionPlan | None = None) -> torch.Tensor:
-        if plan is None:
-            plan = attention_plan(positions, self.self_attn.head_dim, self.rope_theta, hidden.dtype,
-                                  cache is not None)
+    def forward(self, hidden: torch.Tensor, positions: torch.Tensor, cache: KVCache | None,
+                capture: AttentionCapture | None, plan: AttentionPlan) -> torch.Tensor:
         h = hidden + self.self_attn(self.input_layernorm(hidden), positions, plan, cache, capture)
         return h + self.mlp(self.post_attention_layernorm(h))
 
