@@ -210,7 +210,8 @@ def _report(args) -> int:
 
 
 def _print_report(out_dir: str, baseline: str = "off") -> None:
-    from .evaluation.report import format_markdown, write_report
+    from .evaluation.markdown import format_markdown
+    from .evaluation.report import write_report
 
     report = write_report(out_dir, baseline=baseline)
     print(format_markdown(report))

@@ -1,62 +1,13 @@
 import json
-import math
 import sys
 
 import pytest
 
-from ttf_vla.evaluation.report import (
-    format_markdown,
-    newcombe_paired_interval,
-    read_episodes,
-    sign_test_p,
-    summarize,
-    wilson_interval,
-    write_report,
-)
-from ttf_vla.settings import parse_ttf
+from ttf_vla.evaluation.markdown import format_markdown
+from ttf_vla.evaluation.report import read_episodes, summarize, write_report
 
 
-def episode(setting="off", suite="libero_object", task=0, init_state=0, success=True, error=None, **extra):
-    config = parse_ttf(setting)
-    record = {
-        "suite": suite,
-        "task": task,
-        "task_name": f"task_{task}",
-        "instruction": "pick up the ketchup",
-        "init_state": init_state,
-        "setting": setting,
-        "ttf": config.to_dict() if config is not None else None,
-        "success": success,
-        "steps": 100,
-        "error": error,
-        "fusion_rate": 0.0,
-        "reused_slots": 0,
-        "total_slots": 51200,
-        "policy_ms": 15000.0,
-        "env_ms": 6000.0,
-        "episode_s": 21.0,
-        "seed": 7,
-        "max_steps": 280,
-    }
-    record.update(extra)
-    return record
-
-
-def paired_case():
-    """10 pairs: 3 both succeed, 4 only TTF, 1 only the baseline, 2 both fail; plus unpaired noise."""
-    outcomes = [(True, True)] * 3 + [(False, True)] * 4 + [(True, False)] + [(False, False)] * 2
-    episodes = []
-    for init, (base, ttf) in enumerate(outcomes):
-        episodes.append(episode("off", init_state=init, success=base))
-        episodes.append(episode("libero", init_state=init, success=ttf))
-    episodes.append(episode("libero", init_state=50, success=True))  # no baseline partner
-    episodes.append(episode("off", init_state=51, success=False))  # no TTF partner
-    episodes.append(episode("libero", init_state=52, success=True))  # partner errored
-    episodes.append(episode("off", init_state=52, success=False, error="RuntimeError: env crashed"))
-    return episodes
-
-
-def test_rates_errors_fusion_and_average():
+def test_rates_errors_fusion_and_average(episode):
     episodes = [
         episode("off", "libero_object", init_state=0, success=True),
         episode("off", "libero_object", init_state=1, success=False),
@@ -96,7 +47,7 @@ def test_rates_errors_fusion_and_average():
     json.dumps(summary)
 
 
-def test_paired_difference_ci_and_exact_sign_test():
+def test_paired_difference_ci_and_exact_sign_test(paired_case):
     summary = summarize(paired_case())
     comparison = summary["comparisons"]["libero"]["all"]
     assert comparison["pairs"] == 10  # unpaired episodes and the pair with an error are ignored
@@ -113,23 +64,7 @@ def test_paired_difference_ci_and_exact_sign_test():
     assert "off" not in summary["comparisons"]
 
 
-def test_statistics_against_known_values():
-    assert sign_test_p(0, 0) == 1.0
-    assert sign_test_p(3, 3) == 1.0
-    assert sign_test_p(0, 6) == pytest.approx(2 / 64)
-    assert sign_test_p(6, 16) == pytest.approx(2 * sum(math.comb(22, i) for i in range(7)) / 2**22)
-    # Cavo et al. 2012 paired table [[59, 6], [16, 80]]: Newcombe interval -0.1186 to -0.0046 (Fagerland et al.).
-    low, high = newcombe_paired_interval(59, 6, 16, 80)
-    assert (round(low, 4), round(high, 4)) == (-0.1186, -0.0046)
-    # All pairs agree: the interval is not degenerate and stays inside [-1, 1].
-    low, high = newcombe_paired_interval(5, 0, 0, 5)
-    assert -1 <= low < 0 < high <= 1
-    assert newcombe_paired_interval(0, 0, 0, 0) is None
-    low, high = wilson_interval(0, 10)
-    assert low == 0.0 and 0.25 < high < 0.35
-
-
-def test_missing_baseline_skips_comparisons():
+def test_missing_baseline_skips_comparisons(episode):
     episodes = [episode("libero", init_state=0), episode("pixel-only", init_state=0)]
     summary = summarize(episodes)
     assert summary["baseline_present"] is False and summary["comparisons"] == {}
@@ -139,7 +74,7 @@ def test_missing_baseline_skips_comparisons():
     assert summary["comparisons"]["pixel-only"]["all"]["pairs"] == 1
 
 
-def test_read_episodes_tolerates_truncated_last_line_and_keeps_last_duplicate(tmp_path):
+def test_read_episodes_tolerates_truncated_last_line_and_keeps_last_duplicate(tmp_path, episode):
     path = tmp_path / "episodes.jsonl"
     first = episode("off", init_state=0, success=False)
     other = episode("libero", init_state=0, success=True)
@@ -153,14 +88,14 @@ def test_read_episodes_tolerates_truncated_last_line_and_keeps_last_duplicate(tm
     assert episodes[0]["success"] is True and episodes[0]["steps"] == 42
 
 
-def test_read_episodes_rejects_corruption_before_the_end(tmp_path):
+def test_read_episodes_rejects_corruption_before_the_end(tmp_path, episode):
     path = tmp_path / "episodes.jsonl"
     path.write_text(json.dumps(episode())[:20] + "\n" + json.dumps(episode(init_state=1)) + "\n")
     with pytest.raises(ValueError, match=r"episodes.jsonl:1 is not valid JSON"):
         read_episodes(path)
 
 
-def test_keyframe_sweep_detected_and_sorted():
+def test_keyframe_sweep_detected_and_sorted(episode):
     labels = ["off", "libero:keyframe=2", "libero", "libero:keyframe=10"]
     episodes = []
     for label in labels:
@@ -179,25 +114,13 @@ def test_keyframe_sweep_detected_and_sorted():
     assert "## Keyframe sweep" in format_markdown(summary)
 
 
-def test_no_keyframe_sweep_for_different_modes():
+def test_no_keyframe_sweep_for_different_modes(episode):
     episodes = [episode(label, init_state=0) for label in ("off", "libero", "pixel-only")]
     assert summarize(episodes)["keyframe_sweep"] is None
     assert "Keyframe sweep" not in format_markdown(summarize(episodes))
 
 
-def test_markdown_layout_flags_errors_and_uneven_cells():
-    episodes = paired_case() + [episode("off", suite="libero_spatial", init_state=0)]
-    text = format_markdown(summarize(episodes))
-    assert "**1 episode errored** (not counted as failures): libero_object task 0 init 52 `off`" in text
-    header = next(line for line in text.splitlines() if line.startswith("| setting | Object"))
-    assert "Avg %" in header and "fusion Object %" in header and "Δ vs `off`" in header
-    libero_row = next(line for line in text.splitlines() if line.startswith("| `libero` |"))
-    assert "+30.0 [" in libero_row and "10 (+4/-1)" in libero_row and "0.375" in libero_row
-    assert "n=12" in text  # cells differ in size, so each one says its n
-    assert "## Timing" in text and "policy ms/step" in text
-
-
-def test_write_report_outputs_and_is_deterministic(tmp_path):
+def test_write_report_outputs_and_is_deterministic(tmp_path, episode, paired_case):
     episodes = paired_case()
     for label in ("libero:keyframe=2", "libero:keyframe=30"):
         episodes += [episode(label, init_state=init, success=init % 2 == 0) for init in range(10)]
@@ -222,7 +145,7 @@ def test_write_report_outputs_and_is_deterministic(tmp_path):
     assert (tmp_path / "summary.json").read_text() == first_json
 
 
-def test_write_report_without_matplotlib_keeps_the_tables(tmp_path, monkeypatch):
+def test_write_report_without_matplotlib_keeps_the_tables(tmp_path, monkeypatch, paired_case):
     (tmp_path / "episodes.jsonl").write_text("\n".join(json.dumps(e) for e in paired_case()) + "\n")
     for name in [m for m in sys.modules if m == "matplotlib" or m.startswith("matplotlib.")]:
         monkeypatch.delitem(sys.modules, name)
@@ -236,27 +159,3 @@ def test_write_report_without_matplotlib_keeps_the_tables(tmp_path, monkeypatch)
 def test_write_report_needs_the_episode_log(tmp_path):
     with pytest.raises(FileNotFoundError, match="episodes.jsonl"):
         write_report(tmp_path)
-
-
-def test_episodes_off_the_benchmarks_simulator_mark_every_table():
-    from ttf_vla.envs.simulator import BENCHMARK_STACK
-
-    pinned = {**BENCHMARK_STACK, "MUJOCO_GL": "egl"}
-    clean = [episode(s, init_state=i, simulator=pinned) for i in range(3) for s in ("off", "libero")]
-    summary = summarize(clean)
-    assert summary["simulator"] == {"stacks": [pinned], "drift": []}
-    assert "drift" not in format_markdown(summary).lower()
-
-    drifted = [episode(s, init_state=i, simulator={**pinned, "mujoco": "3.17.0"}) for i in range(3) for s in ("off", "libero")]
-    summary = summarize(drifted)
-    assert summary["simulator"]["drift"] == ["mujoco 3.17.0 (benchmark: 3.3.2)"]
-    text = format_markdown(summary)
-    tables = text.count("| setting |")
-    assert tables >= 2 and text.count("**Simulator drift: mujoco 3.17.0 (benchmark: 3.3.2).**") == tables
-    # Before every table, not only once at the top.
-    lines = text.splitlines()
-    for i, line in enumerate(lines):
-        if line.startswith("| setting |"):
-            assert lines[i - 2].startswith("**Simulator drift")
-    # Episodes from before stacks were recorded are marked too: nobody can vouch for their simulator.
-    assert summarize([episode()])["simulator"]["drift"] == ["simulator stack not recorded"]

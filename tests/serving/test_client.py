@@ -140,7 +140,6 @@ def test_register_adds_serve_with_the_real_robot_default():
 
 def test_serve_command_loads_the_checkpoint_and_serves_it(tiny_checkpoint_dir, monkeypatch):
     pytest.importorskip("fastapi")
-    from ttf_vla.fusion import preset
     from ttf_vla.models.openvla import Checkpoint
     from ttf_vla.serving import commands, server
 

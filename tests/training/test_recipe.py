@@ -1,12 +1,10 @@
 """The embedded model's recipe: its commands are valid `ttf-vla` command lines that chain, and it runs and resumes."""
 
 import json
-import sys
 
 import pytest
 
 from ttf_vla.cli import build_parser
-from ttf_vla.training import recipe
 from ttf_vla.training.recipe import EMBEDDED, FINAL_RUN, Stage, run_recipe, ship
 
 

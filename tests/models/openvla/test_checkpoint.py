@@ -3,7 +3,6 @@ import shutil
 
 import pytest
 import torch
-from safetensors import safe_open
 from safetensors.torch import load_file, save_file
 
 from ttf_vla.models.openvla import CheckpointError, load_checkpoint

@@ -1,0 +1,201 @@
+"""The report as markdown: the paper's Table 1 / Table 4 shape, paired comparisons, timing, the K sweep."""
+
+from __future__ import annotations
+
+from typing import Iterable, Sequence
+
+from .stats import CI_METHOD, TEST_METHOD
+
+# The paper's column names for the four LIBERO suites; any other suite keeps its own name.
+_SUITE_NAMES = {"libero_object": "Object", "libero_spatial": "Spatial", "libero_goal": "Goal", "libero_10": "Long"}
+_ERRORS_LISTED = 5
+
+
+def suite_name(suite: str) -> str:
+    return _SUITE_NAMES.get(suite, suite)
+
+
+def _pct(value: float | None) -> str:
+    return "-" if value is None else f"{100 * value:.1f}"
+
+
+def _pp(value: float) -> str:
+    return f"{100 * value:+.1f}"
+
+
+def _p(value: float | None) -> str:
+    if value is None:
+        return "-"
+    return f"{value:.1e}" if value < 0.001 else f"{value:.3f}"
+
+
+def _ms(value: float | None) -> str:
+    return "-" if value is None else f"{value:.1f}"
+
+
+def _row(values: Iterable[str]) -> str:
+    return "| " + " | ".join(values) + " |"
+
+
+def _table(header: Sequence[str], rows: Iterable[Sequence[str]]) -> list[str]:
+    return [_row(header), _row("---" for _ in header), *(_row(r) for r in rows)]
+
+
+def format_markdown(summary: dict) -> str:
+    """Render a summary like the paper's Table 1 / Table 4, then timing and, if present, the K sweep."""
+    settings, suites = summary["settings"], summary["suites"]
+    cells, configs = summary["cells"], summary["configs"]
+    lines = ["# TTF evaluation", ""]
+    if not settings:
+        return "\n".join([*lines, "No finished episodes.", ""])
+    drift = summary.get("simulator", {}).get("drift", [])
+    mark = [f"**Simulator drift: {'; '.join(drift)}.** Not the LIBERO benchmark's simulator: these figures do not "
+            "compare with published ones (docs/simulator.md).", ""] if drift else []
+
+    def table(header: Sequence[str], rows: Iterable[Sequence[str]]) -> list[str]:
+        return [*mark, *_table(header, rows)]
+
+    lines += [
+        f"{summary['episodes']} episodes; settings: {', '.join(f'`{s}`' for s in settings)}; "
+        f"suites: {', '.join(suites)}.",
+        "",
+    ]
+    if summary["errors"]:
+        listed = [
+            f"{e['suite']} task {e['task']} init {e['init_state']} `{e['setting']}` ({e['error'][:120]})"
+            for e in summary["error_episodes"][:_ERRORS_LISTED]
+        ]
+        more = summary["errors"] - len(listed)
+        noun = "episode" if summary["errors"] == 1 else "episodes"
+        lines += [
+            f"**{summary['errors']} {noun} errored** (not counted as failures): "
+            + "; ".join(listed)
+            + (f"; and {more} more (see summary.json)." if more else "."),
+            "",
+        ]
+
+    sizes = {c["n"] for per_suite in cells.values() for c in per_suite.values()}
+    complete = all(suite in cells[s] for s in settings for suite in suites)
+    uniform = len(sizes) == 1 and complete
+    if uniform:
+        lines += [f"Each cell: {sizes.pop()} episodes.", ""]
+
+    def success_text(cell: dict | None) -> str:
+        if cell is None:
+            return "-"
+        extras = [] if uniform else [f"n={cell['scored']}"]
+        if cell["errors"]:
+            extras.append(f"{cell['errors']} err")
+        return _pct(cell["success_rate"]) + (f" ({', '.join(extras)})" if extras else "")
+
+    multi = len(suites) > 1
+    baseline = summary["baseline"]
+    compare = summary["baseline_present"] and bool(summary["comparisons"])
+    header = ["setting", *(f"{suite_name(s)} %" for s in suites)]
+    header += ["Avg %"] if multi else []
+    header += [f"fusion {suite_name(s)} %" if multi else "fusion %" for s in suites]
+    if compare:
+        header += [f"Δ vs `{baseline}` pp [95% CI]", "pairs (+/-)", "p"]
+    rows = []
+    for setting in settings:
+        row = [f"`{setting}`", *(success_text(cells[setting].get(s)) for s in suites)]
+        if multi:
+            avg = summary["average"][setting]
+            text = _pct(avg["success_rate"])
+            row.append(text if avg["all_suites"] else f"{text} ({avg['suites']}/{len(suites)} suites)")
+        for suite in suites:
+            cell = cells[setting].get(suite)
+            row.append("-" if cell is None or configs.get(setting) is None else _pct(cell["fusion_rate"]))
+        if compare:
+            comparison = summary["comparisons"].get(setting)
+            if comparison is None or not comparison["all"]["pairs"]:
+                row += ["(baseline)" if setting == baseline else "no pairs", "-", "-"]
+            else:
+                c = comparison["all"]
+                low, high = c["ci"]
+                row += [
+                    f"{_pp(c['difference'])} [{_pp(low)}, {_pp(high)}]",
+                    f"{c['pairs']} (+{c['setting_only']}/-{c['baseline_only']})",
+                    _p(c["p_value"]),
+                ]
+        rows.append(row)
+    lines += table(header, rows)
+    lines.append("")
+    notes = [
+        "Success % = successes / (episodes - errors). Fusion % = reused / total visual-token slots over all "
+        "policy queries (keyframes count 0).",
+    ]
+    if multi:
+        notes.append("Avg = mean of the suite success rates.")
+    if compare:
+        notes.append(
+            f"Δ = paired difference with `{baseline}` over episodes of the same suite, task and initial state, "
+            f"both without error; +/- = pairs won / lost; CI: {CI_METHOD}; p: {TEST_METHOD}."
+        )
+    elif not summary["baseline_present"]:
+        notes.append(f"Baseline `{baseline}` is absent: no paired comparison.")
+    lines += [" ".join(notes), ""]
+
+    if compare and multi:
+        per_rows = []
+        for setting, comparison in summary["comparisons"].items():
+            for suite, c in comparison["suites"].items():
+                if not c["pairs"]:
+                    per_rows.append([f"`{setting}`", suite_name(suite), "0", "-", "-", "-", "-", "-"])
+                    continue
+                low, high = c["ci"]
+                per_rows.append([
+                    f"`{setting}`",
+                    suite_name(suite),
+                    str(c["pairs"]),
+                    _pct(c["baseline_rate"]),
+                    _pct(c["setting_rate"]),
+                    f"{_pp(c['difference'])} [{_pp(low)}, {_pp(high)}]",
+                    f"+{c['setting_only']}/-{c['baseline_only']}",
+                    _p(c["p_value"]),
+                ])
+        lines += ["## Paired comparison per suite", ""]
+        lines += table(
+            ["setting", "suite", "pairs", f"`{baseline}` %", "setting %", "Δ pp [95% CI]", "+/-", "p"], per_rows
+        )
+        lines.append("")
+
+    lines += ["## Timing", ""]
+    base_policy = summary["timing"].get(baseline, {}).get("policy_ms_per_step") if summary["baseline_present"] else None
+    timing_header = ["setting", "policy ms/step", "env ms/step", "mean steps", "episode s"]
+    if base_policy:
+        timing_header.append(f"policy / `{baseline}`")
+    timing_rows = []
+    for setting in settings:
+        t = summary["timing"][setting]
+        row = [f"`{setting}`", _ms(t["policy_ms_per_step"]), _ms(t["env_ms_per_step"]), _ms(t["mean_steps"])]
+        row.append("-" if t["mean_episode_s"] is None else f"{t['mean_episode_s']:.2f}")
+        if base_policy:
+            policy = t["policy_ms_per_step"]
+            row.append("-" if policy is None else f"{policy / base_policy:.3f}")
+        timing_rows.append(row)
+    lines += table(timing_header, timing_rows)
+    lines += ["", "Per step = summed over the scored episodes, divided by their policy steps.", ""]
+
+    sweep = summary.get("keyframe_sweep")
+    if sweep:
+        labels = {k: names for k, names in sweep["settings"]}
+        sweep_suites = list(sweep["suites"])
+        by_suite = {suite: {row[0]: row for row in rows} for suite, rows in sweep["suites"].items()}
+        header = ["K", "settings"]
+        header += [f"{suite_name(s)} % (n)" if len(sweep_suites) > 1 else "success % (n)" for s in sweep_suites]
+        header += [f"fusion {suite_name(s)} %" if len(sweep_suites) > 1 else "fusion %" for s in sweep_suites]
+        sweep_rows = []
+        for k in sorted(labels):
+            row = [str(k), ", ".join(f"`{name}`" for name in labels[k])]
+            for suite in sweep_suites:
+                entry = by_suite[suite].get(k)
+                row.append("-" if entry is None else f"{_pct(entry[1])} ({entry[3]})")
+            for suite in sweep_suites:
+                entry = by_suite[suite].get(k)
+                row.append("-" if entry is None else _pct(entry[2]))
+            sweep_rows.append(row)
+        lines += ["## Keyframe sweep", ""]
+        lines += table(header, sweep_rows)
+        lines.append("")
+    return "\n".join(lines)

@@ -1,0 +1,38 @@
+from ttf_vla.evaluation.markdown import format_markdown
+from ttf_vla.evaluation.report import summarize
+
+
+def test_markdown_layout_flags_errors_and_uneven_cells(episode, paired_case):
+    episodes = paired_case() + [episode("off", suite="libero_spatial", init_state=0)]
+    text = format_markdown(summarize(episodes))
+    assert "**1 episode errored** (not counted as failures): libero_object task 0 init 52 `off`" in text
+    header = next(line for line in text.splitlines() if line.startswith("| setting | Object"))
+    assert "Avg %" in header and "fusion Object %" in header and "Δ vs `off`" in header
+    libero_row = next(line for line in text.splitlines() if line.startswith("| `libero` |"))
+    assert "+30.0 [" in libero_row and "10 (+4/-1)" in libero_row and "0.375" in libero_row
+    assert "n=12" in text  # cells differ in size, so each one says its n
+    assert "## Timing" in text and "policy ms/step" in text
+
+
+def test_episodes_off_the_benchmarks_simulator_mark_every_table(episode):
+    from ttf_vla.envs.simulator import BENCHMARK_STACK
+
+    pinned = {**BENCHMARK_STACK, "MUJOCO_GL": "egl"}
+    clean = [episode(s, init_state=i, simulator=pinned) for i in range(3) for s in ("off", "libero")]
+    summary = summarize(clean)
+    assert summary["simulator"] == {"stacks": [pinned], "drift": []}
+    assert "drift" not in format_markdown(summary).lower()
+
+    drifted = [episode(s, init_state=i, simulator={**pinned, "mujoco": "3.17.0"}) for i in range(3) for s in ("off", "libero")]
+    summary = summarize(drifted)
+    assert summary["simulator"]["drift"] == ["mujoco 3.17.0 (benchmark: 3.3.2)"]
+    text = format_markdown(summary)
+    tables = text.count("| setting |")
+    assert tables >= 2 and text.count("**Simulator drift: mujoco 3.17.0 (benchmark: 3.3.2).**") == tables
+    # Before every table, not only once at the top.
+    lines = text.splitlines()
+    for i, line in enumerate(lines):
+        if line.startswith("| setting |"):
+            assert lines[i - 2].startswith("**Simulator drift")
+    # Episodes from before stacks were recorded are marked too: nobody can vouch for their simulator.
+    assert summarize([episode()])["simulator"]["drift"] == ["simulator stack not recorded"]
