@@ -25,7 +25,7 @@ from ..models.openvla.actions import ActionTokenizer
 from ..models.openvla.checkpoint import load_checkpoint, save_checkpoint
 from ..models.openvla.processor import ImageProcessor
 from ..models.openvla.tiny import SIZES, build_model, small_config
-from ..models.openvla.tokenizer import PromptTokenizer
+from ..models.openvla.tiny_tokenizer import tiny_prompt_tokenizer
 from ..demos.store import parse_task_indices
 from ..reuse import VLACacheConfig
 from .augment import OPENVLA, Photometric, photometric
@@ -123,7 +123,7 @@ class Trainer:
         torch.set_num_threads(config.threads)
         self.demos = [demos] if isinstance(demos, (str, Path)) else list(demos)
         self.data = load_demos(self.demos, config.unnorm_key, config.task_list())
-        self.tokenizer = PromptTokenizer.tiny()
+        self.tokenizer = tiny_prompt_tokenizer()
         self.processor = ImageProcessor()
         self.prompts = [self.tokenizer.prompt_ids(text) for text in self.data.instructions]
         n = config.val_every_nth_episode

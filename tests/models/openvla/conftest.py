@@ -2,6 +2,8 @@ import copy
 
 import pytest
 
+from ttf_vla.models.openvla.tiny_tokenizer import tiny_prompt_tokenizer
+
 
 @pytest.fixture
 def copy_cache():
@@ -13,3 +15,9 @@ def copy_cache():
         return new
 
     return make
+
+
+@pytest.fixture(scope="module")
+def tok():
+    """The prompt tokenizer of the small models (the tiny tokenizer, the real id layout)."""
+    return tiny_prompt_tokenizer()

@@ -15,7 +15,7 @@ from .config import OpenVLAConfig
 from .llama import LlamaConfig
 from .model import OpenVLA
 from .processor import ImageProcessor
-from .tokenizer import PromptTokenizer
+from .tiny_tokenizer import tiny_prompt_tokenizer
 
 
 def _tower(width: int, depth: int, heads: int) -> dict:
@@ -89,7 +89,7 @@ def make_checkpoint(path: str | Path, size: str = "tiny", seed: int = 0, max_sha
     """Write a random model of `size` in the real layout (small shards, so sharding is exercised)."""
     config = small_config(size)
     model = build_model(config, seed)
-    save_checkpoint(model, path, PromptTokenizer.tiny(), ImageProcessor(), config.norm_stats, max_shard_bytes=max_shard_bytes)
+    save_checkpoint(model, path, tiny_prompt_tokenizer(), ImageProcessor(), config.norm_stats, max_shard_bytes=max_shard_bytes)
     return Path(path)
 
 
@@ -97,4 +97,4 @@ def random_checkpoint(size: str = "tiny", seed: int = 0, dtype: torch.dtype = to
     """An in-memory checkpoint of `size` (no files), for benchmarks."""
     config = small_config(size)
     model = build_model(config, seed).to(dtype).requires_grad_(False)
-    return Checkpoint(model, ImageProcessor(), PromptTokenizer.tiny(), config.norm_stats, path=None)
+    return Checkpoint(model, ImageProcessor(), tiny_prompt_tokenizer(), config.norm_stats, path=None)
