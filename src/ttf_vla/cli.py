@@ -76,6 +76,11 @@ def build_parser() -> argparse.ArgumentParser:
     libero.add_argument("--allow-errors", action="store_true", help="exit 0 even when episodes raised")
     libero.add_argument("--allow-sim-drift", action="store_true",
                         help="run on a simulator stack that is not the benchmark's (MuJoCo 3.3.2); the report marks every table with it")
+    libero.add_argument("--perturb", default=None, metavar="SPEC[,SPEC...]",
+                        help="perturbed arms beside the unperturbed one, every setting paired on the same perturbed frames: "
+                        "noise:std=S, flicker:amp=A, occlude:size=P,p=Q,frames=F, stall:p=Q, jitter:px=N, jpeg:q=Q (the camera frame); "
+                        "light:scale=X, camera:dx=..,dy=..,dz=.. (the scene, at reset). docs/robustness.md")
+    libero.add_argument("--perturb-only", action="store_true", help="run the --perturb arms alone, without the unperturbed one")
     add_placement_args(libero)
     libero.set_defaults(run=_eval_libero)
 
@@ -185,6 +190,8 @@ def _eval_libero(args) -> int:
         video=args.video,
         allow_errors=args.allow_errors,
         allow_sim_drift=args.allow_sim_drift,
+        perturb=[args.perturb] if args.perturb else [],
+        perturb_only=args.perturb_only,
     )
     executor = None
     if args.executor == "ray":

@@ -17,6 +17,7 @@ from __future__ import annotations
 import dataclasses
 
 from .fusion.config import PRESETS, TTFConfig
+from .labels import split_label_list, split_overrides
 from .reuse.config import SETTING_NAMES, TTF_KQV, VLA_CACHE, VLA_CACHE_TTF, InferenceSetting, VLACacheConfig, importance_ttf_config
 
 OFF = "off"
@@ -39,19 +40,6 @@ _FUSION_FIELDS = ("fused_share", "fusion_limit", "fusion_rank")  # how vla-cache
 
 
 # ---------------------------------------------------------------------------------------------- syntax
-
-
-def split_overrides(overrides: str, label: str) -> list[tuple[str, str]]:
-    """`key=value,key=value` -> [(key, raw value)]."""
-    items = []
-    for item in overrides.split(","):
-        if not item.strip():
-            continue
-        key, sep, raw = item.partition("=")
-        if not sep or not key.strip():
-            raise ValueError(f"bad override {item.strip()!r} in {label!r}; write key=value")
-        items.append((key.strip(), raw.strip()))
-    return items
 
 
 def parse_bool(key: str, raw: str) -> bool:
@@ -174,14 +162,7 @@ def parse_setting(spec: str | TTFConfig | InferenceSetting | None) -> InferenceS
 
 def parse_setting_list(spec: str) -> list[tuple[str, InferenceSetting]]:
     """A comma-separated list of labels -> [(label, InferenceSetting)], e.g. for `eval libero --ttf`."""
-    labels: list[str] = []
-    for item in (part.strip() for part in spec.split(",")):
-        if not item:
-            continue
-        if "=" in item and ":" not in item and labels:
-            labels[-1] += "," + item
-        else:
-            labels.append(item)
+    labels = split_label_list(spec)
     if not labels:
         raise ValueError("no setting given; accepted: off, a TTF preset, vla-cache, vla-cache+ttf or ttf-kqv, each with :key=value")
     return [(label, parse_setting(label)) for label in labels]

@@ -118,3 +118,62 @@ def test_resuming_with_another_protocol_is_refused(tmp_path):
     store.append({"suite": "a", "task": 0, "init_state": 0, "setting": "off"})
     with pytest.raises(ValueError, match="max_steps: 10 -> 20"):
         ResultsStore(tmp_path).check_protocol({"checkpoint": "/a", "max_steps": 20})
+
+
+# Recorded with the code before perturbations existed (3f3e3bc): tiny checkpoint seed 0, ScriptedEnv, init 2, 6 steps.
+UNPERTURBED_DIGESTS = {"off": "94066a41235d10b0", "libero": "94066a41235d10b0"}
+
+
+def record_policy_inputs(monkeypatch):
+    """Every image a policy receives, keyed by the policy's setting label, in order."""
+    from ttf_vla.policy import OpenVLAPolicy
+
+    seen = {}
+    act = OpenVLAPolicy.act
+
+    def recording(self, image, *args, **kwargs):
+        seen.setdefault(self.setting.label, []).append(np.array(image))
+        return act(self, image, *args, **kwargs)
+
+    monkeypatch.setattr(OpenVLAPolicy, "act", recording)
+    return seen
+
+
+def perturbed(setting, perturb, max_steps=4):
+    return EpisodeSpec("libero_object", 0, 2, setting, max_steps, "libero_object_no_noops", perturb=perturb)
+
+
+@pytest.mark.parametrize("perturb", ["noise:std=0.05", "occlude:size=0.3,p=0.5,frames=2", "stall:p=0.5", "jitter:px=6", "jpeg:q=5", "flicker:amp=0.2"])
+def test_a_perturbed_arm_changes_what_the_policy_sees_and_its_pair_sees_the_same(source, monkeypatch, perturb):
+    context = WorkerContext(source, env_factory=ScriptedEnv)  # its frames follow the step, not the actions
+    seen = record_policy_inputs(monkeypatch)
+    clean = run_episode(perturbed("off", ""), context)
+    seen_clean = seen.pop("off")
+    lines = [run_episode(perturbed(setting, perturb), context) for setting in ("off", "libero")]
+    assert "perturb" not in clean and all(line["perturb"] == perturb and line["error"] is None for line in lines)
+    off, libero = seen["off"], seen[next(label for label in seen if label != "off")]
+    assert len(off) == len(libero) == 4
+    assert all(np.array_equal(a, b) for a, b in zip(off, libero))  # the same perturbed frames for the pair
+    assert any(not np.array_equal(a, b) for a, b in zip(off, seen_clean))  # and not the clean ones
+
+
+def test_an_unperturbed_episode_is_what_it_was_before_perturbations_existed(source):
+    """Action digests recorded on the tree before `--perturb` existed (3f3e3bc), same tiny model and env."""
+    context = WorkerContext(source, env_factory=ScriptedEnv)
+    digests = {setting: run_episode(perturbed(setting, "", max_steps=6), context)["actions"] for setting in ("off", "libero")}
+    assert digests == UNPERTURBED_DIGESTS
+
+
+def test_a_scene_perturbation_reaches_the_env_reset_and_frames_stay_untouched(source):
+    class SceneEnv(ScriptedEnv):
+        scenes = []
+
+        def reset(self, init_state, scene=None):
+            self.scenes.append(None if scene is None else scene.label)
+            return super().reset(init_state)
+
+    context = WorkerContext(source, env_factory=SceneEnv)
+    light = run_episode(perturbed("off", "light:scale=0.5", max_steps=2), context)
+    clean = run_episode(perturbed("off", "", max_steps=2), context)
+    assert SceneEnv.scenes == ["light:scale=0.5", None]
+    assert light["actions"] == clean["actions"]  # the stand-in env ignores the scene: the frames were not touched

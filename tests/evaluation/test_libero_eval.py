@@ -140,3 +140,41 @@ def test_a_setting_that_does_not_fit_the_checkpoint_fails_before_the_first_episo
     with pytest.raises(ValueError, match="--ttf vla-cache: VLA-Cache .* 3 layers"):
         evaluate(config(shallow, tmp_path / "out", settings=["off,vla-cache"]))
     assert not (tmp_path / "out" / "episodes.jsonl").exists()
+
+
+def test_perturbed_arms_run_paired_and_resume(tiny_checkpoint_dir, tmp_path, capsys):
+    args = ["eval", "libero", "--checkpoint", str(tiny_checkpoint_dir), "--suite", "libero_object", "--ttf", "off,libero",
+            "--trials", "1", "--tasks", "0", "--max-steps", "2", "--out", str(tmp_path),
+            "--perturb", "noise:std=0.05,light:scale=0.3"]
+    assert main(args) == 0
+    lines = [json.loads(l) for l in (tmp_path / "episodes.jsonl").read_text().splitlines()]
+    assert [(l.get("perturb"), l["setting"]) for l in lines] == [
+        (None, "off"), (None, "libero"), ("noise:std=0.05", "off"), ("noise:std=0.05", "libero"),
+        ("light:scale=0.3", "off"), ("light:scale=0.3", "libero"),
+    ]
+    assert all(l["error"] is None and l["steps"] == 2 for l in lines)
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert [a["label"] for a in summary["robustness"]["arms"]] == ["clean", "noise:std=0.05", "light:scale=0.3"]
+    assert main(args) == 0 and len((tmp_path / "episodes.jsonl").read_text().splitlines()) == 6  # resumed: nothing new
+    # One more arm later: only its episodes run.
+    assert main([*args[:-1], "noise:std=0.05,light:scale=0.3,stall:p=0.5"]) == 0
+    lines = [json.loads(l) for l in (tmp_path / "episodes.jsonl").read_text().splitlines()]
+    assert len(lines) == 8 and {l.get("perturb") for l in lines[6:]} == {"stall:p=0.5"}
+    capsys.readouterr()
+    assert main([*args[:-1], "noise:std=-1"]) == 2
+    assert "std=-1 is outside (0, 1]" in capsys.readouterr().err
+    assert main([*args[:-2], "--perturb-only"]) == 2
+    assert "--perturb-only needs --perturb" in capsys.readouterr().err
+
+
+def test_a_scene_perturbation_changes_the_render_and_does_not_outlive_its_reset():
+    from ttf_vla.envs.perturb import parse_perturbation
+
+    with LiberoEnv("libero_object", 0) as env:
+        clean = env.frame(env.reset(0)).astype(float)
+        dark = env.frame(env.reset(0, scene=parse_perturbation("light:scale=0.3"))).astype(float)
+        moved = env.frame(env.reset(0, scene=parse_perturbation("camera:dx=0.1"))).astype(float)
+        again = env.frame(env.reset(0)).astype(float)
+    assert dark.mean() < 0.7 * clean.mean()
+    assert abs(moved - clean).mean() > 5
+    assert abs(again - clean).max() == 0  # the next reset reloads the scene: nothing carries over

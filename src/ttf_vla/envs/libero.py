@@ -25,9 +25,14 @@ import sys
 import warnings
 from dataclasses import dataclass
 from functools import lru_cache
-from typing import Any, Iterator, Sequence
+from typing import TYPE_CHECKING, Any, Iterator, Sequence
 
 import numpy as np
+
+from .suites import MAX_STEPS, base_suite
+
+if TYPE_CHECKING:
+    from .perturb import Perturbation
 
 # --------------------------------------------------------------------------- headless rendering
 # Must happen before robosuite / mujoco / PyOpenGL are imported (they read these at import time).
@@ -50,15 +55,6 @@ __all__ = [
     "quat_to_axis_angle",
     "WRIST_CAMERA",
 ]
-
-MAX_STEPS: dict[str, int] = {
-    "libero_spatial": 220,
-    "libero_object": 280,
-    "libero_goal": 300,
-    "libero_10": 520,
-    "libero_90": 400,
-}
-"""Policy-step budget per base suite (after the wait steps), as in OpenVLA's LIBERO evaluation."""
 
 NUM_WAIT_STEPS = 10
 """Steps of :data:`WAIT_ACTION` after setting the initial state, while the objects settle."""
@@ -152,24 +148,20 @@ def _suite(name: str) -> Any:
 
 def max_steps(suite: str) -> int:
     """Policy-step budget of ``suite``; a variant (``libero_object_swap``) follows its base suite."""
-    name = suite.lower()
-    best = None
-    for base in MAX_STEPS:
-        if (name == base or name.startswith(base + "_")) and (best is None or len(base) > len(best)):
-            best = base
-    if best is None:
+    base = base_suite(suite)
+    if base is None:
         known = ", ".join(f"{k} ({v})" for k, v in MAX_STEPS.items())
         raise ValueError(
             f"no step budget for LIBERO suite {suite!r}: it is none of, and no variant of, {known}"
         )
-    return MAX_STEPS[best]
+    return MAX_STEPS[base]
 
 
 def unnorm_key_for_suite(keys, suite: str) -> str:
     """The action-statistics key for a suite: `<suite>`, then `<suite>_no_noops` (the LIBERO fine-tunes' keys),
     then the same for a variant's base suite (libero_object_swap -> libero_object_no_noops)."""
     keys = set(keys)
-    base = max((s for s in MAX_STEPS if suite.startswith(s)), key=len, default=suite)
+    base = base_suite(suite) or suite
     for key in (suite, f"{suite}_no_noops", base, f"{base}_no_noops"):
         if key in keys:
             return key
@@ -336,8 +328,11 @@ class LiberoEnv:
             raise RuntimeError("LiberoEnv is closed")
 
     # ----------------------------------------------------------------- episode
-    def reset(self, init_state_index: int) -> dict[str, Any]:
-        """Reset, set initial state ``init_state_index``, run the wait steps; return the observation."""
+    def reset(self, init_state_index: int, scene: Perturbation | None = None) -> dict[str, Any]:
+        """Reset, set initial state ``init_state_index``, run the wait steps; return the observation.
+
+        ``scene`` (a light or camera `Perturbation`) changes the freshly loaded scene before the state is set.
+        """
         self._require_open()
         n = self.num_init_states
         if isinstance(init_state_index, bool) or not isinstance(init_state_index, (int, np.integer)):
@@ -349,6 +344,10 @@ class LiberoEnv:
             )
         with _stdout_to_stderr():
             self._env.reset()
+            if scene is not None:
+                from .perturb import apply_scene
+
+                apply_scene(self._env.env.sim.model._model, scene, self.camera)
             obs = self._env.set_init_state(self._states[int(init_state_index)])
             wait = np.asarray(WAIT_ACTION, dtype=np.float64)
             for _ in range(NUM_WAIT_STEPS):

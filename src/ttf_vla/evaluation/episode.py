@@ -18,6 +18,7 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
+from ..envs.perturb import FramePerturber, episode_seed, parse_perturbation
 from ..envs.simulator import simulator_stack
 from ..models.openvla import Checkpoint, load_checkpoint
 from ..policy import OpenVLAPolicy
@@ -27,7 +28,8 @@ SEED = 7  # OpenVLA's LIBERO evaluation seeds everything with 7
 
 @dataclass(frozen=True, order=True)
 class EpisodeSpec:
-    """Everything that decides an episode's outcome. Settings with equal (suite, task, init_state) are paired."""
+    """Everything that decides an episode's outcome. Settings with equal (suite, task, init_state, perturb)
+    are paired."""
 
     suite: str
     task: int
@@ -38,13 +40,17 @@ class EpisodeSpec:
     center_crop: bool = True
     seed: int = SEED
     resolution: int = 256
+    perturb: str = ""  # a canonical perturbation label (envs.perturb), "" for the unperturbed arm
 
     @property
     def key(self) -> tuple:
-        return (self.suite, self.task, self.init_state, self.setting)
+        return (self.suite, self.task, self.init_state, self.setting, self.perturb)
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        fields = asdict(self)
+        if not self.perturb:
+            del fields["perturb"]  # unperturbed lines stay exactly as they were before perturbations existed
+        return fields
 
 
 @dataclass(frozen=True)
@@ -125,16 +131,27 @@ def run_episode(spec: EpisodeSpec, context: WorkerContext) -> dict:
     actions = hashlib.sha256()  # every action of the episode, in order: equal digests, equal actions
     try:
         _seed_everything(spec.seed)
+        perturbation = parse_perturbation(spec.perturb) if spec.perturb else None
+        perturb_frame = None
+        if perturbation is not None and not perturbation.scene:
+            seed = episode_seed(spec.seed, spec.suite, spec.task, spec.init_state, perturbation.label)
+            perturb_frame = FramePerturber(perturbation, seed)
         policy = context.policy(spec.setting)
         policy.reset()
         env = context.env(spec)  # built once per task and worker: not counted as env time
         result["env_build_ms"] = round(context.last_build_ms, 3)
         t = time.perf_counter()
-        obs = env.reset(spec.init_state)  # includes the wait steps
+        if perturbation is not None and perturbation.scene:
+            obs = env.reset(spec.init_state, scene=perturbation)
+        else:
+            obs = env.reset(spec.init_state)  # includes the wait steps
         result["reset_ms"] = round((time.perf_counter() - t) * 1000, 3)
         result.update(task_name=getattr(env, "task_name", ""), instruction=env.instruction)
-        for _ in range(spec.max_steps):
-            image = preprocess_libero_frame(env.frame(obs), center_crop=spec.center_crop)
+        for step in range(spec.max_steps):
+            frame = env.frame(obs)
+            if perturb_frame is not None:  # what the camera delivers, before the protocol's preprocessing
+                frame = perturb_frame(frame, step)
+            image = preprocess_libero_frame(frame, center_crop=spec.center_crop)
             if context.video_dir is not None:
                 frames.append(image)
             t = time.perf_counter()
@@ -179,8 +196,11 @@ def _seed_everything(seed: int) -> None:
 
 
 def episode_name(spec: EpisodeSpec) -> str:
-    setting = "".join(c if c.isalnum() or c in "-_" else "_" for c in spec.setting)
-    return f"{spec.suite}_task{spec.task:02d}_init{spec.init_state:02d}_{setting}"
+    def safe(text: str) -> str:
+        return "".join(c if c.isalnum() or c in "-_" else "_" for c in text)
+
+    name = f"{spec.suite}_task{spec.task:02d}_init{spec.init_state:02d}_{safe(spec.setting)}"
+    return f"{name}_{safe(spec.perturb)}" if spec.perturb else name
 
 
 def _save_video(video_dir: Path, spec: EpisodeSpec, frames: list[np.ndarray], policy: OpenVLAPolicy) -> Path:

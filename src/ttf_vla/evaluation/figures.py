@@ -117,3 +117,38 @@ def plot_sweep(summary: dict, path: Path) -> None:
     success_axes.legend(handles[0] + more[0], handles[1] + more[1], fontsize="small", loc="lower left")
     success_axes.set_title("Keyframe sweep" + _drift_title(summary))
     figure.savefig(path, dpi=120)
+
+
+_AXIS_NAMES = {"q": "JPEG quality q (lower is stronger)", "distance": "camera offset (m)", "scale": "light scale"}
+
+
+def plot_robustness(summary: dict, path: Path) -> None:
+    """Per perturbation kind (a column each): success (top) and fusion rate (bottom) against its strength,
+    a line per setting; the unperturbed arm sits at the kind's neutral strength."""
+    Figure = _figure_class()
+    curves = summary["robustness"]["curves"]
+    settings = summary["settings"]
+    fused = [s for s in settings if summary["configs"].get(s) is not None]
+    several = len({curve["suite"] for curve in curves}) > 1
+    figure = Figure(figsize=(max(4.0, 3.2 * len(curves)), 5.6), layout="constrained")
+    axes = figure.subplots(2, len(curves), squeeze=False, sharey="row")
+    for column, curve in enumerate(curves):
+        success_axes, fusion_axes = axes[0][column], axes[1][column]
+        for setting in settings:
+            points = curve["series"].get(setting) or []
+            color = f"C{settings.index(setting)}"
+            x = [p[0] for p in points]
+            success_axes.plot(x, [100 * p[1] if p[1] is not None else math.nan for p in points], "o-", color=color,
+                              label=setting if column == 0 else None)
+            if setting in fused:
+                fusion_axes.plot(x, [100 * p[2] if p[2] is not None else math.nan for p in points], "s--", color=color)
+        title = curve["kind"] + (f" ({suite_name(curve['suite'])})" if several else "")
+        success_axes.set_title(title)
+        fusion_axes.set_xlabel(_AXIS_NAMES.get(curve["axis"], curve["axis"]))
+        success_axes.set_ylim(0, 105)
+        fusion_axes.set_ylim(0, 100)
+    axes[0][0].set_ylabel("success %")
+    axes[1][0].set_ylabel("fusion rate %")
+    figure.legend(loc="outside lower center", ncols=min(len(settings), 5), fontsize="small")
+    figure.suptitle("Success and fusion rate under perturbations" + _drift_title(summary))
+    figure.savefig(path, dpi=120)

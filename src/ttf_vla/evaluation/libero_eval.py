@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from ..envs.perturb import parse_perturbation_list
 from ..envs.simulator import check_simulator, describe_stack
 from ..settings import parse_setting_list
 from ..models.openvla import inspect_checkpoint
@@ -35,6 +36,8 @@ class EvalConfig:
     video: bool = False
     allow_errors: bool = False
     allow_sim_drift: bool = False  # run on a simulator stack that is not the benchmark's (the report marks it)
+    perturb: list[str] = field(default_factory=list)  # perturbation labels (envs.perturb): one more arm each
+    perturb_only: bool = False  # run the perturbed arms alone, without the unperturbed one
     extra: dict = field(default_factory=dict)
 
 
@@ -63,6 +66,10 @@ def plan(config: EvalConfig) -> list[EpisodeSpec]:
         raise ValueError(f"--trials must be >= 1, got {config.trials}")
     if config.first_init < 0:
         raise ValueError(f"first_init must be >= 0, got {config.first_init}")
+    perturbations = [p.label for p in parse_perturbation_list(",".join(config.perturb))] if config.perturb else []
+    if config.perturb_only and not perturbations:
+        raise ValueError("--perturb-only needs --perturb: without perturbations there is no arm left to run")
+    arms = perturbations if config.perturb_only else ["", *perturbations]
     model_config = inspect_checkpoint(config.checkpoint)
     for label in settings:  # a setting that cannot run on this model fails here, not in every episode
         try:
@@ -88,10 +95,11 @@ def plan(config: EvalConfig) -> list[EpisodeSpec]:
                     + (f" from initial state {config.first_init}" if config.first_init else "")
                 )
             for init in range(config.first_init, config.first_init + config.trials):
-                for setting in settings:
-                    specs.append(
-                        EpisodeSpec(suite, task, init, setting, steps, unnorm_key, config.center_crop, config.seed, config.resolution)
-                    )
+                for arm in arms:
+                    for setting in settings:
+                        specs.append(EpisodeSpec(
+                            suite, task, init, setting, steps, unnorm_key, config.center_crop, config.seed, config.resolution, arm
+                        ))
     return specs
 
 
@@ -109,6 +117,8 @@ def protocol(config: EvalConfig, simulator: dict | None = None) -> dict:
         "trials": config.trials,
         "tasks": config.tasks,
         "workers": config.workers,
+        "perturb": config.perturb,
+        "perturb_only": config.perturb_only,
         **config.extra,
     }
 

@@ -88,6 +88,8 @@ def format_markdown(summary: dict) -> str:
             extras.append(f"{cell['errors']} err")
         return _pct(cell["success_rate"]) + (f" ({', '.join(extras)})" if extras else "")
 
+    if not suites:  # every episode is perturbed or of a LIBERO-PRO variant
+        return "\n".join([*lines, *_robustness_lines(summary, table)])
     multi = len(suites) > 1
     baseline = summary["baseline"]
     compare = summary["baseline_present"] and bool(summary["comparisons"])
@@ -174,6 +176,7 @@ def format_markdown(summary: dict) -> str:
         lines += table(["setting", *map(task_name, tasks)], [[f"`{s}`", *(count(s, k) for k in tasks)] for s in settings])
         lines.append("")
 
+    lines += _robustness_lines(summary, table)
     lines += ["## Timing", ""]
     base_policy = summary["timing"].get(baseline, {}).get("policy_ms_per_step") if summary["baseline_present"] else None
     timing_header = ["setting", "policy ms/step", "env ms/step", "mean steps", "episode s"]
@@ -213,3 +216,45 @@ def format_markdown(summary: dict) -> str:
         lines += table(header, sweep_rows)
         lines.append("")
     return "\n".join(lines)
+
+
+def _robustness_lines(summary: dict, table) -> list[str]:
+    """Settings (rows) under each arm (columns): success with the paired difference to the baseline under
+    the same arm, then the fusion rate per arm."""
+    robustness = summary.get("robustness")
+    if not robustness:
+        return []
+    arms, cells, baseline = robustness["arms"], robustness["cells"], summary["baseline"]
+    settings = summary["settings"]
+
+    def success(setting: str, arm: dict) -> str:
+        cell = cells[setting].get(arm["key"])
+        if cell is None:
+            return "-"
+        text = f"{_pct(cell['success_rate'])} (n={cell['scored']}" + (f", {cell['errors']} err)" if cell["errors"] else ")")
+        paired = cell.get("paired")
+        if paired and paired["pairs"]:
+            low, high = paired["ci"]
+            text += f" {_pp(paired['difference'])} [{_pp(low)}, {_pp(high)}]"
+        return text
+
+    def fusion(setting: str, arm: dict) -> str:
+        cell = cells[setting].get(arm["key"])
+        return "-" if cell is None else _pct(cell["fusion_rate"])
+
+    header = ["setting", *(f"{arm['label']} %" for arm in arms)]
+    lines = ["## Robustness", ""]
+    lines += table(header, [[f"`{s}`", *(success(s, arm) for arm in arms)] for s in settings])
+    lines += [
+        "",
+        f"Each cell: success % (scored episodes) and, for a setting other than `{baseline}`, its paired difference with "
+        f"`{baseline}` under the same arm in pp [95% CI] (same suite, task and initial state, the same perturbed frames "
+        f"and scenes; CI: {CI_METHOD}). LIBERO-PRO variant suites are arms of their own.",
+        "",
+    ]
+    fused = [s for s in settings if summary["configs"].get(s) is not None]
+    if fused:
+        lines += ["### Fusion rate under each arm", ""]
+        lines += table(["setting", *(f"{arm['label']} %" for arm in arms)], [[f"`{s}`", *(fusion(s, arm) for arm in arms)] for s in fused])
+        lines.append("")
+    return lines

@@ -22,10 +22,13 @@ import json
 from pathlib import Path
 from typing import Any, Iterable, Optional, Sequence
 
+from ..envs.suites import is_variant
 from ..settings import parse_ttf
-from .figures import plot_summary, plot_sweep
-from .markdown import format_markdown
-from .stats import CI_METHOD, TEST_METHOD, newcombe_paired_interval, sign_test_p, wilson_interval
+from .figures import plot_robustness, plot_summary, plot_sweep
+from .markdown import format_markdown, suite_name
+from .robustness import has_arms, summarize_robustness
+from .cells import cell_stats, is_error, paired_stats
+from .stats import CI_METHOD, TEST_METHOD
 from .store import episode_key, read_lines
 
 Episode = dict[str, Any]
@@ -61,74 +64,8 @@ def read_episodes(path: str | Path) -> list[dict]:
 # ---------------------------------------------------------------------------------------------- statistics
 
 
-def _is_error(episode: Episode) -> bool:
-    return episode.get("error") not in (None, "")
-
-
 def _ordered(values: Iterable[str]) -> list[str]:
     return list(dict.fromkeys(values))
-
-
-def _cell(episodes: Sequence[Episode], confidence: float) -> dict:
-    """Counts, rates and per-step times of one (suite, setting) cell."""
-    scored = [e for e in episodes if not _is_error(e)]
-    successes = sum(1 for e in scored if bool(e["success"]))
-    reused = sum(int(e.get("reused_slots") or 0) for e in scored)
-    total = sum(int(e.get("total_slots") or 0) for e in scored)
-    steps = sum(int(e.get("steps") or 0) for e in scored)
-    policy_ms = sum(float(e.get("policy_ms") or 0.0) for e in scored)
-    env_ms = sum(float(e.get("env_ms") or 0.0) for e in scored)
-    interval = wilson_interval(successes, len(scored), confidence)
-    return {
-        "n": len(episodes),
-        "scored": len(scored),
-        "successes": successes,
-        "failures": len(scored) - successes,
-        "errors": len(episodes) - len(scored),
-        "success_rate": successes / len(scored) if scored else None,
-        "success_ci": list(interval) if interval else None,
-        "fusion_rate": reused / total if total else None,
-        "reused_slots": reused,
-        "total_slots": total,
-        "mean_steps": steps / len(scored) if scored else None,
-        "steps": steps,
-        "policy_ms_per_step": policy_ms / steps if steps else None,
-        "env_ms_per_step": env_ms / steps if steps else None,
-        "mean_episode_s": sum(float(e.get("episode_s") or 0.0) for e in scored) / len(scored) if scored else None,
-    }
-
-
-def _paired(setting: Sequence[Episode], baseline: Sequence[Episode], confidence: float) -> dict:
-    """Compare a setting with the baseline on pairs (same suite, task, init_state), both without error."""
-    base = {(e["suite"], e["task"], e["init_state"]): e for e in baseline if not _is_error(e)}
-    both = only_setting = only_baseline = neither = unpaired = 0
-    for episode in setting:
-        if _is_error(episode):
-            continue
-        partner = base.get((episode["suite"], episode["task"], episode["init_state"]))
-        if partner is None:
-            unpaired += 1
-            continue
-        won, base_won = bool(episode["success"]), bool(partner["success"])
-        both += won and base_won
-        only_setting += won and not base_won
-        only_baseline += base_won and not won
-        neither += not won and not base_won
-    pairs = both + only_setting + only_baseline + neither
-    interval = newcombe_paired_interval(both, only_setting, only_baseline, neither, confidence)
-    return {
-        "pairs": pairs,
-        "both_success": both,
-        "setting_only": only_setting,
-        "baseline_only": only_baseline,
-        "both_fail": neither,
-        "unpaired": unpaired,
-        "setting_rate": (both + only_setting) / pairs if pairs else None,
-        "baseline_rate": (both + only_baseline) / pairs if pairs else None,
-        "difference": (only_setting - only_baseline) / pairs if pairs else None,
-        "ci": list(interval) if interval else None,
-        "p_value": sign_test_p(only_setting, only_baseline) if pairs else None,
-    }
 
 
 def _setting_configs(episodes: Sequence[Episode]) -> dict[str, dict | None]:
@@ -169,7 +106,7 @@ def _sweep_table(episodes: Sequence[Episode], confidence: float = 0.95) -> dict 
     for suite in suites:
         rows = []
         for k, labels in sweep:
-            cell = _cell([e for e in episodes if e["suite"] == suite and e["setting"] in labels], confidence)
+            cell = cell_stats([e for e in episodes if e["suite"] == suite and e["setting"] in labels], confidence)
             if cell["n"]:
                 rows.append([k, cell["success_rate"], cell["fusion_rate"], cell["scored"]])
         if rows:
@@ -184,21 +121,27 @@ def summarize(episodes: Sequence[Episode], baseline: str = "off", confidence: fl
     of its suite success rates, like the paper's Avg column. Comparisons are left empty when the baseline
     setting is absent.
     """
-    settings = _ordered(str(e["setting"]) for e in episodes)
+    all_episodes = list(episodes)
+    settings = _ordered(str(e["setting"]) for e in all_episodes)
+    # The main tables hold the unperturbed base suites; perturbed arms and LIBERO-PRO variants (when a
+    # base suite ran too) are the robustness section's, compared there arm by arm.
+    episodes = [e for e in all_episodes if not e.get("perturb")]
+    if any(not is_variant(str(e["suite"])) for e in episodes):
+        episodes = [e for e in episodes if not is_variant(str(e["suite"]))]
     suites = _ordered(str(e["suite"]) for e in episodes)
     by_cell: dict[tuple[str, str], list[Episode]] = {}
     for episode in episodes:
         by_cell.setdefault((str(episode["setting"]), str(episode["suite"])), []).append(episode)
 
     cells = {
-        setting: {suite: _cell(by_cell[setting, suite], confidence) for suite in suites if (setting, suite) in by_cell}
+        setting: {suite: cell_stats(by_cell[setting, suite], confidence) for suite in suites if (setting, suite) in by_cell}
         for setting in settings
     }
     average = {}
     timing = {}
     for setting in settings:
         rates = [c["success_rate"] for c in cells[setting].values() if c["success_rate"] is not None]
-        pooled = _cell([e for e in episodes if e["setting"] == setting], confidence)
+        pooled = cell_stats([e for e in episodes if e["setting"] == setting], confidence)
         average[setting] = {
             "success_rate": sum(rates) / len(rates) if rates else None,
             "suites": len(rates),
@@ -215,7 +158,7 @@ def summarize(episodes: Sequence[Episode], baseline: str = "off", confidence: fl
         by_task[str(episode["setting"])].setdefault(f"{episode['suite']}/{episode['task']}", []).append(episode)
     per_task = {
         setting: {key: [c["successes"], c["scored"]] for key, group in groups.items()
-                  if (c := _cell(group, confidence))["scored"]}
+                  if (c := cell_stats(group, confidence))["scored"]}
         for setting, groups in by_task.items()
     }
 
@@ -226,10 +169,10 @@ def summarize(episodes: Sequence[Episode], baseline: str = "off", confidence: fl
             if setting == baseline:
                 continue
             per_suite = {
-                suite: _paired(by_cell.get((setting, suite), []), by_cell.get((baseline, suite), []), confidence)
+                suite: paired_stats(by_cell.get((setting, suite), []), by_cell.get((baseline, suite), []), confidence)
                 for suite in cells[setting]
             }
-            everything = _paired(
+            everything = paired_stats(
                 [e for e in episodes if e["setting"] == setting],
                 [e for e in episodes if e["setting"] == baseline],
                 confidence,
@@ -242,14 +185,18 @@ def summarize(episodes: Sequence[Episode], baseline: str = "off", confidence: fl
             "task": e["task"],
             "init_state": e["init_state"],
             "setting": e["setting"],
+            **({"perturb": e["perturb"]} if e.get("perturb") else {}),
             "error": str(e["error"]),
         }
-        for e in episodes
-        if _is_error(e)
+        for e in all_episodes
+        if is_error(e)
     ]
+    robustness = (
+        summarize_robustness(all_episodes, settings, baseline, confidence, suite_name) if has_arms(all_episodes) else None
+    )
     return {
-        "episodes": len(episodes),
-        "simulator": _simulator(episodes),
+        "episodes": len(all_episodes),
+        "simulator": _simulator(all_episodes),
         "errors": len(errors),
         "error_episodes": errors,
         "settings": settings,
@@ -264,6 +211,7 @@ def summarize(episodes: Sequence[Episode], baseline: str = "off", confidence: fl
         "timing": timing,
         "comparisons": comparisons,
         "keyframe_sweep": _sweep_table(episodes, confidence),
+        "robustness": robustness,
         "methods": {
             "confidence": confidence,
             "ci": CI_METHOD,
@@ -291,6 +239,7 @@ def _in_plan_order(episodes: list[dict], run: dict | None) -> list[dict]:
     """Suites and settings in the order the run named them, not the order parallel workers finished in."""
     if not run:
         return episodes
+    from ..envs.perturb import parse_perturbation_list
     from ..settings import parse_setting_list
 
     try:
@@ -298,15 +247,20 @@ def _in_plan_order(episodes: list[dict], run: dict | None) -> list[dict]:
     except ValueError:
         settings = []
     suites = list(run.get("suites") or [])
+    try:
+        arms = ["", *(p.label for p in parse_perturbation_list(",".join(run.get("perturb") or [])))] if run.get("perturb") else [""]
+    except ValueError:
+        arms = [""]
 
     def rank(names: list, name) -> int:
         return names.index(name) if name in names else len(names)
 
-    return sorted(episodes, key=lambda e: (rank(suites, e["suite"]), rank(settings, e["setting"])))
+    return sorted(episodes, key=lambda e: (rank(suites, e["suite"]), rank(arms, e.get("perturb") or ""), rank(settings, e["setting"])))
 
 
 def write_report(out_dir: str | Path, baseline: str = "off") -> dict:
-    """Write `summary.md`, `summary.json`, `summary.png` (and `keyframe_sweep.png`) next to the episodes.
+    """Write `summary.md`, `summary.json`, `summary.png` (and `keyframe_sweep.png`, `robustness.png`) next to
+    the episodes.
 
     The text files are written before any figure, so a missing matplotlib still leaves the tables behind
     (and then raises, saying which extra to install). Returns the summary with a `paths` entry.
@@ -330,13 +284,17 @@ def write_report(out_dir: str | Path, baseline: str = "off") -> dict:
         "json": str(out_dir / "summary.json"),
         "figure": None,
         "keyframe_figure": None,
+        "robustness_figure": None,
     }
     (out_dir / "summary.md").write_text(format_markdown(summary), encoding="utf-8")
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2, ensure_ascii=False) + "\n", encoding="utf-8")
-    if summary["settings"]:
+    if summary["settings"] and summary["suites"]:
         plot_summary(summary, out_dir / "summary.png")
         paths["figure"] = str(out_dir / "summary.png")
         if summary["keyframe_sweep"]:
             plot_sweep(summary, out_dir / "keyframe_sweep.png")
             paths["keyframe_figure"] = str(out_dir / "keyframe_sweep.png")
+    if summary["robustness"] and summary["robustness"]["curves"]:
+        plot_robustness(summary, out_dir / "robustness.png")
+        paths["robustness_figure"] = str(out_dir / "robustness.png")
     return {**summary, "paths": paths}

@@ -15,7 +15,8 @@ PROTOCOL_FIELDS = ("checkpoint", "dtype", "max_steps", "center_crop", "seed", "r
 
 
 def episode_key(line: dict) -> tuple:
-    return (line["suite"], line["task"], line["init_state"], line["setting"])
+    """(suite, task, init_state, setting, perturb): unperturbed lines carry no `perturb` (it reads as "")."""
+    return (line["suite"], line["task"], line["init_state"], line["setting"], line.get("perturb") or "")
 
 
 class ResultsStore:

@@ -1,0 +1,79 @@
+"""The statistics of a group of episodes: one cell's counts, rates and times, and a paired comparison.
+
+An episode whose `error` is set is neither a success nor a failure: it is left out of every rate, time and
+pair. Pairs are episodes of the same (suite, task, init_state), both without error.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Sequence
+
+from .stats import newcombe_paired_interval, sign_test_p, wilson_interval
+
+Episode = dict[str, Any]
+
+
+def is_error(episode: Episode) -> bool:
+    return episode.get("error") not in (None, "")
+
+
+def cell_stats(episodes: Sequence[Episode], confidence: float) -> dict:
+    """Counts, rates and per-step times of one (suite, setting) cell."""
+    scored = [e for e in episodes if not is_error(e)]
+    successes = sum(1 for e in scored if bool(e["success"]))
+    reused = sum(int(e.get("reused_slots") or 0) for e in scored)
+    total = sum(int(e.get("total_slots") or 0) for e in scored)
+    steps = sum(int(e.get("steps") or 0) for e in scored)
+    policy_ms = sum(float(e.get("policy_ms") or 0.0) for e in scored)
+    env_ms = sum(float(e.get("env_ms") or 0.0) for e in scored)
+    interval = wilson_interval(successes, len(scored), confidence)
+    return {
+        "n": len(episodes),
+        "scored": len(scored),
+        "successes": successes,
+        "failures": len(scored) - successes,
+        "errors": len(episodes) - len(scored),
+        "success_rate": successes / len(scored) if scored else None,
+        "success_ci": list(interval) if interval else None,
+        "fusion_rate": reused / total if total else None,
+        "reused_slots": reused,
+        "total_slots": total,
+        "mean_steps": steps / len(scored) if scored else None,
+        "steps": steps,
+        "policy_ms_per_step": policy_ms / steps if steps else None,
+        "env_ms_per_step": env_ms / steps if steps else None,
+        "mean_episode_s": sum(float(e.get("episode_s") or 0.0) for e in scored) / len(scored) if scored else None,
+    }
+
+
+def paired_stats(setting: Sequence[Episode], baseline: Sequence[Episode], confidence: float) -> dict:
+    """Compare a setting with the baseline on pairs (same suite, task, init_state), both without error."""
+    base = {(e["suite"], e["task"], e["init_state"]): e for e in baseline if not is_error(e)}
+    both = only_setting = only_baseline = neither = unpaired = 0
+    for episode in setting:
+        if is_error(episode):
+            continue
+        partner = base.get((episode["suite"], episode["task"], episode["init_state"]))
+        if partner is None:
+            unpaired += 1
+            continue
+        won, base_won = bool(episode["success"]), bool(partner["success"])
+        both += won and base_won
+        only_setting += won and not base_won
+        only_baseline += base_won and not won
+        neither += not won and not base_won
+    pairs = both + only_setting + only_baseline + neither
+    interval = newcombe_paired_interval(both, only_setting, only_baseline, neither, confidence)
+    return {
+        "pairs": pairs,
+        "both_success": both,
+        "setting_only": only_setting,
+        "baseline_only": only_baseline,
+        "both_fail": neither,
+        "unpaired": unpaired,
+        "setting_rate": (both + only_setting) / pairs if pairs else None,
+        "baseline_rate": (both + only_baseline) / pairs if pairs else None,
+        "difference": (only_setting - only_baseline) / pairs if pairs else None,
+        "ci": list(interval) if interval else None,
+        "p_value": sign_test_p(only_setting, only_baseline) if pairs else None,
+    }
