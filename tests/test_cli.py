@@ -59,3 +59,20 @@ def test_demo_runs_and_keyframes_match(tmp_path):
     baseline, ttf = result.rows
     assert ttf["keyframes_equal"] and 0 < ttf["fusion_rate"] < 1
     assert "| libero |" in format_table(result.rows)
+
+
+def test_rolling_refresh_keeps_the_staleness_bound_in_act_json(capsys, tmp_path, tiny_checkpoint_dir, moving_frames):
+    """From `act --json`'s recompute lists alone: no patch goes K steps without a recompute, for the TTF
+    preset and for ttf-kqv (whose masks are TTF's), and step 0 is the baseline's step."""
+    np.save(tmp_path / "frames.npy", moving_frames[:7])
+    off = act(capsys, tiny_checkpoint_dir, tmp_path / "frames.npy", "off")
+    for setting in ("libero:refresh=rolling,K=3", "ttf-kqv:refresh=rolling,K=3", "vla-cache+ttf:refresh=rolling,K=3"):
+        lines = act(capsys, tiny_checkpoint_dir, tmp_path / "frames.npy", setting)
+        assert [line["keyframe"] for line in lines] == [True] + [False] * 6
+        assert lines[0]["action"] == off[0]["action"]
+        for tower in ("dino", "siglip"):
+            last = {i: 0 for i in range(256)}
+            for line in lines[1:]:
+                assert all(line["step"] - last[i] <= 3 for i in range(256)), setting
+                assert set(range(line["step"] % 3, 256, 3)) <= set(line["recompute"][tower])
+                last.update({i: line["step"] for i in line["recompute"][tower]})

@@ -136,7 +136,7 @@ def parse_setting(spec: str | TTFConfig | InferenceSetting | None) -> InferenceS
         ttf = parse_ttf("libero" + (":" + ",".join(ttf_items) if ttf_items else ""))
         return InferenceSetting(ttf=ttf, kv_reuse=True, reuse_towers=towers, label=label)
 
-    keyframe = PRESETS["libero"].keyframe
+    keyframe, refresh = PRESETS["libero"].keyframe, PRESETS["libero"].refresh
     changes = {}
     fields = [f.name for f in dataclasses.fields(VLACacheConfig)]
     defaults = VLACacheConfig()
@@ -144,19 +144,22 @@ def parse_setting(spec: str | TTFConfig | InferenceSetting | None) -> InferenceS
         if name == VLA_CACHE_TTF and TTF_ALIASES.get(key, key) == "keyframe":
             keyframe = parse_value("keyframe", raw, 0)
             continue
+        if name == VLA_CACHE_TTF and key == "refresh":
+            refresh = raw
+            continue
         full = VLA_CACHE_ALIASES.get(key, key)
         if full not in fields:
-            accepted = fields + (["keyframe (K)"] if name == VLA_CACHE_TTF else [])
+            accepted = fields + (["keyframe (K)", "refresh"] if name == VLA_CACHE_TTF else [])
             raise ValueError(
                 f"bad override {key}={raw!r} in {label!r}; {name} accepts: {', '.join(accepted)} "
                 f"(aliases: {', '.join(f'{a}={b}' for a, b in VLA_CACHE_ALIASES.items())})"
-                + ("; VLA-Cache has no keyframes" if name == VLA_CACHE and TTF_ALIASES.get(key, key) == "keyframe" else "")
+                + ("; VLA-Cache has no keyframes" if name == VLA_CACHE and TTF_ALIASES.get(key, key) in ("keyframe", "refresh") else "")
             )
         if name == VLA_CACHE and full in _FUSION_FIELDS:
             raise ValueError(f"{key} in {label!r} sets how TTF fuses on VLA-Cache; it applies to {VLA_CACHE_TTF} only")
         changes[full] = parse_value(full, raw, getattr(defaults, full))
     vla = VLACacheConfig(**changes)
-    ttf = importance_ttf_config(vla, keyframe) if name == VLA_CACHE_TTF else None
+    ttf = importance_ttf_config(vla, keyframe, refresh) if name == VLA_CACHE_TTF else None
     return InferenceSetting(ttf=ttf, vla_cache=vla, label=label)
 
 

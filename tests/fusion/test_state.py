@@ -135,3 +135,43 @@ def test_stats_add_up_across_episodes():
     total = a.stats + b.stats
     assert total.queries == 9 and total.keyframes == 3
     assert total.fusion_rate == pytest.approx(6 * 2 * 186 / (9 * 512), abs=0)
+
+
+def test_a_rolling_refresh_has_one_keyframe_and_refreshes_index_mod_k():
+    fusion = TemporalFusion(preset("pixel-only").replace(refresh="rolling", keyframe=3))  # still frames: no detector fires
+    records = run(fusion, 7)
+    assert [r.is_keyframe for r in records] == [True] + [False] * 6
+    for record in records[1:]:
+        expected = [i for i in range(N) if i % 3 == record.step % 3]
+        assert all(torch.nonzero(mask[0]).flatten().tolist() == expected for mask in record.recompute.values())
+        assert torch.equal(record.refreshed[0], record.recompute["dino"][0])
+    # Fusion rate as for keyframes: reused / all slots, step 0 reusing none.
+    reused = sum(N - len([i for i in range(N) if i % 3 == s % 3]) for s in range(1, 7))
+    assert fusion.stats.fusion_rate == pytest.approx(reused / (7 * N), abs=0) and fusion.stats.keyframes == 1
+
+
+@pytest.mark.parametrize("k", [1, 2, 3, 5])
+def test_no_patch_goes_k_steps_without_a_recompute_either_way(k):
+    for refresh in ("keyframe", "rolling"):
+        fusion = TemporalFusion(preset("libero").replace(refresh=refresh, keyframe=k, topk=4))
+        records = run(fusion, 4 * k + 3)
+        last = torch.zeros(N, dtype=torch.long)  # the step each patch was last recomputed at
+        for record in records:
+            fresh = record.recompute["dino"][0] & record.recompute["siglip"][0]
+            assert int((record.step - last).max()) <= k, (refresh, record.step)
+            last[fresh] = record.step
+
+
+def test_rolling_detectors_still_add_their_patches_and_reset_starts_over():
+    fusion = TemporalFusion(preset("attention-only").replace(refresh="rolling", topk=2))
+    fusion.fuse(tokens(0), still_pixels())
+    fusion.observe_attention(scores_favouring([1, 2]))
+    _, step1 = fusion.fuse(tokens(1), still_pixels())
+    assert torch.nonzero(step1.recompute["dino"][0]).flatten().tolist() == sorted({1, 2} | set(range(1, N, 3)))
+    fusion.reset()
+    assert fusion.next_is_keyframe
+
+
+def test_refresh_is_validated():
+    with pytest.raises(ValueError, match="refresh 'sometimes' is unknown; accepted: keyframe, rolling"):
+        preset("libero").replace(refresh="sometimes")

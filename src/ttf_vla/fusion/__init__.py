@@ -9,6 +9,7 @@ from .detectors import (
     patch_pixel_difference,
     pixel_change_mask,
     relevance_scores,
+    rolling_refresh_mask,
     topk_mask,
 )
 from .state import FusionStats, FusionStep, TemporalFusion
@@ -24,6 +25,7 @@ __all__ = [
     "patch_pixel_difference",
     "pixel_change_mask",
     "relevance_scores",
+    "rolling_refresh_mask",
     "topk_mask",
     "FusionStats",
     "FusionStep",

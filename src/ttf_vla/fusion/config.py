@@ -8,6 +8,7 @@ from dataclasses import dataclass
 MODES = ("hybrid", "pixel", "attention")
 ATTENTION_SOURCES = ("text", "action")
 PIXEL_SPACES = ("normalized", "rgb")
+REFRESH = ("keyframe", "rolling")
 
 
 @dataclass(frozen=True)
@@ -17,6 +18,10 @@ class TTFConfig:
     mode: which detectors mark a patch for recomputation. ``hybrid`` = pixel OR attention (the paper's
         method), ``pixel`` and ``attention`` are the ablations of the paper's Table 4.
     keyframe: K. Every K-th policy query of an episode (step 0, K, 2K, ...) recomputes every patch.
+    refresh: how staleness is bounded. ``keyframe`` = the paper: every K-th step recomputes everything.
+        ``rolling``: only step 0 is a keyframe; at every later step t the patches with index % K == t % K
+        are recomputed besides those the detectors pick. Either way no patch is reused for more than K - 1
+        steps in a row, but a rolling refresh spreads the cost evenly (no step pays the full price).
     topk: k. The k patches with the highest attention relevance are always recomputed.
     tau: pixel threshold; a patch changed when its mean |delta gray| is strictly greater than tau. Units
         follow ``pixel_space``: with ``normalized`` tau is in units of each tower's normalised input
@@ -36,6 +41,7 @@ class TTFConfig:
 
     mode: str = "hybrid"
     keyframe: int = 3
+    refresh: str = "keyframe"
     topk: int = 70
     tau: float = 0.03
     attention_source: str = "text"
@@ -53,6 +59,8 @@ class TTFConfig:
             fail(f"mode {self.mode!r} is unknown; accepted: {', '.join(MODES)}")
         if self.attention_source not in ATTENTION_SOURCES:
             fail(f"attention_source {self.attention_source!r} is unknown; accepted: {', '.join(ATTENTION_SOURCES)}")
+        if self.refresh not in REFRESH:
+            fail(f"refresh {self.refresh!r} is unknown; accepted: {', '.join(REFRESH)}")
         if self.pixel_space not in PIXEL_SPACES:
             fail(f"pixel_space {self.pixel_space!r} is unknown; accepted: {', '.join(PIXEL_SPACES)}")
         if not is_int(self.keyframe) or self.keyframe < 1:

@@ -90,9 +90,20 @@ def fuse_tokens(current: torch.Tensor, previous: torch.Tensor, recompute: torch.
     return torch.where(recompute.unsqueeze(-1), current, previous)
 
 
-def is_keyframe(step: int, interval: int, has_cache: bool) -> bool:
-    """Step 0, every `interval`-th step, or whenever nothing is cached yet."""
-    return step == 0 or not has_cache or step % interval == 0
+def is_keyframe(step: int, interval: int, has_cache: bool, rolling: bool = False) -> bool:
+    """Step 0, whenever nothing is cached yet, and (unless the refresh is rolling) every `interval`-th step."""
+    return step == 0 or not has_cache or (not rolling and step % interval == 0)
+
+
+def rolling_refresh_mask(step: int, interval: int, batch: int, num_patches: int, device=None) -> torch.Tensor:
+    """The patches a rolling refresh recomputes at `step`: index % interval == step % interval, [B, N] bool.
+
+    Any `interval` consecutive steps refresh every patch once, so none is reused more than interval - 1
+    steps in a row (the keyframe's bound). Row-major indices make the refreshed set a spread of diagonal
+    stripes over the grid rather than a block, so no region goes stale as a whole.
+    """
+    index = torch.arange(num_patches, device=device)
+    return (index % interval == step % interval).unsqueeze(0).expand(batch, num_patches).clone()
 
 
 def _check_images(images: torch.Tensor, name: str) -> None:

@@ -12,7 +12,7 @@ from typing import Mapping, Sequence
 import torch
 
 from .config import TTFConfig
-from .detectors import combine_masks, fuse_tokens, is_keyframe, pixel_change_mask, topk_mask
+from .detectors import combine_masks, fuse_tokens, is_keyframe, pixel_change_mask, rolling_refresh_mask, topk_mask
 
 
 @dataclass
@@ -24,6 +24,7 @@ class FusionStep:
     recompute: dict[str, torch.Tensor]
     pixel_changed: dict[str, torch.Tensor] | None = None
     attention_topk: torch.Tensor | None = None
+    refreshed: torch.Tensor | None = None  # [B, N] the rolling refresh's patches (refresh="rolling" only)
 
     @property
     def reused(self) -> dict[str, int]:
@@ -108,7 +109,8 @@ class TemporalFusion:
 
     @property
     def next_is_keyframe(self) -> bool:
-        return is_keyframe(self.step, self.config.keyframe, self._tokens is not None)
+        c = self.config
+        return is_keyframe(self.step, c.keyframe, self._tokens is not None, rolling=c.refresh == "rolling")
 
     @property
     def needs_attention(self) -> bool:
@@ -142,7 +144,16 @@ class TemporalFusion:
             t: combine_masks(self.config.mode, None if pixel_changed is None else pixel_changed[t], attention_topk)
             for t in towers
         }
-        return FusionStep(self.step, False, recompute, pixel_changed, attention_topk)
+        recompute, refreshed = self._refresh(recompute, batch, device)
+        return FusionStep(self.step, False, recompute, pixel_changed, attention_topk, refreshed)
+
+    def _refresh(self, recompute: dict[str, torch.Tensor], batch: int, device) -> tuple[dict[str, torch.Tensor], torch.Tensor | None]:
+        """A non-keyframe step's masks with the rolling refresh's patches added (unchanged otherwise)."""
+        c = self.config
+        if c.refresh != "rolling":
+            return recompute, None
+        refreshed = rolling_refresh_mask(self.step, c.keyframe, batch, c.num_patches, device)
+        return {t: mask | refreshed for t, mask in recompute.items()}, refreshed
 
     def apply(
         self, tokens: Mapping[str, torch.Tensor], step: FusionStep, pixels: Mapping[str, torch.Tensor] | torch.Tensor

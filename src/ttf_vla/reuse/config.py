@@ -110,12 +110,13 @@ def _is_number(value) -> bool:
     return isinstance(value, (int, float)) and not isinstance(value, bool)
 
 
-def importance_ttf_config(vla_cache: VLACacheConfig, keyframe: int = 3) -> TTFConfig:
-    """The TTF config of `vla-cache+ttf`: keyframes every `keyframe` steps, attention from the same layer
+def importance_ttf_config(vla_cache: VLACacheConfig, keyframe: int = 3, refresh: str = "keyframe") -> TTFConfig:
+    """The TTF config of `vla-cache+ttf`: keyframes every `keyframe` steps (or a rolling refresh), attention from the same layer
     and rows as VLA-Cache's importance. With the default `target` + `importance` fusion this is exactly
     TTF's attention-only mode with k = N - round(rate * N)."""
     return PRESETS["attention-only"].replace(
         keyframe=keyframe,
+        refresh=refresh,
         topk=vla_cache.num_patches - vla_cache.fused_per_step,
         attention_layer=vla_cache.attention_layer,
         max_text_rows=vla_cache.max_text_rows,
@@ -154,11 +155,11 @@ class InferenceSetting:
         if self.reuse_towers and not self.kv_reuse:
             fail("reuse_towers needs kv_reuse (ttf-kqv)")
         if self.vla_cache is not None and self.ttf is not None:
-            expected = importance_ttf_config(self.vla_cache, self.ttf.keyframe)
+            expected = importance_ttf_config(self.vla_cache, self.ttf.keyframe, self.ttf.refresh)
             if self.ttf != expected:
                 fail(
                     "with VLA-Cache, TTF's fusion follows VLA-Cache's importance scores: build the TTF config with "
-                    "importance_ttf_config(vla_cache, keyframe) (set the fused share with fused_share, not topk)"
+                    "importance_ttf_config(vla_cache, keyframe, refresh) (set the fused share with fused_share, not topk)"
                 )
 
     @property

@@ -11,7 +11,7 @@ Its code is unreleased; our reading, configurable through `VLACacheConfig`:
 - ``cap``: only VLA-Cache's reusable patches (static and not task-relevant) may be fused, at most
   round(rate * N) of them;
 - ``rank=similarity`` fuses the most similar raw patches first instead of the least important;
-- TTF's keyframes still apply (every K-th step fuses nothing).
+- TTF's keyframes still apply (every K-th step fuses nothing), or its rolling refresh (`refresh=rolling`).
 
 A subclass of `ttf_vla.fusion.TemporalFusion` (same state, statistics, reset and keyframes; only the
 mask differs), so policies, reports and videos use it alike.
@@ -77,11 +77,14 @@ class ImportanceFusion(TemporalFusion):
         if len(shapes) != 1 or next(iter(shapes))[1] != n:
             raise ValueError(f"tokens must all be [B, {n}, D], got {[tuple(x.shape) for x in tokens.values()]}")
         batch = next(iter(shapes))[0]
+        device = next(iter(tokens.values())).device
         if self.next_is_keyframe:
-            mask = torch.ones(batch, n, dtype=torch.bool, device=next(iter(tokens.values())).device)
+            recompute = {t: torch.ones(batch, n, dtype=torch.bool, device=device) for t in tokens}
+            step = FusionStep(self.step, True, recompute)
         else:
             if set(self._tokens) != set(tokens):
                 raise ValueError("towers changed within an episode; call reset() first")
             mask = self.recompute_mask(batch, similarity, reusable)
-        step = FusionStep(self.step, self.next_is_keyframe, {t: mask for t in tokens})
+            recompute, refreshed = self._refresh({t: mask for t in tokens}, batch, device)
+            step = FusionStep(self.step, False, recompute, refreshed=refreshed)
         return self.apply(tokens, step, None), step
