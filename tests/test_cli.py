@@ -66,7 +66,8 @@ def test_rolling_refresh_keeps_the_staleness_bound_in_act_json(capsys, tmp_path,
     preset and for ttf-kqv (whose masks are TTF's), and step 0 is the baseline's step."""
     np.save(tmp_path / "frames.npy", moving_frames[:7])
     off = act(capsys, tiny_checkpoint_dir, tmp_path / "frames.npy", "off")
-    for setting in ("libero:refresh=rolling,K=3", "ttf-kqv:refresh=rolling,K=3", "vla-cache+ttf:refresh=rolling,K=3"):
+    for setting in ("libero:refresh=rolling,K=3", "ttf-kqv:refresh=rolling,K=3", "ttf-kqv:towers=1,refresh=rolling,K=3",
+                    "vla-cache+ttf:refresh=rolling,K=3"):
         lines = act(capsys, tiny_checkpoint_dir, tmp_path / "frames.npy", setting)
         assert [line["keyframe"] for line in lines] == [True] + [False] * 6
         assert lines[0]["action"] == off[0]["action"]
