@@ -77,3 +77,11 @@ def test_rolling_refresh_keeps_the_staleness_bound_in_act_json(capsys, tmp_path,
                 assert all(line["step"] - last[i] <= 3 for i in range(256)), setting
                 assert set(range(line["step"] % 3, 256, 3)) <= set(line["recompute"][tower])
                 last.update({i: line["step"] for i in line["recompute"][tower]})
+
+
+def test_act_prints_tail_latency_without_json(capsys, tmp_path, tiny_checkpoint_dir, moving_frames):
+    np.save(tmp_path / "frames.npy", moving_frames[:3])
+    code = main(["act", "--checkpoint", str(tiny_checkpoint_dir), "--frames", str(tmp_path / "frames.npy"),
+                 "--instruction", DEMO_INSTRUCTION, "--unnorm-key", DEMO_UNNORM_KEY, "--ttf", "libero"])
+    out = capsys.readouterr().out
+    assert code == 0 and "ms (p50 / p90 / p99 / max) over 3 steps" in out

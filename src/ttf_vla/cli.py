@@ -254,6 +254,7 @@ def load_frames(path: str | Path) -> np.ndarray:
 
 
 def _act(args) -> int:
+    from .latency import format_tail, tail_latency
     from .settings import parse_setting_list
     from .models.openvla import load_checkpoint
     from .policy import OpenVLAPolicy
@@ -266,9 +267,11 @@ def _act(args) -> int:
     device, dtype = resolve_placement(args.device, args.dtype)
     checkpoint = load_checkpoint(args.checkpoint, dtype=dtype, device=device)
     policy = OpenVLAPolicy(checkpoint, setting=ttf)
+    step_ms = []
     for frame in frames:
         policy.act(frame, args.instruction, args.unnorm_key)
         record = policy.last.to_json()
+        step_ms.append(record["ms"])
         if args.json:
             print(json.dumps(record), flush=True)
         else:
@@ -278,6 +281,8 @@ def _act(args) -> int:
                 f"step {record['step']:3d} {'key' if record['keyframe'] else '   '}  reused {reused}  "
                 f"{record['ms']:7.1f} ms  {record['flops'] / 1e9:7.2f} GFLOPs  action {action}"
             )
+    if not args.json:
+        print(f"policy step {format_tail(tail_latency(step_ms))} over {len(step_ms)} steps")
     if not args.json and policy.fusion is not None:
         print(f"fusion rate {policy.stats.fusion_rate:.1%} over {policy.stats.queries} queries")
     return 0

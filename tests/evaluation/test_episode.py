@@ -60,6 +60,7 @@ def test_episode_line_has_every_field(source):
                   "policy_ms", "env_ms", "reused_slots", "total_slots", "instruction", "ttf", "seed", "max_steps"):
         assert field in line
     assert line["success"] and line["steps"] == 4 and line["error"] is None
+    assert len(line["policy_step_ms"]) == 4 and sum(line["policy_step_ms"]) == pytest.approx(line["policy_ms"], abs=0.05)
     assert line["total_slots"] == 4 * 512 and 0 < line["fusion_rate"] < 1
     assert line["ttf"]["keyframe"] == 3
     off = run_episode(spec("off"), context)

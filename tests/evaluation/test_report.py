@@ -159,3 +159,16 @@ def test_write_report_without_matplotlib_keeps_the_tables(tmp_path, monkeypatch,
 def test_write_report_needs_the_episode_log(tmp_path):
     with pytest.raises(FileNotFoundError, match="episodes.jsonl"):
         write_report(tmp_path)
+
+
+def test_tail_latency_pools_every_step_and_needs_every_episode_to_have_recorded_them(episode):
+    from ttf_vla.evaluation.report import summarize
+    from ttf_vla.evaluation.markdown import format_markdown
+
+    steps = [[10.0] * 8 + [40.0, 41.0], [12.0] * 10]
+    episodes = [episode("off", init_state=i, policy_step_ms=s) for i, s in enumerate(steps)]
+    summary = summarize(episodes)
+    assert summary["timing"]["off"]["policy_step_tail_ms"] == {"p50": 12.0, "p90": 12.0, "p99": 41.0, "max": 41.0}
+    assert "| `off` | 150.0 | 12.0 / 12.0 / 41.0 / 41.0 |" in format_markdown(summary)
+    older = summarize([*episodes, episode("off", init_state=5)])  # a line from before step times were recorded
+    assert older["timing"]["off"]["policy_step_tail_ms"] is None

@@ -80,6 +80,7 @@ def test_loop_keeps_the_rate_and_logs_overruns(caplog, moving_frames):
     assert policy.calls == [("pick up the ketchup", KEY)] * 4 and policy.resets == 1 and robot.resets == 1
     summary = result.summary()
     assert summary["median_act_ms"] == pytest.approx(50.0) and summary["overruns"] == 1
+    assert summary["act_tail_ms"]["max"] == pytest.approx(250.0) and summary["act_tail_ms"]["p50"] == pytest.approx(50.0)
 
 
 def test_loop_stops_when_the_robot_is_done(moving_frames):

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from typing import Any, Sequence
 
+from ..latency import tail_latency
 from .stats import newcombe_paired_interval, sign_test_p, wilson_interval
 
 Episode = dict[str, Any]
@@ -27,6 +28,9 @@ def cell_stats(episodes: Sequence[Episode], confidence: float) -> dict:
     policy_ms = sum(float(e.get("policy_ms") or 0.0) for e in scored)
     env_ms = sum(float(e.get("env_ms") or 0.0) for e in scored)
     interval = wilson_interval(successes, len(scored), confidence)
+    # Tail latency over every policy step of the cell, when every episode recorded its steps (older lines did not).
+    recorded = all(isinstance(e.get("policy_step_ms"), list) for e in scored)
+    tail = tail_latency(ms for e in scored for ms in e["policy_step_ms"]) if scored and recorded else None
     return {
         "n": len(episodes),
         "scored": len(scored),
@@ -42,6 +46,7 @@ def cell_stats(episodes: Sequence[Episode], confidence: float) -> dict:
         "steps": steps,
         "policy_ms_per_step": policy_ms / steps if steps else None,
         "env_ms_per_step": env_ms / steps if steps else None,
+        "policy_step_tail_ms": tail,
         "mean_episode_s": sum(float(e.get("episode_s") or 0.0) for e in scored) / len(scored) if scored else None,
     }
 

@@ -126,6 +126,7 @@ def run_episode(spec: EpisodeSpec, context: WorkerContext) -> dict:
     start = time.perf_counter()
     result: dict[str, Any] = {**spec.to_dict(), "success": False, "steps": 0, "error": None, "simulator": simulator_stack()}
     policy_ms = env_ms = 0.0
+    step_ms: list[float] = []  # each policy step, for tail latency (the report's p50 / p90 / p99 / max)
     frames: list[np.ndarray] = []
     policy = None
     actions = hashlib.sha256()  # every action of the episode, in order: equal digests, equal actions
@@ -156,7 +157,8 @@ def run_episode(spec: EpisodeSpec, context: WorkerContext) -> dict:
                 frames.append(image)
             t = time.perf_counter()
             action = policy.act(image, env.instruction, spec.unnorm_key)
-            policy_ms += (time.perf_counter() - t) * 1000
+            step_ms.append((time.perf_counter() - t) * 1000)
+            policy_ms += step_ms[-1]
             actions.update(np.asarray(action, dtype=np.float64).tobytes())
             t = time.perf_counter()
             obs, done = env.step(postprocess_action(action))
@@ -178,6 +180,7 @@ def run_episode(spec: EpisodeSpec, context: WorkerContext) -> dict:
         reused_slots=stats.reused_slots if stats else 0,
         total_slots=stats.total_slots if stats else 0,
         policy_ms=round(policy_ms, 3),
+        policy_step_ms=[round(ms, 2) for ms in step_ms],
         env_ms=round(env_ms, 3),
         episode_s=round(time.perf_counter() - start, 3),
     )

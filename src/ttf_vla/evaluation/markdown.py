@@ -179,20 +179,24 @@ def format_markdown(summary: dict) -> str:
     lines += _robustness_lines(summary, table)
     lines += ["## Timing", ""]
     base_policy = summary["timing"].get(baseline, {}).get("policy_ms_per_step") if summary["baseline_present"] else None
-    timing_header = ["setting", "policy ms/step", "env ms/step", "mean steps", "episode s"]
+    timing_header = ["setting", "policy ms/step", "policy p50 / p90 / p99 / max ms", "env ms/step", "mean steps", "episode s"]
     if base_policy:
         timing_header.append(f"policy / `{baseline}`")
     timing_rows = []
     for setting in settings:
         t = summary["timing"][setting]
-        row = [f"`{setting}`", _ms(t["policy_ms_per_step"]), _ms(t["env_ms_per_step"]), _ms(t["mean_steps"])]
+        tail = t.get("policy_step_tail_ms")
+        tail_text = "-" if not tail else " / ".join(_ms(tail[k]) for k in ("p50", "p90", "p99", "max"))
+        row = [f"`{setting}`", _ms(t["policy_ms_per_step"]), tail_text, _ms(t["env_ms_per_step"]), _ms(t["mean_steps"])]
         row.append("-" if t["mean_episode_s"] is None else f"{t['mean_episode_s']:.2f}")
         if base_policy:
             policy = t["policy_ms_per_step"]
             row.append("-" if policy is None else f"{policy / base_policy:.3f}")
         timing_rows.append(row)
     lines += table(timing_header, timing_rows)
-    lines += ["", "Per step = summed over the scored episodes, divided by their policy steps.", ""]
+    lines += ["", "Per step = summed over the scored episodes, divided by their policy steps. p50 / p90 / p99 / max: "
+              "over every policy step of the scored episodes, nearest rank (episodes that did not record their "
+              "steps give -).", ""]
 
     sweep = summary.get("keyframe_sweep")
     if sweep:

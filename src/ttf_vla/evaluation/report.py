@@ -149,7 +149,8 @@ def summarize(episodes: Sequence[Episode], baseline: str = "off", confidence: fl
             "fusion_rate": pooled["fusion_rate"],
         }
         timing[setting] = {
-            key: pooled[key] for key in ("policy_ms_per_step", "env_ms_per_step", "mean_steps", "mean_episode_s")
+            key: pooled[key]
+            for key in ("policy_ms_per_step", "policy_step_tail_ms", "env_ms_per_step", "mean_steps", "mean_episode_s")
         }
 
     tasks = _ordered(f"{e['suite']}/{e['task']}" for e in episodes)

@@ -102,6 +102,8 @@ def _robot(args) -> int:
         print(json.dumps({"tick": {k: round(v, 3) if isinstance(v, float) else v for k, v in vars(tick).items()}}), flush=True)
 
     on_tick = print_tick if args.json else None
+    from ..latency import format_tail
+
     try:
         for episode in range(args.episodes):
             robot.init_state_index = args.init_state + episode
@@ -114,7 +116,7 @@ def _robot(args) -> int:
             else:
                 print(
                     f"episode {episode} (init state {robot.init_state_index}): {'done' if result.done else 'not done'} "
-                    f"after {result.steps} steps, {result.overruns} overruns, median policy {summary['median_act_ms']} ms"
+                    f"after {result.steps} steps, {result.overruns} overruns; policy step {format_tail(summary['act_tail_ms'])}"
                 )
     finally:
         robot.close()

@@ -19,6 +19,8 @@ from typing import TYPE_CHECKING, Callable, Protocol
 
 import numpy as np
 
+from ..latency import tail_latency
+
 if TYPE_CHECKING:
     from ..policy import Policy
 
@@ -118,6 +120,8 @@ class LoopResult:
             "period_ms": self.period_ms,
             "wall_s": round(self.wall_s, 3),
             **{f"median_{name}": median(name) for name in ("observe_ms", "act_ms", "apply_ms", "total_ms")},
+            "act_tail_ms": tail_latency(t.act_ms for t in self.ticks),
+            "total_tail_ms": tail_latency(t.total_ms for t in self.ticks),
         }
 
     def to_dict(self) -> dict:
