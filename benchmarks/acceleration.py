@@ -12,7 +12,9 @@ noise hits all alike. Per step we record the wall time, the prefill time, the FL
 
 Ratios are baseline / setting (> 1 = faster or fewer FLOPs), from medians over steps, and from means
 (totals) over steps. With K = 3, two steps in three are non-keyframes, so a median over steps is a
-non-keyframe step; the mean includes the keyframes' full cost.
+non-keyframe step; the mean includes the keyframes' full cost. The step tail (p50 / p90 / p99 / max, nearest
+rank: with 40 steps p99 is the worst step) and the largest FLOPs after step 0 show the keyframe spikes that
+`refresh=rolling` removes; the real-time goals are checked at the end of the table.
 """
 
 from __future__ import annotations
@@ -27,11 +29,15 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ttf_vla.latency import tail_latency
 from ttf_vla.models.openvla.tiny import random_checkpoint
 from ttf_vla.policy import OpenVLAPolicy
 
 FRAMES = Path(__file__).parent / "data" / "libero_object_t0_frames.npz"
-SETTINGS = ["off", "libero", "vla-cache", "vla-cache+ttf", "ttf-kqv", "ttf-kqv:towers=1"]
+SETTINGS = [
+    "off", "libero", "libero:refresh=rolling", "vla-cache", "vla-cache+ttf",
+    "ttf-kqv", "ttf-kqv:refresh=rolling", "ttf-kqv:towers=1", "ttf-kqv:towers=1,refresh=rolling",
+]
 UNNORM_KEY = "libero_object_no_noops"
 
 
@@ -106,7 +112,9 @@ def bench(size: str, frames: np.ndarray, instruction: str, settings: list[str], 
             prefill_ms=statistics.median(x["prefill_ms"] for x in s),
             prefill_speedup=ratio("prefill_ms", statistics.median),
             prefill_speedup_mean=ratio("prefill_ms", statistics.fmean),
+            step_tail_ms=tail_latency(x["ms"] for x in s),
             gflops=statistics.fmean(x["flops"] for x in s) / 1e9,
+            max_gflops_after_first=max(x["flops"] for x in s[1:]) / 1e9 if len(s) > 1 else None,
             flop_ratio=ratio("flops", statistics.fmean),
             prefill_flop_ratio=ratio("prefill_flops", statistics.fmean),
             same_action=statistics.fmean(float(x["tokens"] == b["tokens"]) for x, b in zip(s, base)),
@@ -120,20 +128,45 @@ def bench(size: str, frames: np.ndarray, instruction: str, settings: list[str], 
 def format_table(result: dict) -> str:
     lines = [
         f"{result['size']} model ({result['params_M']}M params, random weights), {result['steps']} LIBERO frames, "
-        f"{result['threads']} thread(s); speed-ups = baseline / setting (median over steps; mean in brackets)",
+        f"{result['threads']} thread(s); speed-ups = baseline / setting (median over steps; mean in brackets); "
+        "step tail = nearest rank over the steps",
         "",
-        "| setting | step ms | step speed-up | prefill ms | prefill speed-up | GFLOPs/step | FLOPs: baseline/setting (all / prefill) "
-        "| same action as baseline | fusion rate | K/V reuse rate |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| setting | step ms | step speed-up | step p50 / p90 / p99 / max ms | prefill ms | prefill speed-up | GFLOPs/step "
+        "| max GFLOPs (steps > 0) | FLOPs: baseline/setting (all / prefill) | same action as baseline | fusion rate | K/V reuse rate |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in result["rows"]:
+        tail = " / ".join(f"{r['step_tail_ms'][k]:.0f}" for k in ("p50", "p90", "p99", "max"))
         lines.append(
-            f"| {r['setting']} | {r['step_ms']:.0f} | {r['step_speedup']:.2f}x ({r['step_speedup_mean']:.2f}x) | "
+            f"| {r['setting']} | {r['step_ms']:.0f} | {r['step_speedup']:.2f}x ({r['step_speedup_mean']:.2f}x) | {tail} | "
             f"{r['prefill_ms']:.0f} | {r['prefill_speedup']:.2f}x ({r['prefill_speedup_mean']:.2f}x) | {r['gflops']:.1f} | "
+            f"{r['max_gflops_after_first']:.1f} | "
             f"{r['flop_ratio']:.2f}x / {r['prefill_flop_ratio']:.2f}x | {r['same_action']:.0%} | {r['fusion_rate']:.1%} | "
             f"{r['kv_reuse_rate']:.1%} |"
         )
+    lines += ["", *goal_lines(result["rows"])]
     return "\n".join(lines)
+
+
+def goal_lines(rows: list[dict]) -> list[str]:
+    """The real-time goals (docs/acceleration.md), checked on this run's rows where both sides ran."""
+    by_name = {r["setting"].split(",layer=")[0].split(":layer=")[0]: r for r in rows}
+    base = rows[0]
+    checks = []
+    rolling, towers = by_name.get("ttf-kqv:refresh=rolling"), by_name.get("ttf-kqv:towers=1,refresh=rolling")
+    if rolling:
+        checks.append((f"ttf-kqv:refresh=rolling mean step speed-up {rolling['step_speedup_mean']:.2f}x >= 1.4x",
+                       rolling["step_speedup_mean"] >= 1.4))
+        checks.append((f"ttf-kqv:refresh=rolling p99 step {rolling['step_tail_ms']['p99']:.0f} ms < baseline median "
+                       f"{base['step_ms']:.0f} ms", rolling["step_tail_ms"]["p99"] < base["step_ms"]))
+    if towers:
+        checks.append((f"ttf-kqv:towers=1,refresh=rolling mean step speed-up {towers['step_speedup_mean']:.2f}x >= 1.6x",
+                       towers["step_speedup_mean"] >= 1.6))
+    for r in rows[1:]:
+        if "refresh=rolling" in r["setting"] and r["setting"].startswith("ttf-kqv"):  # plain TTF saves no FLOPs
+            checks.append((f"{r['setting']} max GFLOPs after step 0 {r['max_gflops_after_first']:.1f} < baseline's "
+                           f"{base['max_gflops_after_first']:.1f}", r["max_gflops_after_first"] < base["max_gflops_after_first"]))
+    return [f"- {'met' if ok else 'MISSED'}: {text}" for text, ok in checks]
 
 
 def main() -> int:
