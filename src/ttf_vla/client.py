@@ -1,6 +1,6 @@
 """A small client for `ttf-vla serve` (standard library only, no extra needed).
 
-    client = PolicyClient("http://127.0.0.1:8000", session="franka-1")
+    client = PolicyClient("http://127.0.0.1:8000", session="franka-1")  # api_key=... if the server needs one
     client.reset()                                   # new episode: the next step is a keyframe
     action = client.act(image, "pick up the ketchup", unnorm_key="libero_object_no_noops")
     client.last                                      # {"session", "episode", "step", "keyframe", "policy_ms"}
@@ -13,6 +13,7 @@ in-process `OpenVLAPolicy` alike. One client is one robot: it is not meant to be
 from __future__ import annotations
 
 import json
+import os
 import urllib.error
 import urllib.parse
 import urllib.request
@@ -23,6 +24,7 @@ import numpy as np
 from .serving.jsonnumpy import encode_array, loads
 
 DEFAULT_SESSION = "default"  # the session of requests that name none, as on the server
+API_KEY_ENV = "TTF_VLA_API_KEY"  # the server's key, when neither `serve --api-key` nor the client names one
 
 
 class PolicyServerError(RuntimeError):
@@ -36,9 +38,12 @@ class PolicyServerError(RuntimeError):
 
 
 class PolicyClient:
-    def __init__(self, url: str = "http://127.0.0.1:8000", session: str | None = None, timeout_s: float = 30.0):
+    def __init__(self, url: str = "http://127.0.0.1:8000", session: str | None = None, timeout_s: float = 30.0,
+                 api_key: str | None = None):
+        """api_key: the server's key (`ttf-vla serve --api-key`); default: the TTF_VLA_API_KEY environment variable."""
         self.url = url.rstrip("/")
         self.session = session
+        self.api_key = api_key or os.environ.get(API_KEY_ENV) or None
         self.timeout_s = timeout_s
         self.last: dict | None = None
         # No proxies: a robot talks to its policy server directly, whatever http_proxy says.
@@ -81,6 +86,8 @@ class PolicyClient:
         request = urllib.request.Request(self.url + path, data=data, method=method)
         if data is not None:
             request.add_header("Content-Type", "application/json")
+        if self.api_key:
+            request.add_header("Authorization", f"Bearer {self.api_key}")
         try:
             with self._opener.open(request, timeout=self.timeout_s) as response:
                 return response.read(), response.headers  # case-insensitive

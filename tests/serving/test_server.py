@@ -8,6 +8,7 @@ import threading
 import time
 import urllib.error
 import urllib.request
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -276,3 +277,91 @@ def test_idle_sessions_are_dropped(tiny_checkpoint, moving_frames):
         assert json.loads(http(url, "/health")[1])["sessions"] == 0
         act(url, moving_frames[1], "pick up", session="sleepy")  # comes back as a new episode
         assert info(url, "sleepy")["step"] == 1
+
+
+def test_framework_errors_use_the_servers_error_format(server):
+    url, _ = server
+    status, body, _ = http(url, "/nowhere")
+    assert status == 404 and "no route /nowhere; routes: POST /act" in json.loads(body)["error"]
+    status, body, _ = http(url, "/act", method="GET")
+    assert status == 405 and json.loads(body) == {"error": "GET is not allowed on /act"}
+
+
+def test_an_api_key_guards_every_route_but_health(tiny_checkpoint, moving_frames, monkeypatch):
+    from ttf_vla.client import PolicyClient, PolicyServerError
+
+    app = create_app(tiny_checkpoint, "off", api_key="s3cret")
+    with serve_in_thread(app) as url:
+        assert http(url, "/health")[0] == 200
+        payload = jsonnumpy.dumps({"image": moving_frames[0], "instruction": "pick up", "unnorm_key": KEY}).encode()
+        for headers in ({}, {"Authorization": "Bearer wrong"}, {"Authorization": "s3cret"}, {"Authorization": "Basic s3cret"}):
+            request = urllib.request.Request(url + "/act", data=payload, headers={"Content-Type": "application/json", **headers})
+            with pytest.raises(urllib.error.HTTPError) as refused:
+                _OPENER.open(request, timeout=30)
+            assert refused.value.code == 401 and "Authorization: Bearer <key>" in json.loads(refused.value.read())["error"]
+        for path in ("/sessions", "/sessions/default", "/nowhere"):
+            assert http(url, path)[0] == 401
+        with pytest.raises(PolicyServerError, match="401"):
+            PolicyClient(url).act(moving_frames[0], "pick up", KEY)
+        assert PolicyClient(url, api_key="s3cret").act(moving_frames[0], "pick up", KEY).shape == (7,)
+        monkeypatch.setenv("TTF_VLA_API_KEY", "s3cret")
+        assert PolicyClient(url, session="env").act(moving_frames[0], "pick up", KEY).shape == (7,)
+    with pytest.raises(ValueError, match="non-empty"):
+        create_app(tiny_checkpoint, "off", api_key="")
+
+
+def test_a_full_session_table_evicts_the_least_recently_used_idle_session(tiny_checkpoint, moving_frames):
+    app = create_app(tiny_checkpoint, "off", max_sessions=3)
+    with serve_in_thread(app) as url:
+        for name in ("a", "b", "c"):
+            act(url, moving_frames[0], "pick up", session=name)
+        act(url, moving_frames[1], "pick up", session="a")  # a is now the most recently used
+        for throwaway in range(10):  # a flood of throw-away ids never locks a robot out
+            act(url, moving_frames[0], "pick up", session=f"junk-{throwaway}")
+        assert len(app.state.registry.sessions) == 3
+        act(url, moving_frames[0], "pick up", session="robot")
+        assert "robot" in app.state.registry.sessions
+    registry = app.state.registry
+    for session in registry.sessions.values():
+        session.pending = 1  # every session busy: nothing may be evicted
+    with pytest.raises(Exception, match="all 3 sessions have a request in flight"):
+        registry.get("late", create=True)
+
+
+def test_a_15_mb_instruction_does_not_delay_another_session(tiny_checkpoint, moving_frames):
+    app = create_app(tiny_checkpoint, "off")  # the default 16 MiB body limit: the instruction gets through to parsing
+    with serve_in_thread(app) as url:
+        act(url, moving_frames[0], "pick up", session="steady")
+        start = time.monotonic()
+        act(url, moving_frames[1], "pick up", session="steady")
+        alone = time.monotonic() - start
+        huge = jsonnumpy.dumps({"image": moving_frames[0], "instruction": "x" * (15 * 1024 * 1024), "session": "flood"}).encode()
+        answers = []
+        flood = threading.Thread(target=lambda: answers.append(http(url, "/act", huge)))
+        flood.start()
+        time.sleep(0.05)  # the flood is being sent or parsed
+        start = time.monotonic()
+        act(url, moving_frames[2], "pick up", session="steady")
+        during = time.monotonic() - start
+        flood.join(60)
+        status, body, _ = answers[0]
+        assert status == 400 and "15728640 characters, at most 2048" in json.loads(body)["error"]
+        assert during < alone + 1.0, (during, alone)
+        assert "flood" not in app.state.registry.sessions
+
+
+def test_serve_refuses_an_open_host_without_a_key_and_defaults_to_the_embedded_model(monkeypatch, capsys):
+    from ttf_vla.cli import main
+    from ttf_vla.defaults import default_checkpoint
+    from ttf_vla.serving import server as server_module
+
+    assert main(["serve", "--host", "0.0.0.0"]) == 2
+    assert "without authentication" in capsys.readouterr().err
+    served = {}
+    monkeypatch.setattr(server_module, "serve", lambda checkpoint, **options: served.update(path=checkpoint.path, **options))
+    assert main(["serve", "--host", "0.0.0.0", "--api-key", "k", "--port", "0"]) == 0
+    assert Path(served["path"]).resolve() == default_checkpoint().resolve() and served["api_key"] == "k"
+    monkeypatch.setenv("TTF_VLA_API_KEY", "from-env")
+    assert main(["serve", "--host", "10.0.0.5"]) == 0 and served["api_key"] == "from-env"
+    monkeypatch.delenv("TTF_VLA_API_KEY")
+    assert main(["serve", "--host", "::1"]) == 0 and served["api_key"] is None  # loopback: no key needed

@@ -6,11 +6,24 @@
 from __future__ import annotations
 
 import argparse
+import ipaddress
 import json
 import logging
+import os
 import sys
 
+from ..client import API_KEY_ENV
 from ..placement import add_placement_args, resolve_placement
+
+
+def is_loopback(host: str) -> bool:
+    """Whether binding `host` keeps the server on this machine (127.0.0.0/8, ::1, localhost)."""
+    if host.strip().lower() == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[] ")).is_loopback
+    except ValueError:
+        return False  # a host name: it may resolve to anything
 
 
 def register(subparsers) -> None:
@@ -20,13 +33,17 @@ def register(subparsers) -> None:
         description="Example: ttf-vla serve --checkpoint DIR --ttf real-robot --host 127.0.0.1 --port 8000. "
         "POST /act, POST /reset, GET /health, GET /sessions/{id}; see docs/serving.md.",
     )
-    serve.add_argument("--checkpoint", required=True, help="OpenVLA checkpoint directory")
+    serve.add_argument("--checkpoint", default=None, help="OpenVLA checkpoint directory (default: the embedded libero-object-small model)")
     serve.add_argument("--ttf", default="real-robot", help="preset, 'off', or preset:key=value,... (default: real-robot, tau 0.01, k 100)")
     serve.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1; 0.0.0.0 exposes it to the network)")
     serve.add_argument("--port", type=int, default=8000)
     serve.add_argument("--session-timeout", type=float, default=600.0, help="drop sessions idle this many seconds (default 600)")
     serve.add_argument("--max-body-mb", type=float, default=16.0, help="largest accepted request body in MiB (default 16: a full-HD frame)")
-    serve.add_argument("--max-sessions", type=int, default=64)
+    serve.add_argument("--max-sessions", type=int, default=64, help="live sessions; when full, the least recently used idle one is evicted")
+    serve.add_argument("--max-instruction-chars", type=int, default=2048, help="longer instructions are refused before tokenising")
+    serve.add_argument("--api-key", default=None,
+                       help=f"require 'Authorization: Bearer KEY' on every route but /health (default: ${API_KEY_ENV} if set)")
+    serve.add_argument("--insecure", action="store_true", help="allow a non-loopback --host without an API key")
     add_placement_args(serve)
     serve.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
     serve.add_argument("--log-level", default="info", choices=["critical", "error", "warning", "info", "debug"])
@@ -48,6 +65,7 @@ def register(subparsers) -> None:
     robot.add_argument("--session", default=None, help="session id (default: libero-<suite>-<task>)")
     robot.add_argument("--no-center-crop", action="store_true", help="skip the 0.9-area centre crop")
     robot.add_argument("--json", action="store_true", help="one JSON line per tick, then one per episode")
+    robot.add_argument("--api-key", default=None, help=f"the server's API key (default: ${API_KEY_ENV} if set)")
     robot.set_defaults(run=_robot)
 
 
@@ -67,12 +85,24 @@ def _serve(args) -> int:
     if len(settings) != 1:
         raise ValueError(f"serve takes one TTF setting, got {len(settings)}: {[label for label, _ in settings]}")
     ttf = settings[0][0]
+    api_key = args.api_key or os.environ.get(API_KEY_ENV) or None
+    if api_key is None and not is_loopback(args.host) and not args.insecure:
+        raise ValueError(
+            f"--host {args.host} exposes the server to the network without authentication: anyone there could drive "
+            f"or re-instruct every robot. Give --api-key (or set ${API_KEY_ENV}), or pass --insecure to accept that"
+        )
+    if args.checkpoint is None:
+        from ..defaults import DEFAULT_LABEL, default_checkpoint
+
+        print(f"model: {DEFAULT_LABEL}", file=sys.stderr)
+        args.checkpoint = str(default_checkpoint())
     if args.threads is not None:
         torch.set_num_threads(args.threads)
     device, dtype = resolve_placement(args.device, args.dtype)
     checkpoint = load_checkpoint(args.checkpoint, dtype=dtype, device=device)
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    print(f"serving {args.checkpoint} with TTF {args.ttf} on http://{args.host}:{args.port}", file=sys.stderr)
+    auth = "API key required" if api_key else "no API key"
+    print(f"serving {args.checkpoint} with TTF {args.ttf} on http://{args.host}:{args.port} ({auth})", file=sys.stderr)
     serve(
         checkpoint,
         host=args.host,
@@ -82,6 +112,8 @@ def _serve(args) -> int:
         session_timeout_s=args.session_timeout,
         max_body_bytes=int(args.max_body_mb * 1024 * 1024),
         max_sessions=args.max_sessions,
+        api_key=api_key,
+        max_instruction_chars=args.max_instruction_chars,
     )
     return 0
 
@@ -90,7 +122,7 @@ def _robot(args) -> int:
     from ..client import PolicyClient
     from .robot import LiberoRobot, run_control_loop
 
-    client = PolicyClient(args.url, session=args.session or f"libero-{args.suite}-{args.task}")
+    client = PolicyClient(args.url, session=args.session or f"libero-{args.suite}-{args.task}", api_key=args.api_key)
     from ..envs.libero import max_steps, unnorm_key_for_suite
 
     unnorm_key = args.unnorm_key or unnorm_key_for_suite(client.health()["unnorm_keys"], args.suite)

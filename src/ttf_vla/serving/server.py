@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import hmac
 import logging
 import re
 import socket
@@ -33,6 +34,7 @@ import numpy as np
 from fastapi import FastAPI, Request
 from fastapi.responses import JSONResponse
 from starlette.concurrency import run_in_threadpool
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from ..client import DEFAULT_SESSION
 from ..fusion import TTFConfig
@@ -46,6 +48,8 @@ from .jsonnumpy import loads as jsonnumpy_loads
 log = logging.getLogger("ttf_vla.serving")
 
 SESSION_ID = re.compile(r"[A-Za-z0-9._:@-]{1,128}")
+MAX_INSTRUCTION_CHARS = 2048  # far above any task instruction; the token limit is checked after this
+ROUTES = "POST /act, POST /reset, GET /health, GET /sessions, GET /sessions/{id}"
 IMAGE_HINT = 'an HxWx3 uint8 RGB array in json-numpy form ({"__numpy__": base64, "dtype": "|u1", "shape": [H, W, 3]})'
 
 
@@ -112,7 +116,11 @@ class Session:
 
 
 class SessionRegistry:
-    """Live sessions by id. Used from the event loop only, so it needs no lock of its own."""
+    """Live sessions by id. Used from the event loop only, so it needs no lock of its own.
+
+    Policy when the table is full: the least recently used idle session is evicted, so throw-away ids can
+    never lock a robot out; 503 only when every session has a request in flight.
+    """
 
     def __init__(self, make_policy, timeout_s: float, max_sessions: int):
         self.make_policy, self.timeout_s, self.max_sessions = make_policy, timeout_s, max_sessions
@@ -124,11 +132,22 @@ class SessionRegistry:
         if session is None:
             if not create:
                 raise RequestError(404, f"unknown session {session_id!r} (never used, or dropped after {self.timeout_s:g} s idle)")
-            if len(self.sessions) >= self.max_sessions:
-                raise RequestError(503, f"too many sessions ({self.max_sessions}); reuse a session id or wait for idle ones to expire")
+            if len(self.sessions) >= self.max_sessions and not self._evict_least_recently_used():
+                raise RequestError(503, f"all {self.max_sessions} sessions have a request in flight; retry shortly")
             session = self.sessions[session_id] = Session(session_id, self.make_policy())
             log.info("session %s created", session_id)
         return session
+
+    def _evict_least_recently_used(self) -> bool:
+        """Make room: drop the idle session (no request in flight) used longest ago. A full table then never
+        locks a new robot out; the evicted robot's next request starts a new episode (a keyframe)."""
+        idle = [session for session in self.sessions.values() if not session.pending]
+        if not idle:
+            return False
+        oldest = min(idle, key=lambda session: session.last_used)
+        del self.sessions[oldest.id]
+        log.warning("session %s evicted (least recently used) to make room for a new one", oldest.id)
+        return True
 
     def sweep(self) -> None:
         """Drop sessions idle longer than the timeout (never one with a request in flight)."""
@@ -145,8 +164,17 @@ def create_app(
     session_timeout_s: float = 600.0,
     max_body_bytes: int = 16 * 1024 * 1024,
     max_sessions: int = 64,
+    api_key: str | None = None,
+    max_instruction_chars: int = MAX_INSTRUCTION_CHARS,
 ) -> FastAPI:
-    """The FastAPI app serving `checkpoint` with TTF setting `ttf` (`off`/None for the plain model)."""
+    """The FastAPI app serving `checkpoint` with TTF setting `ttf` (`off`/None for the plain model).
+
+    api_key: when set, every route but `/health` needs `Authorization: Bearer <api_key>` (else 401).
+    max_instruction_chars: instructions longer than this (or than 4 bytes per character in UTF-8) are refused
+        before they are tokenised.
+    """
+    if api_key is not None and not api_key:
+        raise ValueError("api_key must be a non-empty string (or None for no authentication)")
     # Fail now, not at the first request, if the setting is invalid or the model cannot run it.
     setting = OpenVLAPolicy(checkpoint, setting=ttf).setting
     unnorm_keys = sorted(checkpoint.norm_stats)
@@ -162,7 +190,28 @@ def create_app(
     async def _refused(request: Request, error: RequestError) -> JSONResponse:
         return JSONResponse({"error": error.message, **error.extra}, status_code=error.status)
 
+    @app.exception_handler(StarletteHTTPException)
+    async def _framework_error(request: Request, error: StarletteHTTPException) -> JSONResponse:
+        # The framework's own answers (unknown route 404, wrong method 405) in the server's one error format.
+        message = {404: f"no route {request.url.path}; routes: {ROUTES}", 405: f"{request.method} is not allowed on {request.url.path}"}
+        return JSONResponse({"error": message.get(error.status_code, str(error.detail))}, status_code=error.status_code,
+                            headers=getattr(error, "headers", None))
+
+    @app.middleware("http")
+    async def _authenticate(request: Request, call_next):
+        if api_key is not None and request.url.path != "/health":
+            scheme, _, given = request.headers.get("authorization", "").partition(" ")
+            if scheme.lower() != "bearer" or not hmac.compare_digest(given.strip().encode(), api_key.encode()):
+                return JSONResponse({"error": "missing or wrong API key: send the header Authorization: Bearer <key>"},
+                                    status_code=401, headers={"WWW-Authenticate": "Bearer"})
+        return await call_next(request)
+
     async def read_json(request: Request) -> dict:
+        """The body as a JSON object, parsed in the thread pool: a large body never holds the event loop."""
+        body = await read_body(request)
+        return await run_in_threadpool(_parse_object, body, "request body")
+
+    async def read_body(request: Request) -> bytes:
         # An oversized body is still read to its end (up to 8x the limit, without keeping it): simple
         # clients send the whole body before reading the answer, and would see a broken pipe, not the 413.
         body, size = bytearray(), 0
@@ -175,7 +224,7 @@ def create_app(
         if size > max_body_bytes:
             got = f"more than {8 * max_body_bytes}" if size > 8 * max_body_bytes else str(size)
             raise RequestError(413, f"request body of {got} bytes exceeds the limit of {max_body_bytes} bytes")
-        return _parse_object(bytes(body) or b"{}", "request body")
+        return bytes(body) or b"{}"
 
     def parse_act(payload: dict) -> ActRequest:
         encoded = "encoded" in payload
@@ -194,7 +243,12 @@ def create_app(
             raise RequestError(400, f'"image" must have shape [H, W, 3] (RGB), got {list(image.shape)}')
         instruction = payload.get("instruction")
         if not isinstance(instruction, str) or not instruction.strip():
-            raise RequestError(400, f'"instruction" must be a non-empty string, got {instruction!r}')
+            raise RequestError(400, f'"instruction" must be a non-empty string, got {_preview(instruction)}')
+        if len(instruction) > max_instruction_chars:  # checked before tokenising: cost bounded by the limit
+            raise RequestError(400, f'"instruction" is too long: {len(instruction)} characters, at most {max_instruction_chars}')
+        size = len(instruction.encode("utf-8", "surrogatepass"))
+        if size > 4 * max_instruction_chars:
+            raise RequestError(400, f'"instruction" is too long: {size} bytes in UTF-8, at most {4 * max_instruction_chars}')
         prompt_tokens = len(checkpoint.tokenizer.prompt_ids(instruction))
         if prompt_tokens > max_prompt_tokens:
             raise RequestError(400, f'"instruction" is too long: its prompt has {prompt_tokens} tokens, the model takes at most {max_prompt_tokens}')
@@ -220,7 +274,9 @@ def create_app(
 
     @app.post("/act")
     async def act(request: Request) -> JSONResponse:
-        act_request = parse_act(await read_json(request))  # everything is checked before the session is touched
+        # Parsing and tokenising run in the thread pool, so no payload holds the event loop (other robots);
+        # everything is checked before the session is touched.
+        act_request = await run_in_threadpool(parse_act, await read_json(request))
         async with using(registry.get(act_request.session, create=True)) as session:
             try:
                 action = await run_in_threadpool(session.step, act_request, model_lock)
@@ -256,6 +312,8 @@ def create_app(
             "sessions": len(registry.sessions),
             "session_timeout_s": session_timeout_s,
             "max_body_bytes": max_body_bytes,
+            "max_instruction_chars": max_instruction_chars,
+            "auth": api_key is not None,
         }
 
     @app.get("/sessions")
@@ -286,8 +344,13 @@ def _parse_object(text: bytes | str, what: str) -> dict:
 def _session_id(payload: dict) -> str:
     session = payload.get("session", DEFAULT_SESSION)
     if not isinstance(session, str) or not SESSION_ID.fullmatch(session):
-        raise RequestError(400, f'"session" must be 1-128 characters of A-Z a-z 0-9 . _ : @ -, got {session!r}')
+        raise RequestError(400, f'"session" must be 1-128 characters of A-Z a-z 0-9 . _ : @ -, got {_preview(session)}')
     return session
+
+
+def _preview(value) -> str:
+    text = repr(value)
+    return text if len(text) <= 80 else text[:77] + "..."
 
 
 def _json_type(value) -> str:
