@@ -151,6 +151,7 @@ def test_serve_command_loads_the_checkpoint_and_serves_it(tiny_checkpoint_dir, m
     assert options == {
         "host": "127.0.0.1", "port": 8123, "log_level": "info", "ttf": "real-robot",
         "session_timeout_s": 5.0, "max_body_bytes": 16 * 1024 * 1024, "max_sessions": 64,
+        "api_key": None, "max_instruction_chars": 2048,
     }  # fmt: skip
 
 
