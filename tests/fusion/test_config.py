@@ -11,7 +11,9 @@ def test_presets_hold_the_paper_values():
     assert (robot.tau, robot.topk, robot.keyframe) == (0.01, 100, 3)
     assert preset("pixel-only").mode == "pixel" and preset("attention-only").mode == "attention"
     assert preset("paper-literal").pixel_space == "rgb"
-    assert set(PRESETS) == {"libero", "real-robot", "pixel-only", "attention-only", "paper-literal"}
+    assert (libero.refresh, libero.pixel_floor) == ("keyframe", "none")  # the paper's rules unless asked
+    assert preset("noise-aware") == libero.replace(pixel_floor="median")  # ours, not the paper's
+    assert set(PRESETS) == {"libero", "real-robot", "pixel-only", "attention-only", "paper-literal", "noise-aware"}
 
 
 @pytest.mark.parametrize(

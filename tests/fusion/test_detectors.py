@@ -96,3 +96,22 @@ def test_keyframes_every_k_steps(interval):
     keys = [s for s in range(16) if is_keyframe(s, interval, has_cache=True)]
     assert keys == list(range(0, 16, interval))
     assert is_keyframe(7, interval, has_cache=False)
+
+
+def test_a_median_floor_ignores_sensor_noise_and_keeps_a_moving_object():
+    from ttf_vla.fusion.detectors import pixel_change_mask
+
+    g = torch.Generator().manual_seed(0)
+    scene = torch.rand(1, 3, 224, 224, generator=g) * 0.5 + 0.25
+    moved = scene.clone()
+    moved[:, :, 0:28, 0:28] += 0.3  # patches 0, 1, 16, 17 change for real
+    noisy_before = scene + 0.03 * torch.randn(scene.shape, generator=g)
+    noisy_after = moved + 0.03 * torch.randn(scene.shape, generator=g)
+    plain = pixel_change_mask(noisy_after, noisy_before, 0.01, 14)
+    floored = pixel_change_mask(noisy_after, noisy_before, 0.01, 14, floor="median")
+    assert plain.sum() == 256  # the noise alone pushes every patch over tau
+    assert torch.nonzero(floored[0]).flatten().tolist() == [0, 1, 16, 17]
+    # Without noise the floor is 0 in a still scene: the same mask as the paper's rule.
+    assert torch.equal(pixel_change_mask(moved, scene, 0.01, 14, floor="median"), pixel_change_mask(moved, scene, 0.01, 14))
+    with pytest.raises(ValueError, match="unknown pixel floor 'mean'"):
+        pixel_change_mask(moved, scene, 0.01, 14, floor="mean")

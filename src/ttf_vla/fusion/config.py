@@ -9,6 +9,7 @@ MODES = ("hybrid", "pixel", "attention")
 ATTENTION_SOURCES = ("text", "action")
 PIXEL_SPACES = ("normalized", "rgb")
 REFRESH = ("keyframe", "rolling")
+PIXEL_FLOORS = ("none", "median")
 
 
 @dataclass(frozen=True)
@@ -32,6 +33,9 @@ class TTFConfig:
         action token (the reference's action mode reads a row beyond the sequence and is broken).
     attention_layer: 0-based decoder layer whose prefill attention probabilities are read.
     max_text_rows: cap on the text rows averaged (the reference reads at most 35); None = all.
+    pixel_floor: ``none`` = the paper: a patch changed when its difference exceeds tau. ``median``: when it
+        exceeds tau plus the frame's median patch difference, a noise floor (sensor noise moves every patch;
+        the `noise-aware` preset).
     pixel_space: ``normalized`` = the reference: one mask per vision tower, computed on that tower's
         normalised model input; ``rgb`` = the paper's equations literally: one mask per patch on the
         [0, 1] RGB image, shared by all towers.
@@ -44,6 +48,7 @@ class TTFConfig:
     refresh: str = "keyframe"
     topk: int = 70
     tau: float = 0.03
+    pixel_floor: str = "none"
     attention_source: str = "text"
     attention_layer: int = 15
     max_text_rows: int | None = 35
@@ -61,6 +66,8 @@ class TTFConfig:
             fail(f"attention_source {self.attention_source!r} is unknown; accepted: {', '.join(ATTENTION_SOURCES)}")
         if self.refresh not in REFRESH:
             fail(f"refresh {self.refresh!r} is unknown; accepted: {', '.join(REFRESH)}")
+        if self.pixel_floor not in PIXEL_FLOORS:
+            fail(f"pixel_floor {self.pixel_floor!r} is unknown; accepted: {', '.join(PIXEL_FLOORS)}")
         if self.pixel_space not in PIXEL_SPACES:
             fail(f"pixel_space {self.pixel_space!r} is unknown; accepted: {', '.join(PIXEL_SPACES)}")
         if not is_int(self.keyframe) or self.keyframe < 1:
@@ -108,6 +115,8 @@ PRESETS: dict[str, TTFConfig] = {
     "attention-only": _LIBERO.replace(mode="attention"),
     # The paper's equations read literally: one mask per patch on the [0, 1] RGB image.
     "paper-literal": _LIBERO.replace(pixel_space="rgb"),
+    # Ours, for noisy cameras: tau above each frame's median patch change (docs/robustness.md).
+    "noise-aware": _LIBERO.replace(pixel_floor="median"),
 }
 
 

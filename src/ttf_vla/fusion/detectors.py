@@ -30,9 +30,21 @@ def patch_pixel_difference(current: torch.Tensor, previous: torch.Tensor, patch_
     return F.avg_pool2d(diff.unsqueeze(1), patch_size, stride=patch_size).flatten(1)
 
 
-def pixel_change_mask(current: torch.Tensor, previous: torch.Tensor, tau: float, patch_size: int) -> torch.Tensor:
-    """Patches whose mean grayscale change is strictly greater than tau: [B, N] bool."""
-    return patch_pixel_difference(current, previous, patch_size) > tau
+def pixel_change_mask(
+    current: torch.Tensor, previous: torch.Tensor, tau: float, patch_size: int, floor: str = "none"
+) -> torch.Tensor:
+    """Patches whose mean grayscale change is strictly greater than the threshold: [B, N] bool.
+
+    floor="none": the threshold is tau (the paper). floor="median": tau plus each frame's median patch
+    change, a noise floor. Sensor noise raises every patch's change alike, so the median follows it while
+    a moving arm or object, which covers a minority of the patches, still stands out above it.
+    """
+    difference = patch_pixel_difference(current, previous, patch_size)
+    if floor == "median":
+        return difference > tau + difference.median(dim=1, keepdim=True).values
+    if floor != "none":
+        raise ValueError(f"unknown pixel floor {floor!r}; accepted: none, median")
+    return difference > tau
 
 
 def relevance_scores(attention: torch.Tensor, vision_start: int, num_patches: int, rows: slice | int) -> torch.Tensor:

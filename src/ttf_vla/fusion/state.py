@@ -192,9 +192,9 @@ class TemporalFusion:
     def _pixel_masks(self, towers, pixels) -> dict[str, torch.Tensor]:
         c = self.config
         if isinstance(pixels, torch.Tensor):
-            shared = pixel_change_mask(pixels, self._pixels, c.tau, c.patch_size)
+            shared = pixel_change_mask(pixels, self._pixels, c.tau, c.patch_size, c.pixel_floor)
             return {t: shared for t in towers}
-        return {t: pixel_change_mask(pixels[t], self._pixels[t], c.tau, c.patch_size) for t in towers}
+        return {t: pixel_change_mask(pixels[t], self._pixels[t], c.tau, c.patch_size, c.pixel_floor) for t in towers}
 
     def _check_pixels(self, pixels, towers) -> tuple[int, torch.device]:
         if not towers:
