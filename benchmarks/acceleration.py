@@ -35,7 +35,7 @@ from ttf_vla.policy import OpenVLAPolicy
 
 FRAMES = Path(__file__).parent / "data" / "libero_object_t0_frames.npz"
 SETTINGS = [
-    "off", "libero", "libero:refresh=rolling", "vla-cache", "vla-cache+ttf",
+    "off", "libero", "libero:refresh=rolling", "vla-cache", "vla-cache:entropy_every=8", "vla-cache+ttf",
     "ttf-kqv", "ttf-kqv:refresh=rolling", "ttf-kqv:towers=1", "ttf-kqv:towers=1,refresh=rolling",
 ]
 UNNORM_KEY = "libero_object_no_noops"
@@ -92,7 +92,7 @@ def bench(size: str, frames: np.ndarray, instruction: str, settings: list[str], 
         for label, policy in zip(labels, policies):
             r = policy.last
             steps[label].append(
-                dict(ms=r.ms, prefill_ms=r.phase_ms.get("prefill", 0.0), flops=r.flops,
+                dict(ms=r.ms, prefill_ms=r.phase_ms.get("prefill", 0.0), flops=r.flops, probe_flops=r.flops_by_phase.get("probe", 0),
                      prefill_flops=r.flops_by_phase.get("prefill", 0) + r.flops_by_phase.get("probe", 0),
                      tokens=r.token_ids, keyframe=r.is_keyframe, kv=len(r.kv_reused))
             )
@@ -114,6 +114,7 @@ def bench(size: str, frames: np.ndarray, instruction: str, settings: list[str], 
             prefill_speedup_mean=ratio("prefill_ms", statistics.fmean),
             step_tail_ms=tail_latency(x["ms"] for x in s),
             gflops=statistics.fmean(x["flops"] for x in s) / 1e9,
+            gflops_without_probes=statistics.fmean(x["flops"] - x["probe_flops"] for x in s) / 1e9,
             max_gflops_after_first=max(x["flops"] for x in s[1:]) / 1e9 if len(s) > 1 else None,
             flop_ratio=ratio("flops", statistics.fmean),
             prefill_flop_ratio=ratio("prefill_flops", statistics.fmean),
@@ -132,15 +133,16 @@ def format_table(result: dict) -> str:
         "step tail = nearest rank over the steps",
         "",
         "| setting | step ms | step speed-up | step p50 / p90 / p99 / max ms | prefill ms | prefill speed-up | GFLOPs/step "
-        "| max GFLOPs (steps > 0) | FLOPs: baseline/setting (all / prefill) | same action as baseline | fusion rate | K/V reuse rate |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| GFLOPs/step without the attention probes | max GFLOPs (steps > 0) | FLOPs: baseline/setting (all / prefill) "
+        "| same action as baseline | fusion rate | K/V reuse rate |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in result["rows"]:
         tail = " / ".join(f"{r['step_tail_ms'][k]:.0f}" for k in ("p50", "p90", "p99", "max"))
         lines.append(
             f"| {r['setting']} | {r['step_ms']:.0f} | {r['step_speedup']:.2f}x ({r['step_speedup_mean']:.2f}x) | {tail} | "
             f"{r['prefill_ms']:.0f} | {r['prefill_speedup']:.2f}x ({r['prefill_speedup_mean']:.2f}x) | {r['gflops']:.1f} | "
-            f"{r['max_gflops_after_first']:.1f} | "
+            f"{r['gflops_without_probes']:.1f} | {r['max_gflops_after_first']:.1f} | "
             f"{r['flop_ratio']:.2f}x / {r['prefill_flop_ratio']:.2f}x | {r['same_action']:.0%} | {r['fusion_rate']:.1%} | "
             f"{r['kv_reuse_rate']:.1%} |"
         )

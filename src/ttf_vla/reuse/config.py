@@ -34,6 +34,9 @@ class VLACacheConfig:
     reuse_layers: decoder layers at which reusable positions are dropped from the prefill (layers
         before the first one always recompute everything).
     growth_factor: damping of increases in the entropy-based layer schedule.
+    entropy_every: the schedule's per-layer attention entropies are measured every this many steps (1 =
+        VLA-Cache: every step, an fp32 side computation over every layer's attention map); a larger value
+        reuses the last measured schedule in between, a named approximation that saves that computation.
     fused_share: vla-cache+ttf only: the share of the patches fused (previous token kept) at each
         non-keyframe step, a target set in advance (the paper's task-adaptive "fusion rates": 0.3 for
         LIBERO Object/Spatial/Long, 0.5 for Goal); the fusion rate is what a run then measures.
@@ -51,6 +54,7 @@ class VLACacheConfig:
     max_text_rows: int | None = 35
     reuse_layers: tuple[int, ...] = (2, 6, 9, 11)
     growth_factor: float = 0.55
+    entropy_every: int = 1
     patch_size: int = 14
     num_patches: int = 256
     fused_share: float = 0.3
@@ -85,6 +89,8 @@ class VLACacheConfig:
             fail(f"growth_factor must be a number in [0, 1], got {self.growth_factor!r}")
         if not is_int(self.patch_size) or self.patch_size < 1:
             fail(f"patch_size must be an integer >= 1, got {self.patch_size!r}")
+        if not is_int(self.entropy_every) or self.entropy_every < 1:
+            fail(f"entropy_every must be an integer >= 1, got {self.entropy_every!r}")
         if not _is_number(self.fused_share) or not 0.0 <= self.fused_share <= 1.0:
             fail(f"fused_share must be a number in [0, 1], got {self.fused_share!r}")
         if self.fusion_limit not in FUSION_LIMITS:

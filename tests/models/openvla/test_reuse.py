@@ -240,3 +240,22 @@ def test_settings_that_do_not_fit_the_model_fail_at_construction(tiny_checkpoint
         OpenVLAPolicy(tiny_checkpoint, setting="vla-cache+ttf:layers=2/33")
     with pytest.raises(ValueError, match="attention_layer=40"):
         OpenVLAPolicy(tiny_checkpoint, setting="ttf-kqv:layer=40")
+
+
+@torch.no_grad()
+def test_vla_cache_can_measure_its_schedule_every_n_steps(tiny_checkpoint, moving_frames):
+    every = run(OpenVLAPolicy(tiny_checkpoint, setting="vla-cache"), moving_frames[:5])
+    policy = OpenVLAPolicy(tiny_checkpoint, setting="vla-cache:entropy_every=3")
+    sparse, schedules = [], []
+    for frame in moving_frames[:5]:
+        policy.act(frame, INSTRUCTION, KEY)
+        sparse.append(policy.last)
+        schedules.append(policy.reuse.last.schedule)
+    probe = [r.flops_by_phase.get("probe", 0) for r in sparse]
+    # Entropies measured at steps 0 and 3 only (every layer's Q K^T); in between only the importance layer's.
+    assert min(probe[0], probe[3]) > 10 * max(probe[1], probe[2], probe[4]) > 0
+    assert schedules[1] == schedules[2] == schedules[3] != schedules[4]  # steps 1-3 use step 0's schedule
+    assert every[1].flops_by_phase["probe"] > 10 * probe[1]  # the default measures every step
+    assert_identical(every[1], sparse[1])  # the same schedule, so the same step
+    with pytest.raises(ValueError, match="entropy_every must be an integer >= 1"):
+        OpenVLAPolicy(tiny_checkpoint, setting="vla-cache:entropy_every=0")

@@ -54,7 +54,8 @@ class ReuseState:
         self.cache: KVCache | None = None
         self.frame: torch.Tensor | None = None  # VLA-Cache: previous raw frame (uint8 values), [1, 3, H, W]
         self.importance: torch.Tensor | None = None  # VLA-Cache: previous importance scores [1, N]
-        self.entropies: torch.Tensor | None = None  # VLA-Cache: previous per-layer attention entropy [L]
+        self.entropies: torch.Tensor | None = None  # VLA-Cache: last measured per-layer attention entropy [L]
+        self.steps = 0  # steps since reset (VLA-Cache measures the entropies every `entropy_every` of them)
         self.towers: dict[str, list[tuple[torch.Tensor, torch.Tensor]]] | None = None  # per block K/V
         self.last: ReuseStep | None = None
 
@@ -157,7 +158,8 @@ def reuse_step(model, pixel_values: torch.Tensor, input_ids: torch.Tensor, fusio
     cache = _episode_cache(state, model.language_model, seq, n, embeds.dtype, embeds.device)
     layer, source, rows = _attention_request(setting, fusion)
     capture = attention_capture(model, layer) if layer is not None else None
-    probe = ReuseProbe(capture, entropy=v is not None)
+    measure_entropy = v is not None and state.steps % v.entropy_every == 0
+    probe = ReuseProbe(capture, entropy=measure_entropy)
     later = {layer: p for layer, p in drops.items() if layer > 0}
     lm = model.language_model
     with flops.phase("prefill"):
@@ -175,9 +177,11 @@ def reuse_step(model, pixel_values: torch.Tensor, input_ids: torch.Tensor, fusio
         if fusion is not None:
             fusion.observe_attention(scores)  # vla-cache+ttf: VLA-Cache's importance itself
         state.importance = scores if v is not None else None
-    if v is not None:
+    if measure_entropy:
         state.entropies = torch.stack([e[0] for e in probe.entropies])
+    if v is not None:
         state.frame = frame
+    state.steps += 1
     state.last = ReuseStep(
         drops={layer: p.tolist() for layer, p in drops.items()},
         prefill_rows=int(positions.numel()),
