@@ -171,3 +171,18 @@ def test_libero_task_as_the_robot_end_to_end(tiny_checkpoint):
     assert result.steps == 4 and not result.done  # random weights do not solve the task in 4 steps
     assert info["step"] == 4 and info["instruction"] == robot.instruction and info["stats"]["keyframes"] == 2  # K = 3
     assert all(t.act_ms > 0 and t.apply_ms > 0 for t in result.ticks)
+
+
+def test_robot_command_runs_settings_in_process_and_counts_overruns_per_setting(tiny_checkpoint_dir, moving_frames, monkeypatch, capsys):
+    from ttf_vla.serving import commands, robot
+
+    made = []
+    monkeypatch.setattr(robot, "LiberoRobot", lambda *args, **kwargs: made.append(FrameRobot(moving_frames)) or made[-1])
+    code = commands.main(["robot", "--checkpoint", str(tiny_checkpoint_dir), "--ttf", "off,libero:K=2", "--hz", "1000",
+                          "--max-steps", "3", "--episodes", "2", "--unnorm-key", KEY])
+    out = capsys.readouterr().out
+    assert code == 0 and len(made) == 1 and made[0].resets == 4  # one robot, 2 settings x 2 episodes
+    assert "off: episode 1 (init state 1)" in out and "libero:K=2: episode 0" in out
+    assert "  off: 6 of 6 steps overran" in out and "  libero:K=2: 6 of 6 steps overran" in out  # a 1 ms period
+    code = commands.main(["robot", "--checkpoint", str(tiny_checkpoint_dir), "--ttf", "libero:K=0", "--unnorm-key", KEY])
+    assert code == 2 and "keyframe (K) must be an integer >= 1" in capsys.readouterr().err

@@ -52,7 +52,8 @@ def register(subparsers) -> None:
     robot = subparsers.add_parser(
         "robot",
         help="run a LIBERO task as the robot of a fixed-rate control loop against a policy server",
-        description="Example: ttf-vla robot --url http://127.0.0.1:8000 --suite libero_object --task 0 --hz 5",
+        description="Example: ttf-vla robot --url http://127.0.0.1:8000 --suite libero_object --task 0 --hz 5. "
+        "In process, per setting: ttf-vla robot --checkpoint embedded --ttf off,ttf-kqv:refresh=rolling --task 9 --hz 5",
     )
     robot.add_argument("--url", default="http://127.0.0.1:8000", help="policy server (ttf-vla serve)")
     robot.add_argument("--suite", default="libero_object")
@@ -66,6 +67,11 @@ def register(subparsers) -> None:
     robot.add_argument("--no-center-crop", action="store_true", help="skip the 0.9-area centre crop")
     robot.add_argument("--json", action="store_true", help="one JSON line per tick, then one per episode")
     robot.add_argument("--api-key", default=None, help=f"the server's API key (default: ${API_KEY_ENV} if set)")
+    robot.add_argument("--checkpoint", default=None,
+                       help="run the policy in this process instead of a server: a checkpoint directory, or 'embedded'")
+    robot.add_argument("--ttf", default="off,libero",
+                       help="with --checkpoint: comma-separated settings, run one after the other (overruns per setting)")
+    add_placement_args(robot)
     robot.set_defaults(run=_robot)
 
 
@@ -119,40 +125,77 @@ def _serve(args) -> int:
 
 
 def _robot(args) -> int:
-    from ..client import PolicyClient
-    from .robot import LiberoRobot, run_control_loop
+    from ..envs.libero import max_steps
+    from .robot import LiberoRobot
 
-    client = PolicyClient(args.url, session=args.session or f"libero-{args.suite}-{args.task}", api_key=args.api_key)
-    from ..envs.libero import max_steps, unnorm_key_for_suite
-
-    unnorm_key = args.unnorm_key or unnorm_key_for_suite(client.health()["unnorm_keys"], args.suite)
     if args.max_steps is None:
         args.max_steps = max_steps(args.suite)
     logging.basicConfig(level=logging.WARNING, stream=sys.stderr, format="%(name)s: %(message)s")
+    policies = _robot_policies(args)  # before the env: a bad setting or checkpoint fails first
     robot = LiberoRobot(args.suite, args.task, init_state_index=args.init_state, center_crop=not args.no_center_crop)
-    def print_tick(tick) -> None:
-        print(json.dumps({"tick": {k: round(v, 3) if isinstance(v, float) else v for k, v in vars(tick).items()}}), flush=True)
-
-    on_tick = print_tick if args.json else None
-    from ..latency import format_tail
-
     try:
-        for episode in range(args.episodes):
-            robot.init_state_index = args.init_state + episode
-            result = run_control_loop(
-                robot, client, hz=args.hz or None, max_steps=args.max_steps, unnorm_key=unnorm_key, on_tick=on_tick
-            )
-            summary = {"episode": episode, "init_state": robot.init_state_index, **result.summary()}
-            if args.json:
-                print(json.dumps(summary), flush=True)
-            else:
-                print(
-                    f"episode {episode} (init state {robot.init_state_index}): {'done' if result.done else 'not done'} "
-                    f"after {result.steps} steps, {result.overruns} overruns; policy step {format_tail(summary['act_tail_ms'])}"
-                )
+        totals = [_drive(robot, label, policy, keys, args) for label, policy, keys in policies]
     finally:
         robot.close()
+    if len(totals) > 1 and not args.json:
+        from ..latency import format_tail
+
+        print(f"\nper setting, {args.episodes} episode(s) each at {args.hz:g} Hz (run one after the other, in this process):")
+        for label, steps, overruns, tail in totals:
+            print(f"  {label}: {overruns} of {steps} steps overran; policy step {format_tail(tail)}")
     return 0
+
+
+def _robot_policies(args) -> list[tuple[str, object, list[str]]]:
+    """(label, policy, unnorm keys): the server's one session, or with --checkpoint one in-process policy per setting."""
+    if args.checkpoint is None:
+        from ..client import PolicyClient
+
+        client = PolicyClient(args.url, session=args.session or f"libero-{args.suite}-{args.task}", api_key=args.api_key)
+        return [(f"server {args.url}", client, client.health()["unnorm_keys"])]
+    from ..models.openvla import load_checkpoint
+    from ..policy import OpenVLAPolicy
+    from ..settings import parse_setting_list
+
+    labels = [label for label, _ in parse_setting_list(args.ttf)]
+    if args.checkpoint == "embedded":
+        from ..defaults import default_checkpoint
+
+        args.checkpoint = str(default_checkpoint())
+    device, dtype = resolve_placement(args.device, args.dtype)
+    checkpoint = load_checkpoint(args.checkpoint, dtype=dtype, device=device)
+    return [(label, OpenVLAPolicy(checkpoint, setting=label), sorted(checkpoint.norm_stats)) for label in labels]
+
+
+def _drive(robot, label: str, policy, keys: list[str], args) -> tuple[str, int, int, dict | None]:
+    """Every episode of one policy; returns (label, steps, overruns, policy step tail) over them."""
+    from ..envs.libero import unnorm_key_for_suite
+    from ..latency import format_tail, tail_latency
+    from .robot import run_control_loop
+
+    unnorm_key = args.unnorm_key or unnorm_key_for_suite(keys, args.suite)
+
+    def print_tick(tick) -> None:
+        record = {k: round(v, 3) if isinstance(v, float) else v for k, v in vars(tick).items()}
+        print(json.dumps({"setting": label, "tick": record}), flush=True)
+
+    steps = overruns = 0
+    act_ms: list[float] = []
+    for episode in range(args.episodes):
+        robot.init_state_index = args.init_state + episode
+        result = run_control_loop(robot, policy, hz=args.hz or None, max_steps=args.max_steps, unnorm_key=unnorm_key,
+                                  on_tick=print_tick if args.json else None)
+        steps, overruns = steps + result.steps, overruns + result.overruns
+        act_ms += [tick.act_ms for tick in result.ticks]
+        summary = {"setting": label, "episode": episode, "init_state": robot.init_state_index, **result.summary()}
+        if args.json:
+            print(json.dumps(summary), flush=True)
+        else:
+            print(
+                f"{label}: episode {episode} (init state {robot.init_state_index}): {'done' if result.done else 'not done'} "
+                f"after {result.steps} steps, {result.overruns} overruns; policy step {format_tail(summary['act_tail_ms'])}"
+            )
+    return label, steps, overruns, tail_latency(act_ms)
 
 
 def main(argv: list[str] | None = None) -> int:
