@@ -12,6 +12,8 @@ Conventions, stated once:
 - Success rate = successes / (n - errors). Fusion rate = sum(reused_slots) / sum(total_slots) over the
   non-error episodes, i.e. over all their policy queries with keyframes counting 0 (the paper's rate).
 - Paired differences have Newcombe's interval and the exact sign test (`stats.py`).
+- Perturbed arms (`--perturb`) and LIBERO-PRO variant suites are compared arm by arm in the robustness
+  section (`robustness.py`); the main tables hold the unperturbed base-suite episodes.
 
 Everything here is deterministic: the same episodes give byte-identical `summary.md` / `summary.json`.
 """
@@ -24,10 +26,10 @@ from typing import Any, Iterable, Optional, Sequence
 
 from ..envs.suites import is_variant
 from ..settings import parse_ttf
+from .cells import cell_stats, is_error, paired_stats
 from .figures import plot_robustness, plot_summary, plot_sweep
 from .markdown import format_markdown, suite_name
 from .robustness import has_arms, summarize_robustness
-from .cells import cell_stats, is_error, paired_stats
 from .stats import CI_METHOD, TEST_METHOD
 from .store import episode_key, read_lines
 
