@@ -13,8 +13,9 @@ noise hits all alike. Per step we record the wall time, the prefill time, the FL
 Ratios are baseline / setting (> 1 = faster or fewer FLOPs), from medians over steps, and from means
 (totals) over steps. With K = 3, two steps in three are non-keyframes, so a median over steps is a
 non-keyframe step; the mean includes the keyframes' full cost. The step tail (p50 / p90 / p99 / max, nearest
-rank: with 40 steps p99 is the worst step) and the largest FLOPs after step 0 show the keyframe spikes that
-`refresh=rolling` removes; the real-time goals are checked at the end of the table.
+rank over the steps after step 0, which is a full step in every setting; with 39 steps p99 is the worst one) and
+the largest FLOPs after step 0 show the keyframe spikes that `refresh=rolling` removes; the real-time goals
+are checked at the end of the table.
 """
 
 from __future__ import annotations
@@ -113,6 +114,7 @@ def bench(size: str, frames: np.ndarray, instruction: str, settings: list[str], 
             prefill_speedup=ratio("prefill_ms", statistics.median),
             prefill_speedup_mean=ratio("prefill_ms", statistics.fmean),
             step_tail_ms=tail_latency(x["ms"] for x in s),
+            steady_tail_ms=tail_latency(x["ms"] for x in s[1:]),  # step 0 is a full step in every setting
             gflops=statistics.fmean(x["flops"] for x in s) / 1e9,
             gflops_without_probes=statistics.fmean(x["flops"] - x["probe_flops"] for x in s) / 1e9,
             max_gflops_after_first=max(x["flops"] for x in s[1:]) / 1e9 if len(s) > 1 else None,
@@ -132,13 +134,13 @@ def format_table(result: dict) -> str:
         f"{result['threads']} thread(s); speed-ups = baseline / setting (median over steps; mean in brackets); "
         "step tail = nearest rank over the steps",
         "",
-        "| setting | step ms | step speed-up | step p50 / p90 / p99 / max ms | prefill ms | prefill speed-up | GFLOPs/step "
+        "| setting | step ms | step speed-up | step p50 / p90 / p99 / max ms (steps > 0) | prefill ms | prefill speed-up | GFLOPs/step "
         "| GFLOPs/step without the attention probes | max GFLOPs (steps > 0) | FLOPs: baseline/setting (all / prefill) "
         "| same action as baseline | fusion rate | K/V reuse rate |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in result["rows"]:
-        tail = " / ".join(f"{r['step_tail_ms'][k]:.0f}" for k in ("p50", "p90", "p99", "max"))
+        tail = " / ".join(f"{r['steady_tail_ms'][k]:.0f}" for k in ("p50", "p90", "p99", "max"))
         lines.append(
             f"| {r['setting']} | {r['step_ms']:.0f} | {r['step_speedup']:.2f}x ({r['step_speedup_mean']:.2f}x) | {tail} | "
             f"{r['prefill_ms']:.0f} | {r['prefill_speedup']:.2f}x ({r['prefill_speedup_mean']:.2f}x) | {r['gflops']:.1f} | "
@@ -159,8 +161,8 @@ def goal_lines(rows: list[dict]) -> list[str]:
     if rolling:
         checks.append((f"ttf-kqv:refresh=rolling mean step speed-up {rolling['step_speedup_mean']:.2f}x >= 1.4x",
                        rolling["step_speedup_mean"] >= 1.4))
-        checks.append((f"ttf-kqv:refresh=rolling p99 step {rolling['step_tail_ms']['p99']:.0f} ms < baseline median "
-                       f"{base['step_ms']:.0f} ms", rolling["step_tail_ms"]["p99"] < base["step_ms"]))
+        checks.append((f"ttf-kqv:refresh=rolling p99 step after step 0 {rolling['steady_tail_ms']['p99']:.0f} ms < baseline "
+                       f"median {base['step_ms']:.0f} ms", rolling["steady_tail_ms"]["p99"] < base["step_ms"]))
     if towers:
         checks.append((f"ttf-kqv:towers=1,refresh=rolling mean step speed-up {towers['step_speedup_mean']:.2f}x >= 1.6x",
                        towers["step_speedup_mean"] >= 1.6))
