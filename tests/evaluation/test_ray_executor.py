@@ -147,7 +147,7 @@ def comparable(lines: list[dict]) -> list[dict]:
 
 def without_timings(value):
     if isinstance(value, dict):
-        return {k: without_timings(v) for k, v in value.items() if not k.endswith(("_ms_per_step", "_episode_s"))}
+        return {k: without_timings(v) for k, v in value.items() if not k.endswith(("_ms_per_step", "_episode_s", "_tail_ms"))}
     return value
 
 
