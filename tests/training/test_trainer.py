@@ -153,3 +153,17 @@ def test_trained_checkpoints_state_their_ttf_and_vla_cache_layers(fake_demos, tm
     train(fake_demos, tmp_path / "run", CONFIG)
     config = inspect_checkpoint(tmp_path / "run" / CHECKPOINT_DIR)
     assert config.ttf_attention_layer == 16 and config.vla_cache_reuse_layers == (2, 6, 9, 11)
+
+
+def test_task_weights_draw_a_task_more_often(fake_demos, tmp_path):
+    trainer = Trainer(fake_demos, tmp_path / "weighted", TrainConfig(**{**CONFIG.__dict__, "task_weights": "1=4"}))
+    tasks = trainer.data.task_index[torch.cat([trainer._sample(64) for _ in range(40)])]
+    share = {int(t): float((tasks == t).double().mean()) for t in tasks.unique()}
+    plain = Trainer(fake_demos, tmp_path / "plain", CONFIG)
+    base = plain.data.task_index[plain.train_index]
+    expected = 4 * float((base == 1).double().mean())
+    expected /= expected + float((base != 1).double().mean())
+    assert share[1] == pytest.approx(expected, abs=0.05) and share[1] > float((base == 1).double().mean()) + 0.1
+    for bad in ("1", "1=0", "x=2", "-1=2", "1=inf"):
+        with pytest.raises(ValueError, match="write task=weight"):
+            TrainConfig(task_weights=bad)

@@ -56,6 +56,7 @@ class DemoData:
     norm_stats: dict  # {unnorm_key: statistics}
     episodes: int
     digest: str  # of the episode files' names and sizes: resuming on other data is refused
+    task_index: torch.Tensor | None = None  # [M] the LIBERO task of each sample
 
     def __len__(self) -> int:
         return self.frames.shape[0]
@@ -72,7 +73,7 @@ def load_demos(roots: str | Path | list, unnorm_key: str, tasks: Iterable[int] |
         if tasks is not None and held:
             raise ValueError(f"{', '.join(map(str, roots))} hold no kept episodes of tasks {tasks}; they hold tasks {held}")
         raise ValueError(f"{', '.join(map(str, roots))} hold no kept episodes; collect some with `ttf-vla demos collect`")
-    frames, actions, prompts, episode_ids, instructions = [], [], [], [], []
+    frames, actions, prompts, episode_ids, task_ids, instructions = [], [], [], [], [], []
     digest = hashlib.sha256()
     for i, path in enumerate(paths):
         episode = read_episode(path, wrist=False)  # training reads the third-person view alone
@@ -83,6 +84,7 @@ def load_demos(roots: str | Path | list, unnorm_key: str, tasks: Iterable[int] |
         actions.append(policy_action(episode.actions))
         prompts.append(np.full(len(episode.actions), instructions.index(episode.instruction)))
         episode_ids.append(np.full(len(episode.actions), i))
+        task_ids.append(np.full(len(episode.actions), episode.task))
     actions_all = np.concatenate(actions)
     stats = {unnorm_key: action_statistics(actions_all, len(paths))}
     tokens = ActionTokenizer().encode(normalize(actions_all, stats[unnorm_key]))
@@ -95,4 +97,5 @@ def load_demos(roots: str | Path | list, unnorm_key: str, tasks: Iterable[int] |
         norm_stats=stats,
         episodes=len(paths),
         digest=digest.hexdigest()[:16],
+        task_index=torch.from_numpy(np.concatenate(task_ids)),
     )

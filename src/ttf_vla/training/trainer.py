@@ -68,6 +68,7 @@ class TrainConfig:
     init: str = ""  # a checkpoint of the same size to start from (fine-tuning); "" = random weights
     precision: str = "fp32"  # "bf16": bfloat16 autocast for the forward pass (weights and optimizer stay fp32)
     tasks: str = ""  # comma-separated task indices to train on; "" = every task in the demos folders
+    task_weights: str = ""  # e.g. "3=3": task 3's samples drawn 3 times as often as the others' (weight 1)
 
     def __post_init__(self) -> None:
         if self.size not in SIZES:
@@ -80,6 +81,7 @@ class TrainConfig:
         if self.precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
         self.task_list()  # validates
+        self.weights()  # validates
         self.photometric  # validates
 
     @property
@@ -94,6 +96,23 @@ class TrainConfig:
         if any(v < 0 for v in values):
             raise ValueError(f"task indices are >= 0, got {self.tasks!r}")
         return values
+
+    def weights(self) -> dict[int, float]:
+        """{task: sampling weight} from `task_weights` ("3=3,5=0.5"); tasks not named weigh 1."""
+        weights = {}
+        for item in (part.strip() for part in self.task_weights.split(",")):
+            if not item:
+                continue
+            task, _, value = item.partition("=")
+            try:
+                task_index, weight = int(task), float(value)
+            except ValueError:
+                task_index, weight = -1, float("nan")
+            if task_index < 0 or not weight > 0 or weight == float("inf"):
+                raise ValueError(f"task_weights {self.task_weights!r}: write task=weight with a task index >= 0 and a "
+                                 f"weight > 0, e.g. 3=3")
+            weights[task_index] = weight
+        return weights
 
     def lr_at(self, step: int) -> float:
         if step < self.warmup:
@@ -130,6 +149,13 @@ class Trainer:
         is_val = (self.data.episode_index % n == n - 1) if n else torch.zeros(len(self.data), dtype=torch.bool)
         self.train_index = torch.nonzero(~is_val).squeeze(1)
         self.val_index = torch.nonzero(is_val).squeeze(1)
+        weights = config.weights()
+        self.sample_weights = None  # uniform over the training samples unless some task weighs more or less
+        if weights:
+            per_task = self.data.task_index[self.train_index]
+            self.sample_weights = torch.ones(per_task.numel(), dtype=torch.float64)
+            for task, weight in weights.items():
+                self.sample_weights[per_task == task] = weight
         base = small_config(config.size)
         # TTF reads the 7B model's layer 15 of 32, a middle layer, and VLA-Cache drops tokens at its layers
         # 2/6/9/11: this model states its own, at the same relative depths.
@@ -220,6 +246,11 @@ class Trainer:
             rgb = photometric(rgb, self.config.photometric, self.generator)
         return self.processor.normalize(rgb)
 
+    def _sample(self, batch: int) -> torch.Tensor:
+        if self.sample_weights is None:
+            return self.train_index[torch.randint(self.train_index.numel(), (batch,), generator=self.generator)]
+        return self.train_index[torch.multinomial(self.sample_weights, batch, replacement=True, generator=self.generator)]
+
     def loss_on(self, index: torch.Tensor, augment: bool) -> tuple[torch.Tensor, torch.Tensor]:
         targets = self.data.action_tokens[index]
         rows, lengths = batch_sequences([self.prompts[i] for i in self.data.prompt_index[index].tolist()], targets, self.model.config.pad_token_id)
@@ -256,7 +287,7 @@ class Trainer:
         while self.step < c.steps:
             for group in self.optimizer.param_groups:
                 group["lr"] = c.lr_at(self.step)
-            index = self.train_index[torch.randint(self.train_index.numel(), (c.batch_size,), generator=self.generator)]
+            index = self._sample(c.batch_size)
             loss, acc = self.loss_on(index, augment=True)
             self.optimizer.zero_grad(set_to_none=True)
             loss.backward()
