@@ -170,7 +170,7 @@ def create_app(
     """The FastAPI app serving `checkpoint` with TTF setting `ttf` (`off`/None for the plain model).
 
     api_key: when set, every route but `/health` needs `Authorization: Bearer <api_key>` (else 401).
-    max_instruction_chars: instructions longer than this (or than 4 bytes per character in UTF-8) are refused
+    max_instruction_chars: instructions longer than this (hence over 4x this in UTF-8 bytes) are refused
         before they are tokenised.
     """
     if api_key is not None and not api_key:
@@ -244,11 +244,9 @@ def create_app(
         instruction = payload.get("instruction")
         if not isinstance(instruction, str) or not instruction.strip():
             raise RequestError(400, f'"instruction" must be a non-empty string, got {_preview(instruction)}')
-        if len(instruction) > max_instruction_chars:  # checked before tokenising: cost bounded by the limit
+        # Checked before tokenising, so its cost is bounded; at most 4 UTF-8 bytes per character, this bounds the bytes too.
+        if len(instruction) > max_instruction_chars:
             raise RequestError(400, f'"instruction" is too long: {len(instruction)} characters, at most {max_instruction_chars}')
-        size = len(instruction.encode("utf-8", "surrogatepass"))
-        if size > 4 * max_instruction_chars:
-            raise RequestError(400, f'"instruction" is too long: {size} bytes in UTF-8, at most {4 * max_instruction_chars}')
         prompt_tokens = len(checkpoint.tokenizer.prompt_ids(instruction))
         if prompt_tokens > max_prompt_tokens:
             raise RequestError(400, f'"instruction" is too long: its prompt has {prompt_tokens} tokens, the model takes at most {max_prompt_tokens}')
