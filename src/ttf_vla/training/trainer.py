@@ -31,6 +31,7 @@ from ..reuse import VLACacheConfig
 from .augment import OPENVLA, Photometric, photometric
 from .data import load_demos
 from .objective import action_logits, batch_sequences, crops, soft_token_loss
+from .widen import widen_state_dict
 
 STATE_FILE = "train_state.pt"
 LOG_FILE = "train_log.jsonl"
@@ -65,7 +66,7 @@ class TrainConfig:
     val_every_nth_episode: int = 20  # every n-th episode is held out to measure generalisation; 0 = none
     unnorm_key: str = "libero_object_no_noops"
     threads: int = 2
-    init: str = ""  # a checkpoint of the same size to start from (fine-tuning); "" = random weights
+    init: str = ""  # a checkpoint to start from: the same size, or one to widen into it; "" = random weights
     precision: str = "fp32"  # "bf16": bfloat16 autocast for the forward pass (weights and optimizer stay fp32)
     tasks: str = ""  # comma-separated task indices to train on; "" = every task in the demos folders
     task_weights: str = ""  # e.g. "3=3": task 3's samples drawn 3 times as often as the others' (weight 1)
@@ -121,6 +122,8 @@ class TrainConfig:
         return self.lr * (self.min_lr_ratio + (1 - self.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * progress)))
 
 
+# Noise on the duplicated channels of a widened --init (relative to each tensor's std), so the twins part.
+WIDEN_NOISE = 0.01
 # What may differ when a run is resumed: anything else would silently train another model.
 RESUMABLE_FIELDS = {"steps", "save_every", "log_every", "threads", "precision"}
 # What a run saved before a field existed did; other new fields did what their default does.
@@ -183,10 +186,16 @@ class Trainer:
     def _load_init(self, path: str) -> None:
         start = load_checkpoint(path, dtype=torch.float32)
         ours, theirs = self.model.state_dict(), start.model.state_dict()
-        wrong = sorted(k for k in ours if k not in theirs or theirs[k].shape != ours[k].shape)
-        if wrong or set(theirs) - set(ours):
-            raise ValueError(f"--init {path} is not a {self.config.size!r} checkpoint: {len(wrong)} tensors differ, e.g. {(wrong or sorted(set(theirs) - set(ours)))[0]}")
-        self.model.load_state_dict(theirs)
+        if set(ours) == set(theirs) and all(theirs[k].shape == ours[k].shape for k in ours):
+            self.model.load_state_dict(theirs)
+            return
+        try:  # a narrower checkpoint of the same architecture starts the wider model as its exact copy
+            widened = widen_state_dict(theirs, ours, WIDEN_NOISE, torch.Generator().manual_seed(self.config.seed))
+        except ValueError as e:
+            raise ValueError(f"--init {path} is neither a {self.config.size!r} checkpoint nor a narrower one that "
+                             f"widens into it: {e}") from None
+        self.model.load_state_dict(widened)
+        print(f"widened {path} into {self.config.size} (every vision channel duplicated)", file=self.stream)
 
     def _resume(self) -> None:
         path = self.out / STATE_FILE

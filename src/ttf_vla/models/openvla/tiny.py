@@ -27,6 +27,10 @@ SIZES = {
     "tiny": dict(towers=(_tower(32, 2, 2), _tower(48, 2, 2)), hidden=64, intermediate=128, layers=32, heads=4),
     # The shipped LIBERO policy (see ttf_vla/assets): sized so demos + training fit ~2 h of a 2-core CPU.
     "libero-small": dict(towers=(_tower(96, 3, 3), _tower(96, 3, 3)), hidden=192, intermediate=512, layers=3, heads=6),
+    # libero-small with towers twice as wide, so that `train --init` can widen a libero-small checkpoint
+    # (training.widen): twice the heads, and SigLIP's MLP exactly twice libero-small's 358 units.
+    "libero-wide": dict(towers=(_tower(192, 3, 6), dict(_tower(192, 3, 6), mlp_ratio=716.5 / 192)),
+                        hidden=192, intermediate=512, layers=3, heads=6),
     "mid": dict(towers=(_tower(384, 12, 6), _tower(384, 12, 6)), hidden=768, intermediate=2048, layers=12, heads=12),
 }
 
