@@ -13,6 +13,7 @@ import torch
 from . import flops
 from .fusion import FusionStats, TemporalFusion, TTFConfig
 from .models.openvla.actions import ActionTokenizer, resolve_unnorm_key, unnormalize
+from .models.openvla.adapter import pad_prompts
 from .models.openvla.checkpoint import Checkpoint
 from .models.openvla.config import OpenVLAConfig
 from .models.openvla.model import check_setting_fits
@@ -45,6 +46,7 @@ class StepRecord:
     phase_ms: dict[str, float] = field(default_factory=dict)
     kv_reused: list[int] = field(default_factory=list)  # positions whose decoder K/V came from the last step
     prefill_rows: int = 0  # rows that entered the decoder's first layer
+    batch: int = 1  # streams in the forward that answered this query (act_batch); ms is the batch's
 
     def to_json(self) -> dict:
         return {
@@ -129,28 +131,27 @@ class OpenVLAPolicy:
 
     def act(self, image, instruction: str, unnorm_key: str | None = None) -> np.ndarray:
         start = time.perf_counter()
-        stats = self.checkpoint.norm_stats[resolve_unnorm_key(self.checkpoint.norm_stats, unnorm_key)]
-        input_ids = torch.tensor([self.checkpoint.tokenizer.prompt_ids(instruction)], device=self.model.device)
-        processed = self.checkpoint.processor(image)
+        stats, prompt, processed = self._prepare(image, instruction, unnorm_key)
+        input_ids = torch.tensor([prompt], device=self.model.device)
         fusion = self.fusion if self._ttf_enabled else None
         reuse = self.reuse if self._ttf_enabled else None
         meter = flops.Meter(sync=self.profile)
-        fusion_step = fusion.step if fusion is not None else None
-        try:
+        with _restart_on_failure([self]):
             pixel_values = processed.pixel_values.to(self.model.device)
             with flops.metering(meter):
                 if reuse is None:
                     out = self.model.step(pixel_values, input_ids, fusion=fusion, rgb=processed.rgb)
                 else:
                     out = reuse_step(self.model, pixel_values, input_ids, fusion, processed.rgb, reuse)
-        except Exception:
-            # A failure after TTF advanced leaves half a step (fused tokens stored, no attention yet):
-            # restart the episode state, so the next query is a keyframe rather than built on a broken one.
-            if fusion is not None and fusion.step != fusion_step:
-                for state in (fusion, reuse):
-                    if state is not None:
-                        state.reset()
-            raise
+        return self._finish(out, stats, len(prompt), (time.perf_counter() - start) * 1000.0, meter)
+
+    def _prepare(self, image, instruction: str, unnorm_key: str | None):
+        """What a query needs before the model: the statistics, the prompt ids, the processed image."""
+        stats = self.checkpoint.norm_stats[resolve_unnorm_key(self.checkpoint.norm_stats, unnorm_key)]
+        return stats, self.checkpoint.tokenizer.prompt_ids(instruction), self.checkpoint.processor(image)
+
+    def _finish(self, out, stats: dict, prompt_length: int, ms: float, meter: flops.Meter, batch: int = 1) -> np.ndarray:
+        """The action of a model step, and its StepRecord (`batch` > 1: the batch's time, its FLOPs shared)."""
         token_ids = out.token_ids[0].tolist()
         action = unnormalize(self.actions.decode(token_ids), stats)
         n = self.model.num_patches
@@ -167,13 +168,69 @@ class OpenVLAPolicy:
             token_ids=token_ids,
             reused={t: n - len(v) for t, v in recompute.items()},
             recompute=recompute,
-            ms=(time.perf_counter() - start) * 1000.0,
+            ms=ms,
             first_logits=out.first_logits[0].float().cpu(),
-            flops=meter.total,
-            flops_by_phase=dict(meter.flops),
+            flops=meter.total // batch,
+            flops_by_phase={phase: value // batch for phase, value in meter.flops.items()},
             phase_ms=dict(meter.ms),
             kv_reused=out.reuse.kv_positions if out.reuse is not None else [],
-            prefill_rows=out.reuse.prefill_rows if out.reuse is not None else input_ids.shape[1] + n,
+            prefill_rows=out.reuse.prefill_rows if out.reuse is not None else prompt_length + n,
+            batch=batch,
         )
         self.step += 1
         return action
+
+
+@contextlib.contextmanager
+def _restart_on_failure(policies: list[OpenVLAPolicy]) -> Iterator[None]:
+    """A failure after TTF advanced leaves half a step (fused tokens stored, no attention yet): restart the
+    episode state, so the next query is a keyframe rather than built on a broken one."""
+    steps = [p.fusion.step if p.fusion is not None else None for p in policies]
+    try:
+        yield
+    except Exception:
+        for policy, step in zip(policies, steps):
+            if policy.fusion is not None and policy.fusion.step != step:
+                for state in (policy.fusion, policy.reuse):
+                    if state is not None:
+                        state.reset()
+        raise
+
+
+def batchable(policy: OpenVLAPolicy) -> bool:
+    """Whether `act_batch` can run this policy's next query with others: the reuse settings (ttf-kqv,
+    VLA-Cache) keep one decoder cache per stream and run alone."""
+    return policy.reuse is None or not policy._ttf_enabled
+
+
+def act_batch(policies: list[OpenVLAPolicy], images: list, instructions: list[str],
+              unnorm_keys: list[str | None] | None = None) -> list[np.ndarray]:
+    """One query of each policy (each its own episode stream and TTF state) in one batched forward of
+    their shared model. The actions equal those of `act` per policy within float tolerance (tested);
+    each StepRecord has the batch's time and its share of the batch's FLOPs."""
+    start = time.perf_counter()
+    b = len(policies)
+    unnorm_keys = [None] * b if unnorm_keys is None else list(unnorm_keys)
+    if not b or len(images) != b or len(instructions) != b or len(unnorm_keys) != b:
+        raise ValueError(f"act_batch needs one image, instruction and unnorm key per policy: got {b} policies, "
+                         f"{len(images)} images, {len(instructions)} instructions, {len(unnorm_keys)} keys")
+    model = policies[0].model
+    if any(p.model is not model for p in policies):
+        raise ValueError("policies batched together must share one loaded model")
+    if len({id(p) for p in policies}) != b:
+        raise ValueError("a policy appears twice in the batch: its episode would advance twice")
+    alone = [p.setting.label or p.setting.kind for p in policies if not batchable(p)]
+    if alone:
+        raise ValueError(f"{', '.join(sorted(set(alone)))} keep a decoder cache per stream and do not batch: call act() per policy")
+    prepared = [p._prepare(image, text, key) for p, image, text, key in zip(policies, images, instructions, unnorm_keys)]
+    input_ids, lengths = pad_prompts([prompt for _, prompt, _ in prepared], model.config.pad_token_id, model.device)
+    fusions = [p.fusion if p._ttf_enabled else None for p in policies]
+    rgbs = [processed.rgb for _, _, processed in prepared]
+    meter = flops.Meter(sync=any(p.profile for p in policies))
+    with _restart_on_failure(policies):
+        pixel_values = torch.cat([processed.pixel_values for _, _, processed in prepared]).to(model.device)
+        rgb = torch.cat(rgbs) if all(r is not None for r in rgbs) else None
+        with flops.metering(meter):
+            outs = model.step_batch(pixel_values, input_ids, lengths, fusions, rgb=rgb)
+    ms = (time.perf_counter() - start) * 1000.0
+    return [p._finish(out, stats, len(prompt), ms, meter, batch=b) for p, out, (stats, prompt, _) in zip(policies, outs, prepared)]

@@ -259,6 +259,41 @@ def test_decode_greedy_continues_a_prefill_as_generate_greedy_does() -> None:
 
 
 @torch.no_grad()
+def test_rows_of_their_own_lengths_generate_what_each_row_generates_alone() -> None:
+    model = random_model()
+    lengths = [9, 5, 7]
+    rows = [embeds(1, n, seed=i) for i, n in enumerate(lengths)]
+    padded = torch.cat([torch.cat([r, torch.full((1, 9 - r.shape[1], HIDDEN), 3.0)], dim=1) for r in rows])
+    tokens, first = generate_greedy(model, padded, 5, lengths=torch.tensor(lengths))
+    for i, row in enumerate(rows):
+        alone_tokens, alone_first = generate_greedy(model, row, 5)
+        assert torch.equal(tokens[i : i + 1], alone_tokens)
+        assert torch.allclose(first[i : i + 1], alone_first, atol=ATOL)
+    with pytest.raises(ValueError, match="lengths must be"):
+        generate_greedy(model, padded, 5, lengths=torch.tensor([9, 10, 1]))
+
+
+@torch.no_grad()
+def test_per_row_positions_write_and_read_each_rows_own_slots(copy_cache) -> None:
+    model = random_model()
+    x = embeds(2, 6)
+    cache = KVCache.for_config(model.config, 2, 8)
+    model(x, torch.arange(6), cache)
+    step = embeds(2, 1, seed=5)
+    together = model(step, torch.tensor([[4], [5]]), copy_cache(cache))[:, -1]
+    for row, position in enumerate((4, 5)):
+        own = copy_cache(cache)
+        own.k, own.v = [k[row : row + 1] for k in own.k], [v[row : row + 1] for v in own.v]
+        own.batch_size = 1
+        alone = model(step[row : row + 1], torch.tensor([position]), own)[:, -1]
+        assert torch.allclose(together[row : row + 1], alone, atol=ATOL)
+    with pytest.raises(ValueError, match=r"per-row positions \[B, S\] need a KV cache"):
+        model(step, torch.tensor([[4], [5]]))
+    with pytest.raises(ValueError, match="attention capture needs positions shared"):
+        model(step, torch.tensor([[4], [5]]), copy_cache(cache), capture=AttentionCapture(layer=0))
+
+
+@torch.no_grad()
 def test_layer_callable_on_its_own() -> None:
     model = random_model()
     x, pos = embeds(1, 9), torch.arange(9)

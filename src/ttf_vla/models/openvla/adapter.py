@@ -109,3 +109,55 @@ def ttf_step(model, pixel_values: torch.Tensor, input_ids: torch.Tensor, fusion:
         c = fusion.config
         fusion.observe_attention(relevance(model, capture.probs, c.attention_source, c.max_text_rows))
     return StepOutput(token_ids, first_logits, record)
+
+
+def pad_prompts(prompts: list[list[int]], pad_id: int, device=None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Prompts of their own lengths, right-padded: input_ids [B, L_max] and lengths [B]."""
+    if not prompts or any(len(p) < 2 for p in prompts):
+        raise ValueError("each prompt needs BOS and at least one token")
+    longest = max(len(p) for p in prompts)
+    ids = torch.full((len(prompts), longest), pad_id, dtype=torch.long, device=device)
+    for row, prompt in enumerate(prompts):
+        ids[row, : len(prompt)] = torch.tensor(prompt, dtype=torch.long)
+    return ids, torch.tensor([len(p) for p in prompts], dtype=torch.long, device=device)
+
+
+def ttf_step_batch(model, pixel_values: torch.Tensor, input_ids: torch.Tensor, lengths: torch.Tensor,
+                   fusions: list[TemporalFusion | None], rgb: torch.Tensor | None = None) -> list[StepOutput]:
+    """`ttf_step` for B episode streams at once, one StepOutput each: the towers, the projector and the
+    decoder run batched; each stream's TTF state fuses its own row and reads its own attention rows.
+
+    input_ids [B, L_max] are the prompts right-padded (`pad_prompts`), `lengths` [B] their true lengths;
+    the padding sits after each row's prompt, so its real rows never attend to it (causal), and its
+    action tokens overwrite it (`generate_greedy`'s lengths).
+    """
+    b = pixel_values.shape[0]
+    if len(fusions) != b or lengths.shape != (b,) or input_ids.shape[0] != b:
+        raise ValueError(f"a batch of {b} images needs {b} prompts, lengths and fusion states; got "
+                         f"{input_ids.shape[0]}, {tuple(lengths.shape)} and {len(fusions)}")
+    layers = {f.config.attention_layer for f in fusions if f is not None and f.needs_attention}
+    if len(layers) > 1:
+        raise ValueError(f"streams batched together must read one attention layer, got layers {sorted(layers)}")
+    features = vision_tokens(model, pixel_values)
+    records = [None] * b
+    if any(f is not None for f in fusions):
+        rows = {t: list(features[t].split(1)) for t in TOWERS}
+        for i, fusion in enumerate(fusions):
+            if fusion is not None:
+                own_rgb = None if rgb is None else rgb[i : i + 1]
+                fused, records[i] = fusion.fuse({t: rows[t][i] for t in TOWERS},
+                                                fusion_pixels(fusion.config, pixel_values[i : i + 1], own_rgb))
+                for t in TOWERS:
+                    rows[t][i] = fused[t]
+        features = {t: torch.cat(rows[t]) for t in TOWERS}
+    embeds, _ = decoder_rows(model, features, input_ids, None)
+    capture = attention_capture(model, layers.pop()) if layers else None
+    sequence_lengths = lengths.to(embeds.device) + VISION_START + model.num_patches - 1
+    token_ids, first_logits = generate_greedy(model.language_model, embeds, ACTION_DIM, capture=capture,
+                                              lengths=sequence_lengths)
+    for i, fusion in enumerate(fusions):
+        if capture is not None and fusion is not None and fusion.needs_attention:
+            c = fusion.config  # this stream's own prompt rows: not the padding after them
+            own = capture.probs[i : i + 1, :, : int(lengths[i]) - 1]
+            fusion.observe_attention(relevance(model, own, c.attention_source, c.max_text_rows))
+    return [StepOutput(token_ids[i : i + 1], first_logits[i : i + 1], records[i]) for i in range(b)]

@@ -116,11 +116,16 @@ class KVCache:
 
     def update(self, layer_idx: int, positions: torch.Tensor, k: torch.Tensor, v: torch.Tensor,
                end: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """Write rows at their positions; return the layer's K/V for slots 0..end-1
-        (``end`` = last position + 1, passed in so no device sync is needed per layer)."""
+        """Write rows at their positions ([S], or [B, S] for a position per batch row); return the layer's
+        K/V for slots 0..end-1 (``end`` = last position + 1, passed in so no device sync is needed per layer)."""
         self.check_end(end)
-        self.k[layer_idx].index_copy_(2, positions, k.to(self.k[layer_idx].dtype))
-        self.v[layer_idx].index_copy_(2, positions, v.to(self.v[layer_idx].dtype))
+        if positions.ndim == 1:
+            self.k[layer_idx].index_copy_(2, positions, k.to(self.k[layer_idx].dtype))
+            self.v[layer_idx].index_copy_(2, positions, v.to(self.v[layer_idx].dtype))
+        else:
+            slots = positions[:, None, :, None].expand(-1, k.shape[1], -1, k.shape[3])
+            self.k[layer_idx].scatter_(2, slots, k.to(self.k[layer_idx].dtype))
+            self.v[layer_idx].scatter_(2, slots, v.to(self.v[layer_idx].dtype))
         self.length = max(self.length, end)
         return self.k[layer_idx][:, :, :end], self.v[layer_idx][:, :, :end]
 
@@ -176,9 +181,9 @@ class AttentionCapture:
 class AttentionPlan(NamedTuple):
     """Per-forward attention inputs shared by all layers (depend only on positions)."""
 
-    cos: torch.Tensor  # [S, head_dim], activation dtype
+    cos: torch.Tensor  # [S, head_dim] ([B, 1, S, head_dim] for per-row positions), activation dtype
     sin: torch.Tensor
-    mask: torch.Tensor | None  # bool [S, K], True = attend
+    mask: torch.Tensor | None  # bool [S, K] ([B, 1, S, K] for per-row positions), True = attend
     is_causal: bool
     key_positions: torch.Tensor  # [K]
     end: int  # last position + 1
@@ -187,20 +192,31 @@ class AttentionPlan(NamedTuple):
 def attention_plan(positions: torch.Tensor, head_dim: int, rope_theta: float,
                    dtype: torch.dtype, cached: bool) -> AttentionPlan:
     """Validate positions and build RoPE tables and the SDPA mask. With a cache, keys are slots
-    0..last; without, keys are the rows themselves (increasing positions => causal by index)."""
-    if positions.ndim != 1 or positions.numel() == 0:
-        raise ValueError(f"positions must be a non-empty 1-D LongTensor, "
+    0..last; without, keys are the rows themselves (increasing positions => causal by index).
+
+    Positions are [S], shared by the batch, or [B, S], one row of positions per batch row (batched
+    streams decoding at their own lengths; needs the cache): a row attends to its slots up to its position.
+    """
+    per_row = positions.ndim == 2
+    if positions.ndim not in (1, 2) or positions.numel() == 0:
+        raise ValueError(f"positions must be a non-empty [S] or [B, S] LongTensor, "
                          f"got shape {tuple(positions.shape)}")
-    s = positions.numel()
-    first, last = positions[[0, -1]].tolist()
-    if first < 0 or (s > 1 and not bool((positions[1:] > positions[:-1]).all())):
+    if per_row and not cached:
+        raise ValueError("per-row positions [B, S] need a KV cache")
+    s = positions.shape[-1]
+    if bool((positions < 0).any()) or (s > 1 and not bool((positions[..., 1:] > positions[..., :-1]).all())):
         raise ValueError("positions must be non-negative and strictly increasing")
     # RoPE in fp32 as HF does, then cast to the activation dtype.
     exponent = torch.arange(0, head_dim, 2, device=positions.device).float() / head_dim
     inv_freq = 1.0 / (rope_theta ** exponent)
-    freqs = positions.float()[:, None] * inv_freq[None, :]
+    freqs = positions.float()[..., None] * inv_freq
     emb = torch.cat((freqs, freqs), dim=-1)
     cos, sin = emb.cos().to(dtype), emb.sin().to(dtype)
+    last = int(positions.max())
+    if per_row:
+        key_positions = torch.arange(last + 1, device=positions.device)
+        mask = key_positions[None, None, None, :] <= positions[:, None, :, None]
+        return AttentionPlan(cos[:, None], sin[:, None], mask, False, key_positions, last + 1)
     if not cached:
         return AttentionPlan(cos, sin, None, s > 1, positions, last + 1)
     key_positions = torch.arange(last + 1, device=positions.device)
@@ -312,10 +328,13 @@ class LlamaModel(nn.Module):
 
     def forward(self, inputs_embeds: torch.Tensor, positions: torch.Tensor, cache: KVCache | None = None,
                 capture: AttentionCapture | None = None) -> torch.Tensor:
-        """Final normed hidden states [B, S, D] of rows at absolute ``positions``."""
-        if inputs_embeds.ndim != 3 or positions.shape != inputs_embeds.shape[1:2]:
-            raise ValueError(f"need inputs_embeds [B,S,D] and positions [S], got "
+        """Final normed hidden states [B, S, D] of rows at absolute ``positions`` ([S], or [B, S] per row)."""
+        if inputs_embeds.ndim != 3 or positions.shape not in (inputs_embeds.shape[1:2], inputs_embeds.shape[:2]):
+            raise ValueError(f"need inputs_embeds [B,S,D] and positions [S] or [B,S], got "
                              f"{tuple(inputs_embeds.shape)} and {tuple(positions.shape)}")
+        if capture is not None and positions.ndim == 2:
+            raise ValueError("attention capture needs positions shared by the batch ([S]); prefill batched "
+                             "streams at the same positions (see generate_greedy's lengths)")
         positions = positions.to(device=inputs_embeds.device, dtype=torch.long)  # index_copy_
         plan = attention_plan(positions, self.config.head_dim, self.config.rope_theta,
                               inputs_embeds.dtype, cache is not None)
@@ -362,31 +381,50 @@ class LlamaForCausalLM(nn.Module):
 @torch.no_grad()
 def generate_greedy(model: LlamaForCausalLM, inputs_embeds: torch.Tensor, num_tokens: int,
                     cache_capacity: int | None = None,
-                    capture: AttentionCapture | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+                    capture: AttentionCapture | None = None,
+                    lengths: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Prefill positions 0..S-1 (with ``capture``), then decode one token per step.
-    Returns token ids [B, num_tokens] and the fp32 logits [B, V] that chose the first token."""
+    Returns token ids [B, num_tokens] and the fp32 logits [B, V] that chose the first token.
+
+    ``lengths`` [B]: batch rows of their own lengths, right-padded to S. Row b's first token comes from
+    its row lengths[b] - 1 and its next tokens are fed at positions lengths[b], lengths[b] + 1, ... (they
+    overwrite its padding in the cache, which its real rows never saw: they come after them).
+    """
     if num_tokens < 1:
         raise ValueError(f"num_tokens must be >= 1, got {num_tokens}")
     b, s, _ = inputs_embeds.shape
     device = inputs_embeds.device
+    if lengths is not None:
+        lengths = torch.as_tensor(lengths, dtype=torch.long, device=device)
+        if lengths.shape != (b,) or bool((lengths < 1).any()) or bool((lengths > s).any()):
+            raise ValueError(f"lengths must be [B={b}] values in 1..{s}, got {lengths.tolist()}")
     cache = KVCache.for_config(model.config, b, cache_capacity or s + num_tokens,
                                inputs_embeds.dtype, device)
     with flops.phase("prefill"):
-        logits = model(inputs_embeds, torch.arange(s, device=device), cache, capture, "last")[:, -1]
+        if lengths is None:
+            logits = model(inputs_embeds, torch.arange(s, device=device), cache, capture, "last")[:, -1]
+        else:
+            hidden = model(inputs_embeds, torch.arange(s, device=device), cache, capture, None)
+            logits = model.logits(hidden[torch.arange(b, device=device), lengths - 1][:, None])[:, -1]
     with flops.phase("decode"):
-        return decode_greedy(model, logits, cache, s, num_tokens), logits.float()
+        start = s if lengths is None else lengths
+        return decode_greedy(model, logits, cache, start, num_tokens), logits.float()
 
 
 @torch.no_grad()
-def decode_greedy(model: LlamaForCausalLM, logits: torch.Tensor, cache: KVCache, start: int,
+def decode_greedy(model: LlamaForCausalLM, logits: torch.Tensor, cache: KVCache, start: int | torch.Tensor,
                   num_tokens: int) -> torch.Tensor:
     """Greedy tokens [B, num_tokens] after a prefill of positions 0..start-1 into ``cache`` whose
-    last-row logits [B, V] choose the first token; token i is then fed at position start + i - 1."""
+    last-row logits [B, V] choose the first token; token i is then fed at position start + i - 1
+    (``start`` [B]: a start per batch row)."""
     if num_tokens < 1:
         raise ValueError(f"num_tokens must be >= 1, got {num_tokens}")
     tokens = [logits.argmax(dim=-1)]
     for step in range(1, num_tokens):
-        pos = torch.tensor([start + step - 1], device=logits.device)
+        if isinstance(start, torch.Tensor):
+            pos = (start + step - 1)[:, None]
+        else:
+            pos = torch.tensor([start + step - 1], device=logits.device)
         logits = model(model.embed(tokens[-1][:, None]), pos, cache, None, "last")[:, -1]
         tokens.append(logits.argmax(dim=-1))
     return torch.stack(tokens, dim=1)

@@ -16,7 +16,7 @@ from torch import nn
 from ... import flops
 from ...fusion import TemporalFusion
 from ...reuse import ImportanceFusion
-from .adapter import ttf_step
+from .adapter import ttf_step, ttf_step_batch
 from .config import OpenVLAConfig
 from .llama import LlamaForCausalLM
 from .records import StepOutput
@@ -91,6 +91,23 @@ class OpenVLA(nn.Module):
         if fusion is not None:
             self.check_fusion(fusion)
         return ttf_step(self, pixel_values, input_ids, fusion, rgb)
+
+    @torch.inference_mode()
+    def step_batch(self, pixel_values: torch.Tensor, input_ids: torch.Tensor, lengths: torch.Tensor,
+                   fusions: list[TemporalFusion | None], rgb: torch.Tensor | None = None) -> list[StepOutput]:
+        """One query of each of B episode streams in one forward (plain TTF or none per stream): input_ids
+        [B, L_max] right-padded, `lengths` [B] the prompts' own lengths (adapter.pad_prompts). The reuse
+        settings keep one decoder cache per stream and do not batch."""
+        pixel_values = self._check_inputs(pixel_values, input_ids)
+        states = [id(fusion) for fusion in fusions if fusion is not None]
+        if len(set(states)) != len(states):
+            raise ValueError("one TTF state appears twice in the batch: each stream needs its own")
+        for fusion in fusions:
+            if isinstance(fusion, ImportanceFusion):
+                raise ValueError("TTF on VLA-Cache (ImportanceFusion) does not batch: step it alone with models.openvla.reuse.reuse_step")
+            if fusion is not None:
+                self.check_fusion(fusion)
+        return ttf_step_batch(self, pixel_values, input_ids, lengths, fusions, rgb)
 
     def _check_inputs(self, pixel_values: torch.Tensor, input_ids: torch.Tensor) -> torch.Tensor:
         if input_ids.dim() != 2 or input_ids.shape[1] < 2:
