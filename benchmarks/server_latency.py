@@ -31,15 +31,15 @@ from ttf_vla.models.openvla import load_checkpoint, make_checkpoint
 from ttf_vla.policy import OpenVLAPolicy
 
 
-def start_server(checkpoint_dir: Path, ttf: str, threads: int) -> tuple[subprocess.Popen, str]:
+def start_server(checkpoint_dir: Path, ttf: str, threads: int, extra: tuple[str, ...] = ()) -> tuple[subprocess.Popen, str]:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     command = [sys.executable, "-m", "ttf_vla.serving.commands", "serve", "--checkpoint", str(checkpoint_dir),
-               "--ttf", ttf, "--port", str(port), "--threads", str(threads), "--log-level", "warning"]  # fmt: skip
+               "--ttf", ttf, "--port", str(port), "--threads", str(threads), "--log-level", "warning", *extra]  # fmt: skip
     process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     url = f"http://127.0.0.1:{port}"
-    deadline = time.monotonic() + 120
+    deadline = time.monotonic() + 300
     while True:
         try:
             PolicyClient(url, timeout_s=5).health()

@@ -3,7 +3,7 @@
     client = PolicyClient("http://127.0.0.1:8000", session="franka-1")  # api_key=... if the server needs one
     client.reset()                                   # new episode: the next step is a keyframe
     action = client.act(image, "pick up the ketchup", unnorm_key="libero_object_no_noops")
-    client.last                                      # {"session", "episode", "step", "keyframe", "policy_ms"}
+    client.last                                      # {"session", "episode", "step", "keyframe", "policy_ms", "batch"}
     client.session_info()["stats"]["fusion_rate"]
 
 A `PolicyClient` is a `ttf_vla.policy.Policy` (`act` + `reset`), so the robot control loop takes it or an
@@ -63,6 +63,7 @@ class PolicyClient:
             "step": int(headers.get("X-TTF-Step", -1)),
             "keyframe": headers.get("X-TTF-Keyframe") == "1",
             "policy_ms": float(headers.get("X-TTF-Ms", "nan")),
+            "batch": int(headers.get("X-TTF-Batch", 1)),  # sessions whose queries shared this forward
         }
         return action
 

@@ -93,7 +93,7 @@ def test_client_act_reset_info_health(server_url, tiny_checkpoint, moving_frames
     reference = OpenVLAPolicy(tiny_checkpoint, setting="real-robot")
     for frame in moving_frames[:2]:
         np.testing.assert_array_equal(client.act(frame, "pick up the ketchup", KEY), reference.act(frame, "pick up the ketchup", KEY))
-    assert client.last == {"session": "client-1", "episode": 0, "step": 1, "keyframe": False, "policy_ms": client.last["policy_ms"]}
+    assert client.last == {"session": "client-1", "episode": 0, "step": 1, "keyframe": False, "policy_ms": client.last["policy_ms"], "batch": 1}
     assert 0 < client.last["policy_ms"] < 60_000
     info = client.session_info()
     assert info["step"] == 2 and info["stats"]["queries"] == 2
@@ -151,7 +151,7 @@ def test_serve_command_loads_the_checkpoint_and_serves_it(tiny_checkpoint_dir, m
     assert options == {
         "host": "127.0.0.1", "port": 8123, "log_level": "info", "ttf": "real-robot",
         "session_timeout_s": 5.0, "max_body_bytes": 16 * 1024 * 1024, "max_sessions": 64,
-        "api_key": None, "max_instruction_chars": 2048,
+        "api_key": None, "max_instruction_chars": 2048, "max_batch": 8, "batch_window_ms": 5.0,
     }  # fmt: skip
 
 

@@ -61,7 +61,8 @@ def info(url: str, session: str) -> dict:
 
 
 def record(step_json: dict) -> dict:
-    return {k: v for k, v in step_json.items() if k != "ms"}
+    """A step record without its timing and batch (a batch's FLOPs are shared out, its padding included)."""
+    return {k: v for k, v in step_json.items() if k not in ("ms", "batch", "flops")}
 
 
 def reference(checkpoint, frames, instruction: str) -> list[tuple[np.ndarray, dict]]:
@@ -365,3 +366,75 @@ def test_serve_refuses_an_open_host_without_a_key_and_defaults_to_the_embedded_m
     assert main(["serve", "--host", "10.0.0.5"]) == 0 and served["api_key"] == "from-env"
     monkeypatch.delenv("TTF_VLA_API_KEY")
     assert main(["serve", "--host", "::1"]) == 0 and served["api_key"] is None  # loopback: no key needed
+
+
+def _at_once(url: str, requests: dict[str, tuple]) -> dict[str, tuple[int, bytes, dict]]:
+    """POST /act for every session at the same moment; {session: (status, body, headers)}."""
+    answers, start = {}, threading.Barrier(len(requests))
+
+    def send(session, image, instruction):
+        body = jsonnumpy.dumps({"image": image, "instruction": instruction, "unnorm_key": KEY, "session": session}).encode()
+        start.wait()
+        answers[session] = http(url, "/act", body)
+
+    threads = [threading.Thread(target=send, args=(s, *r)) for s, r in requests.items()]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(60)
+    return answers
+
+
+def test_sessions_that_ask_together_share_one_forward_and_get_their_own_answers(tiny_checkpoint, moving_frames):
+    jobs = {f"batch-{i}": (moving_frames[i : i + 3], text) for i, text in enumerate(["pick up the ketchup", "open the drawer", "go", "stack the bowls"])}
+    app = create_app(tiny_checkpoint, TTF, batch_window_ms=300.0, max_batch=4)
+    sizes = []
+    with serve_in_thread(app) as url:
+        for step in range(3):
+            answers = _at_once(url, {s: (frames[step], text) for s, (frames, text) in jobs.items()})
+            for session, (frames, text) in jobs.items():
+                status, body, headers = answers[session]
+                assert status == 200, body
+                sizes.append(int(headers["x-ttf-batch"]))
+                action, ref_record = reference(tiny_checkpoint, frames[: step + 1], text)[step]
+                np.testing.assert_array_equal(jsonnumpy.loads(body), action)
+                assert record(info(url, session)["last"]) == ref_record
+        batching = json.loads(http(url, "/health")[1])["batching"]
+    assert max(sizes) > 1 and batching["largest_batch"] == max(sizes) <= 4
+    assert batching["queries"] == 12 and batching["forwards"] < 12
+
+
+def test_a_failing_query_fails_alone_and_its_batch_still_answers(tiny_checkpoint, moving_frames):
+    app = create_app(tiny_checkpoint, TTF, batch_window_ms=300.0)
+    with serve_in_thread(app) as url:
+        for session in ("good", "bad"):
+            act(url, moving_frames[0], "pick up", session=session)
+        bad = app.state.registry.sessions["bad"].policy
+
+        def broken(*args, **kwargs):
+            raise RuntimeError("simulated bad frame")
+
+        bad._prepare = broken  # fails inside the batch (and again when it runs alone)
+        answers = _at_once(url, {"good": (moving_frames[1], "pick up"), "bad": (moving_frames[1], "pick up")})
+        assert answers["good"][0] == 200 and answers["bad"][0] == 500
+        assert "simulated bad frame" in json.loads(answers["bad"][1])["error"]
+        assert info(url, "good")["step"] == 2 and info(url, "good")["last"]["keyframe"] is False
+        assert json.loads(http(url, "/health")[1])["batching"]["fallbacks"] == 1
+
+
+def test_max_batch_1_runs_one_query_per_forward(tiny_checkpoint, moving_frames):
+    app = create_app(tiny_checkpoint, TTF, batch_window_ms=300.0, max_batch=1)
+    with serve_in_thread(app) as url:
+        answers = _at_once(url, {"one": (moving_frames[0], "go"), "two": (moving_frames[1], "go")})
+        assert {a[2]["x-ttf-batch"] for a in answers.values()} == {"1"}
+    with pytest.raises(ValueError, match="max_batch must be an int >= 1"):
+        create_app(tiny_checkpoint, TTF, max_batch=0)
+
+
+def test_a_lone_session_does_not_wait_for_the_batch_window(tiny_checkpoint, moving_frames):
+    app = create_app(tiny_checkpoint, TTF, batch_window_ms=1000.0)
+    with serve_in_thread(app) as url:
+        start = time.monotonic()
+        for frame in moving_frames[:4]:
+            act(url, frame, "go alone", session="lone")
+        assert time.monotonic() - start < 3.0  # four waits of the 1 s window would take 4 s

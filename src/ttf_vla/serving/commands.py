@@ -44,6 +44,10 @@ def register(subparsers) -> None:
     serve.add_argument("--api-key", default=None,
                        help=f"require 'Authorization: Bearer KEY' on every route but /health (default: ${API_KEY_ENV} if set)")
     serve.add_argument("--insecure", action="store_true", help="allow a non-loopback --host without an API key")
+    serve.add_argument("--max-batch", type=int, default=8,
+                       help="queries of up to this many sessions run as one forward (default 8; 1 = one forward per query)")
+    serve.add_argument("--batch-window-ms", type=float, default=5.0,
+                       help="how long the first query of a batch waits for others, in ms (default 5)")
     add_placement_args(serve)
     serve.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
     serve.add_argument("--log-level", default="info", choices=["critical", "error", "warning", "info", "debug"])
@@ -120,6 +124,8 @@ def _serve(args) -> int:
         max_sessions=args.max_sessions,
         api_key=api_key,
         max_instruction_chars=args.max_instruction_chars,
+        max_batch=args.max_batch,
+        batch_window_ms=args.batch_window_ms,
     )
     return 0
 

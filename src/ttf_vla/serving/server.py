@@ -2,9 +2,10 @@
 
 OpenVLA's own server is stateless. TTF is not: every robot (a *session*) gets its own `OpenVLAPolicy`
 over the shared weights, so two robots never see each other's tokens. Requests of one session run in
-arrival order (a FIFO `asyncio.Lock`); one global model lock lets a single forward run at a time. Every
-request is validated completely before its session is touched, so a rejected request never resets,
-advances or re-instructs it.
+arrival order (a FIFO `asyncio.Lock`); one worker thread owns the model and runs the queries of different
+sessions that arrive within a few milliseconds as one batched forward (`batcher.py`). Every request is
+validated completely before its session is touched, so a rejected request never resets, advances or
+re-instructs it.
 
 Endpoints (see docs/serving.md):
     POST /act            {"image": json-numpy HxWx3 uint8, "instruction": str, "unnorm_key"?: str, "session"?: str}
@@ -41,6 +42,7 @@ from ..fusion import TTFConfig
 from ..models.openvla.actions import ACTION_DIM, resolve_unnorm_key
 from ..models.openvla.checkpoint import Checkpoint
 from ..policy import OpenVLAPolicy
+from .batcher import Batcher
 from .jsonnumpy import JsonNumpyError, encode_array
 from .jsonnumpy import dumps as jsonnumpy_dumps
 from .jsonnumpy import loads as jsonnumpy_loads
@@ -88,21 +90,21 @@ class Session:
             self.episode += 1
         self.policy.reset()
 
-    def step(self, request: ActRequest, model_lock: threading.Lock) -> np.ndarray:
+    def step(self, request: ActRequest, batcher: Batcher) -> tuple[np.ndarray, int]:
+        """The action, and the size of the batch that computed it."""
         if request.instruction != self.instruction:
             self.start_episode()  # a new instruction is a new episode
             self.instruction = request.instruction
-        with model_lock:
-            try:
-                action = self.policy.act(request.image, request.instruction, request.unnorm_key)
-            except Exception:
-                self.policy.reset()  # TTF may have taken half a step: never continue from that
-                raise
+        try:
+            action, batch = batcher.act(self.policy, request.image, request.instruction, request.unnorm_key)
+        except Exception:
+            self.policy.reset()  # TTF may have taken half a step: never continue from that
+            raise
         self.steps_total += 1
-        return action
+        return action, batch
 
     def info(self) -> dict:
-        last = self.policy.last.to_json() if self.policy.last is not None else None
+        last = None if self.policy.last is None else {**self.policy.last.to_json(), "batch": self.policy.last.batch}
         return {
             "session": self.id,
             "episode": self.episode,
@@ -166,12 +168,16 @@ def create_app(
     max_sessions: int = 64,
     api_key: str | None = None,
     max_instruction_chars: int = MAX_INSTRUCTION_CHARS,
+    max_batch: int = 8,
+    batch_window_ms: float = 5.0,
 ) -> FastAPI:
     """The FastAPI app serving `checkpoint` with TTF setting `ttf` (`off`/None for the plain model).
 
     api_key: when set, every route but `/health` needs `Authorization: Bearer <api_key>` (else 401).
     max_instruction_chars: instructions longer than this (hence over 4x this in UTF-8 bytes) are refused
         before they are tokenised.
+    max_batch, batch_window_ms: queries of up to `max_batch` sessions that arrive within `batch_window_ms` of
+        the first run as one forward (1: one forward per query, in arrival order).
     """
     if api_key is not None and not api_key:
         raise ValueError("api_key must be a non-empty string (or None for no authentication)")
@@ -180,11 +186,12 @@ def create_app(
     unnorm_keys = sorted(checkpoint.norm_stats)
     model = checkpoint.model
     max_prompt_tokens = model.config.text.max_position_embeddings - model.num_patches - ACTION_DIM
-    model_lock = threading.Lock()
+    batcher = Batcher(max_batch, batch_window_ms)
     registry = SessionRegistry(lambda: OpenVLAPolicy(checkpoint, setting=ttf), session_timeout_s, max_sessions)
 
     app = FastAPI(title="ttf-vla policy server", description=__doc__)
     app.state.registry = registry
+    app.state.batcher = batcher
 
     @app.exception_handler(RequestError)
     async def _refused(request: Request, error: RequestError) -> JSONResponse:
@@ -277,7 +284,7 @@ def create_app(
         act_request = await run_in_threadpool(parse_act, await read_json(request))
         async with using(registry.get(act_request.session, create=True)) as session:
             try:
-                action = await run_in_threadpool(session.step, act_request, model_lock)
+                action, batch = await run_in_threadpool(session.step, act_request, batcher)
             except Exception as error:
                 log.exception("policy step of session %s failed", session.id)
                 raise RequestError(500, f"the policy failed: {type(error).__name__}: {error}; the session was reset") from None
@@ -286,7 +293,8 @@ def create_app(
                 "X-TTF-Episode": str(session.episode),
                 "X-TTF-Step": str(session.policy.last.step),
                 "X-TTF-Keyframe": "1" if session.policy.last.is_keyframe else "0",
-                "X-TTF-Ms": f"{session.policy.last.ms:.3f}",  # the policy's own time, without HTTP
+                "X-TTF-Ms": f"{session.policy.last.ms:.3f}",  # the policy's own time (its batch's), without HTTP
+                "X-TTF-Batch": str(batch),
             }
         # OpenVLA answers the array itself, or for the encoded form the json-numpy string of it.
         content = jsonnumpy_dumps(action) if act_request.encoded else encode_array(action)
@@ -312,6 +320,7 @@ def create_app(
             "max_body_bytes": max_body_bytes,
             "max_instruction_chars": max_instruction_chars,
             "auth": api_key is not None,
+            "batching": {"max_batch": max_batch, "window_ms": batch_window_ms, **batcher.stats.to_dict()},
         }
 
     @app.get("/sessions")
