@@ -64,6 +64,8 @@ def build_parser() -> argparse.ArgumentParser:
     libero.add_argument("--tasks", default=None, help="task indices: 0-9, 0,3,5, or all (default: all; with the embedded model, the tasks it was trained on: "
         + ",".join(map(str, DEFAULT_TASKS)) + ")")
     libero.add_argument("--workers", type=int, default=1, help="worker processes (local) or Ray actors (ray), each with its own env and model")
+    libero.add_argument("--envs", type=int, default=0, help="N simulator processes feeding one batched model in this process "
+                        "(one copy of the model instead of one per worker; default 0: off)")
     libero.add_argument("--executor", choices=("local", "ray"), default="local", help="local: worker processes on this machine; ray: Ray actors on a cluster (pip install 'ttf-vla[ray]', docs/ray.md)")
     libero.add_argument("--ray-address", default=None, help="with --executor ray: HOST:PORT or auto to join a running cluster (default: a local Ray instance for the run)")
     libero.add_argument("--gpus-per-worker", type=float, default=0.0, help="with --executor ray: GPUs per actor (1 for the 7B model; a fraction shares a GPU)")
@@ -194,6 +196,13 @@ def _eval_libero(args) -> int:
         perturb_only=args.perturb_only,
     )
     executor = None
+    if args.envs:
+        if args.executor == "ray" or args.workers != 1:
+            raise ValueError("--envs runs its simulators beside one model on this machine: leave out --workers and --executor ray "
+                             "(on a cluster, --executor ray with a GPU per actor)")
+        from .evaluation.vector import VectorExecutor
+
+        executor = VectorExecutor(args.envs)
     if args.executor == "ray":
         from .evaluation.ray_executor import RayExecutor
 

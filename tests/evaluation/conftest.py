@@ -1,6 +1,12 @@
+import sys
+from pathlib import Path
+
 import pytest
 
 from ttf_vla.settings import parse_ttf
+
+# The executor tests share a stand-in env (fake_env.py); worker processes unpickle it, so it is importable.
+sys.path.insert(0, str(Path(__file__).parent))
 
 
 def _episode(setting="off", suite="libero_object", task=0, init_state=0, success=True, error=None, **extra):

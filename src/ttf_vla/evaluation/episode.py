@@ -22,6 +22,7 @@ from ..envs.perturb import FramePerturber, episode_seed, parse_perturbation
 from ..envs.simulator import simulator_stack
 from ..models.openvla import Checkpoint, load_checkpoint
 from ..policy import OpenVLAPolicy
+from .simulators import libero_env
 
 SEED = 7  # OpenVLA's LIBERO evaluation seeds everything with 7
 
@@ -72,7 +73,7 @@ class WorkerContext:
     def __init__(self, source: ModelSource, env_factory: Callable[..., Any] | None = None, video_dir: str | None = None):
         self.source = source
         self.checkpoint = source.load()
-        self.env_factory = env_factory or _libero_env
+        self.env_factory = env_factory or libero_env
         self.video_dir = Path(video_dir) if video_dir else None
         self._env = None
         self._env_key: tuple | None = None
@@ -113,19 +114,13 @@ class WorkerContext:
         self.close_env()
 
 
-def _libero_env(suite: str, task: int, resolution: int):
-    from ..envs.libero import LiberoEnv
-
-    return LiberoEnv(suite, task, resolution=resolution)
-
-
 def run_episode(spec: EpisodeSpec, context: WorkerContext) -> dict:
     """Run one episode; an exception becomes an `error` (with `traceback`), never a silent failure."""
     from ..envs.preprocess import postprocess_action, preprocess_libero_frame
 
     start = time.perf_counter()
     result: dict[str, Any] = {**spec.to_dict(), "success": False, "steps": 0, "error": None, "simulator": simulator_stack()}
-    policy_ms = env_ms = 0.0
+    env_ms = 0.0
     step_ms: list[float] = []  # each policy step, for tail latency (the report's p50 / p90 / p99 / max)
     frames: list[np.ndarray] = []
     policy = None
@@ -158,7 +153,6 @@ def run_episode(spec: EpisodeSpec, context: WorkerContext) -> dict:
             t = time.perf_counter()
             action = policy.act(image, env.instruction, spec.unnorm_key)
             step_ms.append((time.perf_counter() - t) * 1000)
-            policy_ms += step_ms[-1]
             actions.update(np.asarray(action, dtype=np.float64).tobytes())
             t = time.perf_counter()
             obs, done = env.step(postprocess_action(action))
@@ -171,25 +165,32 @@ def run_episode(spec: EpisodeSpec, context: WorkerContext) -> dict:
         result["error"] = f"{type(error).__name__}: {error}".splitlines()[0][:500]
         result["traceback"] = traceback.format_exc()
         context.close_env()  # an env that raised may be broken; build a fresh one next time
+    result.update(episode_fields(policy, actions, step_ms, env_ms, time.perf_counter() - start, result["steps"]))
+    if context.video_dir is not None and frames and result["error"] is None:
+        result["video"] = str(_save_video(context.video_dir, spec, frames, policy))
+    return result
+
+
+def episode_fields(policy: OpenVLAPolicy | None, actions, step_ms: list[float], env_ms: float, episode_s: float,
+                   steps: int) -> dict:
+    """What an episode line says about its policy and its time, whichever executor ran it."""
     stats = policy.stats if policy is not None else None
-    result.update(
+    fields = dict(
         actions=actions.hexdigest()[:16],
         # The whole setting (TTF fields plus the reuse kind), so ttf-kqv and libero never pool in a sweep.
         ttf=None if policy is None or policy.setting.kind == "off" else policy.setting.to_dict(),
         fusion_rate=stats.fusion_rate if stats else 0.0,
         reused_slots=stats.reused_slots if stats else 0,
         total_slots=stats.total_slots if stats else 0,
-        policy_ms=round(policy_ms, 3),
+        policy_ms=round(sum(step_ms), 3),
         policy_step_ms=[round(ms, 2) for ms in step_ms],
         env_ms=round(env_ms, 3),
-        episode_s=round(time.perf_counter() - start, 3),
+        episode_s=round(episode_s, 3),
     )
     if policy is not None and policy.fusion is None:
         # The baseline reuses nothing; count its slots so fusion rates compare like for like.
-        result["total_slots"] = result["steps"] * 2 * context.checkpoint.model.num_patches
-    if context.video_dir is not None and frames and result["error"] is None:
-        result["video"] = str(_save_video(context.video_dir, spec, frames, policy))
-    return result
+        fields["total_slots"] = steps * 2 * policy.model.num_patches
+    return fields
 
 
 def _seed_everything(seed: int) -> None:

@@ -1,0 +1,207 @@
+"""`eval libero --envs N`: N simulator processes feed one batched policy in this process.
+
+With `--workers N` every worker holds its own copy of the model (15 GB each for the 7B model) and the model
+idles while its simulator steps. Here the simulators run in N processes that hold no model; this process
+holds one, gathers the observations of every episode waiting for an action, and answers them with one
+batched forward (`policy.act_batch`; each episode its own policy and TTF state). Settings that cannot batch
+(ttf-kqv, VLA-Cache) answer their episodes one by one. An in-process queue and pipes rather than the HTTP
+server: no serialisation to JSON, no network stack, and the evaluation stays one command.
+
+Episode lines are those of the local executor: the same fields, paired design and action digests (the
+batched forward gives each stream its own tokens; tested). Two differences, stated in the line: `worker` is
+the simulator process, and a policy step's time (`policy_step_ms`) is the time of the batch that answered it.
+A simulator process that dies costs no episode: it is restarted and its episode runs again from its reset
+(twice at most, then the episode is recorded as an error, as the local executor does).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import time
+import traceback
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from multiprocessing.connection import wait
+from typing import Any, Callable, Iterable
+
+import numpy as np
+
+from ..envs.simulator import simulator_stack
+from .episode import EpisodeSpec, ModelSource, WorkerContext, _save_video, episode_fields
+from .local import MAX_ATTEMPTS, _died
+from .simulators import Simulator
+
+
+# ---------------------------------------------------------------------------------------------- episodes
+
+
+@dataclass
+class Episode:
+    """An episode in flight: its spec, its policy, and what its line will say."""
+
+    spec: EpisodeSpec
+    policy: Any
+    attempts: int = 0
+    result: dict = field(default_factory=dict)
+    image: np.ndarray | None = None  # the observation waiting for an action
+    instruction: str = ""
+    step_ms: list[float] = field(default_factory=list)
+    env_ms: float = 0.0
+    frames: list = field(default_factory=list)
+    digest: Any = field(default_factory=hashlib.sha256)  # every action in order: equal digests, equal actions
+    start: float = field(default_factory=time.perf_counter)
+
+
+class VectorExecutor:
+    """`executor(specs, source, workers, on_result, video_dir=...)` for `evaluate`: `envs` simulator
+    processes, one model in this process."""
+
+    def __init__(self, envs: int, max_attempts: int = MAX_ATTEMPTS):
+        if isinstance(envs, bool) or not isinstance(envs, int) or envs < 1:
+            raise ValueError(f"--envs must be an int >= 1, got {envs!r}")
+        self.envs, self.max_attempts = envs, max_attempts
+        self.batches: list[int] = []  # the size of every forward
+
+    def describe(self) -> str:
+        mean = sum(self.batches) / len(self.batches) if self.batches else 0.0
+        return f"{self.envs} envs, mean batch {mean:.1f}"
+
+    def __call__(self, specs: Iterable[EpisodeSpec], source: ModelSource, workers: int, on_result: Callable[[dict], None],
+                 video_dir: str | None = None, env_factory: Callable | None = None) -> None:
+        from ..policy import OpenVLAPolicy
+
+        if workers != 1:
+            raise ValueError("--envs runs one model in this process: leave --workers at 1")
+        self._queue = sorted(specs)
+        if not self._queue:
+            return
+        checkpoint = WorkerContext(source, env_factory=_no_env).checkpoint  # loaded and warmed up once
+        self._on_result, self._video_dir = on_result, video_dir
+        self._running: dict[int, Episode] = {}
+        self._policies: dict[tuple[int, str], OpenVLAPolicy] = {}  # one per simulator and setting, reset per episode
+        self._new_policy = lambda setting: OpenVLAPolicy(checkpoint, setting=setting, keep_history=video_dir is not None)
+        self._simulators = [Simulator(env_factory) for _ in range(min(self.envs, len(self._queue)))]
+        try:
+            for slot in range(len(self._simulators)):
+                self._next(slot)
+            while self._running:
+                self._receive()
+                ready = [slot for slot, e in self._running.items() if e.image is not None]
+                if ready:
+                    self._act(ready)
+        finally:
+            for simulator in self._simulators:
+                simulator.close()
+
+    def _next(self, slot: int) -> None:
+        """Start the next planned episode on this simulator, if any is left."""
+        if self._queue:
+            spec = self._queue.pop(0)
+            key = (slot, spec.setting)
+            if key not in self._policies:
+                self._policies[key] = self._new_policy(spec.setting)
+            self._start(slot, Episode(spec, self._policies[key]))
+
+    def _start(self, slot: int, episode: Episode) -> None:
+        episode.policy.reset()
+        self._running[slot] = episode
+        self._simulators[slot].conn.send(("reset", asdict(episode.spec)))  # plain data: no torch import there
+
+    def _finish(self, slot: int) -> None:
+        episode = self._running.pop(slot)
+        self._on_result(self._line(episode, self._simulators[slot].process.pid))
+        self._next(slot)
+
+    def _receive(self) -> None:
+        """Wait for the simulators that owe an observation; record the episodes that ended."""
+        waiting = {self._simulators[slot].conn: slot for slot, e in self._running.items() if e.image is None}
+        for conn in wait(list(waiting)) if waiting else []:
+            slot = waiting[conn]
+            episode = self._running[slot]
+            try:
+                kind, first, second = conn.recv()
+            except (EOFError, OSError):  # the simulator died: restart it and run its episode again
+                self._simulators[slot].restart()
+                attempts = episode.attempts + 1
+                if attempts >= self.max_attempts:
+                    del self._running[slot]
+                    self._on_result({**_died(episode.spec, attempts), "worker": self._simulators[slot].process.pid})
+                    self._next(slot)
+                else:
+                    self._start(slot, Episode(episode.spec, episode.policy, attempts=attempts))
+                continue
+            if kind == "obs":
+                if isinstance(second, dict):  # the first observation, after the reset
+                    episode.result.update({"env_build_ms": 0.0, **second})
+                    episode.instruction = second["instruction"]
+                else:
+                    episode.env_ms += second
+                episode.image = first
+                if self._video_dir is not None:
+                    episode.frames.append(first)
+                continue
+            if kind == "done":
+                episode.result["success"], episode.env_ms = bool(first), episode.env_ms + second
+            else:  # "error": the env raised; recorded, reported, counted apart from failures
+                episode.result.update(error=first, traceback=second)
+            self._finish(slot)
+
+    def _act(self, ready: list[int]) -> None:
+        """Answer every waiting episode: batchable policies reading the same attention layer together."""
+        from ..policy import act_batch, batchable
+
+        groups: dict[Any, list[int]] = {}
+        for slot in ready:
+            policy = self._running[slot].policy
+            fusion = policy.fusion
+            layer = fusion.config.attention_layer if fusion is not None and fusion.needs_attention else None
+            groups.setdefault(("batch", layer) if batchable(policy) else ("alone", slot), []).append(slot)
+        for key, slots in groups.items():
+            episodes = [self._running[slot] for slot in slots]
+            answers: list = []
+            if key[0] == "batch" and len(slots) > 1:
+                start = time.perf_counter()
+                try:
+                    answers = act_batch([e.policy for e in episodes], [e.image for e in episodes],
+                                        [e.instruction for e in episodes], [e.spec.unnorm_key for e in episodes])
+                except Exception:
+                    answers = []  # run them alone: only the one that fails fails
+                else:
+                    ms = (time.perf_counter() - start) * 1000
+                    self.batches.append(len(slots))
+                    for episode in episodes:
+                        episode.step_ms.append(ms)
+            if not answers:
+                for episode in episodes:
+                    start = time.perf_counter()
+                    try:
+                        answers.append(episode.policy.act(episode.image, episode.instruction, episode.spec.unnorm_key))
+                    except Exception as error:
+                        answers.append(error)
+                    self.batches.append(1)
+                    episode.step_ms.append((time.perf_counter() - start) * 1000)
+            for slot, episode, action in zip(slots, episodes, answers):
+                episode.image = None
+                if isinstance(action, Exception):  # the policy failed: the episode ends with its error
+                    episode.result.update(error=f"{type(action).__name__}: {action}".splitlines()[0][:500],
+                                          traceback="".join(traceback.format_exception(action)))
+                    episode.step_ms.pop()
+                    self._finish(slot)  # the simulator takes the next episode's reset
+                    continue
+                episode.digest.update(np.asarray(action, dtype=np.float64).tobytes())
+                episode.result["steps"] = episode.result.get("steps", 0) + 1
+                self._simulators[slot].conn.send(("step", action))
+
+    def _line(self, episode: Episode, pid: int) -> dict:
+        result = {**episode.spec.to_dict(), "success": False, "steps": 0, "error": None, "simulator": simulator_stack()}
+        result.update(episode.result)
+        result.update(episode_fields(episode.policy, episode.digest, episode.step_ms, episode.env_ms,
+                                     time.perf_counter() - episode.start, result["steps"]))
+        result["worker"] = pid
+        if self._video_dir is not None and episode.frames and result["error"] is None:
+            result["video"] = str(_save_video(Path(self._video_dir), episode.spec, episode.frames, episode.policy))
+        return result
+
+
+def _no_env(*args, **kwargs):
+    raise RuntimeError("the model process of --envs builds no env")
