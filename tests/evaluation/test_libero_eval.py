@@ -130,7 +130,9 @@ def test_a_killed_worker_loses_no_episode_and_writes_none_twice(tiny_checkpoint_
     keys = [(l["init_state"], l["setting"]) for l in lines]
     assert sorted(keys) == sorted((s.init_state, s.setting) for s in specs) and len(set(keys)) == len(keys)
     assert all(l["error"] is None for l in lines)
-    assert killed[0] not in {l["worker"] for l in lines[1:]}  # the killed worker finished nothing more
+    # The killed worker finished nothing more: at most the episode it had finished as the kill came (one
+    # episode in flight per worker) reaches the caller after it.
+    assert sum(l["worker"] == killed[0] for l in lines[1:]) <= 1
 
 
 def test_a_setting_that_does_not_fit_the_checkpoint_fails_before_the_first_episode(tmp_path):
