@@ -15,6 +15,8 @@ def test_config_is_checked():
         C.CollectConfig(noise=-1)
     with pytest.raises(ValueError, match="side_approach"):
         C.CollectConfig(side_approach=0.2)
+    with pytest.raises(ValueError, match=r"grip_below_top is in metres, within \[0.005, 0.03\]"):
+        C.CollectConfig(grip_below_top=0.05)
     assert C.CollectConfig(episodes=7).attempt_cap == 14
 
 
@@ -79,6 +81,21 @@ def test_side_approach_keeps_the_hand_off_the_top_of_the_object_until_it_closes(
     finally:
         env.close()
     assert closed_at is not None and success
+
+
+def test_a_deeper_side_grip_lowers_the_grip_on_a_short_bottle():
+    from ttf_vla.demos.expert import ScriptedExpert
+    from ttf_vla.envs.libero import LiberoEnv
+
+    env = LiberoEnv("libero_object", 3)  # bbq sauce: the side approach's palm clearance sets its grip height
+    try:
+        obs = env.reset_random(80001)
+        usual, deeper = ScriptedExpert(env, side_approach=0.06), ScriptedExpert(env, side_approach=0.06, grip_below_top=0.025)
+        usual.reset(obs)
+        deeper.reset(obs)
+    finally:
+        env.close()
+    assert usual._grasp_rel == pytest.approx(usual._top - 0.02) and deeper._grasp_rel == pytest.approx(usual._grasp_rel - 0.005)
 
 
 @pytest.mark.slow

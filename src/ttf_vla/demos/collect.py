@@ -23,6 +23,7 @@ import numpy as np
 
 from ..evaluation.workers import die_with_parent
 from ..evaluation.progress import Progress
+from .expert import SIDE_GRIP_BELOW_TOP
 from .store import MANIFEST_FILE, FORMAT, Episode, append_attempt, episode_file, read_attempts, write_episode
 
 SEED_STRIDE = 100_000  # attempt k of task t uses placement seed seed + t * SEED_STRIDE + k
@@ -39,6 +40,7 @@ class CollectConfig:
     policy: str = ""  # a checkpoint that drives the robot (DAgger); the expert only labels
     beta: float = 0.0  # with a policy: per-step chance that the expert's action is executed instead
     side_approach: float = 0.0  # metres behind the object (-x) where the expert comes down, to slide in at grip height
+    grip_below_top: float = SIDE_GRIP_BELOW_TOP  # side approach: how far below the object's top the grip site may go
     seed: int = 0
     max_steps: int = 0  # 0 means the suite's evaluation budget
     workers: int = 1
@@ -58,6 +60,9 @@ class CollectConfig:
             raise ValueError(f"gripper_noise is a per-step probability in [0, 1), got {self.gripper_noise}")
         if not 0 <= self.side_approach <= 0.1:
             raise ValueError(f"side_approach is in metres, within [0, 0.1], got {self.side_approach}")
+        if not 0.005 <= self.grip_below_top <= 0.03:
+            raise ValueError(f"grip_below_top is in metres, within [0.005, 0.03] (the palm is ~33 mm above the grip site), "
+                             f"got {self.grip_below_top}")
         if self.workers < 1:
             raise ValueError(f"workers must be >= 1, got {self.workers}")
 
@@ -68,7 +73,7 @@ class CollectConfig:
     def manifest(self) -> dict:
         return {"format": FORMAT, "suite": self.suite, "tasks": list(self.tasks), "noise": self.noise,
                 "gripper_noise": self.gripper_noise, "policy": self.policy, "beta": self.beta, "seed": self.seed,
-                "side_approach": self.side_approach,
+                "side_approach": self.side_approach, "grip_below_top": self.grip_below_top,
                 "frames": "rotated 180, JPEG q95 round trip, Lanczos-3 to 224 (no centre crop); wrist_frames the same",
                 "proprio": "eef position (3), eef orientation as axis-angle (3), finger joints (2)",
                 "actions": "expert's clean 7-D LIBERO action (OSC_POSE deltas; gripper -1 open, +1 close)"}
@@ -131,7 +136,7 @@ def run_attempt(root: str, config: CollectConfig, task: int, seed: int) -> dict:
     perturbation = Perturbation(np.random.default_rng(seed), config.noise, config.gripper_noise)
     mixing = np.random.default_rng([seed, 1])
     obs = env.reset_random(seed)
-    expert = ScriptedExpert(env, side_approach=config.side_approach)
+    expert = ScriptedExpert(env, side_approach=config.side_approach, grip_below_top=config.grip_below_top)
     expert.reset(obs)
     if driver is not None:
         driver.reset()

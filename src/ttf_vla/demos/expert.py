@@ -96,13 +96,17 @@ class ScriptedExpert:
     lift, transport, lower, release, retreat, or recover (approach while opening a hand that holds nothing).
     """
 
-    def __init__(self, env: "LiberoEnv", max_speed: float = 1.0, gain: float = 1.0, side_approach: float = 0.0):
+    def __init__(self, env: "LiberoEnv", max_speed: float = 1.0, gain: float = 1.0, side_approach: float = 0.0,
+                 grip_below_top: float = SIDE_GRIP_BELOW_TOP):
         """Descending onto an object and rising with it follow one vertical line, and the two look alike in
         the camera. ``side_approach`` (m) tells them apart: the hand comes down this far behind the object
         (-x, the robot's side) and slides in at the grip height, the fingers straddling it along y, so that
-        it is never above the object before it holds it. 0 keeps the vertical path."""
+        it is never above the object before it holds it. 0 keeps the vertical path. ``grip_below_top`` (m):
+        with the side approach, how far below the object's top the grip site may go (the palm is ~33 mm above
+        it, so it clears the top by 33 mm minus this)."""
         self._env = env
         self.side_approach = float(side_approach)
+        self.grip_below_top = float(grip_below_top)
         raw = env.raw_env.env
         target, container = raw.obj_of_interest[:2]  # libero_object: [object, basket]
         self.target_key, self.basket_key = f"{target}_pos", f"{container}_pos"
@@ -122,7 +126,7 @@ class ScriptedExpert:
         # on tall bottles the hand (~33 mm above the grip site) must stay above the cap.
         self._grasp_rel = lo - z + max(0.5 * height, height - 0.03, 0.012)
         if self.side_approach:  # the hand slides in over the top: its palm must clear the cap by 1 cm
-            self._grasp_rel = max(self._grasp_rel, self._top - SIDE_GRIP_BELOW_TOP)
+            self._grasp_rel = max(self._grasp_rel, self._top - self.grip_below_top)
         self._basket_floor, self._basket_top = _z_extent(raw, self._basket)
         # Closing starts up to this far above the grip point and the hand keeps descending while the
         # fingers close: a policy that closes a few frames early (the hand hides the object from the

@@ -33,6 +33,9 @@ def register(subparsers) -> None:
     collect.add_argument("--side-approach", type=float, default=0.0, metavar="METRES",
                          help="the expert comes down this far behind the object (the robot's side) and slides in at the "
                               "grip height, so the hand is above the object only once it holds it (default 0)")
+    collect.add_argument("--grip-below-top", type=float, default=0.02, metavar="METRES",
+                         help="with --side-approach: how far below the object's top the hand grips, at most (default "
+                              "0.02; the palm, 33 mm above the grip, then clears the top by 13 mm)")
     collect.add_argument("--max-steps", type=int, default=0, help="steps per attempt (default: the suite's evaluation budget)")
     collect.add_argument("--seed", type=int, default=0, help="base of the placement seeds")
     collect.add_argument("--workers", type=int, default=1, help="processes, each with its own env")
@@ -93,7 +96,8 @@ def _collect(args) -> int:
         raise ValueError(f"the scripted expert handles libero_object only, got --suite {args.suite}")
     config = demos.CollectConfig(suite=args.suite, tasks=parse_task_indices(args.tasks), episodes=args.episodes, max_attempts=args.max_attempts,
                                  noise=args.noise, gripper_noise=args.gripper_noise, policy=args.policy, beta=args.beta,
-                                 side_approach=args.side_approach, max_steps=args.max_steps, seed=args.seed,
+                                 side_approach=args.side_approach, grip_below_top=args.grip_below_top,
+                                 max_steps=args.max_steps, seed=args.seed,
                                  workers=args.workers)
     summary = demos.collect(config, args.out)
     print(demos.summary_table(summary, policy_driven=bool(args.policy)))
