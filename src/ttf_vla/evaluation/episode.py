@@ -18,11 +18,11 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
-from ..envs.perturb import FramePerturber, episode_seed, parse_perturbation
 from ..envs.simulator import simulator_stack
 from ..models.openvla import Checkpoint, load_checkpoint
 from ..policy import OpenVLAPolicy
-from .simulators import libero_env
+from .simulators import EpisodeCamera, libero_env
+from .workers import first_line
 
 SEED = 7  # OpenVLA's LIBERO evaluation seeds everything with 7
 
@@ -116,7 +116,7 @@ class WorkerContext:
 
 def run_episode(spec: EpisodeSpec, context: WorkerContext) -> dict:
     """Run one episode; an exception becomes an `error` (with `traceback`), never a silent failure."""
-    from ..envs.preprocess import postprocess_action, preprocess_libero_frame
+    from ..envs.preprocess import postprocess_action
 
     start = time.perf_counter()
     result: dict[str, Any] = {**spec.to_dict(), "success": False, "steps": 0, "error": None, "simulator": simulator_stack()}
@@ -127,27 +127,17 @@ def run_episode(spec: EpisodeSpec, context: WorkerContext) -> dict:
     actions = hashlib.sha256()  # every action of the episode, in order: equal digests, equal actions
     try:
         _seed_everything(spec.seed)
-        perturbation = parse_perturbation(spec.perturb) if spec.perturb else None
-        perturb_frame = None
-        if perturbation is not None and not perturbation.scene:
-            seed = episode_seed(spec.seed, spec.suite, spec.task, spec.init_state, perturbation.label)
-            perturb_frame = FramePerturber(perturbation, seed)
+        camera = EpisodeCamera(asdict(spec))
         policy = context.policy(spec.setting)
         policy.reset()
         env = context.env(spec)  # built once per task and worker: not counted as env time
         result["env_build_ms"] = round(context.last_build_ms, 3)
         t = time.perf_counter()
-        if perturbation is not None and perturbation.scene:
-            obs = env.reset(spec.init_state, scene=perturbation)
-        else:
-            obs = env.reset(spec.init_state)  # includes the wait steps
+        obs = camera.reset(env)  # includes the wait steps
         result["reset_ms"] = round((time.perf_counter() - t) * 1000, 3)
         result.update(task_name=getattr(env, "task_name", ""), instruction=env.instruction)
         for step in range(spec.max_steps):
-            frame = env.frame(obs)
-            if perturb_frame is not None:  # what the camera delivers, before the protocol's preprocessing
-                frame = perturb_frame(frame, step)
-            image = preprocess_libero_frame(frame, center_crop=spec.center_crop)
+            image = camera.image(env, obs, step)
             if context.video_dir is not None:
                 frames.append(image)
             t = time.perf_counter()
@@ -162,7 +152,7 @@ def run_episode(spec: EpisodeSpec, context: WorkerContext) -> dict:
                 result["success"] = True
                 break
     except Exception as error:  # recorded, reported, and counted apart from failures
-        result["error"] = f"{type(error).__name__}: {error}".splitlines()[0][:500]
+        result["error"] = first_line(error)
         result["traceback"] = traceback.format_exc()
         context.close_env()  # an env that raised may be broken; build a fresh one next time
     result.update(episode_fields(policy, actions, step_ms, env_ms, time.perf_counter() - start, result["steps"]))

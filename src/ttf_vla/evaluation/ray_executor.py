@@ -20,6 +20,7 @@ from typing import Any, Callable, Iterable
 
 from .episode import EpisodeSpec, ModelSource, WorkerContext, run_episode
 from .local import MAX_ATTEMPTS, _died
+from .workers import first_line
 
 log = logging.getLogger(__name__)
 
@@ -189,7 +190,7 @@ class RayExecutor:
                     try:
                         actor.name = ray.get(ref)
                     except RayTaskError as error:  # the checkpoint check or the model load raised: fail early
-                        raise RuntimeError(f"a Ray actor failed to start: {_first_line(error.cause or error)}") from None
+                        raise RuntimeError(f"a Ray actor failed to start: {first_line(error.cause or error)}") from None
                     except RayError as error:  # its process died while loading (e.g. out of memory)
                         lose(actor)
                         start_deaths += 1
@@ -205,7 +206,7 @@ class RayExecutor:
                     line = ray.get(ref)
                 except RayTaskError as error:  # raised outside run_episode's own guard: this episode's error
                     idle.append(actor)
-                    line = {**_died(spec, attempts[spec] + 1), "error": _first_line(error.cause or error), "traceback": str(error)}
+                    line = {**_died(spec, attempts[spec] + 1), "error": first_line(error.cause or error), "traceback": str(error)}
                 except RayError as error:  # the actor's process died in the middle of the episode
                     lose(actor)
                     self.replaced += 1
@@ -235,10 +236,6 @@ def _kill(ray, handle) -> None:
         ray.kill(handle)
     except Exception as error:  # the cluster itself may be gone; the rest must still be stopped
         log.warning("could not kill a Ray actor: %s", error)
-
-
-def _first_line(error: BaseException) -> str:
-    return f"{type(error).__name__}: {error}".splitlines()[0][:500]
 
 
 def _cause(error: BaseException) -> str:

@@ -13,7 +13,8 @@ from typing import Callable
 import numpy as np
 
 from ..envs.perturb import FramePerturber, episode_seed, parse_perturbation
-from .workers import die_with_parent
+from ..envs.preprocess import postprocess_action, preprocess_libero_frame
+from .workers import die_with_parent, first_line
 
 
 def libero_env(suite: str, task: int, resolution: int):
@@ -22,21 +23,37 @@ def libero_env(suite: str, task: int, resolution: int):
     return LiberoEnv(suite, task, resolution=resolution)
 
 
+class EpisodeCamera:
+    """What one episode's policy sees, whichever process steps the env: the env reset to the initial state
+    (a scene perturbation applied), and each frame (a frame perturbation applied, the same frames for every
+    setting) through the protocol's preprocessing. `spec` holds an EpisodeSpec's fields."""
+
+    def __init__(self, spec: dict):
+        self.init_state, self.center_crop = spec["init_state"], spec["center_crop"]
+        perturbation = parse_perturbation(spec["perturb"]) if spec["perturb"] else None
+        self.scene = perturbation if perturbation is not None and perturbation.scene else None
+        self.perturb_frame = None
+        if perturbation is not None and not perturbation.scene:
+            seed = episode_seed(spec["seed"], spec["suite"], spec["task"], spec["init_state"], perturbation.label)
+            self.perturb_frame = FramePerturber(perturbation, seed)
+
+    def reset(self, env):
+        """The first observation, after the wait steps."""
+        return env.reset(self.init_state) if self.scene is None else env.reset(self.init_state, scene=self.scene)
+
+    def image(self, env, obs, step: int) -> np.ndarray:
+        frame = env.frame(obs)
+        if self.perturb_frame is not None:  # what the camera delivers, before the protocol's preprocessing
+            frame = self.perturb_frame(frame, step)
+        return preprocess_libero_frame(frame, center_crop=self.center_crop)
+
+
 def _simulator_main(conn: Connection, env_factory: Callable | None) -> None:
     """A simulator process: resets and steps one episode at a time, as told (the episode spec as a dict)."""
     die_with_parent()
     os.environ.setdefault("LP_NUM_THREADS", "1")  # Mesa's renderer: one thread per process, not per core
-    from ..envs.preprocess import postprocess_action, preprocess_libero_frame
-
     factory = env_factory or libero_env
-    env, key, spec, perturb_frame, step = None, None, None, None, 0
-
-    def observe(obs) -> np.ndarray:
-        frame = env.frame(obs)
-        if perturb_frame is not None:  # what the camera delivers, before the protocol's preprocessing
-            frame = perturb_frame(frame, step)
-        return preprocess_libero_frame(frame, center_crop=spec["center_crop"])
-
+    env, key, spec, camera, step = None, None, None, None, 0
     while True:
         message = conn.recv()
         if message is None:
@@ -53,26 +70,22 @@ def _simulator_main(conn: Connection, env_factory: Callable | None) -> None:
                     key = (spec["suite"], spec["task"], spec["resolution"])
                     info["env_build_ms"] = round((time.perf_counter() - start) * 1000, 3)
                 np.random.seed(spec["seed"])
-                perturbation = parse_perturbation(spec["perturb"]) if spec["perturb"] else None
-                perturb_frame = None
-                if perturbation is not None and not perturbation.scene:
-                    seed = episode_seed(spec["seed"], spec["suite"], spec["task"], spec["init_state"], perturbation.label)
-                    perturb_frame = FramePerturber(perturbation, seed)
+                camera = EpisodeCamera(spec)
                 start = time.perf_counter()
-                scene = perturbation if perturbation is not None and perturbation.scene else None
-                obs = env.reset(spec["init_state"], scene=scene) if scene is not None else env.reset(spec["init_state"])
+                obs = camera.reset(env)
                 info.update(reset_ms=round((time.perf_counter() - start) * 1000, 3),
                             task_name=getattr(env, "task_name", ""), instruction=env.instruction)
                 step = 0
-                conn.send(("obs", observe(obs), info))
+                conn.send(("obs", camera.image(env, obs, step), info))
             else:  # ("step", action)
                 start = time.perf_counter()
                 obs, done = env.step(postprocess_action(message[1]))
                 env_ms = (time.perf_counter() - start) * 1000
                 step += 1
-                conn.send(("done", done, env_ms) if done or step >= spec["max_steps"] else ("obs", observe(obs), env_ms))
+                finished = done or step >= spec["max_steps"]
+                conn.send(("done", done, env_ms) if finished else ("obs", camera.image(env, obs, step), env_ms))
         except Exception as error:
-            conn.send(("error", f"{type(error).__name__}: {error}".splitlines()[0][:500], traceback.format_exc()))
+            conn.send(("error", first_line(error), traceback.format_exc()))
             if env is not None:  # an env that raised may be broken; build a fresh one next time
                 try:
                     env.close()

@@ -30,6 +30,7 @@ from ..envs.simulator import simulator_stack
 from .episode import EpisodeSpec, ModelSource, WorkerContext, _save_video, episode_fields
 from .local import MAX_ATTEMPTS, _died
 from .simulators import Simulator
+from .workers import first_line
 
 
 # ---------------------------------------------------------------------------------------------- episodes
@@ -183,20 +184,19 @@ class VectorExecutor:
             for slot, episode, action in zip(slots, episodes, answers):
                 episode.image = None
                 if isinstance(action, Exception):  # the policy failed: the episode ends with its error
-                    episode.result.update(error=f"{type(action).__name__}: {action}".splitlines()[0][:500],
-                                          traceback="".join(traceback.format_exception(action)))
+                    episode.result.update(error=first_line(action), traceback="".join(traceback.format_exception(action)))
                     episode.step_ms.pop()
                     self._finish(slot)  # the simulator takes the next episode's reset
                     continue
                 episode.digest.update(np.asarray(action, dtype=np.float64).tobytes())
-                episode.result["steps"] = episode.result.get("steps", 0) + 1
                 self._simulators[slot].conn.send(("step", action))
 
     def _line(self, episode: Episode, pid: int) -> dict:
-        result = {**episode.spec.to_dict(), "success": False, "steps": 0, "error": None, "simulator": simulator_stack()}
+        steps = len(episode.step_ms)  # the actions sent to the simulator
+        result = {**episode.spec.to_dict(), "success": False, "steps": steps, "error": None, "simulator": simulator_stack()}
         result.update(episode.result)
         result.update(episode_fields(episode.policy, episode.digest, episode.step_ms, episode.env_ms,
-                                     time.perf_counter() - episode.start, result["steps"]))
+                                     time.perf_counter() - episode.start, steps))
         result["worker"] = pid
         if self._video_dir is not None and episode.frames and result["error"] is None:
             result["video"] = str(_save_video(Path(self._video_dir), episode.spec, episode.frames, episode.policy))

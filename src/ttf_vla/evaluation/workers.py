@@ -20,3 +20,8 @@ def die_with_parent() -> None:
         parent = multiprocessing.parent_process()
         if parent is not None and os.getppid() != parent.pid:  # it died before the line above
             os.kill(os.getpid(), signal.SIGTERM)
+
+
+def first_line(error: BaseException) -> str:
+    """An exception as an episode line's `error`: its type and the first line of its message."""
+    return f"{type(error).__name__}: {error}".splitlines()[0][:500]
