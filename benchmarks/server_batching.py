@@ -16,15 +16,11 @@ import argparse
 import json
 import sys
 import tempfile
-import threading
-import time
 from pathlib import Path
 
 import torch
 
-from server_latency import start_server
-from ttf_vla.client import PolicyClient
-from ttf_vla.demo import DEMO_UNNORM_KEY, moving_object_frames
+from server_latency import load, start_server
 from ttf_vla.latency import tail_latency
 from ttf_vla.models.openvla import make_checkpoint
 from ttf_vla.models.openvla.tiny import small_config
@@ -33,36 +29,10 @@ INSTRUCTIONS = ("pick up the ketchup and place it in the basket", "open the top 
                 "put the bowl on the plate", "pick up the alphabet soup and place it in the basket")
 
 
-def load(url: str, sessions: int, seconds: float) -> dict:
-    frames = moving_object_frames(16)
-    latencies: list[list[float]] = [[] for _ in range(sessions)]
-    batches: list[int] = []
-    start_line = threading.Barrier(sessions)
-    stop = [0.0]
-
-    def robot(k: int) -> None:
-        client = PolicyClient(url, session=f"robot-{sessions}-{k}")
-        client.reset()
-        text = INSTRUCTIONS[k % len(INSTRUCTIONS)]
-        start_line.wait()
-        while time.perf_counter() < stop[0]:
-            begin = time.perf_counter()
-            client.act(frames[(len(latencies[k]) + 3 * k) % len(frames)], text, DEMO_UNNORM_KEY)
-            latencies[k].append((time.perf_counter() - begin) * 1e3)
-            batches.append(client.last.get("batch", 1))
-
-    stop[0] = time.perf_counter() + seconds + 0.5
-    begin = time.perf_counter()
-    workers = [threading.Thread(target=robot, args=(k,)) for k in range(sessions)]
-    for w in workers:
-        w.start()
-    for w in workers:
-        w.join()
-    elapsed = time.perf_counter() - begin
-    every = [ms for per in latencies for ms in per]
-    tail = tail_latency(every)
-    return {"sessions": sessions, "requests": len(every), "requests_per_s": len(every) / elapsed,
-            "p50_ms": tail["p50"], "p99_ms": tail["p99"], "mean_batch": sum(batches) / max(1, len(batches))}
+def run(url: str, sessions: int, seconds: float) -> dict:
+    result = load(url, sessions, seconds, INSTRUCTIONS)
+    tail = tail_latency(result.pop("latencies_ms"))
+    return {**result, "p50_ms": tail["p50"], "p99_ms": tail["p99"]}
 
 
 def main() -> int:
@@ -89,7 +59,7 @@ def main() -> int:
                 rows = {mode: [] for mode in modes}
                 for n in counts:  # interleaved: both modes see the same machine load at each count
                     for mode, (_, url) in servers.items():
-                        rows[mode].append(load(url, n, args.seconds))
+                        rows[mode].append(run(url, n, args.seconds))
                         print(f"{size} {mode} {n} sessions: {rows[mode][-1]['requests_per_s']:.2f} req/s", file=sys.stderr)
             finally:
                 for process, _ in servers.values():

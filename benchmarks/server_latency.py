@@ -78,33 +78,41 @@ def latency(url: str, checkpoint, ttf: str, steps: int, warmup: int) -> dict:
     }
 
 
-def throughput(url: str, sessions: int, seconds: float) -> dict:
+def load(url: str, sessions: int, seconds: float, instructions=(DEMO_INSTRUCTION,)) -> dict:
+    """`sessions` robots (client threads, robot k with instruction k mod len, its own frame offset) send
+    requests back to back for `seconds`, starting together; every latency and each answer's batch size."""
     frames = moving_object_frames(16)
-    counts, latencies = [0] * sessions, [[] for _ in range(sessions)]
-    stop = time.perf_counter() + seconds
+    latencies: list[list[float]] = [[] for _ in range(sessions)]
+    batches: list[int] = []
+    start_line = threading.Barrier(sessions)
+    stop = time.perf_counter() + seconds + 0.5  # the barrier is passed well within the extra half second
 
-    def run(k: int) -> None:
-        client = PolicyClient(url, session=f"throughput-{sessions}-{k}")
+    def robot(k: int) -> None:
+        client = PolicyClient(url, session=f"robot-{sessions}-{k}")
         client.reset()
+        text = instructions[k % len(instructions)]
+        start_line.wait()
         while time.perf_counter() < stop:
-            start = time.perf_counter()
-            client.act(frames[counts[k] % len(frames)], DEMO_INSTRUCTION, DEMO_UNNORM_KEY)
-            latencies[k].append((time.perf_counter() - start) * 1e3)
-            counts[k] += 1
+            begin = time.perf_counter()
+            client.act(frames[(len(latencies[k]) + 3 * k) % len(frames)], text, DEMO_UNNORM_KEY)
+            latencies[k].append((time.perf_counter() - begin) * 1e3)
+            batches.append(client.last["batch"])
 
     begin = time.perf_counter()
-    workers = [threading.Thread(target=run, args=(k,)) for k in range(sessions)]
+    workers = [threading.Thread(target=robot, args=(k,)) for k in range(sessions)]
     for w in workers:
         w.start()
     for w in workers:
         w.join()
-    elapsed = time.perf_counter() - begin
-    return {
-        "sessions": sessions,
-        "requests": sum(counts),
-        "requests_per_s": sum(counts) / elapsed,
-        "median_latency_ms": statistics.median(ms for per in latencies for ms in per),
-    }
+    every = [ms for per in latencies for ms in per]
+    return {"sessions": sessions, "requests": len(every), "requests_per_s": len(every) / (time.perf_counter() - begin),
+            "latencies_ms": every, "mean_batch": sum(batches) / max(1, len(batches))}
+
+
+def throughput(url: str, sessions: int, seconds: float) -> dict:
+    run = load(url, sessions, seconds)
+    return {"sessions": sessions, "requests": run["requests"], "requests_per_s": run["requests_per_s"],
+            "median_latency_ms": statistics.median(run["latencies_ms"])}
 
 
 def main() -> int:
