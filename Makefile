@@ -21,7 +21,7 @@ test: $(VENV)/.dev
 bench: $(VENV)/.core
 	$(BIN)/python benchmarks/step_time.py
 
-# Rebuild the embedded model from nothing (docs/training.md: about 6 h on 2 CPU cores, resumable), then
+# Rebuild the embedded model from nothing (docs/training.md: about 6.5 h on 2 CPU cores, resumable), then
 # `$(BIN)/ttf-vla recipe --work $(WORK) --ship` puts it into the package.
 embedded-model: $(VENV)/.core
 	$(BIN)/ttf-vla recipe --work $(WORK)

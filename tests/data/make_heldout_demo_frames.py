@@ -15,11 +15,12 @@ import numpy as np
 import torch
 
 from ttf_vla.defaults import default_checkpoint
-from ttf_vla.demos.store import MANIFEST_FILE, kept_episodes, read_episode
+from ttf_vla.demos.store import MANIFEST_FILE, read_episode
 from ttf_vla.envs.preprocess import center_crop_resize, policy_action
 from ttf_vla.models.openvla import load_checkpoint
 from ttf_vla.policy import OpenVLAPolicy
 from ttf_vla.training import TrainConfig
+from ttf_vla.training.data import select_episodes
 
 EVERY_NTH = 20  # the training run's --val-every-nth-episode
 
@@ -27,13 +28,13 @@ EVERY_NTH = 20  # the training run's --val-every-nth-episode
 def main() -> None:
     torch.set_num_threads(1)
     run = json.loads((default_checkpoint() / "train.json").read_text())
-    tasks = TrainConfig(tasks=run["config"].get("tasks", "")).task_list()
+    config = TrainConfig(tasks=run["config"].get("tasks", ""), task_folders=run["config"].get("task_folders", ""))
     assert run["config"]["val_every_nth_episode"] == EVERY_NTH
     policy = OpenVLAPolicy(load_checkpoint(default_checkpoint(), dtype=torch.float32), setting="off")
     frames, instructions, experts, tokens = [], [], [], []
     folders = run["data"]["folders"]
-    expert_only = {root: not json.loads((Path(root) / MANIFEST_FILE).read_text()).get("policy") for root in folders}
-    numbered = [(root, p) for root in folders for p in kept_episodes(root, tasks)]
+    expert_only = {Path(root): not json.loads((Path(root) / MANIFEST_FILE).read_text()).get("policy") for root in folders}
+    numbered = select_episodes(folders, config.task_list(), config.folders())
     for i, (root, path) in enumerate(numbered):
         if i % EVERY_NTH != EVERY_NTH - 1 or not expert_only[root]:
             continue

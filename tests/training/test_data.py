@@ -58,3 +58,26 @@ def test_load_demos_keeps_only_the_chosen_tasks(fake_demos):
     assert ketchup.norm_stats["libero_object_no_noops"]["num_transitions"] == len(ketchup)
     with pytest.raises(ValueError, match=r"no kept episodes of tasks \[5\]; they hold tasks \[0, 1\]"):
         load_demos(fake_demos, "libero_object_no_noops", tasks=[5])
+
+
+def test_task_folders_take_a_task_from_the_named_folders_alone(tmp_path):
+    from .conftest import write_fake_demos
+
+    old = write_fake_demos(tmp_path / "demos", episodes_per_task=2)
+    new = write_fake_demos(tmp_path / "demos-ketchup", episodes_per_task=3, steps=4, seed=1)
+    both = load_demos([old, new], "libero_object_no_noops")
+    replaced = load_demos([old, new], "libero_object_no_noops", task_folders={1: {"demos-ketchup"}})
+    # Task 0 from both folders (2 + 3 episodes), task 1 (the ketchup) from the new folder alone (3).
+    assert both.episodes == 10 and replaced.episodes == 8
+    counts = {t: int((replaced.task_index == t).sum()) for t in (0, 1)}
+    assert counts == {0: 2 * 6 + 3 * 4, 1: 3 * 4}
+    only = load_demos([old, new], "libero_object_no_noops", tasks=[1], task_folders={1: {"demos-ketchup"}})
+    assert only.episodes == 3 and only.digest != load_demos([old, new], "libero_object_no_noops", tasks=[1]).digest
+    with pytest.raises(ValueError, match="not among the demos folders"):
+        load_demos([old, new], "libero_object_no_noops", task_folders={1: {"demos-bbq"}})
+    empty = write_fake_demos(tmp_path / "empty", episodes_per_task=0)
+    with pytest.raises(ValueError, match="hold no kept episode of it"):
+        load_demos([old, empty], "libero_object_no_noops", task_folders={1: {"empty"}})
+    twin = write_fake_demos(tmp_path / "other" / "demos", episodes_per_task=1)
+    with pytest.raises(ValueError, match="several demos folders end in that name"):
+        load_demos([old, twin], "libero_object_no_noops", task_folders={0: {"demos"}})

@@ -167,3 +167,31 @@ def test_task_weights_draw_a_task_more_often(fake_demos, tmp_path):
     for bad in ("1", "1=0", "x=2", "-1=2", "1=inf"):
         with pytest.raises(ValueError, match="write task=weight"):
             TrainConfig(task_weights=bad)
+
+
+def test_task_folders_are_parsed_checked_and_resume_on_the_same_episodes(fake_demos, tmp_path):
+    assert TrainConfig(task_folders="3=demos-bbq+dagger4, 1=dagger3").folders() == {3: {"demos-bbq", "dagger4"}, 1: {"dagger3"}}
+    assert TrainConfig().folders() == {}
+    for bad in ("3", "x=demos", "-1=demos", "3=+"):
+        with pytest.raises(ValueError, match="write task=folder"):
+            TrainConfig(task_folders=bad)
+    train(fake_demos, tmp_path / "run", CONFIG)
+    # The same episodes named another way (every task from the one folder) resume: the data digest decides.
+    same = TrainConfig(**{**CONFIG.__dict__, "task_folders": "1=demos", "steps": CONFIG.steps + 2})
+    assert train(fake_demos, tmp_path / "run", same)["step"] == CONFIG.steps + 2
+
+
+def test_a_finished_run_is_recognised_without_reading_its_frames(fake_demos, tmp_path, monkeypatch):
+    first = train(fake_demos, tmp_path / "run", CONFIG)
+    import ttf_vla.training.trainer as trainer_module
+
+    def no_frames(*args, **kwargs):
+        raise AssertionError("a finished run loaded its demonstrations again")
+
+    monkeypatch.setattr(trainer_module, "load_demos", no_frames)
+    assert train(fake_demos, tmp_path / "run", CONFIG) == first
+    # More steps, another setting or other episodes are not finished: the trainer takes over (and loads).
+    for other in (TrainConfig(**{**CONFIG.__dict__, "steps": CONFIG.steps + 1}), TrainConfig(**{**CONFIG.__dict__, "lr": 1e-3}),
+                  TrainConfig(**{**CONFIG.__dict__, "tasks": "1"})):
+        with pytest.raises(AssertionError, match="loaded its demonstrations"):
+            train(fake_demos, tmp_path / "run", other)

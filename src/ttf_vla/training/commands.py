@@ -64,6 +64,8 @@ def register(subparsers) -> None:
              "saturation": "saturation factor in [1 - s, 1 + s] (default 0.2; 0 = off)",
              "hue": "max hue shift in turns of the hue circle (default 0.05; 0 = off)",
              "task_weights": "task=weight,...: draw a task's samples this many times as often (e.g. 3=3; others weigh 1)",
+             "task_folders": "task=folder+folder,...: take a task's episodes from these --demos folders alone, named by "
+                             "their last path component (e.g. 3=demos-bbq: new bbq sauce demos replace the old ones)",
              "precision": "fp32 (default) or bf16: bfloat16 autocast for the forward pass, weights and AdamW stay fp32 "
                           "(1.4x samples/s on a CPU with avx512_bf16)"}
     for field in dataclasses.fields(TrainConfig):

@@ -62,22 +62,65 @@ class DemoData:
         return self.frames.shape[0]
 
 
-def load_demos(roots: str | Path | list, unnorm_key: str, tasks: Iterable[int] | None = None) -> DemoData:
-    """Every kept episode of one or more demos folders (expert demos, DAgger rollouts), or only those of
-    `tasks`, with action statistics computed from all of them under `unnorm_key`."""
-    roots = [roots] if isinstance(roots, (str, Path)) else list(roots)
+def select_sources(roots: list, task_folders: dict[int, set[str]]) -> dict[int, set[Path]]:
+    """{task: the roots it may come from}, for `task_folders` naming roots by their last path component
+    (e.g. {3: {"demos-bbq"}}: the bbq sauce's episodes come from that folder alone)."""
+    by_name: dict[str, list[Path]] = {}
+    for root in roots:
+        by_name.setdefault(Path(root).name, []).append(Path(root))
+    sources = {}
+    for task, names in task_folders.items():
+        unknown = sorted(n for n in names if n not in by_name)
+        if unknown:
+            raise ValueError(f"task_folders names {', '.join(unknown)} for task {task}, which is not among the demos "
+                             f"folders ({', '.join(sorted(by_name))}); name them by their last path component")
+        twice = sorted(n for n in names if len(by_name[n]) > 1)
+        if twice:
+            raise ValueError(f"task_folders names {', '.join(twice)}, but several demos folders end in that name; "
+                             f"give them distinct names")
+        sources[task] = {root for n in names for root in by_name[n]}
+    return sources
+
+
+def select_episodes(roots: list, tasks: Iterable[int] | None = None,
+                    task_folders: dict[int, set[str]] | None = None) -> list[tuple[Path, Path]]:
+    """(folder, episode file) of every kept episode to train on, in the trainer's order (folder by folder,
+    then task and seed): those of `tasks` (None = all), a task named in `task_folders` from its named
+    folders alone (select_sources)."""
     tasks = None if tasks is None else sorted(set(tasks))
-    paths = [p for root in roots for p in kept_episodes(root, tasks)]
-    if not paths:
+    sources = select_sources(roots, task_folders or {})
+    chosen = [(Path(root), p) for root in roots for p in kept_episodes(root, _tasks_from(root, tasks, sources))]
+    for task, allowed in sources.items():
+        if (tasks is None or task in tasks) and not any(kept_episodes(root, [task]) for root in allowed):
+            raise ValueError(f"task_folders takes task {task} from {', '.join(sorted(r.name for r in allowed))}, "
+                             f"which hold no kept episode of it")
+    if not chosen:
         held = sorted({a["task"] for root in roots for a in read_attempts(root) if a.get("kept")})
         if tasks is not None and held:
             raise ValueError(f"{', '.join(map(str, roots))} hold no kept episodes of tasks {tasks}; they hold tasks {held}")
         raise ValueError(f"{', '.join(map(str, roots))} hold no kept episodes; collect some with `ttf-vla demos collect`")
-    frames, actions, prompts, episode_ids, task_ids, instructions = [], [], [], [], [], []
+    return chosen
+
+
+def episodes_digest(paths: Iterable[Path]) -> str:
+    """Of the episode files' names and sizes, in order: what a resumed run must train on again."""
     digest = hashlib.sha256()
+    for path in paths:
+        digest.update(f"{path.name}:{path.stat().st_size};".encode())
+    return digest.hexdigest()[:16]
+
+
+def load_demos(roots: str | Path | list, unnorm_key: str, tasks: Iterable[int] | None = None,
+               task_folders: dict[int, set[str]] | None = None) -> DemoData:
+    """Every kept episode of one or more demos folders (expert demos, DAgger rollouts), or only those of
+    `tasks`, with action statistics computed from all of them under `unnorm_key`. `task_folders` takes a
+    task's episodes from the named folders alone (select_sources): data collected with another expert
+    replaces the old without copying folders."""
+    roots = [roots] if isinstance(roots, (str, Path)) else list(roots)
+    paths = [p for _, p in select_episodes(roots, tasks, task_folders)]
+    frames, actions, prompts, episode_ids, task_ids, instructions = [], [], [], [], [], []
     for i, path in enumerate(paths):
         episode = read_episode(path, wrist=False)  # training reads the third-person view alone
-        digest.update(f"{path.name}:{path.stat().st_size};".encode())
         if episode.instruction not in instructions:
             instructions.append(episode.instruction)
         frames.append(episode.frames)
@@ -96,6 +139,14 @@ def load_demos(roots: str | Path | list, unnorm_key: str, tasks: Iterable[int] |
         instructions=instructions,
         norm_stats=stats,
         episodes=len(paths),
-        digest=digest.hexdigest()[:16],
+        digest=episodes_digest(paths),
         task_index=torch.from_numpy(np.concatenate(task_ids)),
     )
+
+
+def _tasks_from(root, tasks: list[int] | None, sources: dict[int, set[Path]]) -> list[int] | None:
+    """The tasks to read from `root`: `tasks` (None = all), less those whose sources do not include it."""
+    if not any(Path(root) not in allowed for allowed in sources.values()):
+        return tasks
+    held = tasks if tasks is not None else sorted({a["task"] for a in read_attempts(root) if a.get("kept")})
+    return [t for t in held if Path(root) in sources.get(t, {Path(root)})]

@@ -41,27 +41,36 @@ class Stage:
 
 
 def _dagger(round_: int, driver: str, beta: float, noise: float, seed: int, demos: str, minutes: tuple[float, float],
-            tasks: str = TASKS, episodes: int = 10) -> list[Stage]:
+            tasks: str = TASKS, episodes: int = 10, expert: tuple[str, ...] = (), train: tuple[str, ...] = TRAIN,
+            steps: int = 800, run: str = "") -> list[Stage]:
     """One DAgger round: `driver` runs the robot (the expert's action executed on a share `beta` of the
-    steps), the expert labels every state reached; then a fine-tune on everything so far."""
+    steps), the expert (with the `expert` options) labels every state reached; then a fine-tune of `steps`
+    on everything so far, into `run` (default: run{round + 1})."""
     folder = f"{{work}}/dagger{round_}"
+    run = run or f"run{round_ + 1}"
     return [
-        Stage(f"dagger{round_}", ("demos", "collect", *EXPERT, "--tasks", tasks, "--episodes", str(episodes), "--policy",
-                                  f"{{work}}/{driver}/checkpoint", "--beta", str(beta), "--noise", str(noise),
+        Stage(f"dagger{round_}", ("demos", "collect", *EXPERT, *expert, "--tasks", tasks, "--episodes", str(episodes),
+                                  "--policy", f"{{work}}/{driver}/checkpoint", "--beta", str(beta), "--noise", str(noise),
                                   "--max-steps", "200", "--seed", str(seed), "--out", folder),
               minutes[0], f"rollouts of {driver}, labelled by the expert"),
-        Stage(f"run{round_ + 1}", ("train", "--demos", f"{demos},{folder}", "--out", f"{{work}}/run{round_ + 1}",
-                                   "--init", f"{{work}}/{driver}/checkpoint", "--steps", "800", "--lr", "2e-4",
-                                   "--warmup", "30", "--save-every", "400", *TRAIN),
+        Stage(run, ("train", "--demos", f"{demos},{folder}", "--out", f"{{work}}/{run}", "--init",
+                    f"{{work}}/{driver}/checkpoint", "--steps", str(steps), "--lr", "2e-4", "--warmup", "30",
+                    "--save-every", str(steps // 2), *train),
               minutes[1], f"fine-tune {driver} on the demos and rollouts so far"),
     ]
 
 
-FINAL_RUN = "run5"
 # The cream cheese was never learned (0/20 at baseline after run3 and run4, 0 of 30 DAgger rollouts of its own
-# policies), and the model underfits (train and held-out token accuracy alike, about 0.73): the last run spends
-# its capacity on the four other tasks.
+# policies), and the model underfits (train and held-out token accuracy alike, about 0.73): from run5 on, the
+# runs spend their capacity on the four other tasks.
 SHIPPED_TASKS = "2,3,5,9"
+SHIPPED = ("--precision", "bf16", "--tasks", SHIPPED_TASKS)
+# run5 still failed the bbq sauce (0/10): its hand slid in 2 cm high and closed at the cap. Its new
+# demonstrations grip 5 mm deeper and replace the old bbq episodes (--task-folders), then two DAgger rounds
+# roll out the bbq sauce alone, drawn twice as often in training.
+BBQ_EXPERT = ("--grip-below-top", "0.025")
+BEFORE_BBQ = "{work}/demos,{work}/dagger1,{work}/dagger2,{work}/dagger3"
+FINAL_RUN = "run8"
 
 
 def _eval(settings: str) -> tuple[str, ...]:
@@ -81,13 +90,26 @@ EMBEDDED: tuple[Stage, ...] = (
     # run3 still failed the cream cheese and the bbq sauce (0/20 and 4/19 at baseline; 17/20 on the salad
     # dressing): a third round rolls out those two alone, twice as often.
     *_dagger(3, "run3", 0.0, 0.03, 7000, "{work}/demos,{work}/dagger1,{work}/dagger2", (18, 15), tasks="1,3", episodes=20),
-    Stage("run5", ("train", "--demos", "{work}/demos,{work}/dagger1,{work}/dagger2,{work}/dagger3", "--out", "{work}/run5",
-                   "--init", "{work}/run4/checkpoint", "--steps", "1600", "--lr", "2e-4", "--warmup", "30", "--save-every",
-                   "400", "--precision", "bf16", "--tasks", SHIPPED_TASKS),
-          34, "fine-tune run4 on the four tasks it can learn, twice as long: the run that ships"),
+    Stage("run5", ("train", "--demos", BEFORE_BBQ, "--out", "{work}/run5", "--init", "{work}/run4/checkpoint",
+                   "--steps", "1600", "--lr", "2e-4", "--warmup", "30", "--save-every", "400", *SHIPPED),
+          34, "fine-tune run4 on the four tasks it can learn, twice as long"),
+    Stage("demos-bbq", ("demos", "collect", *EXPERT, *BBQ_EXPERT, "--tasks", "3", "--episodes", "40", "--noise", "0.1",
+                        "--gripper-noise", "0.01", "--out", "{work}/demos-bbq"),
+          15, "40 new bbq sauce demonstrations, gripped 5 mm deeper (the same placements as demos)"),
+    Stage("run6", ("train", "--demos", f"{BEFORE_BBQ},{{work}}/demos-bbq", "--task-folders", "3=demos-bbq",
+                   "--out", "{work}/run6", "--init", "{work}/run5/checkpoint", "--steps", "600", "--lr", "2e-4",
+                   "--warmup", "30", "--save-every", "300", *SHIPPED),
+          12, "fine-tune run5 with the new bbq sauce demonstrations in place of the old bbq episodes"),
+    *_dagger(4, "run6", 0.0, 0.03, 8000, f"{BEFORE_BBQ},{{work}}/demos-bbq", (10, 12), tasks="3", episodes=20,
+             expert=BBQ_EXPERT, train=("--task-folders", "3=demos-bbq+dagger4", "--task-weights", "3=2", *SHIPPED),
+             steps=600, run="run7"),
+    *_dagger(5, "run7", 0.0, 0.03, 9000, f"{BEFORE_BBQ},{{work}}/demos-bbq,{{work}}/dagger4", (9, 14), tasks="3",
+             episodes=20, expert=BBQ_EXPERT,
+             train=("--task-folders", "3=demos-bbq+dagger4+dagger5", "--task-weights", "3=2", *SHIPPED), steps=600,
+             run="run8"),
     # One folder, two stages: the README's headline pair first, then the ablation pairs beside it.
-    Stage("eval", _eval("off,libero"), 60, "the README's closed-loop table: 20 initial states per task, baseline and TTF, paired"),
-    Stage("ablation", _eval("pixel-only,attention-only"), 60, "the same episodes with one detector each (the paper's Table 4)"),
+    Stage("eval", _eval("off,libero"), 30, "the README's closed-loop table: 20 initial states per task, baseline and TTF, paired"),
+    Stage("ablation", _eval("pixel-only,attention-only"), 30, "the same episodes with one detector each (the paper's Table 4)"),
 )
 
 

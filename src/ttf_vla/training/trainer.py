@@ -29,7 +29,7 @@ from ..models.openvla.tiny_tokenizer import tiny_prompt_tokenizer
 from ..demos.store import parse_task_indices
 from ..reuse import VLACacheConfig
 from .augment import OPENVLA, Photometric, photometric
-from .data import load_demos
+from .data import episodes_digest, load_demos, select_episodes
 from .objective import action_logits, batch_sequences, crops, soft_token_loss
 from .widen import widen_state_dict
 
@@ -70,6 +70,7 @@ class TrainConfig:
     precision: str = "fp32"  # "bf16": bfloat16 autocast for the forward pass (weights and optimizer stay fp32)
     tasks: str = ""  # comma-separated task indices to train on; "" = every task in the demos folders
     task_weights: str = ""  # e.g. "3=3": task 3's samples drawn 3 times as often as the others' (weight 1)
+    task_folders: str = ""  # e.g. "3=demos-bbq+dagger4": task 3's episodes from those --demos folders alone
 
     def __post_init__(self) -> None:
         if self.size not in SIZES:
@@ -83,6 +84,7 @@ class TrainConfig:
             raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
         self.task_list()  # validates
         self.weights()  # validates
+        self.folders()  # validates
         self.photometric  # validates
 
     @property
@@ -115,6 +117,21 @@ class TrainConfig:
             weights[task_index] = weight
         return weights
 
+    def folders(self) -> dict[int, set[str]]:
+        """{task: names of the --demos folders its episodes come from} from `task_folders`
+        ("3=demos-bbq+dagger4,1=dagger3"); tasks not named come from every folder."""
+        folders = {}
+        for item in (part.strip() for part in self.task_folders.split(",")):
+            if not item:
+                continue
+            task, _, names = item.partition("=")
+            chosen = {n.strip() for n in names.split("+") if n.strip()}
+            if not task.strip().isdigit() or not chosen:
+                raise ValueError(f"task_folders {self.task_folders!r}: write task=folder+folder with a task index >= 0 "
+                                 f"and --demos folders named by their last path component, e.g. 3=demos-bbq+dagger4")
+            folders[int(task)] = chosen
+        return folders
+
     def lr_at(self, step: int) -> float:
         if step < self.warmup:
             return self.lr * (step + 1) / self.warmup
@@ -125,7 +142,8 @@ class TrainConfig:
 # Noise on the duplicated channels of a widened --init (relative to each tensor's std), so the twins part.
 WIDEN_NOISE = 0.01
 # What may differ when a run is resumed: anything else would silently train another model.
-RESUMABLE_FIELDS = {"steps", "save_every", "log_every", "threads", "precision"}
+# task_folders only selects episodes, which the data digest checks.
+RESUMABLE_FIELDS = {"steps", "save_every", "log_every", "threads", "precision", "task_folders"}
 # What a run saved before a field existed did; other new fields did what their default does.
 BEFORE_FIELD = {"brightness": 0.0, "contrast": 0.0, "saturation": 0.0, "hue": 0.0}
 
@@ -144,7 +162,7 @@ class Trainer:
         self.stream = stream or sys.stderr
         torch.set_num_threads(config.threads)
         self.demos = [demos] if isinstance(demos, (str, Path)) else list(demos)
-        self.data = load_demos(self.demos, config.unnorm_key, config.task_list())
+        self.data = load_demos(self.demos, config.unnorm_key, config.task_list(), config.folders())
         self.tokenizer = tiny_prompt_tokenizer()
         self.processor = ImageProcessor()
         self.prompts = [self.tokenizer.prompt_ids(text) for text in self.data.instructions]
@@ -202,14 +220,10 @@ class Trainer:
         if not path.is_file():
             return
         state = torch.load(path, map_location="cpu", weights_only=False)
-        old = state["config"]
-        defaults = {**dataclasses.asdict(TrainConfig()), **BEFORE_FIELD}  # for fields added since the run started
-        changed = {k for k, v in dataclasses.asdict(self.config).items() if old.get(k, defaults[k]) != v} - RESUMABLE_FIELDS
+        changed = _changed_settings(state["config"], self.config)
         if changed:
-            raise ValueError(
-                f"{self.out} holds a run with different settings ({', '.join(f'{k}: {old.get(k, defaults[k])!r} -> {getattr(self.config, k)!r}' for k in sorted(changed))}); "
-                f"resume with the same settings or use another --out"
-            )
+            raise ValueError(f"{self.out} holds a run with different settings ({', '.join(changed)}); "
+                             f"resume with the same settings or use another --out")
         if state["data_digest"] != self.data.digest:
             raise ValueError(f"{self.out} was trained on other demonstrations (digest {state['data_digest']}, these are {self.data.digest})")
         self.model.load_state_dict(state["model"])
@@ -349,6 +363,31 @@ class Trainer:
         return info
 
 
+def _changed_settings(old: dict, config: TrainConfig) -> list[str]:
+    """'name: old -> new' for each setting a resumed run may not change."""
+    defaults = {**dataclasses.asdict(TrainConfig()), **BEFORE_FIELD}  # for fields added since the run started
+    return [f"{k}: {old.get(k, defaults[k])!r} -> {v!r}" for k, v in sorted(dataclasses.asdict(config).items())
+            if k not in RESUMABLE_FIELDS and old.get(k, defaults[k]) != v]
+
+
+def finished_run(demos: str | Path | list, out: str | Path, config: TrainConfig) -> dict | None:
+    """The train.json of a run in `out` that already trained these settings to `config.steps` on these
+    episodes, else None; it reads no frames, so a finished stage of a rerun recipe costs seconds."""
+    path = Path(out) / INFO_FILE
+    if not path.is_file():
+        return None
+    info = json.loads(path.read_text())
+    roots = [demos] if isinstance(demos, (str, Path)) else list(demos)
+    if info["step"] != config.steps or _changed_settings(info["config"], config):
+        return None
+    episodes = [p for _, p in select_episodes(roots, config.task_list(), config.folders())]
+    return info if episodes_digest(episodes) == info["data"]["digest"] else None
+
+
 def train(demos: str | Path | list, out: str | Path, config: TrainConfig, max_minutes: float | None = None, stream=None) -> dict:
+    done = finished_run(demos, out, config)
+    if done is not None:
+        print(f"{out} is already trained to step {done['step']} on these demonstrations", file=stream or sys.stderr)
+        return done
     return Trainer(demos, out, config, stream).train(max_minutes)
 
