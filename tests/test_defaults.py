@@ -52,5 +52,5 @@ def test_regression_on_held_out_demo_frames(shipped):
     # every gripper command agrees with the expert's.
     trained = json.loads((default_checkpoint() / "train.json").read_text())["data"]["instructions"]
     assert {str(i) for i in data["instructions"]} == set(trained)
-    # action units (1 = a 5 cm command): 0.02 as shipped, about 0.9 with random weights
+    # action units (1 = a 5 cm command): 0.04 as shipped, about 0.9 with random weights
     assert np.all(gripper_agrees) and np.mean(errors) < 0.1

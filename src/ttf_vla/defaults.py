@@ -12,14 +12,13 @@ from pathlib import Path
 DEFAULT_NAME = "libero-object-small"
 DEFAULT_CHECKPOINT = Path(__file__).parent / "assets" / DEFAULT_NAME
 DEFAULT_LABEL = (
-    f"{DEFAULT_NAME} (the embedded default: a 15M-parameter OpenVLA trained on CPU by behaviour cloning on scripted "
-    "demos and DAgger rollouts; its last run trained on libero_object tasks 2, 3 and 9. Under MuJoCo 3.17 it solved "
-    "tasks 2 and 9 in 20 of 20 episodes and task 3 in 14 of 20; under the benchmark's 3.3.2 it fails, and its "
-    "rebuild is under way: see docs/training.md)"
+    f"{DEFAULT_NAME} (the embedded default: a 15M-parameter OpenVLA trained on CPU under MuJoCo 3.3.2 by behaviour "
+    "cloning on scripted demos and DAgger rollouts, on libero_object tasks 2, 3, 5 and 9. At baseline, on the first "
+    "20 initial states: tasks 2 and 9 in 20 of 20 episodes, task 5 in 19, task 3 in 8: see docs/training.md)"
 )
-DEFAULT_TASKS = (2, 3, 9)  # the libero_object tasks it was trained on (train.json)
-DEMO_TASK = 9  # the task `make demo` runs (orange juice; solved in 20 of 20 episodes under MuJoCo 3.17)
-DEMO_INIT = 8  # an initial state where the baseline and `libero` both succeeded under MuJoCo 3.17
+DEFAULT_TASKS = (2, 3, 5, 9)  # the libero_object tasks it was trained on (train.json)
+DEMO_TASK = 9  # the task `make demo` runs (orange juice; solved in 20 of 20 episodes at baseline)
+DEMO_INIT = 8  # an initial state where the baseline and `libero` both succeed
 
 
 def default_checkpoint() -> Path:
