@@ -49,3 +49,12 @@ def test_a_run_over_several_tasks_gets_a_per_task_table(episode):
     assert lines[start:start + 4] == ["| setting | task 1 | task 2 |", "| --- | --- | --- |",
                                           "| `off` | 1/3 | 3/3 |", "| `libero` | 1/3 | 3/3 |"]
     assert "## Per task" not in format_markdown(summarize(episodes[:2]))  # one task: the main table says it all
+
+
+def test_timings_of_concurrent_workers_say_so(episode, paired_case):
+    summary = summarize(paired_case())
+    assert "workers at once" not in format_markdown(summary)
+    summary["run"] = {"workers": 1}
+    assert "workers at once" not in format_markdown(summary)
+    summary["run"] = {"workers": 2}
+    assert "The episodes ran on 2 workers at once" in format_markdown(summary)

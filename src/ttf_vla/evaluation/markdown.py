@@ -196,7 +196,13 @@ def format_markdown(summary: dict) -> str:
     lines += table(timing_header, timing_rows)
     lines += ["", "Per step = summed over the scored episodes, divided by their policy steps. p50 / p90 / p99 / max: "
               "over every policy step of the scored episodes, nearest rank (episodes that did not record their "
-              "steps give -).", ""]
+              "steps give -)."]
+    workers = (summary.get("run") or {}).get("workers") or 1
+    if workers > 1:
+        lines.append(f"The episodes ran on {workers} workers at once, sharing the machine: these times include "
+                     "that contention, and settings compare only as far as their episodes met the same load. "
+                     "For timings that compare, run with `--workers 1` or use `benchmarks/step_time.py`.")
+    lines.append("")
 
     sweep = summary.get("keyframe_sweep")
     if sweep:
