@@ -40,6 +40,12 @@ class Stage:
         return [a.replace("{work}", str(work)) for a in self.args]
 
 
+def _finetune(run: str, driver: str, demos: str, steps: int, save_every: int, options: tuple[str, ...]) -> tuple[str, ...]:
+    """`ttf-vla train` arguments: `steps` more from `driver`'s checkpoint on `demos`, into `run`."""
+    return ("train", "--demos", demos, "--out", f"{{work}}/{run}", "--init", f"{{work}}/{driver}/checkpoint",
+            "--steps", str(steps), "--lr", "2e-4", "--warmup", "30", "--save-every", str(save_every), *options)
+
+
 def _dagger(round_: int, driver: str, beta: float, noise: float, seed: int, demos: str, minutes: tuple[float, float],
             tasks: str = TASKS, episodes: int = 10, expert: tuple[str, ...] = (), train: tuple[str, ...] = TRAIN,
             steps: int = 800, run: str = "") -> list[Stage]:
@@ -53,9 +59,7 @@ def _dagger(round_: int, driver: str, beta: float, noise: float, seed: int, demo
                                   "--policy", f"{{work}}/{driver}/checkpoint", "--beta", str(beta), "--noise", str(noise),
                                   "--max-steps", "200", "--seed", str(seed), "--out", folder),
               minutes[0], f"rollouts of {driver}, labelled by the expert"),
-        Stage(run, ("train", "--demos", f"{demos},{folder}", "--out", f"{{work}}/{run}", "--init",
-                    f"{{work}}/{driver}/checkpoint", "--steps", str(steps), "--lr", "2e-4", "--warmup", "30",
-                    "--save-every", str(steps // 2), *train),
+        Stage(run, _finetune(run, driver, f"{demos},{folder}", steps, steps // 2, train),
               minutes[1], f"fine-tune {driver} on the demos and rollouts so far"),
     ]
 
@@ -90,15 +94,13 @@ EMBEDDED: tuple[Stage, ...] = (
     # run3 still failed the cream cheese and the bbq sauce (0/20 and 4/19 at baseline; 17/20 on the salad
     # dressing): a third round rolls out those two alone, twice as often.
     *_dagger(3, "run3", 0.0, 0.03, 7000, "{work}/demos,{work}/dagger1,{work}/dagger2", (18, 15), tasks="1,3", episodes=20),
-    Stage("run5", ("train", "--demos", BEFORE_BBQ, "--out", "{work}/run5", "--init", "{work}/run4/checkpoint",
-                   "--steps", "1600", "--lr", "2e-4", "--warmup", "30", "--save-every", "400", *SHIPPED),
+    Stage("run5", _finetune("run5", "run4", BEFORE_BBQ, 1600, 400, SHIPPED),
           34, "fine-tune run4 on the four tasks it can learn, twice as long"),
     Stage("demos-bbq", ("demos", "collect", *EXPERT, *BBQ_EXPERT, "--tasks", "3", "--episodes", "40", "--noise", "0.1",
                         "--gripper-noise", "0.01", "--out", "{work}/demos-bbq"),
           15, "40 new bbq sauce demonstrations, gripped 5 mm deeper (the same placements as demos)"),
-    Stage("run6", ("train", "--demos", f"{BEFORE_BBQ},{{work}}/demos-bbq", "--task-folders", "3=demos-bbq",
-                   "--out", "{work}/run6", "--init", "{work}/run5/checkpoint", "--steps", "600", "--lr", "2e-4",
-                   "--warmup", "30", "--save-every", "300", *SHIPPED),
+    Stage("run6", _finetune("run6", "run5", f"{BEFORE_BBQ},{{work}}/demos-bbq", 600, 300,
+                            ("--task-folders", "3=demos-bbq", *SHIPPED)),
           12, "fine-tune run5 with the new bbq sauce demonstrations in place of the old bbq episodes"),
     *_dagger(4, "run6", 0.0, 0.03, 8000, f"{BEFORE_BBQ},{{work}}/demos-bbq", (10, 12), tasks="3", episodes=20,
              expert=BBQ_EXPERT, train=("--task-folders", "3=demos-bbq+dagger4", "--task-weights", "3=2", *SHIPPED),
