@@ -52,6 +52,18 @@ def test_variant_suite_tasks():
     assert len(tasks) == 10 and all(t.num_init_states == 50 for t in tasks)
 
 
+def test_variants_that_reword_the_task_instruct_their_wording():
+    # Same file names as the base suite; the paraphrase (`_lan`) or the new task (`_task`) is inside the BDDL.
+    base = L.suite_tasks("libero_object")[3].instruction
+    assert base == "pick up the bbq sauce and place it in the basket"
+    assert L.suite_tasks("libero_object_lan")[3].instruction == "pick up bbq sauce and put it into basket"
+    assert L.suite_tasks("libero_object_task")[3].instruction == "pick the ketchup and place it in the basket"
+    # Variants that keep the wording keep OpenVLA's file-name instruction, exactly as the base suite's.
+    assert L.suite_tasks("libero_object_swap")[3].instruction == base
+    assert L.suite_tasks("libero_object_object")[3].instruction == base
+    assert L.task_instruction("libero_spatial_lan", 0) != L.task_instruction("libero_spatial", 0)
+
+
 def test_bad_suite_and_indices():
     with pytest.raises(ValueError, match="libero_object"):
         L.suite_tasks("libero_nonexistent")

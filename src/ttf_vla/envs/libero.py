@@ -21,6 +21,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
+import re
 import sys
 import warnings
 from dataclasses import dataclass
@@ -196,6 +197,40 @@ def _bddl_path(suite: str, task_index: int) -> str:
     return os.path.join(_libero_path("bddl_files"), task.problem_folder, task.bddl_file)
 
 
+_LANGUAGE = re.compile(r"\(:language\s+([^)]*)\)")
+
+
+def _bddl_language(path: str) -> str:
+    """The `(:language ...)` of a BDDL file, lower case with single spaces ("" when it has none)."""
+    with open(path, encoding="utf-8") as stream:
+        match = _LANGUAGE.search(stream.read())
+    return " ".join(match.group(1).split()).lower() if match else ""
+
+
+@lru_cache(maxsize=None)
+def task_instruction(suite: str, task_index: int) -> str:
+    """The instruction the policy gets for a task.
+
+    OpenVLA's protocol takes it from the BDDL file's name (`task.language`), and so do we for the base suites and
+    for every variant that keeps its task's wording. LIBERO-PRO's `_lan` and `_task` variants change the
+    instruction inside the BDDL file under the same file name; for a variant whose `(:language ...)` differs from
+    that of the base suite's task of the same name, the variant's wording is the instruction (as LIBERO-PRO's own
+    runner reads `env.language_instruction`), or those arms would silently instruct the unperturbed task.
+    """
+    name = suite.lower()
+    task = _suite(name).get_task(task_index)
+    base = base_suite(name)
+    if base is None or base == name:
+        return task.language
+    base_tasks = {task_name: i for i, task_name in enumerate(_suite(base).get_task_names())}
+    if task.name not in base_tasks:  # a scene of its own (`_with_mug`): nothing to compare with
+        return task.language
+    wording = _bddl_language(_bddl_path(name, task_index))
+    if wording and wording != _bddl_language(_bddl_path(base, base_tasks[task.name])):
+        return wording
+    return task.language
+
+
 @lru_cache(maxsize=256)
 def _load_states(suite: str, task_index: int) -> np.ndarray:
     s = _suite(suite)
@@ -236,7 +271,7 @@ def suite_tasks(suite: str) -> list[TaskInfo]:
             TaskInfo(
                 index=i,
                 name=task.name,
-                instruction=task.language,
+                instruction=task_instruction(name, i),
                 num_init_states=int(_load_states(name, i).shape[0]),
                 bddl_file=_bddl_path(name, i),
             )
@@ -290,7 +325,7 @@ class LiberoEnv:
         self._states = _load_states(name, task_index)
         task = _suite(name).get_task(task_index)
         self.task_name: str = task.name
-        self._instruction: str = task.language
+        self._instruction: str = task_instruction(name, task_index)
         self.bddl_file = _bddl_path(name, task_index)
         self._env: Any = None
         with _stdout_to_stderr(), warnings.catch_warnings():
