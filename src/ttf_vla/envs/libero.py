@@ -218,7 +218,7 @@ def task_instruction(suite: str, task_index: int) -> str:
     runner reads `env.language_instruction`), or those arms would silently instruct the unperturbed task.
     """
     name = suite.lower()
-    task = _suite(name).get_task(task_index)
+    task = _suite(name).get_task(_check_task_index(name, task_index))
     base = base_suite(name)
     if base is None or base == name:
         return task.language
