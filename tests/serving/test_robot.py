@@ -183,6 +183,8 @@ def test_robot_command_runs_settings_in_process_and_counts_overruns_per_setting(
     out = capsys.readouterr().out
     assert code == 0 and len(made) == 1 and made[0].resets == 4  # one robot, 2 settings x 2 episodes
     assert "off: episode 1 (init state 1)" in out and "libero:K=2: episode 0" in out
+    order = [line.split(" (")[0] for line in out.splitlines() if ": episode " in line]
+    assert order == ["off: episode 0", "libero:K=2: episode 0", "off: episode 1", "libero:K=2: episode 1"]  # in turn
     assert "  off: 6 of 6 steps overran" in out and "  libero:K=2: 6 of 6 steps overran" in out  # a 1 ms period
     code = commands.main(["robot", "--checkpoint", str(tiny_checkpoint_dir), "--ttf", "libero:K=0", "--unnorm-key", KEY])
     assert code == 2 and "keyframe (K) must be an integer >= 1" in capsys.readouterr().err

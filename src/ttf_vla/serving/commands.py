@@ -74,7 +74,7 @@ def register(subparsers) -> None:
     robot.add_argument("--checkpoint", default=None,
                        help="run the policy in this process instead of a server: a checkpoint directory, or 'embedded'")
     robot.add_argument("--ttf", default="off,libero",
-                       help="with --checkpoint: comma-separated settings, run one after the other (overruns per setting)")
+                       help="with --checkpoint: comma-separated settings, in turn on each episode (overruns per setting)")
     add_placement_args(robot)
     robot.set_defaults(run=_robot)
 
@@ -139,16 +139,22 @@ def _robot(args) -> int:
     logging.basicConfig(level=logging.WARNING, stream=sys.stderr, format="%(name)s: %(message)s")
     policies = _robot_policies(args)  # before the env: a bad setting or checkpoint fails first
     robot = LiberoRobot(args.suite, args.task, init_state_index=args.init_state, center_crop=not args.no_center_crop)
+    totals = {label: {"steps": 0, "overruns": 0, "act_ms": []} for label, _, _ in policies}
     try:
-        totals = [_drive(robot, label, policy, keys, args) for label, policy, keys in policies]
+        # Episode by episode, every setting in turn: the settings meet the same machine load, so their
+        # overruns compare (one setting's episodes after another's would compare the machine's moods).
+        for episode in range(args.episodes):
+            for label, policy, keys in policies:
+                _drive(robot, label, policy, keys, episode, totals[label], args)
     finally:
         robot.close()
     if len(totals) > 1 and not args.json:
-        from ..latency import format_tail
+        from ..latency import format_tail, tail_latency
 
-        print(f"\nper setting, {args.episodes} episode(s) each at {args.hz:g} Hz (run one after the other, in this process):")
-        for label, steps, overruns, tail in totals:
-            print(f"  {label}: {overruns} of {steps} steps overran; policy step {format_tail(tail)}")
+        print(f"\nper setting, {args.episodes} episode(s) each at {args.hz:g} Hz (settings in turn per episode, in this process):")
+        for label, total in totals.items():
+            print(f"  {label}: {total['overruns']} of {total['steps']} steps overran; "
+                  f"policy step {format_tail(tail_latency(total['act_ms']))}")
     return 0
 
 
@@ -173,10 +179,10 @@ def _robot_policies(args) -> list[tuple[str, object, list[str]]]:
     return [(label, OpenVLAPolicy(checkpoint, setting=label), sorted(checkpoint.norm_stats)) for label in labels]
 
 
-def _drive(robot, label: str, policy, keys: list[str], args) -> tuple[str, int, int, dict | None]:
-    """Every episode of one policy; returns (label, steps, overruns, policy step tail) over them."""
+def _drive(robot, label: str, policy, keys: list[str], episode: int, total: dict, args) -> None:
+    """One episode of one policy; adds its steps, overruns and policy step times to `total`."""
     from ..envs.libero import unnorm_key_for_suite
-    from ..latency import format_tail, tail_latency
+    from ..latency import format_tail
     from .robot import run_control_loop
 
     unnorm_key = args.unnorm_key or unnorm_key_for_suite(keys, args.suite)
@@ -185,23 +191,20 @@ def _drive(robot, label: str, policy, keys: list[str], args) -> tuple[str, int, 
         record = {k: round(v, 3) if isinstance(v, float) else v for k, v in vars(tick).items()}
         print(json.dumps({"setting": label, "tick": record}), flush=True)
 
-    steps = overruns = 0
-    act_ms: list[float] = []
-    for episode in range(args.episodes):
-        robot.init_state_index = args.init_state + episode
-        result = run_control_loop(robot, policy, hz=args.hz or None, max_steps=args.max_steps, unnorm_key=unnorm_key,
-                                  on_tick=print_tick if args.json else None)
-        steps, overruns = steps + result.steps, overruns + result.overruns
-        act_ms += [tick.act_ms for tick in result.ticks]
-        summary = {"setting": label, "episode": episode, "init_state": robot.init_state_index, **result.summary()}
-        if args.json:
-            print(json.dumps(summary), flush=True)
-        else:
-            print(
-                f"{label}: episode {episode} (init state {robot.init_state_index}): {'done' if result.done else 'not done'} "
-                f"after {result.steps} steps, {result.overruns} overruns; policy step {format_tail(summary['act_tail_ms'])}"
-            )
-    return label, steps, overruns, tail_latency(act_ms)
+    robot.init_state_index = args.init_state + episode
+    result = run_control_loop(robot, policy, hz=args.hz or None, max_steps=args.max_steps, unnorm_key=unnorm_key,
+                              on_tick=print_tick if args.json else None)
+    total["steps"] += result.steps
+    total["overruns"] += result.overruns
+    total["act_ms"] += [tick.act_ms for tick in result.ticks]
+    summary = {"setting": label, "episode": episode, "init_state": robot.init_state_index, **result.summary()}
+    if args.json:
+        print(json.dumps(summary), flush=True)
+    else:
+        print(
+            f"{label}: episode {episode} (init state {robot.init_state_index}): {'done' if result.done else 'not done'} "
+            f"after {result.steps} steps, {result.overruns} overruns; policy step {format_tail(summary['act_tail_ms'])}"
+        )
 
 
 def main(argv: list[str] | None = None) -> int:
