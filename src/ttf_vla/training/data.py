@@ -89,15 +89,18 @@ def select_episodes(roots: list, tasks: Iterable[int] | None = None,
     folders alone (select_sources)."""
     tasks = None if tasks is None else sorted(set(tasks))
     sources = select_sources(roots, task_folders or {})
-    chosen = [(Path(root), p) for root in roots for p in kept_episodes(root, _tasks_from(root, tasks, sources))]
+    kept_tasks = [(Path(root), {a["task"] for a in read_attempts(root) if a.get("kept")}) for root in roots]
+    held = dict(kept_tasks)
+    chosen = [(root, p) for root, kept in kept_tasks
+              for p in kept_episodes(root, [t for t in (kept if tasks is None else tasks) if root in sources.get(t, {root})])]
     for task, allowed in sources.items():
-        if (tasks is None or task in tasks) and not any(kept_episodes(root, [task]) for root in allowed):
+        if (tasks is None or task in tasks) and not any(task in held[root] for root in allowed):
             raise ValueError(f"task_folders takes task {task} from {', '.join(sorted(r.name for r in allowed))}, "
                              f"which hold no kept episode of it")
     if not chosen:
-        held = sorted({a["task"] for root in roots for a in read_attempts(root) if a.get("kept")})
-        if tasks is not None and held:
-            raise ValueError(f"{', '.join(map(str, roots))} hold no kept episodes of tasks {tasks}; they hold tasks {held}")
+        every = sorted(set().union(*held.values()))
+        if tasks is not None and every:
+            raise ValueError(f"{', '.join(map(str, roots))} hold no kept episodes of tasks {tasks}; they hold tasks {every}")
         raise ValueError(f"{', '.join(map(str, roots))} hold no kept episodes; collect some with `ttf-vla demos collect`")
     return chosen
 
@@ -143,10 +146,3 @@ def load_demos(roots: str | Path | list, unnorm_key: str, tasks: Iterable[int] |
         task_index=torch.from_numpy(np.concatenate(task_ids)),
     )
 
-
-def _tasks_from(root, tasks: list[int] | None, sources: dict[int, set[Path]]) -> list[int] | None:
-    """The tasks to read from `root`: `tasks` (None = all), less those whose sources do not include it."""
-    if not any(Path(root) not in allowed for allowed in sources.values()):
-        return tasks
-    held = tasks if tasks is not None else sorted({a["task"] for a in read_attempts(root) if a.get("kept")})
-    return [t for t in held if Path(root) in sources.get(t, {Path(root)})]
