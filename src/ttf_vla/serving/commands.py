@@ -139,20 +139,20 @@ def _robot(args) -> int:
     logging.basicConfig(level=logging.WARNING, stream=sys.stderr, format="%(name)s: %(message)s")
     policies = _robot_policies(args)  # before the env: a bad setting or checkpoint fails first
     robot = LiberoRobot(args.suite, args.task, init_state_index=args.init_state, center_crop=not args.no_center_crop)
-    totals = {label: {"steps": 0, "overruns": 0, "act_ms": []} for label, _, _ in policies}
+    totals = [{"steps": 0, "overruns": 0, "act_ms": []} for _ in policies]  # by position: a label may repeat
     try:
         # Episode by episode, every setting in turn: the settings meet the same machine load, so their
         # overruns compare (one setting's episodes after another's would compare the machine's moods).
         for episode in range(args.episodes):
-            for label, policy, keys in policies:
-                _drive(robot, label, policy, keys, episode, totals[label], args)
+            for (label, policy, keys), total in zip(policies, totals):
+                _drive(robot, label, policy, keys, episode, total, args)
     finally:
         robot.close()
     if len(totals) > 1 and not args.json:
         from ..latency import format_tail, tail_latency
 
         print(f"\nper setting, {args.episodes} episode(s) each at {args.hz:g} Hz (settings in turn per episode, in this process):")
-        for label, total in totals.items():
+        for (label, _, _), total in zip(policies, totals):
             print(f"  {label}: {total['overruns']} of {total['steps']} steps overran; "
                   f"policy step {format_tail(tail_latency(total['act_ms']))}")
     return 0
