@@ -85,3 +85,15 @@ def test_act_prints_tail_latency_without_json(capsys, tmp_path, tiny_checkpoint_
                  "--instruction", DEMO_INSTRUCTION, "--unnorm-key", DEMO_UNNORM_KEY, "--ttf", "libero"])
     out = capsys.readouterr().out
     assert code == 0 and "ms (p50 / p90 / p99 / max) over 3 steps" in out
+
+
+def test_make_tiny_checkpoint_writes_the_oft_layout_that_act_refuses_for_now(capsys, tmp_path, moving_frames) -> None:
+    from ttf_vla.models.oft import inspect_oft_checkpoint
+
+    assert main(["make-tiny-checkpoint", "--arch", "oft", str(tmp_path / "oft")]) == 0
+    assert "tiny random OpenVLA-OFT checkpoint" in capsys.readouterr().out
+    assert inspect_oft_checkpoint(tmp_path / "oft").chunk == 8
+    np.save(tmp_path / "frames.npy", moving_frames[:1])
+    code = main(["act", "--checkpoint", str(tmp_path / "oft"), "--frames", str(tmp_path / "frames.npy"),
+                 "--instruction", DEMO_INSTRUCTION, "--unnorm-key", DEMO_UNNORM_KEY])
+    assert code != 0 and "is an OpenVLA-OFT checkpoint" in capsys.readouterr().err

@@ -34,9 +34,11 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--libero-steps", type=int, default=None, help="cap on the policy steps of the LIBERO episode pair (default: the suite's 280; 0 skips it)")
     demo.set_defaults(run=_demo)
 
-    tiny = commands.add_parser("make-tiny-checkpoint", help="write a small random OpenVLA in the real checkpoint layout")
+    tiny = commands.add_parser("make-tiny-checkpoint", help="write a small random OpenVLA (or OpenVLA-OFT) in the real checkpoint layout")
     tiny.add_argument("dir")
     tiny.add_argument("--size", default="tiny", choices=["tiny", "mid"])
+    tiny.add_argument("--arch", default="openvla", choices=["openvla", "oft"],
+                      help="oft: OpenVLA-OFT's layout, the VLA plus action_head--0_checkpoint.pt and proprio_projector--0_checkpoint.pt")
     tiny.add_argument("--seed", type=int, default=0)
     tiny.set_defaults(run=_make_tiny)
 
@@ -236,10 +238,13 @@ def _print_report(out_dir: str, baseline: str = "off") -> None:
 
 
 def _make_tiny(args) -> int:
-    from .models.openvla import make_checkpoint
+    if args.arch == "oft":
+        from .models.oft import make_oft_checkpoint as make_checkpoint
+    else:
+        from .models.openvla import make_checkpoint
 
     path = make_checkpoint(args.dir, size=args.size, seed=args.seed)
-    print(f"wrote a {args.size} random OpenVLA checkpoint to {path}")
+    print(f"wrote a {args.size} random {'OpenVLA-OFT' if args.arch == 'oft' else 'OpenVLA'} checkpoint to {path}")
     return 0
 
 

@@ -2,8 +2,8 @@
 
 A `Meter` counts the floating-point operations of the matmuls a step actually executes (2 per
 multiply-accumulate, the convention of ``torch.utils.flop_counter``), split by phase (``vision``,
-``projector``, ``prefill``, ``probe``, ``decode``), and the wall time of each phase. Counting is
-integer arithmetic on the shapes of each call; nothing is traced:
+``projector``, ``prefill``, ``probe``, ``decode``; OFT's action ``head``), and the wall time of each phase.
+Counting is integer arithmetic on the shapes of each call; nothing is traced:
 
 - our Llama decoder calls `add` itself (projections, attention, lm_head, the attention probes);
 - the timm towers and the projector get forward hooks (`install_hooks`) on their ``nn.Linear``,
@@ -25,7 +25,7 @@ from typing import Iterator
 import torch
 from torch import nn
 
-PHASES = ("vision", "projector", "prefill", "probe", "decode")
+PHASES = ("vision", "projector", "prefill", "probe", "decode", "head")
 
 _ACTIVE: ContextVar["Meter | None"] = ContextVar("ttf_vla_meter", default=None)
 

@@ -131,6 +131,47 @@ def test_capture_matches_transformers_eager(kv_heads: int, layer: int, query_sta
     assert torch.equal(with_cap, ours(x, pos, logits_for="all"))
 
 
+def bidirectional_mask(x: torch.Tensor) -> torch.Tensor:
+    """A 4D additive mask of zeros: transformers takes a 4D mask as it is, so every row sees every key
+    (what OpenVLA-OFT's fork does by turning SDPA's causal flag off)."""
+    return torch.zeros(x.shape[0], 1, x.shape[1], x.shape[1])
+
+
+@pytest.mark.parametrize("attn", ["eager", "sdpa"])
+@torch.no_grad()
+def test_bidirectional_forward_matches_transformers_with_a_full_mask(attn: str) -> None:
+    ours, hf = pair(2, attn)
+    x, pos = embeds(2, 13), torch.arange(13)
+    ref = hf(inputs_embeds=x, position_ids=pos[None].expand(2, -1), attention_mask=bidirectional_mask(x),
+             use_cache=False).logits
+    bidirectional = ours(x, pos, logits_for="all", causal=False)
+    torch.testing.assert_close(bidirectional, ref, atol=ATOL, rtol=0)
+    # Not the causal result: the first row now sees the last.
+    assert (bidirectional[:, 0] - ours(x, pos, logits_for="all")[:, 0]).abs().max() > 1e-3
+
+
+@torch.no_grad()
+def test_bidirectional_capture_matches_transformers_eager_and_sees_later_keys() -> None:
+    ours, hf = pair(2, "eager")
+    x, pos = embeds(2, 13), torch.arange(13)
+    ref = hf(inputs_embeds=x, position_ids=pos[None].expand(2, -1), attention_mask=bidirectional_mask(x),
+             use_cache=False, output_attentions=True).attentions[1][:, :, 5:]
+    cap = AttentionCapture(layer=1, query_start=5)
+    ours(x, pos, capture=cap, logits_for=None, causal=False)
+    torch.testing.assert_close(cap.probs, ref, atol=ATOL, rtol=0)
+    later = torch.ones(8, 13, dtype=torch.bool).triu(6)  # keys after each query row (positions 5..12)
+    assert bool((cap.probs[..., later] > 0).all())
+
+
+def test_bidirectional_attention_refuses_a_cache_and_per_row_positions() -> None:
+    model = random_model()
+    x = embeds(1, 6)
+    with pytest.raises(ValueError, match="bidirectional attention"):
+        model(x, torch.arange(6), KVCache.for_config(model.config, 1, 8), causal=False)
+    with pytest.raises(ValueError, match="bidirectional attention"):
+        attention_plan(torch.arange(6)[None], model.config.head_dim, 1e4, x.dtype, cached=True, causal=False)
+
+
 @torch.no_grad()
 def test_capture_never_changes_logits_with_cache_and_partial_rows(copy_cache) -> None:
     model = random_model()

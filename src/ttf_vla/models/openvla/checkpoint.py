@@ -25,6 +25,7 @@ INDEX_FILE = "model.safetensors.index.json"
 SINGLE_FILE = "model.safetensors"
 STATS_FILE = "dataset_statistics.json"
 REQUIRED_FILES = ("config.json", "tokenizer.json", "preprocessor_config.json")
+OFT_HEAD_PATTERN = "action_head--*_checkpoint.pt"  # beside the VLA: an OpenVLA-OFT checkpoint (models.oft)
 
 # timm names DINOv2's LayerScale parameter `gamma`; the checkpoint stores it as `scale_factor`.
 _TIMM_LAYERSCALE = re.compile(r"\.(ls[12])\.gamma$")
@@ -54,14 +55,16 @@ class Checkpoint:
     path: Path | None  # None for an in-memory model
 
 
-def inspect_checkpoint(path: str | Path) -> OpenVLAConfig:
+def inspect_checkpoint(path: str | Path, oft_vla: bool = False) -> OpenVLAConfig:
     """Check a checkpoint directory completely (files, tensor names, shapes) without loading any weights.
 
     Returns its config, with the action statistics filled in. Cheap even for the 7B model, so a long
-    evaluation can fail before its first episode rather than in a worker.
+    evaluation can fail before its first episode rather than in a worker. An OpenVLA-OFT directory is
+    refused (its VLA read alone would decode action tokens it was never trained to emit) unless
+    `oft_vla`, which `models.oft` passes to read the VLA part.
     """
     path = Path(path)
-    config, expected, shard_of = _open(path)
+    config, expected, shard_of = _open(path, oft_vla)
     for shard in sorted(set(shard_of.values())):
         with safe_open(str(path / shard), framework="pt") as f:
             stored = set(f.keys())
@@ -72,9 +75,11 @@ def inspect_checkpoint(path: str | Path) -> OpenVLAConfig:
     return config
 
 
-def load_checkpoint(path: str | Path, dtype: torch.dtype = torch.bfloat16, device: str | torch.device = "cpu") -> Checkpoint:
+def load_checkpoint(path: str | Path, dtype: torch.dtype = torch.bfloat16, device: str | torch.device = "cpu",
+                    oft_vla: bool = False) -> Checkpoint:
+    """The OpenVLA model, processor, tokenizer and statistics of a directory (OFT refused as in `inspect_checkpoint`)."""
     path = Path(path)
-    config, expected, shard_of = _open(path)
+    config, expected, shard_of = _open(path, oft_vla)
     with torch.device("meta"):
         model = OpenVLA(config)
     state = {}
@@ -93,10 +98,13 @@ def load_checkpoint(path: str | Path, dtype: torch.dtype = torch.bfloat16, devic
     return Checkpoint(model, ImageProcessor.from_dir(path), PromptTokenizer.from_dir(path), config.norm_stats, path)
 
 
-def _open(path: Path) -> tuple[OpenVLAConfig, dict[str, tuple], dict[str, str]]:
+def _open(path: Path, oft_vla: bool) -> tuple[OpenVLAConfig, dict[str, tuple], dict[str, str]]:
     """Config, the architecture's expected {checkpoint key: shape}, and the checkpoint's {key: shard}."""
     if not path.is_dir():
         raise CheckpointError(f"checkpoint directory {path} does not exist")
+    if not oft_vla and any(path.glob(OFT_HEAD_PATTERN)):
+        raise CheckpointError(f"{path} is an OpenVLA-OFT checkpoint (it has {OFT_HEAD_PATTERN}): load it with "
+                              f"ttf_vla.models.oft.load_oft_checkpoint; act, eval libero and serve run OpenVLA checkpoints only")
     missing = [name for name in REQUIRED_FILES if not (path / name).is_file()]
     if missing:
         raise CheckpointError(f"checkpoint {path} is missing {', '.join(missing)}")

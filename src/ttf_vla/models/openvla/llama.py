@@ -137,13 +137,14 @@ class KVCache:
 
 
 def attention_probs(q: torch.Tensor, k: torch.Tensor, query_positions: torch.Tensor,
-                    key_positions: torch.Tensor, scale: float) -> torch.Tensor:
-    """fp32 causal softmax probabilities [B, H, Q, K] of RoPE'd queries against keys (a side
-    computation: layer outputs always come from SDPA). Reports its matmul as the ``probe`` phase."""
+                    key_positions: torch.Tensor, scale: float, causal: bool = True) -> torch.Tensor:
+    """fp32 softmax probabilities [B, H, Q, K] of RoPE'd queries against keys, causal or (OFT) over every
+    key (a side computation: layer outputs always come from SDPA). Reports its matmul as the ``probe`` phase."""
     b, h, nq, d = q.shape
     flops.add(flops.attention_flops(b, h, nq, k.shape[2], d) // 2, phase="probe")  # Q K^T only
     scores = torch.matmul(q.float(), k.float().transpose(-1, -2)) * scale
-    scores = scores.masked_fill(key_positions[None, :] > query_positions[:, None], float("-inf"))
+    if causal:
+        scores = scores.masked_fill(key_positions[None, :] > query_positions[:, None], float("-inf"))
     return scores.softmax(dim=-1)  # -inf -> exactly 0
 
 
@@ -153,7 +154,7 @@ class AttentionCapture:
     position >= query_start. Filled by forward: ``probs`` [B, H, Q, K], the rows in position order.
 
     Any object with the same ``check(num_layers, end)`` and ``observe(layer_idx, q, k, positions,
-    key_positions, scale)`` methods can be passed as ``capture`` (e.g. a probe of every layer)."""
+    key_positions, scale, causal)`` methods can be passed as ``capture`` (e.g. a probe of every layer)."""
 
     layer: int
     query_start: int = 0
@@ -166,16 +167,16 @@ class AttentionCapture:
             raise ValueError(f"no query row has position >= query_start={self.query_start}")
 
     def observe(self, layer_idx: int, q: torch.Tensor, k: torch.Tensor, positions: torch.Tensor,
-                key_positions: torch.Tensor, scale: float) -> None:
+                key_positions: torch.Tensor, scale: float, causal: bool = True) -> None:
         if layer_idx == self.layer:
-            self.record(q, k, positions, key_positions, scale)
+            self.record(q, k, positions, key_positions, scale, causal)
 
     def record(self, q: torch.Tensor, k: torch.Tensor, positions: torch.Tensor,
-               key_positions: torch.Tensor, scale: float) -> None:
+               key_positions: torch.Tensor, scale: float, causal: bool = True) -> None:
         rows = (positions >= self.query_start).nonzero().squeeze(1)
         if rows.numel() == 0:
             raise ValueError(f"no query row has position >= query_start={self.query_start}")
-        self.probs = attention_probs(q[:, :, rows], k, positions[rows], key_positions, scale)
+        self.probs = attention_probs(q[:, :, rows], k, positions[rows], key_positions, scale, causal)
 
 
 class AttentionPlan(NamedTuple):
@@ -187,15 +188,17 @@ class AttentionPlan(NamedTuple):
     is_causal: bool
     key_positions: torch.Tensor  # [K]
     end: int  # last position + 1
+    causal: bool = True  # False: every row attends to every row (OFT's decoder)
 
 
 def attention_plan(positions: torch.Tensor, head_dim: int, rope_theta: float,
-                   dtype: torch.dtype, cached: bool) -> AttentionPlan:
+                   dtype: torch.dtype, cached: bool, causal: bool = True) -> AttentionPlan:
     """Validate positions and build RoPE tables and the SDPA mask. With a cache, keys are slots
     0..last; without, keys are the rows themselves (increasing positions => causal by index).
 
     Positions are [S], shared by the batch, or [B, S], one row of positions per batch row (batched
     streams decoding at their own lengths; needs the cache): a row attends to its slots up to its position.
+    `causal=False` (OpenVLA-OFT's bidirectional attention) needs neither: one forward sees the whole sequence.
     """
     per_row = positions.ndim == 2
     if positions.ndim not in (1, 2) or positions.numel() == 0:
@@ -213,6 +216,11 @@ def attention_plan(positions: torch.Tensor, head_dim: int, rope_theta: float,
     emb = torch.cat((freqs, freqs), dim=-1)
     cos, sin = emb.cos().to(dtype), emb.sin().to(dtype)
     last = int(positions.max())
+    if not causal:
+        if cached or per_row:
+            raise ValueError("bidirectional attention (causal=False) runs without a KV cache and with positions "
+                             "[S] shared by the batch: every row sees the whole sequence in one forward")
+        return AttentionPlan(cos, sin, None, False, positions, last + 1, causal=False)
     if per_row:
         key_positions = torch.arange(last + 1, device=positions.device)
         mask = key_positions[None, None, None, :] <= positions[:, None, :, None]
@@ -279,7 +287,7 @@ class LlamaAttention(nn.Module):
                       + flops.attention_flops(b, self.n_heads, s, k.shape[2], self.head_dim))
         if capture is not None:
             # Side computation only: the layer output above is untouched.
-            capture.observe(self.layer_idx, q, k, positions, plan.key_positions, self.scale)
+            capture.observe(self.layer_idx, q, k, positions, plan.key_positions, self.scale, plan.causal)
         return self.o_proj(out.transpose(1, 2).reshape(b, s, self.n_heads * self.head_dim))
 
 
@@ -327,8 +335,9 @@ class LlamaModel(nn.Module):
         self.norm = LlamaRMSNorm(config.hidden_size, config.rms_norm_eps)
 
     def forward(self, inputs_embeds: torch.Tensor, positions: torch.Tensor, cache: KVCache | None = None,
-                capture: AttentionCapture | None = None) -> torch.Tensor:
-        """Final normed hidden states [B, S, D] of rows at absolute ``positions`` ([S], or [B, S] per row)."""
+                capture: AttentionCapture | None = None, causal: bool = True) -> torch.Tensor:
+        """Final normed hidden states [B, S, D] of rows at absolute ``positions`` ([S], or [B, S] per row);
+        ``causal=False`` lets every row attend to every row (OFT)."""
         if inputs_embeds.ndim != 3 or positions.shape not in (inputs_embeds.shape[1:2], inputs_embeds.shape[:2]):
             raise ValueError(f"need inputs_embeds [B,S,D] and positions [S] or [B,S], got "
                              f"{tuple(inputs_embeds.shape)} and {tuple(positions.shape)}")
@@ -337,7 +346,7 @@ class LlamaModel(nn.Module):
                              "streams at the same positions (see generate_greedy's lengths)")
         positions = positions.to(device=inputs_embeds.device, dtype=torch.long)  # index_copy_
         plan = attention_plan(positions, self.config.head_dim, self.config.rope_theta,
-                              inputs_embeds.dtype, cache is not None)
+                              inputs_embeds.dtype, cache is not None, causal)
         # Fail before any layer writes into the cache.
         if cache is not None:
             cache.check_end(plan.end)
@@ -363,11 +372,12 @@ class LlamaForCausalLM(nn.Module):
         return self.model.embed_tokens(input_ids)
 
     def forward(self, inputs_embeds: torch.Tensor, positions: torch.Tensor, cache: KVCache | None = None,
-                capture: AttentionCapture | None = None, logits_for: LogitsFor = "last") -> torch.Tensor:
+                capture: AttentionCapture | None = None, logits_for: LogitsFor = "last",
+                causal: bool = True) -> torch.Tensor:
         """Logits [B,S,V] ("all"), [B,1,V] ("last"), or final normed hidden states (None)."""
         if logits_for not in ("all", "last", None):
             raise ValueError(f"logits_for must be 'all', 'last' or None, got {logits_for!r}")
-        h = self.model(inputs_embeds, positions, cache, capture)
+        h = self.model(inputs_embeds, positions, cache, capture, causal)
         if logits_for is None:
             return h
         return self.logits(h[:, -1:] if logits_for == "last" else h)

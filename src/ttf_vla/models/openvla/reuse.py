@@ -72,11 +72,11 @@ class ReuseProbe:
         if self.capture is not None:
             self.capture.check(num_layers, end)
 
-    def observe(self, layer_idx, q, k, positions, key_positions, scale) -> None:
+    def observe(self, layer_idx, q, k, positions, key_positions, scale, causal=True) -> None:
         if self.entropies is not None:
-            self.entropies.append(attention_entropy(attention_probs(q, k, positions, key_positions, scale)))
+            self.entropies.append(attention_entropy(attention_probs(q, k, positions, key_positions, scale, causal)))
         if self.capture is not None:
-            self.capture.observe(layer_idx, q, k, positions, key_positions, scale)
+            self.capture.observe(layer_idx, q, k, positions, key_positions, scale, causal)
 
 
 @torch.no_grad()

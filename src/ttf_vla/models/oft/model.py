@@ -1,0 +1,113 @@
+"""OpenVLA-OFT in plain PyTorch: OpenVLA's towers, projector and Llama, read bidirectionally, plus the L1
+regression head and the proprio projector. One forward gives a chunk of normalised actions.
+
+The sequence (SPEC section 13):
+
+    [BOS] [camera 0 patches] [camera 1 patches] [proprio] [prompt after BOS, ending with 29871]
+    [chunk * action_dim placeholders, embeddings exactly zero] [</s>]
+
+Every row attends to every row (the reference's transformers fork turns SDPA's causal flag off). The head
+reads the final normed hidden states from the prompt's last position on, one row before each action's
+own placeholder (the reference's slice, as it was trained), timestep-major.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from ... import flops
+from ..openvla.model import OpenVLA
+from ..openvla.records import VISION_START
+from ..openvla.tokenizer import EOS_ID
+from ..openvla.vision import TOWERS
+from .config import OFTConfig
+from .heads import L1RegressionActionHead, ProprioProjector
+
+CHANNELS_PER_IMAGE = 6  # DINOv2's and SigLIP's normalised copies of one camera image
+
+
+def split_images(pixel_values: torch.Tensor, num_images: int) -> torch.Tensor:
+    """[B, 6 * num_images, H, W] -> [num_images, B, 6, H, W] (camera 0 is the third-person view)."""
+    channels = CHANNELS_PER_IMAGE * num_images
+    if pixel_values.dim() != 4 or pixel_values.shape[1] != channels:
+        raise ValueError(f"pixel_values must be [B, {channels}, H, W] ({num_images} cameras x DINO + SigLIP channels), "
+                         f"got {tuple(pixel_values.shape)}")
+    b, _, h, w = pixel_values.shape
+    return pixel_values.reshape(b, num_images, CHANNELS_PER_IMAGE, h, w).transpose(0, 1)
+
+
+class OpenVLAOFT(nn.Module):
+    def __init__(self, config: OFTConfig):
+        super().__init__()
+        self.config = config
+        self.vla = OpenVLA(config.vla)
+        hidden = config.vla.text.hidden_size
+        self.action_head = L1RegressionActionHead(hidden, config.action_dim, config.head_blocks)
+        self.proprio_projector = ProprioProjector(hidden, config.proprio_dim)
+        flops.install_hooks(self.action_head)
+        flops.install_hooks(self.proprio_projector)
+
+    def image_features(self, pixel_values: torch.Tensor) -> list[dict[str, torch.Tensor]]:
+        """Each camera's {tower: [B, N, D]} patch features; the cameras run through the towers as one batch."""
+        images = split_images(pixel_values, self.config.num_images)
+        n, b = images.shape[:2]
+        with flops.phase("vision"):
+            features = self.vla.vision_backbone(images.reshape(n * b, *images.shape[2:]))
+        return [{t: features[t][i * b : (i + 1) * b] for t in TOWERS} for i in range(n)]
+
+    def vision_embeddings(self, features: list[dict[str, torch.Tensor]]) -> torch.Tensor:
+        """The cameras' projected patches, camera after camera: [B, num_images * N, D]."""
+        with flops.phase("projector"):
+            return torch.cat([self.vla.projector(torch.cat([f[t] for t in TOWERS], dim=-1)) for f in features], dim=1)
+
+    def embed_sequence(self, input_ids: torch.Tensor, patches: torch.Tensor, proprio: torch.Tensor) -> torch.Tensor:
+        """The whole OFT sequence [B, 1 + patches + 1 + (L - 1) + chunk * action_dim + 1, D]."""
+        embed = self.vla.language_model.embed
+        b = input_ids.shape[0]
+        with flops.phase("projector"):
+            proprio_token = self.proprio_projector(proprio)[:, None]
+        placeholders = patches.new_zeros(b, self.config.num_action_positions, patches.shape[-1])
+        stop = embed(torch.full((b, 1), EOS_ID, dtype=torch.long, device=input_ids.device))
+        return torch.cat([embed(input_ids[:, :1]), patches, proprio_token, embed(input_ids[:, 1:]), placeholders, stop], dim=1)
+
+    def action_rows(self, prompt_length: int) -> slice:
+        """The rows the head reads: from the prompt's last token (29871) to the second-to-last placeholder."""
+        start = VISION_START + self.config.num_vision_tokens + 1 + prompt_length - 2
+        return slice(start, start + self.config.num_action_positions)
+
+    @torch.inference_mode()
+    def predict(self, pixel_values: torch.Tensor, input_ids: torch.Tensor, proprio: torch.Tensor) -> torch.Tensor:
+        """Normalised actions [B, chunk, action_dim] from pixel_values [B, 6 * num_images, H, W] (the
+        processor's output per camera, concatenated), the prompt ids [B, L] (BOS first, ending with 29871,
+        as `PromptTokenizer.prompt_ids`), and normalised proprio [B, proprio_dim]."""
+        pixel_values, proprio = self._check_inputs(pixel_values, input_ids, proprio)
+        patches = self.vision_embeddings(self.image_features(pixel_values))
+        return self.decode_actions(self.embed_sequence(input_ids, patches, proprio), input_ids.shape[1])
+
+    def decode_actions(self, embeds: torch.Tensor, prompt_length: int) -> torch.Tensor:
+        """The bidirectional decoder over the whole sequence, then the action head."""
+        positions = torch.arange(embeds.shape[1], device=embeds.device)
+        with flops.phase("prefill"):
+            hidden = self.vla.language_model(embeds, positions, logits_for=None, causal=False)
+        with flops.phase("head"):
+            return self.action_head(hidden[:, self.action_rows(prompt_length)])
+
+    def _check_inputs(self, pixel_values: torch.Tensor, input_ids: torch.Tensor, proprio: torch.Tensor):
+        if input_ids.dim() != 2 or input_ids.shape[1] < 2:
+            raise ValueError(f"input_ids must be [B, L>=2] with BOS first, got {tuple(input_ids.shape)}")
+        b = input_ids.shape[0]
+        if proprio.shape != (b, self.config.proprio_dim):
+            raise ValueError(f"proprio must be [B={b}, {self.config.proprio_dim}] (normalised: eef position, axis-angle, "
+                             f"gripper qpos), got {tuple(proprio.shape)}")
+        if pixel_values.shape[0] != b:
+            raise ValueError(f"batch sizes differ: pixel_values {pixel_values.shape[0]}, input_ids {b}")
+        return pixel_values.to(self.dtype), proprio.to(self.dtype)
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.vla.dtype
+
+    @property
+    def device(self) -> torch.device:
+        return self.vla.device
