@@ -87,13 +87,27 @@ def test_act_prints_tail_latency_without_json(capsys, tmp_path, tiny_checkpoint_
     assert code == 0 and "ms (p50 / p90 / p99 / max) over 3 steps" in out
 
 
-def test_make_tiny_checkpoint_writes_the_oft_layout_that_act_refuses_for_now(capsys, tmp_path, moving_frames) -> None:
+def test_make_tiny_checkpoint_writes_the_oft_layout_that_act_runs(capsys, tmp_path, moving_frames) -> None:
     from ttf_vla.models.oft import inspect_oft_checkpoint
+    from ttf_vla.models.oft.tiny import PROPRIO_Q01
 
     assert main(["make-tiny-checkpoint", "--arch", "oft", str(tmp_path / "oft")]) == 0
     assert "tiny random OpenVLA-OFT checkpoint" in capsys.readouterr().out
     assert inspect_oft_checkpoint(tmp_path / "oft").chunk == 8
-    np.save(tmp_path / "frames.npy", moving_frames[:1])
-    code = main(["act", "--checkpoint", str(tmp_path / "oft"), "--frames", str(tmp_path / "frames.npy"),
-                 "--instruction", DEMO_INSTRUCTION, "--unnorm-key", DEMO_UNNORM_KEY])
-    assert code != 0 and "is an OpenVLA-OFT checkpoint" in capsys.readouterr().err
+    np.save(tmp_path / "frames.npy", moving_frames[:3])
+    np.save(tmp_path / "wrist.npy", moving_frames[3:6])
+    np.save(tmp_path / "proprio.npy", np.tile(np.array(PROPRIO_Q01, np.float32), (3, 1)))
+    base = ["act", "--checkpoint", str(tmp_path / "oft"), "--frames", str(tmp_path / "frames.npy"),
+            "--instruction", DEMO_INSTRUCTION, "--unnorm-key", DEMO_UNNORM_KEY]
+    oft_inputs = ["--wrist-frames", str(tmp_path / "wrist.npy"), "--proprio", str(tmp_path / "proprio.npy")]
+    assert main(base + oft_inputs + ["--json"]) == 0
+    lines = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    assert [line["step"] for line in lines] == [0, 1, 2]
+    assert all(len(line["chunk"]) == 8 and all(len(a) == 7 for a in line["chunk"]) for line in lines)
+    assert lines[0]["chunk"] != lines[1]["chunk"]  # other frames, another chunk
+
+    assert main(base) != 0
+    assert "pass --wrist-frames and --proprio" in capsys.readouterr().err
+    np.save(tmp_path / "proprio.npy", np.zeros((2, 8), np.float32))
+    assert main(base + oft_inputs) != 0
+    assert "got 3 frames, 3 wrist frames, 2 proprio rows" in capsys.readouterr().err

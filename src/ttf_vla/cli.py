@@ -43,11 +43,14 @@ def build_parser() -> argparse.ArgumentParser:
     tiny.set_defaults(run=_make_tiny)
 
     act = commands.add_parser("act", help="run a frame sequence through the policy, one line per frame")
-    act.add_argument("--checkpoint", required=True, help="OpenVLA checkpoint directory")
+    act.add_argument("--checkpoint", required=True, help="OpenVLA or OpenVLA-OFT checkpoint directory")
     act.add_argument("--frames", required=True, help="a folder of PNG/JPEG frames (sorted by name) or a [T,H,W,3] uint8 .npy")
+    act.add_argument("--wrist-frames", default=None, help="OpenVLA-OFT: the wrist camera's frames, as --frames (one per frame)")
+    act.add_argument("--proprio", default=None, help="OpenVLA-OFT: a [T, 8] .npy of raw proprio (eef position, axis-angle, finger joints)")
     act.add_argument("--instruction", required=True)
     act.add_argument("--unnorm-key", default=None, help="action statistics key (needed when the checkpoint has several)")
-    act.add_argument("--ttf", default="libero", help="'off', a TTF preset, vla-cache, vla-cache+ttf or ttf-kqv, each with :key=value,... (e.g. libero:keyframe=5, ttf-kqv:towers=1)")
+    act.add_argument("--ttf", default=None, help="'off', a TTF preset, vla-cache, vla-cache+ttf or ttf-kqv, each with :key=value,... "
+                     "(e.g. libero:keyframe=5, ttf-kqv:towers=1; default: libero on OpenVLA, off on OpenVLA-OFT)")
     act.add_argument("--json", action="store_true", help="print one JSON object per frame and nothing else on stdout")
     add_placement_args(act)
     act.set_defaults(run=_act)
@@ -248,6 +251,49 @@ def _make_tiny(args) -> int:
     return 0
 
 
+def _act_oft(args, setting: str, frames: np.ndarray) -> int:
+    """`act` on an OpenVLA-OFT checkpoint: one query per frame (third-person, wrist, proprio), one chunk per line."""
+    from .latency import format_tail, tail_latency
+    from .models.oft import load_oft_checkpoint
+    from .oft_policy import OFTPolicy
+
+    if not args.wrist_frames or not args.proprio:
+        raise ValueError(f"{args.checkpoint} is an OpenVLA-OFT checkpoint: pass --wrist-frames and --proprio beside --frames")
+    wrist = load_frames(args.wrist_frames)
+    proprio = load_proprio(args.proprio)
+    if not len(frames) == len(wrist) == len(proprio):
+        raise ValueError(f"one wrist frame and one proprio row per frame: got {len(frames)} frames, {len(wrist)} wrist frames, "
+                         f"{len(proprio)} proprio rows")
+    device, dtype = resolve_placement(args.device, args.dtype)
+    policy = OFTPolicy(load_oft_checkpoint(args.checkpoint, dtype=dtype, device=device), setting=setting)
+    step_ms = []
+    for frame, wrist_frame, state in zip(frames, wrist, proprio):
+        policy.act_chunk(frame, wrist_frame, state, args.instruction, args.unnorm_key)
+        record = policy.last.to_json()
+        step_ms.append(record["ms"])
+        if args.json:
+            print(json.dumps(record), flush=True)
+        else:
+            first = " ".join(f"{a:+.4f}" for a in record["chunk"][0])
+            print(f"query {record['step']:3d}  {record['ms']:7.1f} ms  {record['flops'] / 1e9:7.2f} GFLOPs  "
+                  f"{len(record['chunk'])} actions, the first {first}")
+    if not args.json:
+        print(f"policy query {format_tail(tail_latency(step_ms))} over {len(step_ms)} queries")
+    return 0
+
+
+def load_proprio(path: str | Path) -> np.ndarray:
+    """A [T, 8] .npy of raw proprio, finite."""
+    path = Path(path)
+    if path.suffix != ".npy" or not path.is_file():
+        raise FileNotFoundError(f"--proprio {path}: expected a [T, 8] .npy file")
+    proprio = np.load(path)
+    if proprio.ndim != 2 or proprio.shape[1] != 8 or not np.issubdtype(proprio.dtype, np.floating):
+        raise ValueError(f"--proprio must be a [T, 8] float array (eef position, axis-angle, finger joints), "
+                         f"got shape {proprio.shape} dtype {proprio.dtype}")
+    return proprio
+
+
 def load_frames(path: str | Path) -> np.ndarray:
     """A folder of images (sorted by name) or a .npy array -> [T, H, W, 3] uint8."""
     from PIL import Image
@@ -271,13 +317,19 @@ def _act(args) -> int:
     from .latency import format_tail, tail_latency
     from .settings import parse_setting_list
     from .models.openvla import load_checkpoint
+    from .models.oft import is_oft_checkpoint
     from .policy import OpenVLAPolicy
 
-    settings = parse_setting_list(args.ttf)  # a bad setting fails before the (slow) model load
+    oft = is_oft_checkpoint(args.checkpoint)
+    settings = parse_setting_list(args.ttf or ("off" if oft else "libero"))  # a bad setting fails before the (slow) model load
     if len(settings) != 1:
         raise ValueError(f"act takes one setting, got {len(settings)}: {[label for label, _ in settings]}")
     ttf = settings[0][0]
     frames = load_frames(args.frames)
+    if oft:
+        return _act_oft(args, ttf, frames)
+    if args.wrist_frames or args.proprio:
+        raise ValueError(f"--wrist-frames and --proprio are OpenVLA-OFT inputs; {args.checkpoint} is an OpenVLA checkpoint")
     device, dtype = resolve_placement(args.device, args.dtype)
     checkpoint = load_checkpoint(args.checkpoint, dtype=dtype, device=device)
     policy = OpenVLAPolicy(checkpoint, setting=ttf)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import base64
 import json
+import re
 import threading
 import time
 import urllib.error
@@ -438,3 +439,62 @@ def test_a_lone_session_does_not_wait_for_the_batch_window(tiny_checkpoint, movi
         for frame in moving_frames[:4]:
             act(url, frame, "go alone", session="lone")
         assert time.monotonic() - start < 3.0  # four waits of the 1 s window would take 4 s
+
+
+# --------------------------------------------------------------------------- OpenVLA-OFT
+
+
+@pytest.fixture(scope="module")
+def oft_server():
+    from ttf_vla.models.oft import random_oft_checkpoint
+
+    checkpoint = random_oft_checkpoint("tiny", seed=0)
+    with serve_in_thread(create_app(checkpoint, "off")) as url:
+        yield url, checkpoint
+
+
+def test_oft_takes_its_deploy_scripts_fields_and_answers_the_chunk(oft_server, moving_frames):
+    from ttf_vla.oft_policy import OFTPolicy
+
+    url, checkpoint = oft_server
+    state = np.linspace(-0.2, 0.3, 8)
+    payload = {"full_image": moving_frames[0], "wrist_image": moving_frames[1], "state": state,
+               "instruction": "pick up the milk", "unnorm_key": KEY, "session": "oft-a"}
+    status, body, headers = http(url, "/act", jsonnumpy.dumps(payload).encode())
+    assert status == 200, body
+    chunk = jsonnumpy.loads(body)
+    expected = OFTPolicy(checkpoint).act_chunk(moving_frames[0], moving_frames[1], state, "pick up the milk", KEY)
+    assert chunk.shape == (8, 7)
+    np.testing.assert_array_equal(chunk, expected)
+    assert headers["x-ttf-step"] == "0" and headers["x-ttf-batch"] == "1"
+    # OpenVLA's names, and the proprio as a plain JSON list, give the same chunk on a fresh session.
+    same = act(url, moving_frames[0], "pick up the milk", session="oft-b", wrist_image=moving_frames[1], proprio=state.tolist())
+    np.testing.assert_array_equal(same, expected)
+    last = info(url, "oft-a")["last"]
+    assert last["step"] == 0 and len(last["chunk"]) == 8
+
+
+@pytest.mark.parametrize("change, message", [
+    (lambda p: p.pop("wrist_image"), '"wrist_image" is missing'),
+    (lambda p: p.pop("state"), '"state" is missing: this is an OpenVLA-OFT checkpoint'),
+    (lambda p: p.update(state=[0.0] * 7), r'"state" must be 8 numbers .* got shape \[7\]'),
+    (lambda p: p.update(state="high"), '"state" must be 8 numbers'),
+    (lambda p: p.update(proprio=[0.0] * 8), 'send the proprio once'),
+    (lambda p: p.update(image=p["full_image"]), 'send the image once'),
+    (lambda p: p.update(wrist_image=p["full_image"][..., 0]), r'"wrist_image" must have shape \[H, W, 3\]'),
+])
+def test_oft_bad_input_names_the_field(oft_server, moving_frames, change, message):
+    url, _ = oft_server
+    payload = {"full_image": moving_frames[0], "wrist_image": moving_frames[1], "state": [0.0] * 8,
+               "instruction": "pick up the milk", "unnorm_key": KEY, "session": "oft-bad"}
+    change(payload)
+    status, body, _ = http(url, "/act", jsonnumpy.dumps(payload).encode())
+    assert status == 400
+    assert re.search(message, json.loads(body)["error"]), body
+
+
+def test_an_openvla_server_refuses_oft_fields(server, moving_frames):
+    url, _ = server
+    payload = {"image": moving_frames[0], "instruction": "pick up", "unnorm_key": KEY, "state": [0.0] * 8}
+    status, body, _ = http(url, "/act", jsonnumpy.dumps(payload).encode())
+    assert status == 400 and "state: OpenVLA-OFT inputs" in json.loads(body)["error"]

@@ -4,8 +4,8 @@ A single worker thread owns the model. It takes the first waiting query, waits u
 (at most `max_batch` in all), and runs them with `policy.act_batch`; each session's TTF state stays its own.
 The wait is skipped while a single session is active (no other one asked within the last second, or three
 forwards if those are longer), so a lone robot pays no window.
-Queries whose setting cannot batch (ttf-kqv, VLA-Cache: one decoder cache per stream) run alone, one after
-another, as they did under the old model lock. Each session has at most one query in flight (the server
+Queries whose setting cannot batch (ttf-kqv, VLA-Cache: one decoder cache per stream) and OpenVLA-OFT's
+queries (`run_alone`) run alone, one after another, as they did under the old model lock. Each session has at most one query in flight (the server
 holds the session's lock around it), so a session's queries keep their order.
 
 Isolation: a batch that fails runs each of its queries alone, so only the query that fails fails. (A
@@ -21,6 +21,7 @@ import threading
 import time
 from concurrent.futures import Future
 from dataclasses import dataclass, field
+from typing import Any, Callable
 
 import numpy as np
 
@@ -33,11 +34,16 @@ ACTIVE_S = 1.0  # a session that asked this recently (or within 3 forwards) may 
 
 @dataclass
 class Query:
-    policy: OpenVLAPolicy
-    image: np.ndarray
-    instruction: str
+    policy: Any  # an OpenVLAPolicy, or whatever `call` steps
+    image: np.ndarray | None
+    instruction: str | None
     unnorm_key: str | None
+    call: Callable[[], np.ndarray] | None = None  # a query that runs alone, as it is (OpenVLA-OFT's chunk)
     done: Future = field(default_factory=Future)
+
+    @property
+    def batchable(self) -> bool:
+        return self.call is None and batchable(self.policy)
 
 
 @dataclass
@@ -73,6 +79,12 @@ class Batcher:
         self._queue.put(query)
         return query.done.result()
 
+    def run_alone(self, policy, call: Callable[[], np.ndarray]) -> tuple[np.ndarray, int]:
+        """`call()`'s answer, run by the worker thread between batches (it owns the model), and the batch size 1."""
+        query = Query(policy, None, None, None, call)
+        self._queue.put(query)
+        return query.done.result()
+
     def close(self) -> None:
         self._queue.put(None)
         self._thread.join(timeout=10)
@@ -89,7 +101,7 @@ class Batcher:
             horizon = max(ACTIVE_S, 3 * self._forward_s)
             others = any(now - seen < horizon for key, seen in self._last_seen.items() if key != id(first.policy))
             deadline = now + (self.window_s if others else 0.0)
-            while len(batch) < self.max_batch and batchable(first.policy):
+            while len(batch) < self.max_batch and first.batchable:
                 try:
                     query = self._queue.get(timeout=max(0.0, deadline - time.monotonic()))
                 except queue.Empty:
@@ -106,8 +118,8 @@ class Batcher:
             self._forward_s = time.monotonic() - began
 
     def _run(self, batch: list[Query]) -> None:
-        together = [q for q in batch if batchable(q.policy)]
-        alone = [q for q in batch if not batchable(q.policy)]
+        together = [q for q in batch if q.batchable]
+        alone = [q for q in batch if not q.batchable]
         if len(together) > 1:
             try:
                 actions = act_batch([q.policy for q in together], [q.image for q in together],
@@ -125,7 +137,8 @@ class Batcher:
         for query in alone:
             self._count(1)
             try:
-                query.done.set_result((query.policy.act(query.image, query.instruction, query.unnorm_key), 1))
+                answer = query.call() if query.call is not None else query.policy.act(query.image, query.instruction, query.unnorm_key)
+                query.done.set_result((answer, 1))
             except Exception as error:
                 query.done.set_exception(error)
 

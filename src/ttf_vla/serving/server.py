@@ -11,6 +11,9 @@ Endpoints (see docs/serving.md):
     POST /act            {"image": json-numpy HxWx3 uint8, "instruction": str, "unnorm_key"?: str, "session"?: str}
                          or {"encoded": "<that payload as a json-numpy JSON string>"}; answers the action as a
                          json-numpy array (or, for the encoded form, as a json-numpy JSON string), like OpenVLA.
+                         An OpenVLA-OFT checkpoint also takes "wrist_image" (as "image") and "state" (or
+                         "proprio": 8 raw values), and "full_image" for "image", as OFT's deploy script sends
+                         them; it answers the chunk, [8, 7].
     POST /reset          {"session"?: str}: the session's next step starts a new episode (a keyframe).
     GET  /health         model, TTF setting, statistics keys, live sessions.
     GET  /sessions       the live session ids.
@@ -41,6 +44,8 @@ from ..client import DEFAULT_SESSION
 from ..fusion import TTFConfig
 from ..models.openvla.actions import ACTION_DIM, resolve_unnorm_key
 from ..models.openvla.checkpoint import Checkpoint
+from ..models.oft import OFTCheckpoint
+from ..oft_policy import OFTPolicy
 from ..policy import OpenVLAPolicy
 from .batcher import Batcher
 from .jsonnumpy import JsonNumpyError, encode_array
@@ -70,6 +75,8 @@ class ActRequest:
     instruction: str
     unnorm_key: str
     encoded: bool
+    wrist_image: np.ndarray | None = None  # OpenVLA-OFT only, as `proprio`
+    proprio: np.ndarray | None = None
 
 
 @dataclass
@@ -77,7 +84,7 @@ class Session:
     """One episode stream: a policy with its own TTF state, and what the server knows about it."""
 
     id: str
-    policy: OpenVLAPolicy
+    policy: OpenVLAPolicy | OFTPolicy
     lock: asyncio.Lock = field(default_factory=asyncio.Lock)
     instruction: str | None = None
     episode: int = 0
@@ -96,7 +103,12 @@ class Session:
             self.start_episode()  # a new instruction is a new episode
             self.instruction = request.instruction
         try:
-            action, batch = batcher.act(self.policy, request.image, request.instruction, request.unnorm_key)
+            if isinstance(self.policy, OFTPolicy):  # one chunk per query, alone: OFT does not batch (yet)
+                policy = self.policy
+                action, batch = batcher.run_alone(policy, lambda: policy.act_chunk(
+                    request.image, request.wrist_image, request.proprio, request.instruction, request.unnorm_key))
+            else:
+                action, batch = batcher.act(self.policy, request.image, request.instruction, request.unnorm_key)
         except Exception:
             self.policy.reset()  # TTF may have taken half a step: never continue from that
             raise
@@ -161,7 +173,7 @@ class SessionRegistry:
 
 
 def create_app(
-    checkpoint: Checkpoint,
+    checkpoint: Checkpoint | OFTCheckpoint,
     ttf: TTFConfig | str | None = "real-robot",
     session_timeout_s: float = 600.0,
     max_body_bytes: int = 16 * 1024 * 1024,
@@ -171,7 +183,8 @@ def create_app(
     max_batch: int = 8,
     batch_window_ms: float = 5.0,
 ) -> FastAPI:
-    """The FastAPI app serving `checkpoint` with TTF setting `ttf` (`off`/None for the plain model).
+    """The FastAPI app serving `checkpoint` (OpenVLA, or OpenVLA-OFT) with TTF setting `ttf` (`off`/None for the
+    plain model).
 
     api_key: when set, every route but `/health` needs `Authorization: Bearer <api_key>` (else 401).
     max_instruction_chars: instructions longer than this (hence over 4x this in UTF-8 bytes) are refused
@@ -181,13 +194,19 @@ def create_app(
     """
     if api_key is not None and not api_key:
         raise ValueError("api_key must be a non-empty string (or None for no authentication)")
+    oft = isinstance(checkpoint, OFTCheckpoint)
+    policy_type = OFTPolicy if oft else OpenVLAPolicy
     # Fail now, not at the first request, if the setting is invalid or the model cannot run it.
-    setting = OpenVLAPolicy(checkpoint, setting=ttf).setting
+    setting = policy_type(checkpoint, setting=ttf).setting
     unnorm_keys = sorted(checkpoint.norm_stats)
     model = checkpoint.model
-    max_prompt_tokens = model.config.text.max_position_embeddings - model.num_patches - ACTION_DIM
+    if oft:  # the sequence around the prompt: BOS, both cameras, proprio, the placeholders and </s>
+        c = model.config
+        max_prompt_tokens = c.vla.text.max_position_embeddings - c.num_vision_tokens - c.num_action_positions - 2
+    else:
+        max_prompt_tokens = model.config.text.max_position_embeddings - model.num_patches - ACTION_DIM
     batcher = Batcher(max_batch, batch_window_ms)
-    registry = SessionRegistry(lambda: OpenVLAPolicy(checkpoint, setting=ttf), session_timeout_s, max_sessions)
+    registry = SessionRegistry(lambda: policy_type(checkpoint, setting=ttf), session_timeout_s, max_sessions)
 
     app = FastAPI(title="ttf-vla policy server", description=__doc__)
     app.state.registry = registry
@@ -239,15 +258,17 @@ def create_app(
             if set(payload) != {"encoded"} or not isinstance(payload["encoded"], str):
                 raise RequestError(400, 'the encoded form is {"encoded": "<json-numpy JSON string of the payload>"} and nothing else')
             payload = _parse_object(payload["encoded"], '"encoded"')
-        image = payload.get("image")
-        if image is None:
-            raise RequestError(400, f'"image" is missing: send {IMAGE_HINT}')
-        if not isinstance(image, np.ndarray):
-            raise RequestError(400, f'"image" is not an image array (got a JSON {_json_type(image)}): send {IMAGE_HINT}')
-        if image.dtype != np.uint8:
-            raise RequestError(400, f'"image" must have dtype uint8 (0-255), got {image.dtype}')
-        if image.ndim != 3 or image.shape[2] != 3 or 0 in image.shape:
-            raise RequestError(400, f'"image" must have shape [H, W, 3] (RGB), got {list(image.shape)}')
+        if "image" in payload and "full_image" in payload:
+            raise RequestError(400, 'send the image once: "image" (OpenVLA\'s name) or "full_image" (OpenVLA-OFT\'s)')
+        image = _image(payload, "full_image" if "full_image" in payload else "image")
+        wrist_image = proprio = None
+        if oft:
+            wrist_image = _image(payload, "wrist_image")
+            proprio = _proprio(payload, model.config.proprio_dim)
+        else:
+            extra = sorted({"wrist_image", "state", "proprio"} & set(payload))
+            if extra:
+                raise RequestError(400, f"{', '.join(extra)}: OpenVLA-OFT inputs, and this server runs an OpenVLA checkpoint")
         instruction = payload.get("instruction")
         if not isinstance(instruction, str) or not instruction.strip():
             raise RequestError(400, f'"instruction" must be a non-empty string, got {_preview(instruction)}')
@@ -264,7 +285,7 @@ def create_app(
             unnorm_key = resolve_unnorm_key(checkpoint.norm_stats, unnorm_key)
         except ValueError as error:
             raise RequestError(400, str(error), unnorm_keys=unnorm_keys) from None
-        return ActRequest(_session_id(payload), image, instruction, unnorm_key, encoded)
+        return ActRequest(_session_id(payload), image, instruction, unnorm_key, encoded, wrist_image, proprio)
 
     @contextlib.asynccontextmanager
     async def using(session: Session):
@@ -346,6 +367,37 @@ def _parse_object(text: bytes | str, what: str) -> dict:
     if not isinstance(payload, dict):
         raise RequestError(400, f"{what} must be a JSON object, got a JSON {_json_type(payload)}")
     return payload
+
+
+def _image(payload: dict, name: str) -> np.ndarray:
+    image = payload.get(name)
+    if image is None:
+        raise RequestError(400, f'"{name}" is missing: send {IMAGE_HINT}')
+    if not isinstance(image, np.ndarray):
+        raise RequestError(400, f'"{name}" is not an image array (got a JSON {_json_type(image)}): send {IMAGE_HINT}')
+    if image.dtype != np.uint8:
+        raise RequestError(400, f'"{name}" must have dtype uint8 (0-255), got {image.dtype}')
+    if image.ndim != 3 or image.shape[2] != 3 or 0 in image.shape:
+        raise RequestError(400, f'"{name}" must have shape [H, W, 3] (RGB), got {list(image.shape)}')
+    return image
+
+
+def _proprio(payload: dict, size: int) -> np.ndarray:
+    """OFT's proprio: "state" (its deploy script's name) or "proprio", raw, as a json-numpy array or a JSON list."""
+    if "state" in payload and "proprio" in payload:
+        raise RequestError(400, 'send the proprio once: "state" (OpenVLA-OFT\'s name) or "proprio"')
+    name = "proprio" if "proprio" in payload else "state"
+    hint = f"{size} numbers (eef position, axis-angle, finger joints) as a JSON list or a json-numpy array"
+    value = payload.get(name)
+    if value is None:
+        raise RequestError(400, f'"state" is missing: this is an OpenVLA-OFT checkpoint; send {hint}')
+    try:
+        proprio = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise RequestError(400, f'"{name}" must be {hint}, got {_preview(value)}') from None
+    if proprio.shape != (size,) or not np.all(np.isfinite(proprio)):
+        raise RequestError(400, f'"{name}" must be {hint} (finite), got shape {list(proprio.shape)}')
+    return proprio
 
 
 def _session_id(payload: dict) -> str:

@@ -1,0 +1,72 @@
+"""The OFT policy: two images, raw proprio and an instruction in, a chunk in dataset units out."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from ttf_vla.models.oft import random_oft_checkpoint
+from ttf_vla.models.oft.tiny import PROPRIO_Q01, PROPRIO_Q99
+from ttf_vla.oft_policy import OFTPolicy
+
+torch.set_num_threads(1)
+
+KEY = "libero_object_no_noops"
+
+
+@pytest.fixture(scope="module")
+def checkpoint():
+    return random_oft_checkpoint("tiny", seed=0)
+
+
+def frames(seed: int = 0):
+    rng = np.random.default_rng(seed)
+    return rng.integers(0, 256, (224, 224, 3), dtype=np.uint8), rng.integers(0, 256, (224, 224, 3), dtype=np.uint8)
+
+
+def test_chunk_is_the_models_output_in_dataset_units(checkpoint) -> None:
+    image, wrist = frames()
+    proprio = (np.array(PROPRIO_Q01) + np.array(PROPRIO_Q99)) / 2  # normalises to ~0
+    policy = OFTPolicy(checkpoint)
+    chunk = policy.act_chunk(image, wrist, proprio, "pick up the milk", KEY)
+    assert chunk.shape == (8, 7) and policy.chunk_size == 8
+
+    processor, stats = checkpoint.processor, checkpoint.norm_stats[KEY]["action"]
+    pixel_values = torch.cat([processor(image).pixel_values, processor(wrist).pixel_values], dim=1)
+    ids = torch.tensor([checkpoint.tokenizer.prompt_ids("pick up the milk")])
+    normalized = checkpoint.model.predict(pixel_values, ids, torch.zeros(1, 8)).numpy()[0]
+    q01, q99 = np.array(stats["q01"]), np.array(stats["q99"])
+    expected = np.concatenate([0.5 * (normalized[:, :6] + 1) * (q99[:6] - q01[:6] + 1e-8) + q01[:6], normalized[:, 6:]], axis=1)
+    np.testing.assert_allclose(chunk, expected, atol=1e-5, rtol=0)
+
+    record = policy.last.to_json()
+    assert record["step"] == 0 and len(record["chunk"]) == 8 and record["flops"] > 0
+    assert policy.last.flops_by_phase["head"] > 0
+    policy.act_chunk(image, wrist, proprio, "pick up the milk", KEY)
+    assert policy.last.step == 1
+    policy.reset()
+    assert policy.step == 0 and policy.last is None
+
+
+def test_wrist_image_and_proprio_change_the_chunk(checkpoint) -> None:
+    image, wrist = frames()
+    policy = OFTPolicy(checkpoint)
+    base = policy.act_chunk(image, wrist, PROPRIO_Q01, "pick up the milk", KEY)
+    assert not np.allclose(base, policy.act_chunk(image, frames(1)[1], PROPRIO_Q01, "pick up the milk", KEY))
+    assert not np.allclose(base, policy.act_chunk(image, wrist, PROPRIO_Q99, "pick up the milk", KEY))
+
+
+def test_bad_input_is_named(checkpoint) -> None:
+    image, wrist = frames()
+    policy = OFTPolicy(checkpoint)
+    with pytest.raises(ValueError, match=r"proprio must be 8 finite values .* got shape \(7,\)"):
+        policy.act_chunk(image, wrist, np.zeros(7), "x", KEY)
+    with pytest.raises(ValueError, match="proprio must be 8 finite values"):
+        policy.act_chunk(image, wrist, np.full(8, np.nan), "x", KEY)
+    with pytest.raises(ValueError, match="pass unnorm_key, one of: libero_10_no_noops"):
+        policy.act_chunk(image, wrist, np.zeros(8), "x")
+    with pytest.raises(ValueError, match="image array must be HxWx3"):
+        policy.act_chunk(image, wrist[..., 0], np.zeros(8), "x", KEY)
+    with pytest.raises(ValueError, match="does not run on OpenVLA-OFT yet"):
+        OFTPolicy(checkpoint, setting="libero")
