@@ -43,6 +43,15 @@ class ChunkRecord:
         }
 
 
+def oft_setting(spec: str | None):
+    """The setting `spec` means on OpenVLA-OFT (a clear error for one it cannot run), from the label alone."""
+    setting = parse_setting(spec)
+    if setting.kind != "off":
+        raise ValueError(f"setting {setting.label or setting.kind!r} does not run on OpenVLA-OFT yet: TTF on two "
+                         f"cameras (a mask per camera) is being built; OFT runs with 'off'")
+    return setting
+
+
 class OFTPolicy:
     """OpenVLA-OFT with its reference's inputs: the third-person image, the wrist image and the 8-d proprio
     (eef position, axis-angle, finger joints), raw; the policy normalises the proprio with the checkpoint's
@@ -51,10 +60,8 @@ class OFTPolicy:
     def __init__(self, checkpoint: OFTCheckpoint, setting: str | None = None):
         self.checkpoint = checkpoint
         self.model = checkpoint.model
-        self.setting = parse_setting(setting)
-        if self.setting.kind != "off":
-            raise ValueError(f"setting {self.setting.label or self.setting.kind!r} does not run on OpenVLA-OFT yet: TTF on two "
-                             f"cameras (a mask per camera) is being built; OFT runs with 'off'")
+        self.setting = oft_setting(setting)
+        self.fusion = None  # TTF state (none yet on OFT)
         self.profile = False  # True: phase times wait for the GPU at phase boundaries (costs syncs)
         self.step = 0
         self.last: ChunkRecord | None = None

@@ -178,3 +178,69 @@ def test_a_scene_perturbation_reaches_the_env_reset_and_frames_stay_untouched(so
     clean = run_episode(perturbed("off", "", max_steps=2), context)
     assert SceneEnv.scenes == ["light:scale=0.5", None]
     assert light["actions"] == clean["actions"]  # the stand-in env ignores the scene: the frames were not touched
+
+
+# --------------------------------------------------------------------------- OpenVLA-OFT
+
+
+class TwoCameraEnv(ScriptedEnv):
+    """ScriptedEnv with OFT's second camera (the block seen from the hand) and proprio; records each action."""
+
+    def __init__(self, suite, task, resolution=256, wrist=False, **kwargs):
+        super().__init__(suite, task, resolution, **kwargs)
+        self.wrist, self.executed = wrist, []
+
+    def wrist_frame(self, obs):
+        return np.ascontiguousarray(self.frame(obs)[::-1])
+
+    def proprio(self, obs):
+        return np.array([0.0, 0.1, 1.0, 3.1, 0.0, 0.0, 0.03, -0.03]) + 0.01 * obs["t"]
+
+    def step(self, action):
+        self.executed.append(np.array(action))
+        return super().step(action)
+
+
+@pytest.fixture(scope="module")
+def oft_source(tmp_path_factory):
+    from ttf_vla.models.oft import make_oft_checkpoint
+
+    return ModelSource(str(make_oft_checkpoint(tmp_path_factory.mktemp("oft") / "tiny")))
+
+
+def test_an_oft_episode_queries_once_per_chunk_and_executes_it_open_loop(oft_source):
+    from ttf_vla.envs.preprocess import postprocess_action, preprocess_libero_frame
+    from ttf_vla.oft_policy import OFTPolicy
+
+    built = []
+
+    def factory(suite, task, resolution, wrist=False):
+        built.append(TwoCameraEnv(suite, task, resolution, wrist=wrist))
+        return built[-1]
+
+    context = WorkerContext(oft_source, env_factory=factory)
+    line = run_episode(spec("off", init=1, max_steps=19), context)
+    (env,) = built
+    assert env.wrist is True  # the harness asks for the wrist camera
+    assert line["error"] is None and line["steps"] == 19 and line["queries"] == 3  # 8 + 8 + 3 of the third chunk
+    assert len(line["policy_step_ms"]) == 3 and line["total_slots"] == 3 * 2 * 512 and line["ttf"] is None
+
+    policy = OFTPolicy(context.checkpoint)  # the first two chunks, from the frames of steps 0 and 8
+    for query, step in enumerate((0, 8)):
+        obs = {"t": step, "init": 1}
+        chunk = policy.act_chunk(preprocess_libero_frame(env.frame(obs), center_crop=True),
+                                 preprocess_libero_frame(env.wrist_frame(obs), center_crop=True),
+                                 env.proprio(obs), env.instruction, "libero_object_no_noops")
+        np.testing.assert_array_equal(np.stack(env.executed[8 * query : 8 * query + 8]), postprocess_action(chunk))
+
+
+def test_an_oft_run_refuses_ttf_settings_and_envs_before_any_episode(oft_source, tmp_path):
+    from ttf_vla.evaluation.libero_eval import EvalConfig, plan
+    from ttf_vla.evaluation.vector import VectorExecutor
+
+    pytest.importorskip("libero")
+    config = EvalConfig(checkpoint=oft_source.checkpoint, suites=["libero_object"], settings=["off", "libero"], out=str(tmp_path))
+    with pytest.raises(ValueError, match="--ttf libero: setting 'libero' does not run on OpenVLA-OFT yet"):
+        plan(config)
+    with pytest.raises(ValueError, match="an OpenVLA-OFT checkpoint runs with --workers"):
+        VectorExecutor(2)([spec("off")], oft_source, 1, lambda line: None)

@@ -58,3 +58,16 @@ def test_timings_of_concurrent_workers_say_so(episode, paired_case):
     assert "workers at once" not in format_markdown(summary)
     summary["run"] = {"workers": 2}
     assert "The episodes ran on 2 workers at once" in format_markdown(summary)
+
+
+def test_chunked_queries_get_their_own_timing_columns(episode):
+    """OpenVLA-OFT lines count their queries (a chunk of 8 actions each): per query and per action both show."""
+    lines = [episode("off", init_state=i, steps=80, queries=10, policy_ms=500.0, policy_step_ms=[50.0] * 10) for i in range(2)]
+    summary = summarize(lines)
+    assert summary["timing"]["off"]["mean_queries"] == 10 and summary["timing"]["off"]["policy_ms_per_query"] == 50.0
+    assert summary["timing"]["off"]["policy_ms_per_step"] == 500.0 / 80
+    text = format_markdown(summary)
+    assert "| mean queries | policy ms/query |" in text and "| 80.0 | 10.0 | 50.0 |" in text
+    assert "its tail latencies are per query" in text
+    plain = format_markdown(summarize([episode("off", init_state=0)]))
+    assert "mean queries" not in plain  # one query per step: the table is as before

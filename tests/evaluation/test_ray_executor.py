@@ -84,7 +84,7 @@ def bounded_and_leak_free(monkeypatch):
 
 def without_timings(value):
     if isinstance(value, dict):
-        return {k: without_timings(v) for k, v in value.items() if not k.endswith(("_ms_per_step", "_episode_s", "_tail_ms"))}
+        return {k: without_timings(v) for k, v in value.items() if not k.endswith(("_ms_per_step", "_ms_per_query", "_episode_s", "_tail_ms"))}
     return value
 
 

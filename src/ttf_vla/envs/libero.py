@@ -425,6 +425,10 @@ class LiberoEnv:
             raise KeyError(f"observation has no {key!r}; keys: {sorted(obs)}")
         return np.asarray(obs[key])
 
+    def proprio(self, obs: dict[str, Any]) -> np.ndarray:
+        """OpenVLA-OFT's 8-D proprio of ``obs`` (see `proprio`)."""
+        return proprio(obs)
+
     def wrist_frame(self, obs: dict[str, Any]) -> np.ndarray:
         """The wrist camera's image (an env built with ``wrist=True``), as rendered."""
         if not self.wrist:

@@ -25,6 +25,8 @@ def cell_stats(episodes: Sequence[Episode], confidence: float) -> dict:
     reused = sum(int(e.get("reused_slots") or 0) for e in scored)
     total = sum(int(e.get("total_slots") or 0) for e in scored)
     steps = sum(int(e.get("steps") or 0) for e in scored)
+    # Policy queries: one per step, except OpenVLA-OFT's, each a chunk of actions (its lines count them).
+    queries = sum(int(e["queries"]) if "queries" in e else int(e.get("steps") or 0) for e in scored)
     policy_ms = sum(float(e.get("policy_ms") or 0.0) for e in scored)
     env_ms = sum(float(e.get("env_ms") or 0.0) for e in scored)
     interval = wilson_interval(successes, len(scored), confidence)
@@ -44,7 +46,10 @@ def cell_stats(episodes: Sequence[Episode], confidence: float) -> dict:
         "total_slots": total,
         "mean_steps": steps / len(scored) if scored else None,
         "steps": steps,
+        "queries": queries,
+        "mean_queries": queries / len(scored) if scored else None,
         "policy_ms_per_step": policy_ms / steps if steps else None,
+        "policy_ms_per_query": policy_ms / queries if queries else None,
         "env_ms_per_step": env_ms / steps if steps else None,
         "policy_step_tail_ms": tail,
         "mean_episode_s": sum(float(e.get("episode_s") or 0.0) for e in scored) / len(scored) if scored else None,

@@ -19,7 +19,11 @@ import numpy as np
 import torch
 
 from ..envs.simulator import simulator_stack
-from ..models.openvla import Checkpoint, load_checkpoint
+from ..models.checkpoints import load_any_checkpoint
+from ..models.openvla import Checkpoint
+from ..models.openvla.vision import TOWERS
+from ..models.oft import OFTCheckpoint
+from ..oft_policy import OFTPolicy
 from ..policy import OpenVLAPolicy
 from .simulators import EpisodeCamera, libero_env
 from .workers import first_line
@@ -62,9 +66,9 @@ class ModelSource:
     dtype: str = "fp32"
     device: str = "cpu"
 
-    def load(self) -> Checkpoint:
+    def load(self) -> Checkpoint | OFTCheckpoint:
         dtypes = {"fp32": torch.float32, "bf16": torch.bfloat16}
-        return load_checkpoint(self.checkpoint, dtype=dtypes[self.dtype], device=self.device)
+        return load_any_checkpoint(self.checkpoint, dtype=dtypes[self.dtype], device=self.device)
 
 
 class WorkerContext:
@@ -73,18 +77,22 @@ class WorkerContext:
     def __init__(self, source: ModelSource, env_factory: Callable[..., Any] | None = None, video_dir: str | None = None):
         self.source = source
         self.checkpoint = source.load()
+        self.oft = isinstance(self.checkpoint, OFTCheckpoint)  # two cameras, proprio, chunks (OpenVLA-OFT)
         self.env_factory = env_factory or libero_env
         self.video_dir = Path(video_dir) if video_dir else None
         self._env = None
         self._env_key: tuple | None = None
-        self._policies: dict[str, OpenVLAPolicy] = {}
+        self._policies: dict[str, OpenVLAPolicy | OFTPolicy] = {}
         self._warm_up()
 
     def _warm_up(self) -> None:
         """One throw-away query, so the first episode's step times do not include one-off start-up costs."""
-        warm = OpenVLAPolicy(self.checkpoint)
         key = sorted(self.checkpoint.norm_stats)[0]
-        warm.act(np.zeros((224, 224, 3), np.uint8), "warm up", key)
+        black = np.zeros((224, 224, 3), np.uint8)
+        if self.oft:
+            OFTPolicy(self.checkpoint).act_chunk(black, black, np.zeros(self.checkpoint.model.config.proprio_dim), "warm up", key)
+        else:
+            OpenVLAPolicy(self.checkpoint).act(black, "warm up", key)
 
     def env(self, spec: EpisodeSpec):
         """The task's env, built when the task changes; `last_build_ms` says what building it cost."""
@@ -93,14 +101,18 @@ class WorkerContext:
         if self._env_key != key:
             self.close_env()
             start = time.perf_counter()
-            self._env = self.env_factory(spec.suite, spec.task, resolution=spec.resolution)
+            wrist = {"wrist": True} if self.oft else {}  # OFT's second camera
+            self._env = self.env_factory(spec.suite, spec.task, resolution=spec.resolution, **wrist)
             self.last_build_ms = (time.perf_counter() - start) * 1000
             self._env_key = key
         return self._env
 
-    def policy(self, setting: str) -> OpenVLAPolicy:
+    def policy(self, setting: str) -> OpenVLAPolicy | OFTPolicy:
         if setting not in self._policies:
-            self._policies[setting] = OpenVLAPolicy(self.checkpoint, setting=setting, keep_history=self.video_dir is not None)
+            if self.oft:
+                self._policies[setting] = OFTPolicy(self.checkpoint, setting=setting)
+            else:
+                self._policies[setting] = OpenVLAPolicy(self.checkpoint, setting=setting, keep_history=self.video_dir is not None)
         return self._policies[setting]
 
     def close_env(self) -> None:
@@ -125,6 +137,7 @@ def run_episode(spec: EpisodeSpec, context: WorkerContext) -> dict:
     frames: list[np.ndarray] = []
     policy = None
     actions = hashlib.sha256()  # every action of the episode, in order: equal digests, equal actions
+    chunk: list[np.ndarray] = []  # OpenVLA-OFT: the rest of the last chunk, executed open loop before the next query
     try:
         _seed_everything(spec.seed)
         camera = EpisodeCamera(asdict(spec))
@@ -140,9 +153,17 @@ def run_episode(spec: EpisodeSpec, context: WorkerContext) -> dict:
             image = camera.image(env, obs, step)
             if context.video_dir is not None:
                 frames.append(image)
-            t = time.perf_counter()
-            action = policy.act(image, env.instruction, spec.unnorm_key)
-            step_ms.append((time.perf_counter() - t) * 1000)
+            if isinstance(policy, OFTPolicy):
+                if not chunk:
+                    t = time.perf_counter()
+                    chunk = list(policy.act_chunk(image, camera.wrist_image(env, obs, step), env.proprio(obs),
+                                                  env.instruction, spec.unnorm_key))
+                    step_ms.append((time.perf_counter() - t) * 1000)
+                action = chunk.pop(0)
+            else:
+                t = time.perf_counter()
+                action = policy.act(image, env.instruction, spec.unnorm_key)
+                step_ms.append((time.perf_counter() - t) * 1000)
             actions.update(np.asarray(action, dtype=np.float64).tobytes())
             t = time.perf_counter()
             obs, done = env.step(postprocess_action(action))
@@ -161,9 +182,10 @@ def run_episode(spec: EpisodeSpec, context: WorkerContext) -> dict:
     return result
 
 
-def episode_fields(policy: OpenVLAPolicy | None, actions, step_ms: list[float], env_ms: float, episode_s: float,
+def episode_fields(policy: OpenVLAPolicy | OFTPolicy | None, actions, step_ms: list[float], env_ms: float, episode_s: float,
                    steps: int) -> dict:
-    """What an episode line says about its policy and its time, whichever executor ran it."""
+    """What an episode line says about its policy and its time, whichever executor ran it. `step_ms` has one
+    entry per policy query: per step for OpenVLA, per chunk for OpenVLA-OFT (whose line counts its `queries`)."""
     stats = policy.stats if policy is not None else None
     fields = dict(
         actions=actions.hexdigest()[:16],
@@ -177,7 +199,10 @@ def episode_fields(policy: OpenVLAPolicy | None, actions, step_ms: list[float], 
         env_ms=round(env_ms, 3),
         episode_s=round(episode_s, 3),
     )
-    if policy is not None and policy.fusion is None:
+    if isinstance(policy, OFTPolicy):
+        fields["queries"] = len(step_ms)
+        fields["total_slots"] = len(step_ms) * len(TOWERS) * policy.model.config.num_vision_tokens
+    elif policy is not None and policy.fusion is None:
         # The baseline reuses nothing; count its slots so fusion rates compare like for like.
         fields["total_slots"] = steps * 2 * policy.model.num_patches
     return fields

@@ -8,7 +8,9 @@ from pathlib import Path
 from ..envs.perturb import parse_perturbation_list
 from ..envs.simulator import check_simulator, describe_stack
 from ..settings import parse_setting_list
-from ..models.openvla import inspect_checkpoint
+from ..models.checkpoints import inspect_any_checkpoint, norm_stats_of
+from ..models.oft import OFTConfig
+from ..oft_policy import oft_setting
 from ..policy import setting_for
 from .episode import SEED, EpisodeSpec, ModelSource
 from .progress import Progress
@@ -70,10 +72,10 @@ def plan(config: EvalConfig) -> list[EpisodeSpec]:
     if config.perturb_only and not perturbations:
         raise ValueError("--perturb-only needs --perturb: without perturbations there is no arm left to run")
     arms = perturbations if config.perturb_only else ["", *perturbations]
-    model_config = inspect_checkpoint(config.checkpoint)
+    model_config = inspect_any_checkpoint(config.checkpoint)
     for label in settings:  # a setting that cannot run on this model fails here, not in every episode
         try:
-            setting_for(label, model_config)
+            oft_setting(label) if isinstance(model_config, OFTConfig) else setting_for(label, model_config)
         except ValueError as error:
             raise ValueError(f"--ttf {label}: {error}") from None
     known = libero.list_suites()
@@ -81,7 +83,7 @@ def plan(config: EvalConfig) -> list[EpisodeSpec]:
     for suite in config.suites:
         if suite not in known:
             raise ValueError(f"unknown suite {suite!r}; this LIBERO install has: {', '.join(sorted(known))}")
-        unnorm_key = libero.unnorm_key_for_suite(model_config.norm_stats, suite)
+        unnorm_key = libero.unnorm_key_for_suite(norm_stats_of(model_config), suite)
         budget = libero.max_steps(suite)
         steps = min(budget, config.max_steps) if config.max_steps else budget
         tasks = libero.suite_tasks(suite)

@@ -179,7 +179,12 @@ def format_markdown(summary: dict) -> str:
     lines += _robustness_lines(summary, table)
     lines += ["## Timing", ""]
     base_policy = summary["timing"].get(baseline, {}).get("policy_ms_per_step") if summary["baseline_present"] else None
+    # OpenVLA-OFT answers a chunk per query: its queries and their cost get columns of their own.
+    chunked = any(t.get("mean_queries") not in (None, t.get("mean_steps")) for t in summary["timing"].values())
     timing_header = ["setting", "policy ms/step", "policy p50 / p90 / p99 / max ms", "env ms/step", "mean steps", "episode s"]
+    if chunked:
+        timing_header[2] = "policy p50 / p90 / p99 / max ms per query"
+        timing_header[5:5] = ["mean queries", "policy ms/query"]
     if base_policy:
         timing_header.append(f"policy / `{baseline}`")
     timing_rows = []
@@ -188,6 +193,8 @@ def format_markdown(summary: dict) -> str:
         tail = t.get("policy_step_tail_ms")
         tail_text = "-" if not tail else " / ".join(_ms(tail[k]) for k in ("p50", "p90", "p99", "max"))
         row = [f"`{setting}`", _ms(t["policy_ms_per_step"]), tail_text, _ms(t["env_ms_per_step"]), _ms(t["mean_steps"])]
+        if chunked:
+            row += [_ms(t.get("mean_queries")), _ms(t.get("policy_ms_per_query"))]
         row.append("-" if t["mean_episode_s"] is None else f"{t['mean_episode_s']:.2f}")
         if base_policy:
             policy = t["policy_ms_per_step"]
@@ -197,6 +204,9 @@ def format_markdown(summary: dict) -> str:
     lines += ["", "Per step = summed over the scored episodes, divided by their policy steps. p50 / p90 / p99 / max: "
               "over every policy step of the scored episodes, nearest rank (episodes that did not record their "
               "steps give -)."]
+    if chunked:
+        lines.append("An OpenVLA-OFT query answers a chunk of actions, executed open loop before the next query: its "
+                     "steps are actions, and its tail latencies are per query.")
     workers = (summary.get("run") or {}).get("workers") or 1
     if workers > 1:
         lines.append(f"The episodes ran on {workers} workers at once, sharing the machine: these times include "

@@ -46,10 +46,10 @@ class EpisodeActor:
         import ray
         import torch
 
-        from ..models.openvla import inspect_checkpoint
+        from ..models.checkpoints import inspect_any_checkpoint
 
         try:
-            inspect_checkpoint(self.source.checkpoint)
+            inspect_any_checkpoint(self.source.checkpoint)
         except Exception as error:
             node = f"{socket.gethostname()} ({ray.util.get_node_ip_address()})"
             raise FileNotFoundError(f"checkpoint not readable on Ray node {node}: {error}") from None

@@ -152,7 +152,8 @@ def summarize(episodes: Sequence[Episode], baseline: str = "off", confidence: fl
         }
         timing[setting] = {
             key: pooled[key]
-            for key in ("policy_ms_per_step", "policy_step_tail_ms", "env_ms_per_step", "mean_steps", "mean_episode_s")
+            for key in ("policy_ms_per_step", "policy_step_tail_ms", "env_ms_per_step", "mean_steps", "mean_episode_s",
+                        "mean_queries", "policy_ms_per_query")
         }
 
     tasks = _ordered(f"{e['suite']}/{e['task']}" for e in episodes)

@@ -17,10 +17,10 @@ from ..envs.preprocess import postprocess_action, preprocess_libero_frame
 from .workers import die_with_parent, first_line
 
 
-def libero_env(suite: str, task: int, resolution: int):
+def libero_env(suite: str, task: int, resolution: int, wrist: bool = False):
     from ..envs.libero import LiberoEnv
 
-    return LiberoEnv(suite, task, resolution=resolution)
+    return LiberoEnv(suite, task, resolution=resolution, wrist=wrist)
 
 
 class EpisodeCamera:
@@ -32,10 +32,13 @@ class EpisodeCamera:
         self.init_state, self.center_crop = spec["init_state"], spec["center_crop"]
         perturbation = parse_perturbation(spec["perturb"]) if spec["perturb"] else None
         self.scene = perturbation if perturbation is not None and perturbation.scene else None
-        self.perturb_frame = None
+        self.perturb_frame = self.perturb_wrist = None
         if perturbation is not None and not perturbation.scene:
             seed = episode_seed(spec["seed"], spec["suite"], spec["task"], spec["init_state"], perturbation.label)
             self.perturb_frame = FramePerturber(perturbation, seed)
+            # OFT's wrist camera: the same kind of perturbation, drawn independently of the third-person one.
+            self.perturb_wrist = FramePerturber(perturbation, episode_seed(spec["seed"], spec["suite"], spec["task"],
+                                                                           spec["init_state"], perturbation.label + "|wrist"))
 
     def reset(self, env):
         """The first observation, after the wait steps."""
@@ -45,6 +48,13 @@ class EpisodeCamera:
         frame = env.frame(obs)
         if self.perturb_frame is not None:  # what the camera delivers, before the protocol's preprocessing
             frame = self.perturb_frame(frame, step)
+        return preprocess_libero_frame(frame, center_crop=self.center_crop)
+
+    def wrist_image(self, env, obs, step: int) -> np.ndarray:
+        """OpenVLA-OFT's second image: the wrist camera, through the same preprocessing (centre crop too)."""
+        frame = env.wrist_frame(obs)
+        if self.perturb_wrist is not None:
+            frame = self.perturb_wrist(frame, step)
         return preprocess_libero_frame(frame, center_crop=self.center_crop)
 
 

@@ -69,10 +69,13 @@ class VectorExecutor:
 
     def __call__(self, specs: Iterable[EpisodeSpec], source: ModelSource, workers: int, on_result: Callable[[dict], None],
                  video_dir: str | None = None, env_factory: Callable | None = None) -> None:
+        from ..models.oft import is_oft_checkpoint
         from ..policy import OpenVLAPolicy
 
         if workers != 1:
             raise ValueError("--envs runs one model in this process: leave --workers at 1")
+        if is_oft_checkpoint(source.checkpoint):
+            raise ValueError("--envs batches OpenVLA's queries; an OpenVLA-OFT checkpoint runs with --workers (local or Ray)")
         self._queue = sorted(specs)
         if not self._queue:
             return
