@@ -68,5 +68,29 @@ def test_bad_input_is_named(checkpoint) -> None:
         policy.act_chunk(image, wrist, np.zeros(8), "x")
     with pytest.raises(ValueError, match="image array must be HxWx3"):
         policy.act_chunk(image, wrist[..., 0], np.zeros(8), "x", KEY)
-    with pytest.raises(ValueError, match="does not run on OpenVLA-OFT yet"):
-        OFTPolicy(checkpoint, setting="libero")
+    for label in ("ttf-kqv", "vla-cache"):
+        with pytest.raises(ValueError, match=f"setting '{label}' does not run on OpenVLA-OFT: it reuses decoder K/V"):
+            OFTPolicy(checkpoint, setting=label)
+    with pytest.raises(ValueError, match="attention_layer=40 but this decoder has 32 layers"):
+        OFTPolicy(checkpoint, setting="libero:attention_layer=40")
+
+
+def test_ttf_keeps_each_cameras_own_tokens_and_switches_off_per_call(checkpoint) -> None:
+    image, wrist = frames()
+    policy, baseline = OFTPolicy(checkpoint, setting="libero"), OFTPolicy(checkpoint)
+    first = policy.act_chunk(image, wrist, PROPRIO_Q01, "pick up the milk", KEY)
+    np.testing.assert_array_equal(first, baseline.act_chunk(image, wrist, PROPRIO_Q01, "pick up the milk", KEY))
+    assert policy.last.is_keyframe and policy.last.reused == {g: 0 for g in policy.last.reused}
+    moved = frames(7)[1]  # the wrist moves with the hand, the third-person view stays
+    policy.act_chunk(image, moved, PROPRIO_Q01, "pick up the milk", KEY)
+    record = policy.last.to_json()
+    assert not record["keyframe"] and set(record["reused"]) == {"primary.dino", "primary.siglip", "wrist.dino", "wrist.siglip"}
+    assert record["reused"]["primary.dino"] == 256 - 70  # the still camera: all but the attention top-k
+    assert record["reused"]["wrist.dino"] == 0  # every wrist patch changed
+    with policy.ttf_disabled():
+        plain = policy.act_chunk(image, moved, PROPRIO_Q01, "pick up the milk", KEY)
+    np.testing.assert_array_equal(plain, baseline.act_chunk(image, moved, PROPRIO_Q01, "pick up the milk", KEY))
+    assert policy.fusion.step == 2  # the switched-off call left the TTF state alone
+    assert policy.stats.queries == 2 and policy.stats.reused_slots == 2 * (256 - 70)
+    policy.reset()
+    assert policy.fusion.step == 0 and policy.stats.queries == 0

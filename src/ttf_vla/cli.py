@@ -49,8 +49,8 @@ def build_parser() -> argparse.ArgumentParser:
     act.add_argument("--proprio", default=None, help="OpenVLA-OFT: a [T, 8] .npy of raw proprio (eef position, axis-angle, finger joints)")
     act.add_argument("--instruction", required=True)
     act.add_argument("--unnorm-key", default=None, help="action statistics key (needed when the checkpoint has several)")
-    act.add_argument("--ttf", default=None, help="'off', a TTF preset, vla-cache, vla-cache+ttf or ttf-kqv, each with :key=value,... "
-                     "(e.g. libero:keyframe=5, ttf-kqv:towers=1; default: libero on OpenVLA, off on OpenVLA-OFT)")
+    act.add_argument("--ttf", default="libero", help="'off', a TTF preset, vla-cache, vla-cache+ttf or ttf-kqv, each with :key=value,... "
+                     "(e.g. libero:keyframe=5, ttf-kqv:towers=1; OpenVLA-OFT: off and the presets)")
     act.add_argument("--json", action="store_true", help="print one JSON object per frame and nothing else on stdout")
     add_placement_args(act)
     act.set_defaults(run=_act)
@@ -321,7 +321,7 @@ def _act(args) -> int:
     from .policy import OpenVLAPolicy
 
     oft = is_oft_checkpoint(args.checkpoint)
-    settings = parse_setting_list(args.ttf or ("off" if oft else "libero"))  # a bad setting fails before the (slow) model load
+    settings = parse_setting_list(args.ttf)  # a bad setting fails before the (slow) model load
     if len(settings) != 1:
         raise ValueError(f"act takes one setting, got {len(settings)}: {[label for label, _ in settings]}")
     ttf = settings[0][0]

@@ -2,8 +2,8 @@
 
 `act_chunk(image, wrist_image, proprio, instruction, unnorm_key)` answers the chunk in dataset units (the
 gripper in [0, 1], 1 = open, as OpenVLA's); the caller executes it open loop (LIBERO: all 8 actions) before
-the next query. `reset()` starts an episode. The model is stateless; the policy keeps the episode's count
-of queries and the last query's record.
+the next query. `reset()` starts an episode. The model is stateless; the policy keeps the episode's TTF state
+(one per camera, `fusion.CameraFusion`), its count of queries and the last query's record.
 """
 
 from __future__ import annotations
@@ -15,10 +15,14 @@ import numpy as np
 import torch
 
 from . import flops
+from .fusion import CameraFusion, FusionStats, TTFConfig
 from .models.openvla.actions import resolve_unnorm_key
-from .fusion import FusionStats
-from .models.oft import OFTCheckpoint, normalize_proprio, unnormalize_chunk
-from .settings import parse_setting
+from .models.openvla.model import check_ttf_fits
+from .models.oft import OFTCheckpoint, OFTConfig, normalize_proprio, unnormalize_chunk
+from .models.oft.layout import camera_names
+from .policy import SwitchableTTF
+from .reuse import InferenceSetting
+from .settings import parse_setting, with_checkpoint_defaults
 
 
 @dataclass
@@ -28,56 +32,70 @@ class ChunkRecord:
     step: int  # the query's index in the episode (not the action's: a query answers `len(chunk)` actions)
     chunk: np.ndarray  # [chunk, action_dim] in dataset units
     ms: float
+    is_keyframe: bool = False
+    reused: dict[str, int] = field(default_factory=dict)  # per camera.tower: tokens kept from the last query
+    recompute: dict[str, list[int]] = field(default_factory=dict)  # per camera.tower: the fresh patches
     flops: int = 0
     flops_by_phase: dict[str, int] = field(default_factory=dict)
     phase_ms: dict[str, float] = field(default_factory=dict)
-    is_keyframe: bool = False  # no TTF on OFT yet: every query computes everything
-    batch: int = 1  # OFT queries run alone
+    batch: int = 1  # OFT queries run alone (the server's batcher does not batch them)
 
     def to_json(self) -> dict:
         return {
             "step": self.step,
+            "keyframe": self.is_keyframe,
             "chunk": [[float(a) for a in action] for action in self.chunk],
+            "reused": dict(self.reused),
+            "recompute": {group: list(patches) for group, patches in self.recompute.items()},
             "ms": round(self.ms, 3),
             "flops": self.flops,
         }
 
 
-def oft_setting(spec: str | None):
-    """The setting `spec` means on OpenVLA-OFT (a clear error for one it cannot run), from the label alone."""
-    setting = parse_setting(spec)
-    if setting.kind != "off":
-        raise ValueError(f"setting {setting.label or setting.kind!r} does not run on OpenVLA-OFT yet: TTF on two "
-                         f"cameras (a mask per camera) is being built; OFT runs with 'off'")
+def oft_setting(spec: TTFConfig | InferenceSetting | str | None, config: OFTConfig | None = None) -> InferenceSetting:
+    """What `spec` means on OpenVLA-OFT: `off` or plain TTF (presets with overrides; per camera), with the
+    checkpoint's attention layer when the label leaves it out. A clear error for what OFT cannot run."""
+    layer = config.vla.ttf_attention_layer if config is not None else None
+    setting = parse_setting(with_checkpoint_defaults(spec, layer))
+    if setting.kind not in ("off", "ttf"):
+        raise ValueError(f"setting {setting.label or setting.kind!r} does not run on OpenVLA-OFT: it reuses decoder K/V, "
+                         f"and under OFT's bidirectional attention every position's K/V depends on the whole new "
+                         f"sequence (docs/oft.md); OFT runs off and the TTF presets")
+    if config is not None and setting.ttf is not None:
+        check_ttf_fits(config.vla, setting.ttf)
     return setting
 
 
-class OFTPolicy:
-    """OpenVLA-OFT with its reference's inputs: the third-person image, the wrist image and the 8-d proprio
-    (eef position, axis-angle, finger joints), raw; the policy normalises the proprio with the checkpoint's
-    statistics of `unnorm_key`, as the reference does."""
+class OFTPolicy(SwitchableTTF):
+    """OpenVLA-OFT with optional TTF (a mask per camera), with its reference's inputs: the third-person image,
+    the wrist image and the 8-d proprio (eef position, axis-angle, finger joints), raw; the policy normalises
+    the proprio with the checkpoint's statistics of `unnorm_key`, as the reference does."""
 
-    def __init__(self, checkpoint: OFTCheckpoint, setting: str | None = None):
+    def __init__(self, checkpoint: OFTCheckpoint, setting: TTFConfig | InferenceSetting | str | None = None,
+                 keep_history: bool = False):
         self.checkpoint = checkpoint
         self.model = checkpoint.model
-        self.setting = oft_setting(setting)
-        self.fusion = None  # TTF state (none yet on OFT)
+        self.setting = oft_setting(setting, self.model.config)
+        cameras = camera_names(self.model.config.num_images)
+        self.fusion = CameraFusion(self.setting.ttf, cameras, keep_history) if self.setting.ttf is not None else None
         self.profile = False  # True: phase times wait for the GPU at phase boundaries (costs syncs)
         self.step = 0
         self.last: ChunkRecord | None = None
 
     @property
     def stats(self) -> FusionStats:
-        return FusionStats()  # nothing fused (TTF on OFT: to come)
+        return self.fusion.stats if self.fusion is not None else FusionStats()
 
     @property
     def chunk_size(self) -> int:
         return self.model.config.chunk
 
     def reset(self) -> None:
-        """Start a new episode: the next query is query 0."""
+        """Start a new episode: the next query is query 0 (a keyframe)."""
         self.step = 0
         self.last = None
+        if self.fusion is not None:
+            self.fusion.reset()
 
     def act_chunk(self, image, wrist_image, proprio, instruction: str, unnorm_key: str | None = None) -> np.ndarray:
         start = time.perf_counter()
@@ -87,16 +105,35 @@ class OFTPolicy:
             raise ValueError(f"proprio must be {self.model.config.proprio_dim} finite values (eef position, axis-angle, "
                              f"finger joints), got shape {state.shape}")
         prompt = self.checkpoint.tokenizer.prompt_ids(instruction)
-        processor = self.checkpoint.processor
+        processed = [self.checkpoint.processor(image), self.checkpoint.processor(wrist_image)]
         device = self.model.device
-        pixel_values = torch.cat([processor(image).pixel_values, processor(wrist_image).pixel_values], dim=1).to(device)
+        pixel_values = torch.cat([p.pixel_values for p in processed], dim=1).to(device)
+        rgb = torch.cat([p.rgb for p in processed], dim=1)
         input_ids = torch.tensor([prompt], device=device)
         normalized_proprio = torch.from_numpy(normalize_proprio(state, stats)).float()[None].to(device)
+        fusion = self.fusion if self._ttf_enabled else None
         meter = flops.Meter(sync=self.profile)
-        with flops.metering(meter):
-            normalized = self.model.predict(pixel_values, input_ids, normalized_proprio)
-        chunk = unnormalize_chunk(normalized[0].float().cpu().numpy(), stats)
-        self.last = ChunkRecord(self.step, chunk, (time.perf_counter() - start) * 1000.0, meter.total,
-                                dict(meter.flops), dict(meter.ms))
+        steps_before = fusion.step if fusion is not None else None
+        try:
+            with flops.metering(meter):
+                out = self.model.step(pixel_values, input_ids, normalized_proprio, fusion, rgb)
+        except Exception:
+            if fusion is not None and fusion.step != steps_before:
+                fusion.reset()  # half a step (tokens fused, no attention yet): the next query is a keyframe
+            raise
+        chunk = unnormalize_chunk(out.actions[0].float().cpu().numpy(), stats)
+        self.last = self._record(out, chunk, (time.perf_counter() - start) * 1000.0, meter)
         self.step += 1
         return chunk
+
+    def _record(self, out, chunk: np.ndarray, ms: float, meter: flops.Meter) -> ChunkRecord:
+        n = self.model.config.patches_per_image
+        groups = [f"{camera}.{tower}" for camera in camera_names(self.model.config.num_images) for tower in ("dino", "siglip")]
+        if out.fusion is not None:
+            recompute = {f"{camera}.{tower}": torch.nonzero(mask[0]).flatten().tolist()
+                         for camera, step in out.fusion.items() for tower, mask in step.recompute.items()}
+            keyframe = next(iter(out.fusion.values())).is_keyframe
+        else:
+            recompute, keyframe = {group: list(range(n)) for group in groups}, False
+        return ChunkRecord(self.step, chunk, ms, keyframe, {g: n - len(v) for g, v in recompute.items()}, recompute,
+                           meter.total, dict(meter.flops), dict(meter.ms))

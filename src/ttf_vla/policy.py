@@ -69,7 +69,22 @@ def setting_for(spec: TTFConfig | InferenceSetting | str | None, config: OpenVLA
     return setting
 
 
-class OpenVLAPolicy:
+class SwitchableTTF:
+    """`with policy.ttf_disabled():` runs the plain model for the calls inside, a free A/B in one run (PEFT's
+    `disable_adapter`); the policy's TTF (and reuse) state is left untouched by those calls."""
+
+    _ttf_enabled = True
+
+    @contextlib.contextmanager
+    def ttf_disabled(self) -> Iterator[None]:
+        previous, self._ttf_enabled = self._ttf_enabled, False
+        try:
+            yield
+        finally:
+            self._ttf_enabled = previous
+
+
+class OpenVLAPolicy(SwitchableTTF):
     """OpenVLA with optional TTF, VLA-Cache, or both, or ttf-kqv. Several policies can share one loaded
     checkpoint (same weights); each keeps its own episode state.
 
@@ -99,7 +114,6 @@ class OpenVLAPolicy:
         self.reuse = ReuseState(s) if s.reuses_kv else None
         self.profile = False  # True: phase times wait for the GPU at phase boundaries (costs syncs)
         self.actions = ActionTokenizer(self.model.config.n_action_bins, vocab_base=self.model.config.pad_token_id)
-        self._ttf_enabled = True
         self.step = 0
         self.last: StepRecord | None = None
 
@@ -119,15 +133,6 @@ class OpenVLAPolicy:
             self.fusion.reset()
         if self.reuse is not None:
             self.reuse.reset()
-
-    @contextlib.contextmanager
-    def ttf_disabled(self) -> Iterator[None]:
-        """Run the plain model for the calls inside; TTF and reuse state are left untouched by them."""
-        previous, self._ttf_enabled = self._ttf_enabled, False
-        try:
-            yield
-        finally:
-            self._ttf_enabled = previous
 
     def act(self, image, instruction: str, unnorm_key: str | None = None) -> np.ndarray:
         start = time.perf_counter()

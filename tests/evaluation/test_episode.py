@@ -234,13 +234,31 @@ def test_an_oft_episode_queries_once_per_chunk_and_executes_it_open_loop(oft_sou
         np.testing.assert_array_equal(np.stack(env.executed[8 * query : 8 * query + 8]), postprocess_action(chunk))
 
 
-def test_an_oft_run_refuses_ttf_settings_and_envs_before_any_episode(oft_source, tmp_path):
+def test_ttf_on_an_oft_episode_fuses_per_camera_and_draws_both(oft_source, tmp_path):
+    from PIL import Image
+
+    def factory(suite, task, resolution, wrist=False):
+        return TwoCameraEnv(suite, task, resolution, wrist=wrist)
+
+    context = WorkerContext(oft_source, env_factory=factory, video_dir=str(tmp_path))
+    off = run_episode(spec("off", max_steps=24), context)
+    line = run_episode(spec("libero", max_steps=24), context)
+    assert line["queries"] == 3 and line["ttf"]["topk"] == 70 and line["total_slots"] == 3 * 4 * 256
+    assert 0 < line["fusion_rate"] < 1 and line["total_slots_per_camera"] == {"primary": 3 * 2 * 256, "wrist": 3 * 2 * 256}
+    assert sum(line["reused_slots_per_camera"].values()) == line["reused_slots"]
+    assert line["actions"] != off["actions"]  # the block moves: reused tokens are stale, so the chunks move
+    with Image.open(line["video"]) as gif:
+        assert gif.n_frames == 3 and gif.size == (2 * 224, 224)  # one frame per query, both cameras
+
+
+def test_an_oft_run_refuses_kv_reuse_settings_and_envs_before_any_episode(oft_source, tmp_path):
     from ttf_vla.evaluation.libero_eval import EvalConfig, plan
     from ttf_vla.evaluation.vector import VectorExecutor
 
     pytest.importorskip("libero")
-    config = EvalConfig(checkpoint=oft_source.checkpoint, suites=["libero_object"], settings=["off", "libero"], out=str(tmp_path))
-    with pytest.raises(ValueError, match="--ttf libero: setting 'libero' does not run on OpenVLA-OFT yet"):
+    config = EvalConfig(checkpoint=oft_source.checkpoint, suites=["libero_object"], settings=["off", "ttf-kqv"], out=str(tmp_path))
+    with pytest.raises(ValueError, match="--ttf ttf-kqv: setting 'ttf-kqv' does not run on OpenVLA-OFT"):
         plan(config)
+    assert len(plan(config.__class__(**{**config.__dict__, "settings": ["off", "libero"], "trials": 1, "tasks": [0]}))) == 2
     with pytest.raises(ValueError, match="an OpenVLA-OFT checkpoint runs with --workers"):
         VectorExecutor(2)([spec("off")], oft_source, 1, lambda line: None)

@@ -71,3 +71,15 @@ def test_chunked_queries_get_their_own_timing_columns(episode):
     assert "its tail latencies are per query" in text
     plain = format_markdown(summarize([episode("off", init_state=0)]))
     assert "mean queries" not in plain  # one query per step: the table is as before
+
+
+def test_oft_lines_with_ttf_get_a_fusion_table_per_camera(episode):
+    lines = [episode("libero", init_state=i, steps=80, queries=10, reused_slots=300 + i, total_slots=1000,
+                     reused_slots_per_camera={"primary": 250 + i, "wrist": 50}, total_slots_per_camera={"primary": 500, "wrist": 500})
+             for i in range(2)]
+    summary = summarize(lines)
+    rates = summary["cells"]["libero"]["libero_object"]["fusion_rate_per_camera"]
+    assert rates == {"primary": 501 / 1000, "wrist": 0.1}
+    text = format_markdown(summary)
+    assert "## Fusion per camera" in text and "| `libero` | Object | primary | 50.1 |" in text and "| wrist | 10.0 |" in text
+    assert "## Fusion per camera" not in format_markdown(summarize([episode("libero")]))

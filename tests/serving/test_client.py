@@ -133,8 +133,7 @@ def test_register_adds_serve_with_the_real_robot_default():
     parser = argparse.ArgumentParser()
     register(parser.add_subparsers(dest="command"))
     args = parser.parse_args(["serve", "--checkpoint", "ckpt"])
-    # The setting's default depends on the checkpoint (real-robot on OpenVLA, off on OpenVLA-OFT): resolved on start.
-    assert (args.ttf, args.host, args.port, args.session_timeout) == (None, "127.0.0.1", 8000, 600.0)
+    assert (args.ttf, args.host, args.port, args.session_timeout) == ("real-robot", "127.0.0.1", 8000, 600.0)
     args = parser.parse_args(["robot", "--suite", "libero_goal", "--hz", "5"])
     assert args.url == "http://127.0.0.1:8000" and args.task == 0
 
@@ -156,7 +155,7 @@ def test_serve_command_loads_the_checkpoint_and_serves_it(tiny_checkpoint_dir, m
     }  # fmt: skip
 
 
-def test_serve_command_loads_an_oft_checkpoint_with_ttf_off(tmp_path, monkeypatch):
+def test_serve_command_loads_an_oft_checkpoint(tmp_path, monkeypatch):
     pytest.importorskip("fastapi")
     from ttf_vla.models.oft import OFTCheckpoint, make_oft_checkpoint
     from ttf_vla.serving import commands, server
@@ -166,7 +165,7 @@ def test_serve_command_loads_an_oft_checkpoint_with_ttf_off(tmp_path, monkeypatc
     monkeypatch.setattr(server, "serve", lambda checkpoint, **options: calls.append((checkpoint, options)))
     assert commands.main(["serve", "--checkpoint", str(tmp_path / "oft")]) == 0
     (checkpoint, options), = calls
-    assert isinstance(checkpoint, OFTCheckpoint) and options["ttf"] == "off"
+    assert isinstance(checkpoint, OFTCheckpoint) and options["ttf"] == "real-robot"
 
 
 @pytest.mark.slow

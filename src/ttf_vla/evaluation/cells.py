@@ -33,6 +33,11 @@ def cell_stats(episodes: Sequence[Episode], confidence: float) -> dict:
     # Tail latency over every policy step of the cell, when every episode recorded its steps (older lines did not).
     recorded = all(isinstance(e.get("policy_step_ms"), list) for e in scored)
     tail = tail_latency(ms for e in scored for ms in e["policy_step_ms"]) if scored and recorded else None
+    per_camera = None  # OpenVLA-OFT with TTF: each camera's own fusion rate
+    if scored and all("total_slots_per_camera" in e for e in scored):
+        cameras = list(scored[0]["total_slots_per_camera"])
+        per_camera = {c: sum(e["reused_slots_per_camera"][c] for e in scored) / max(1, sum(e["total_slots_per_camera"][c] for e in scored))
+                      for c in cameras}
     return {
         "n": len(episodes),
         "scored": len(scored),
@@ -42,6 +47,7 @@ def cell_stats(episodes: Sequence[Episode], confidence: float) -> dict:
         "success_rate": successes / len(scored) if scored else None,
         "success_ci": list(interval) if interval else None,
         "fusion_rate": reused / total if total else None,
+        "fusion_rate_per_camera": per_camera,
         "reused_slots": reused,
         "total_slots": total,
         "mean_steps": steps / len(scored) if scored else None,

@@ -110,7 +110,7 @@ class WorkerContext:
     def policy(self, setting: str) -> OpenVLAPolicy | OFTPolicy:
         if setting not in self._policies:
             if self.oft:
-                self._policies[setting] = OFTPolicy(self.checkpoint, setting=setting)
+                self._policies[setting] = OFTPolicy(self.checkpoint, setting=setting, keep_history=self.video_dir is not None)
             else:
                 self._policies[setting] = OpenVLAPolicy(self.checkpoint, setting=setting, keep_history=self.video_dir is not None)
         return self._policies[setting]
@@ -134,7 +134,7 @@ def run_episode(spec: EpisodeSpec, context: WorkerContext) -> dict:
     result: dict[str, Any] = {**spec.to_dict(), "success": False, "steps": 0, "error": None, "simulator": simulator_stack()}
     env_ms = 0.0
     step_ms: list[float] = []  # each policy step, for tail latency (the report's p50 / p90 / p99 / max)
-    frames: list[np.ndarray] = []
+    frames: list = []  # for the video: each step's image (OpenVLA), each query's (image, wrist image) (OFT)
     policy = None
     actions = hashlib.sha256()  # every action of the episode, in order: equal digests, equal actions
     chunk: list[np.ndarray] = []  # OpenVLA-OFT: the rest of the last chunk, executed open loop before the next query
@@ -151,16 +151,18 @@ def run_episode(spec: EpisodeSpec, context: WorkerContext) -> dict:
         result.update(task_name=getattr(env, "task_name", ""), instruction=env.instruction)
         for step in range(spec.max_steps):
             image = camera.image(env, obs, step)
-            if context.video_dir is not None:
-                frames.append(image)
             if isinstance(policy, OFTPolicy):
                 if not chunk:
+                    wrist = camera.wrist_image(env, obs, step)
+                    if context.video_dir is not None:
+                        frames.append((image, wrist))
                     t = time.perf_counter()
-                    chunk = list(policy.act_chunk(image, camera.wrist_image(env, obs, step), env.proprio(obs),
-                                                  env.instruction, spec.unnorm_key))
+                    chunk = list(policy.act_chunk(image, wrist, env.proprio(obs), env.instruction, spec.unnorm_key))
                     step_ms.append((time.perf_counter() - t) * 1000)
                 action = chunk.pop(0)
             else:
+                if context.video_dir is not None:
+                    frames.append(image)
                 t = time.perf_counter()
                 action = policy.act(image, env.instruction, spec.unnorm_key)
                 step_ms.append((time.perf_counter() - t) * 1000)
@@ -201,7 +203,12 @@ def episode_fields(policy: OpenVLAPolicy | OFTPolicy | None, actions, step_ms: l
     )
     if isinstance(policy, OFTPolicy):
         fields["queries"] = len(step_ms)
-        fields["total_slots"] = len(step_ms) * len(TOWERS) * policy.model.config.num_vision_tokens
+        if policy.fusion is None:
+            fields["total_slots"] = len(step_ms) * len(TOWERS) * policy.model.config.num_vision_tokens
+        else:  # each camera's own slots: the wrist view moves with the hand, the third-person view mostly does not
+            per_camera = policy.fusion.stats_per_camera
+            fields["reused_slots_per_camera"] = {camera: s.reused_slots for camera, s in per_camera.items()}
+            fields["total_slots_per_camera"] = {camera: s.total_slots for camera, s in per_camera.items()}
     elif policy is not None and policy.fusion is None:
         # The baseline reuses nothing; count its slots so fusion rates compare like for like.
         fields["total_slots"] = steps * 2 * policy.model.num_patches
@@ -222,22 +229,34 @@ def episode_name(spec: EpisodeSpec) -> str:
     return f"{name}_{safe(spec.perturb)}" if spec.perturb else name
 
 
-def _save_video(video_dir: Path, spec: EpisodeSpec, frames: list[np.ndarray], policy: OpenVLAPolicy) -> Path:
-    """An animated GIF of the policy's view, with TTF's recompute mask drawn over each frame."""
+def _save_video(video_dir: Path, spec: EpisodeSpec, frames: list, policy: OpenVLAPolicy | OFTPolicy) -> Path:
+    """An animated GIF of the policy's view, with TTF's recompute mask drawn over each frame. OpenVLA-OFT: one
+    frame per query, its cameras side by side, each with its own masks."""
     from PIL import Image
-
-    from ..visualize import overlay_masks
 
     history = policy.fusion.history if policy.fusion is not None else []
     shown = []
     for i, frame in enumerate(frames):
-        if i < len(history):
-            step = history[i]
-            pixel = step.pixel_changed["dino"][0].cpu().numpy() if step.pixel_changed else None
-            attention = step.attention_topk[0].cpu().numpy() if step.attention_topk is not None else None
-            frame = overlay_masks(frame, step.recompute["dino"][0].cpu().numpy(), pixel, attention, step.is_keyframe)
+        step = history[i] if i < len(history) else None
+        if isinstance(frame, tuple):  # one image per camera; `step` holds each camera's FusionStep
+            cameras = list(policy.fusion.cameras) if policy.fusion is not None else [None] * len(frame)
+            frame = np.concatenate([_with_masks(image, None if step is None else step[camera])
+                                    for image, camera in zip(frame, cameras)], axis=1)
+        else:
+            frame = _with_masks(frame, step)
         shown.append(Image.fromarray(frame))
     video_dir.mkdir(parents=True, exist_ok=True)
     path = video_dir / f"{episode_name(spec)}.gif"
     shown[0].save(path, save_all=True, append_images=shown[1:], duration=100, loop=0)
     return path
+
+
+def _with_masks(frame: np.ndarray, step) -> np.ndarray:
+    """`frame` with one FusionStep's masks drawn over it (DINO's; the towers' masks differ only in their units)."""
+    from ..visualize import overlay_masks
+
+    if step is None:
+        return frame
+    pixel = step.pixel_changed["dino"][0].cpu().numpy() if step.pixel_changed else None
+    attention = step.attention_topk[0].cpu().numpy() if step.attention_topk is not None else None
+    return overlay_masks(frame, step.recompute["dino"][0].cpu().numpy(), pixel, attention, step.is_keyframe)

@@ -75,7 +75,7 @@ def plan(config: EvalConfig) -> list[EpisodeSpec]:
     model_config = inspect_any_checkpoint(config.checkpoint)
     for label in settings:  # a setting that cannot run on this model fails here, not in every episode
         try:
-            oft_setting(label) if isinstance(model_config, OFTConfig) else setting_for(label, model_config)
+            oft_setting(label, model_config) if isinstance(model_config, OFTConfig) else setting_for(label, model_config)
         except ValueError as error:
             raise ValueError(f"--ttf {label}: {error}") from None
     known = libero.list_suites()

@@ -41,6 +41,18 @@ def _table(header: Sequence[str], rows: Iterable[Sequence[str]]) -> list[str]:
     return [_row(header), _row("---" for _ in header), *(_row(r) for r in rows)]
 
 
+def _per_camera_lines(summary: dict, table) -> list[str]:
+    """OpenVLA-OFT with TTF: each camera's fusion rate per setting and suite (the wrist view moves with the hand)."""
+    rows = []
+    for setting, per_suite in summary["cells"].items():
+        for suite, cell in per_suite.items():
+            for camera, rate in (cell.get("fusion_rate_per_camera") or {}).items():
+                rows.append([f"`{setting}`", suite_name(suite), camera, _pct(rate)])
+    if not rows:
+        return []
+    return ["## Fusion per camera", "", *table(["setting", "suite", "camera", "fusion %"], rows), ""]
+
+
 def format_markdown(summary: dict) -> str:
     """Render a summary like the paper's Table 1 / Table 4, then timing and, if present, the K sweep."""
     settings, suites = summary["settings"], summary["suites"]
@@ -137,6 +149,7 @@ def format_markdown(summary: dict) -> str:
     elif not summary["baseline_present"]:
         notes.append(f"Baseline `{baseline}` is absent: no paired comparison.")
     lines += [" ".join(notes), ""]
+    lines += _per_camera_lines(summary, table)
 
     if compare and multi:
         per_rows = []

@@ -1,11 +1,13 @@
 """Temporal Token Fusion core: configuration, detectors and per-episode state. Imports only torch and itself."""
 
+from .cameras import CameraFusion
 from .config import PRESETS, TTFConfig, preset
 from .detectors import (
     combine_masks,
     fuse_tokens,
     grayscale,
     is_keyframe,
+    joint_topk_masks,
     patch_pixel_difference,
     pixel_change_mask,
     relevance_scores,
@@ -15,6 +17,7 @@ from .detectors import (
 from .state import FusionStats, FusionStep, TemporalFusion
 
 __all__ = [
+    "CameraFusion",
     "PRESETS",
     "TTFConfig",
     "preset",
@@ -22,6 +25,7 @@ __all__ = [
     "fuse_tokens",
     "grayscale",
     "is_keyframe",
+    "joint_topk_masks",
     "patch_pixel_difference",
     "pixel_change_mask",
     "relevance_scores",

@@ -10,6 +10,7 @@ ATTENTION_SOURCES = ("text", "action")
 PIXEL_SPACES = ("normalized", "rgb")
 REFRESH = ("keyframe", "rolling")
 PIXEL_FLOORS = ("none", "median")
+TOPK_SCOPES = ("camera", "joint")
 
 
 @dataclass(frozen=True)
@@ -24,6 +25,9 @@ class TTFConfig:
         are recomputed besides those the detectors pick. Either way no patch is reused for more than K - 1
         steps in a row, but a rolling refresh spreads the cost evenly (no step pays the full price).
     topk: k. The k patches with the highest attention relevance are always recomputed.
+    topk_scope: with several cameras (OpenVLA-OFT: third-person and wrist), ``camera`` = the k most relevant
+        patches of each camera's N; ``joint`` = the k x cameras most relevant of all cameras' patches together,
+        so the camera the prompt attends to more gets more of them. One camera: the same.
     tau: pixel threshold; a patch changed when its mean |delta gray| is strictly greater than tau. Units
         follow ``pixel_space``: with ``normalized`` tau is in units of each tower's normalised input
         (SigLIP: (x - 0.5) / 0.5, so tau 0.03 = 0.015 in [0, 1] pixel units; DINO: ImageNet std ~0.226, so
@@ -47,6 +51,7 @@ class TTFConfig:
     keyframe: int = 3
     refresh: str = "keyframe"
     topk: int = 70
+    topk_scope: str = "camera"
     tau: float = 0.03
     pixel_floor: str = "none"
     attention_source: str = "text"
@@ -70,6 +75,8 @@ class TTFConfig:
             fail(f"pixel_floor {self.pixel_floor!r} is unknown; accepted: {', '.join(PIXEL_FLOORS)}")
         if self.pixel_space not in PIXEL_SPACES:
             fail(f"pixel_space {self.pixel_space!r} is unknown; accepted: {', '.join(PIXEL_SPACES)}")
+        if self.topk_scope not in TOPK_SCOPES:
+            fail(f"topk_scope {self.topk_scope!r} is unknown; accepted: {', '.join(TOPK_SCOPES)}")
         if not is_int(self.keyframe) or self.keyframe < 1:
             fail(f"keyframe (K) must be an integer >= 1, got {self.keyframe!r}")
         if not is_int(self.num_patches) or self.num_patches < 1:
@@ -97,7 +104,10 @@ class TTFConfig:
         return dataclasses.replace(self, **changes)
 
     def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
+        d = dataclasses.asdict(self)
+        if d["topk_scope"] == "camera":  # the default (and the only meaning with one camera): lines stay as before it
+            del d["topk_scope"]
+        return d
 
 
 def is_int(value) -> bool:

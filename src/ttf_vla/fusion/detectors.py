@@ -82,6 +82,13 @@ def topk_mask(scores: torch.Tensor, k: int) -> torch.Tensor:
     return mask.scatter_(1, order, True)
 
 
+def joint_topk_masks(scores: list[torch.Tensor], k: int) -> list[torch.Tensor]:
+    """The k highest-scoring patches over several grids together ([B, N_i] each, e.g. one per camera), split
+    back per grid; ties go to the earlier grid, then the lower index (as `topk_mask` over their concatenation)."""
+    joint = topk_mask(torch.cat(scores, dim=1), k)
+    return list(joint.split([s.shape[1] for s in scores], dim=1))
+
+
 def combine_masks(mode: str, pixel_changed: torch.Tensor | None, attention_topk: torch.Tensor | None) -> torch.Tensor:
     """Recompute mask of a non-keyframe step: hybrid = pixel OR attention; or one of them alone."""
     if mode == "hybrid":

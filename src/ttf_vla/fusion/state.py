@@ -103,6 +103,7 @@ class TemporalFusion:
         self._tokens: dict[str, torch.Tensor] | None = None
         self._pixels: dict[str, torch.Tensor] | torch.Tensor | None = None
         self._scores: torch.Tensor | None = None
+        self._topk: torch.Tensor | None = None  # a top-k chosen over several cameras (CameraFusion), else None
         self.stats = FusionStats()
         self.history: list[FusionStep] = []
         self.last: FusionStep | None = None
@@ -139,7 +140,7 @@ class TemporalFusion:
                     "TTF needs the previous step's attention scores, but none were observed; the model must "
                     "capture attention at the configured layer (no silent fallback to full recomputation)"
                 )
-            attention_topk = topk_mask(self._scores, self.config.topk)
+            attention_topk = self._topk if self._topk is not None else topk_mask(self._scores, self.config.topk)
         recompute = {
             t: combine_masks(self.config.mode, None if pixel_changed is None else pixel_changed[t], attention_topk)
             for t in towers
@@ -175,19 +176,24 @@ class TemporalFusion:
         """End a step: its fused tokens (and pixels) become the previous ones; the step is counted."""
         self._tokens = fused
         self._pixels = pixels
-        self._scores = None  # scores are valid for one step only
+        self._scores = self._topk = None  # scores are valid for one step only
         self.step += 1
         self.stats.add(record)
         self.last = record
         if self.keep_history:
             self.history.append(record)
 
-    def observe_attention(self, scores: torch.Tensor) -> None:
-        """Relevance scores [B, N] from this step's forward pass, used by the next step's top-k."""
+    def observe_attention(self, scores: torch.Tensor, topk: torch.Tensor | None = None) -> None:
+        """Relevance scores [B, N] from this step's forward pass, used by the next step's top-k. `topk` [B, N]
+        bool: that top-k, chosen by the caller over several cameras at once (`CameraFusion`'s joint scope)."""
         n = self.config.num_patches
         if scores.dim() != 2 or scores.shape[1] != n:
             raise ValueError(f"attention scores must be [B, {n}], got shape {tuple(scores.shape)}")
+        if topk is not None and (topk.shape != scores.shape or topk.dtype != torch.bool):
+            raise ValueError(f"a given top-k must be a bool mask shaped like the scores {tuple(scores.shape)}, "
+                             f"got {topk.dtype} {tuple(topk.shape)}")
         self._scores = scores.detach()
+        self._topk = topk
 
     def _pixel_masks(self, towers, pixels) -> dict[str, torch.Tensor]:
         c = self.config

@@ -34,7 +34,7 @@ def register(subparsers) -> None:
         "POST /act, POST /reset, GET /health, GET /sessions/{id}; see docs/serving.md.",
     )
     serve.add_argument("--checkpoint", default=None, help="OpenVLA or OpenVLA-OFT checkpoint directory (default: the embedded libero-object-small model)")
-    serve.add_argument("--ttf", default=None, help="preset, 'off', or preset:key=value,... (default: real-robot, tau 0.01, k 100; off on OpenVLA-OFT)")
+    serve.add_argument("--ttf", default="real-robot", help="preset, 'off', or preset:key=value,... (default: real-robot, tau 0.01, k 100)")
     serve.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1; 0.0.0.0 exposes it to the network)")
     serve.add_argument("--port", type=int, default=8000)
     serve.add_argument("--session-timeout", type=float, default=600.0, help="drop sessions idle this many seconds (default 600)")
@@ -92,8 +92,6 @@ def _serve(args) -> int:
     from ..models.oft import is_oft_checkpoint, load_oft_checkpoint
     from .server import serve
 
-    oft = args.checkpoint is not None and is_oft_checkpoint(args.checkpoint)
-    args.ttf = args.ttf or ("off" if oft else "real-robot")
     settings = parse_setting_list(args.ttf)  # a bad setting fails before the (slow) model load
     if len(settings) != 1:
         raise ValueError(f"serve takes one TTF setting, got {len(settings)}: {[label for label, _ in settings]}")
@@ -112,7 +110,8 @@ def _serve(args) -> int:
     if args.threads is not None:
         torch.set_num_threads(args.threads)
     device, dtype = resolve_placement(args.device, args.dtype)
-    checkpoint = (load_oft_checkpoint if oft else load_checkpoint)(args.checkpoint, dtype=dtype, device=device)
+    load = load_oft_checkpoint if is_oft_checkpoint(args.checkpoint) else load_checkpoint
+    checkpoint = load(args.checkpoint, dtype=dtype, device=device)
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
     auth = "API key required" if api_key else "no API key"
     print(f"serving {args.checkpoint} with TTF {args.ttf} on http://{args.host}:{args.port} ({auth})", file=sys.stderr)

@@ -2,10 +2,12 @@
 PyTorch, on OpenVLA's towers, projector and Llama, loading the reference's checkpoint layout."""
 
 from .actions import normalize_proprio, unnormalize_chunk
+from .adapter import OFTStepOutput
 from .checkpoint import (OFTCheckpoint, inspect_oft_checkpoint, is_oft_checkpoint, load_oft_checkpoint,
                          save_oft_checkpoint)
 from .config import OFTConfig
 from .heads import L1RegressionActionHead, MLPResNet, ProprioProjector
+from .layout import camera_names
 from .model import OpenVLAOFT
 from .tiny import build_oft_model, make_oft_checkpoint, oft_config, random_oft_checkpoint
 
@@ -14,9 +16,11 @@ __all__ = [
     "MLPResNet",
     "OFTCheckpoint",
     "OFTConfig",
+    "OFTStepOutput",
     "OpenVLAOFT",
     "ProprioProjector",
     "build_oft_model",
+    "camera_names",
     "inspect_oft_checkpoint",
     "is_oft_checkpoint",
     "load_oft_checkpoint",

@@ -17,24 +17,16 @@ import torch
 from torch import nn
 
 from ... import flops
-from ..openvla.model import OpenVLA
+from ...fusion import CameraFusion
+from ..openvla.llama import AttentionCapture
+from ..openvla.model import OpenVLA, check_ttf_fits
 from ..openvla.records import VISION_START
 from ..openvla.tokenizer import EOS_ID
 from ..openvla.vision import TOWERS
+from .adapter import OFTStepOutput, oft_ttf_step
 from .config import OFTConfig
 from .heads import L1RegressionActionHead, ProprioProjector
-
-CHANNELS_PER_IMAGE = 6  # DINOv2's and SigLIP's normalised copies of one camera image
-
-
-def split_images(pixel_values: torch.Tensor, num_images: int) -> torch.Tensor:
-    """[B, 6 * num_images, H, W] -> [num_images, B, 6, H, W] (camera 0 is the third-person view)."""
-    channels = CHANNELS_PER_IMAGE * num_images
-    if pixel_values.dim() != 4 or pixel_values.shape[1] != channels:
-        raise ValueError(f"pixel_values must be [B, {channels}, H, W] ({num_images} cameras x DINO + SigLIP channels), "
-                         f"got {tuple(pixel_values.shape)}")
-    b, _, h, w = pixel_values.shape
-    return pixel_values.reshape(b, num_images, CHANNELS_PER_IMAGE, h, w).transpose(0, 1)
+from .layout import camera_names, split_images
 
 
 class OpenVLAOFT(nn.Module):
@@ -81,15 +73,30 @@ class OpenVLAOFT(nn.Module):
         """Normalised actions [B, chunk, action_dim] from pixel_values [B, 6 * num_images, H, W] (the
         processor's output per camera, concatenated), the prompt ids [B, L] (BOS first, ending with 29871,
         as `PromptTokenizer.prompt_ids`), and normalised proprio [B, proprio_dim]."""
-        pixel_values, proprio = self._check_inputs(pixel_values, input_ids, proprio)
-        patches = self.vision_embeddings(self.image_features(pixel_values))
-        return self.decode_actions(self.embed_sequence(input_ids, patches, proprio), input_ids.shape[1])
+        return self.step(pixel_values, input_ids, proprio).actions
 
-    def decode_actions(self, embeds: torch.Tensor, prompt_length: int) -> torch.Tensor:
-        """The bidirectional decoder over the whole sequence, then the action head."""
+    @torch.inference_mode()
+    def step(self, pixel_values: torch.Tensor, input_ids: torch.Tensor, proprio: torch.Tensor,
+             fusion: CameraFusion | None = None, rgb: torch.Tensor | None = None) -> OFTStepOutput:
+        """`predict` with the episode's TTF state (`CameraFusion` over this model's cameras, or None); `rgb`
+        [B, 3 * cameras, H, W] for a config that compares [0, 1] RGB images. TTF's touch points: `adapter`."""
+        pixel_values, proprio = self._check_inputs(pixel_values, input_ids, proprio)
+        if fusion is not None:
+            self.check_fusion(fusion)
+        return oft_ttf_step(self, pixel_values, input_ids, proprio, fusion, rgb)
+
+    def check_fusion(self, fusion: CameraFusion) -> None:
+        check_ttf_fits(self.config.vla, fusion.config)  # per camera: its 256 patches, the decoder's layers
+        if tuple(fusion.cameras) != camera_names(self.config.num_images):
+            raise ValueError(f"the TTF state has cameras {list(fusion.cameras)}, this model takes "
+                             f"{list(camera_names(self.config.num_images))}")
+
+    def decode_actions(self, embeds: torch.Tensor, prompt_length: int, capture: AttentionCapture | None = None) -> torch.Tensor:
+        """The bidirectional decoder over the whole sequence (`capture`: one layer's probabilities beside it),
+        then the action head."""
         positions = torch.arange(embeds.shape[1], device=embeds.device)
         with flops.phase("prefill"):
-            hidden = self.vla.language_model(embeds, positions, logits_for=None, causal=False)
+            hidden = self.vla.language_model(embeds, positions, capture=capture, logits_for=None, causal=False)
         with flops.phase("head"):
             return self.action_head(hidden[:, self.action_rows(prompt_length)])
 
