@@ -12,19 +12,8 @@ from ttf_vla.training.trainer import CHECKPOINT_DIR, LOG_FILE
 CONFIG = TrainConfig(size="tiny", steps=4, batch_size=4, save_every=2, log_every=1, warmup=2, val_every_nth_episode=3, threads=1)
 
 
-def test_resuming_gives_the_same_model_as_one_run(fake_demos, tmp_path):
-    train(fake_demos, tmp_path / "whole", CONFIG)
-    half = TrainConfig(**{**CONFIG.__dict__, "steps": 4})
-    first = Trainer(fake_demos, tmp_path / "split", half)
-    first.train(max_minutes=0.0)  # stops (and saves) at the first log line
-    assert first.step == 1
-    resumed = Trainer(fake_demos, tmp_path / "split", half)
-    assert resumed.step == 1
-    resumed.train()
-    whole = torch.load(tmp_path / "whole" / "train_state.pt", weights_only=False)["model"]
-    split = torch.load(tmp_path / "split" / "train_state.pt", weights_only=False)["model"]
-    assert all(torch.equal(whole[k], split[k]) for k in whole)
-    lines = [json.loads(l) for l in (tmp_path / "split" / LOG_FILE).read_text().splitlines()]
+def test_resuming_gives_the_same_model_as_one_run(fake_demos, tmp_path, resumed_equals_whole):
+    lines = resumed_equals_whole(Trainer, fake_demos, tmp_path, CONFIG)
     assert [l["step"] for l in lines] == [1, 2, 3, 4] and "val_token_acc" in lines[1]
 
 

@@ -1,6 +1,9 @@
-"""Behaviour cloning of small OpenVLA models on scripted demonstrations (`ttf-vla train`)."""
+"""Behaviour cloning of small OpenVLA and OpenVLA-OFT models on scripted demonstrations (`ttf-vla train`)."""
 
 from .data import DemoData, action_statistics, load_demos, normalize
-from .trainer import TrainConfig, Trainer, train
+from .oft import OFTTrainer, load_oft_demos
+from .run import train
+from .trainer import TrainConfig, Trainer
 
-__all__ = ["DemoData", "TrainConfig", "Trainer", "action_statistics", "load_demos", "normalize", "train"]
+__all__ = ["DemoData", "OFTTrainer", "TrainConfig", "Trainer", "action_statistics", "load_demos", "load_oft_demos",
+           "normalize", "train"]

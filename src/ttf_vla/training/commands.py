@@ -51,13 +51,15 @@ def register(subparsers) -> None:
     defaults = TrainConfig()
     train = subparsers.add_parser(
         "train",
-        help="behaviour-clone a small OpenVLA on demos (CPU), writing an OpenVLA checkpoint",
+        help="behaviour-clone a small OpenVLA (or OpenVLA-OFT: --arch oft) on demos (CPU), writing its checkpoint",
         description="Example: ttf-vla train --demos demos/object --out runs/object. Resumable: rerun the same command; "
         "--max-minutes stops cleanly (state saved) so long runs fit time limits.",
     )
     train.add_argument("--demos", required=True, help="`ttf-vla demos collect` folders, comma-separated (expert demos, DAgger rollouts)")
     train.add_argument("--out", required=True, help="run folder: train_state.pt, train_log.jsonl, checkpoint/")
-    helps = {"tasks": "comma-separated task indices to train on (default: every task in the --demos folders)",
+    helps = {"arch": "openvla (action tokens, the third-person camera) or oft (L1 on 8-step chunks from both cameras and the "
+                     "proprio; needs format-2 demos; docs/oft.md)",
+             "tasks": "comma-separated task indices to train on (default: every task in the --demos folders)",
              "init": "a checkpoint folder of the same --size to start from (fine-tuning; default: random weights)",
              "brightness": "photometric jitter as OpenVLA's fine-tuning: max added brightness delta (default 0.2; 0 = off)",
              "contrast": "contrast factor in [1 - c, 1 + c] (default 0.2; 0 = off)",
@@ -119,7 +121,8 @@ def _summary(args) -> int:
 
 
 def _train(args) -> int:
-    from .trainer import TrainConfig, train
+    from .run import train
+    from .trainer import TrainConfig
 
     config = TrainConfig(**{f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)})
     folders = [d for d in args.demos.split(",") if d.strip()]

@@ -1,8 +1,9 @@
-"""Behaviour cloning of a small OpenVLA on scripted demonstrations, on the CPU, resumable.
+"""Behaviour cloning of a small OpenVLA (or OpenVLA-OFT, `arch="oft"`) on scripted demonstrations, on the
+CPU, resumable.
 
     OUT/train_state.pt   model, optimiser, sampler RNG and step: rerun the same command to continue
-    OUT/train_log.jsonl  one line per log interval (loss, token accuracy, samples/s), written as it goes
-    OUT/checkpoint/      the model in the OpenVLA checkpoint layout (bf16), rewritten at every save
+    OUT/train_log.jsonl  one line per log interval (loss, token accuracy or OFT's gripper accuracy, samples/s)
+    OUT/checkpoint/      the model in the OpenVLA (or OFT) checkpoint layout (bf16), rewritten at every save
     OUT/train.json       how it was made: config, data, seeds, time, throughput
 """
 
@@ -41,10 +42,12 @@ SHARD_BYTES = 16 * 1024**2  # git-friendly shard files
 
 
 PRECISIONS = ("fp32", "bf16")
+ARCHS = ("openvla", "oft")  # OFT: L1 on 8-step chunks from both cameras and the proprio (training.oft)
 
 
 @dataclass(frozen=True)
 class TrainConfig:
+    arch: str = "openvla"
     size: str = "libero-small"
     steps: int = 3000
     batch_size: int = 32
@@ -82,6 +85,8 @@ class TrainConfig:
             raise ValueError(f"lr must be > 0, got {self.lr}")
         if self.precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
+        if self.arch not in ARCHS:
+            raise ValueError(f"arch must be one of {', '.join(ARCHS)}, got {self.arch!r}")
         self.task_list()  # validates
         self.weights()  # validates
         self.folders()  # validates
@@ -156,13 +161,15 @@ def scaled_reuse_layers(depth: int) -> tuple[int, ...]:
 
 
 class Trainer:
+    METRIC = "token_acc"  # what each log line and validation report beside the loss
+
     def __init__(self, demos: str | Path | list, out: str | Path, config: TrainConfig, stream=None):
         self.config = config
         self.out = Path(out)
         self.stream = stream or sys.stderr
         torch.set_num_threads(config.threads)
         self.demos = [demos] if isinstance(demos, (str, Path)) else list(demos)
-        self.data = load_demos(self.demos, config.unnorm_key, config.task_list(), config.folders())
+        self.data = self.load_data()
         self.tokenizer = tiny_prompt_tokenizer()
         self.processor = ImageProcessor()
         self.prompts = [self.tokenizer.prompt_ids(text) for text in self.data.instructions]
@@ -183,7 +190,7 @@ class Trainer:
         depth = base.text.num_hidden_layers
         model_config = base.replace(norm_stats=self.data.norm_stats, ttf_attention_layer=depth // 2,
                                     vla_cache_reuse_layers=scaled_reuse_layers(depth))
-        self.model = build_model(model_config, seed=config.seed).train()
+        self.model = self.build_model(model_config).train()
         if config.init:
             self._load_init(config.init)
         decay = [p for n, p in self.model.named_parameters() if p.ndim >= 2]
@@ -195,10 +202,30 @@ class Trainer:
         self.generator = torch.Generator().manual_seed(config.seed)
         self.step = 0
         self.elapsed = 0.0
-        tokens = ActionTokenizer()
-        self.lowest_id = int(tokens.vocab_base - tokens.bin_centers.shape[0])
-        self.highest_id = int(tokens.vocab_base - 1)
         self._resume()
+
+    # ----------------------------------------------------------------- what the architecture decides
+    def load_data(self):
+        c = self.config
+        return load_demos(self.demos, c.unnorm_key, c.task_list(), c.folders())
+
+    def build_model(self, model_config):
+        return build_model(model_config, seed=self.config.seed)
+
+    def save_model(self, model, path: Path) -> None:
+        save_checkpoint(model, path, self.tokenizer, self.processor, self.data.norm_stats, max_shard_bytes=SHARD_BYTES)
+
+    def loss_on(self, index: torch.Tensor, augment: bool) -> tuple[torch.Tensor, torch.Tensor]:
+        """The loss of samples `index` and the metric beside it (token accuracy)."""
+        targets = self.data.action_tokens[index]
+        rows, lengths = batch_sequences([self.prompts[i] for i in self.data.prompt_index[index].tolist()], targets, self.model.config.pad_token_id)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.config.precision == "bf16"):
+            logits = action_logits(self.model, self.pixels(self.data.frames[index], augment), rows, lengths)
+        tokens = ActionTokenizer()
+        lowest, highest = int(tokens.vocab_base - tokens.bin_centers.shape[0]), int(tokens.vocab_base - 1)
+        loss = soft_token_loss(logits, targets, self.config.label_sigma, lowest, highest)
+        accuracy = (logits.argmax(-1) == targets).float().mean()
+        return loss, accuracy
 
     # ----------------------------------------------------------------- state
     def _load_init(self, path: str) -> None:
@@ -251,7 +278,7 @@ class Trainer:
     def write_checkpoint(self) -> Path:
         target = self.out / CHECKPOINT_DIR
         partial = self.out / f"{CHECKPOINT_DIR}.partial"
-        save_checkpoint(copy.deepcopy(self.model).to(torch.bfloat16), partial, self.tokenizer, self.processor, self.data.norm_stats, max_shard_bytes=SHARD_BYTES)
+        self.save_model(copy.deepcopy(self.model).to(torch.bfloat16), partial)
         if target.exists():
             old = self.out / f"{CHECKPOINT_DIR}.old"
             target.replace(old)
@@ -274,15 +301,6 @@ class Trainer:
             return self.train_index[torch.randint(self.train_index.numel(), (batch,), generator=self.generator)]
         return self.train_index[torch.multinomial(self.sample_weights, batch, replacement=True, generator=self.generator)]
 
-    def loss_on(self, index: torch.Tensor, augment: bool) -> tuple[torch.Tensor, torch.Tensor]:
-        targets = self.data.action_tokens[index]
-        rows, lengths = batch_sequences([self.prompts[i] for i in self.data.prompt_index[index].tolist()], targets, self.model.config.pad_token_id)
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.config.precision == "bf16"):
-            logits = action_logits(self.model, self.pixels(self.data.frames[index], augment), rows, lengths)
-        loss = soft_token_loss(logits, targets, self.config.label_sigma, self.lowest_id, self.highest_id)
-        accuracy = (logits.argmax(-1) == targets).float().mean()
-        return loss, accuracy
-
     @torch.no_grad()
     def validate(self, limit: int = 256) -> dict:
         if self.val_index.numel() == 0:
@@ -295,7 +313,7 @@ class Trainer:
             losses.append(float(loss) * len(chunk))
             accs.append(float(acc) * len(chunk))
         self.model.train()
-        return {"val_loss": round(sum(losses) / len(index), 4), "val_token_acc": round(sum(accs) / len(index), 4)}
+        return {"val_loss": round(sum(losses) / len(index), 4), f"val_{self.METRIC}": round(sum(accs) / len(index), 4)}
 
     # ----------------------------------------------------------------- loop
     def train(self, max_minutes: float | None = None) -> dict:
@@ -323,7 +341,7 @@ class Trainer:
             if saving or self.step % c.log_every == 0:
                 now = time.monotonic()
                 self.elapsed += now - window_start
-                line = {"step": self.step, "loss": round(window_loss / window_n, 4), "token_acc": round(window_acc / window_n, 4),
+                line = {"step": self.step, "loss": round(window_loss / window_n, 4), self.METRIC: round(window_acc / window_n, 4),
                         "lr": c.lr_at(self.step - 1), "samples_per_s": round(window_samples / (now - window_start), 2),
                         "elapsed_s": round(self.elapsed, 1)}
                 out_of_time = max_minutes is not None and (now - start) / 60 >= max_minutes and self.step < c.steps
@@ -342,8 +360,9 @@ class Trainer:
     def _progress(self, line: dict) -> None:
         c = self.config
         eta = (c.steps - self.step) * c.batch_size / max(line["samples_per_s"], 1e-9)
-        val = f" | val acc {line['val_token_acc']:.3f}" if "val_token_acc" in line else ""
-        print(f"[{self.step}/{c.steps}] loss {line['loss']:.3f} | token acc {line['token_acc']:.3f}{val} | "
+        metric, name = self.METRIC, self.METRIC.replace("_acc", " acc")
+        val = f" | val acc {line[f'val_{metric}']:.3f}" if f"val_{metric}" in line else ""
+        print(f"[{self.step}/{c.steps}] loss {line['loss']:.3f} | {name} {line[metric]:.3f}{val} | "
               f"{line['samples_per_s']:.1f} samples/s | ETA {int(eta) // 60}m{int(eta) % 60:02d}s", file=self.stream, flush=True)
 
     def write_info(self) -> dict:
@@ -383,11 +402,4 @@ def finished_run(demos: str | Path | list, out: str | Path, config: TrainConfig)
     episodes = [p for _, p in select_episodes(roots, config.task_list(), config.folders())]
     return info if episodes_digest(episodes) == info["data"]["digest"] else None
 
-
-def train(demos: str | Path | list, out: str | Path, config: TrainConfig, max_minutes: float | None = None, stream=None) -> dict:
-    done = finished_run(demos, out, config)
-    if done is not None:
-        print(f"{out} is already trained to step {done['step']} on these demonstrations", file=stream or sys.stderr)
-        return done
-    return Trainer(demos, out, config, stream).train(max_minutes)
 

@@ -1,0 +1,18 @@
+"""`train`: one training run of either architecture, skipped when the same run already finished."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from .oft import OFTTrainer
+from .trainer import TrainConfig, Trainer, finished_run
+
+
+def train(demos: str | Path | list, out: str | Path, config: TrainConfig, max_minutes: float | None = None, stream=None) -> dict:
+    done = finished_run(demos, out, config)
+    if done is not None:
+        print(f"{out} is already trained to step {done['step']} on these demonstrations", file=stream or sys.stderr)
+        return done
+    trainer = OFTTrainer if config.arch == "oft" else Trainer
+    return trainer(demos, out, config, stream).train(max_minutes)
