@@ -39,7 +39,7 @@ def test_resuming_gives_the_same_model_and_the_checkpoint_acts(fake_oft_demos, t
     lines = resumed_equals_whole(OFTTrainer, fake_oft_demos, tmp_path, CONFIG)
     assert [l["step"] for l in lines] == [1, 2, 3, 4] and "val_gripper_acc" in lines[1] and "gripper_acc" in lines[0]
     folder = tmp_path / "whole" / CHECKPOINT_DIR
-    assert is_oft_checkpoint(folder)
+    assert is_oft_checkpoint(folder) and (folder / "action_head--4_checkpoint.pt").is_file()  # named by its step
     checkpoint = load_oft_checkpoint(folder, dtype=torch.float32)
     frame = np.zeros((224, 224, 3), np.uint8)
     chunk = OFTPolicy(checkpoint, setting="libero").act_chunk(frame, frame, np.zeros(8), "pick up the butter and place it in the basket")

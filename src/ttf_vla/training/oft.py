@@ -125,7 +125,8 @@ class OFTTrainer(Trainer):
         return build_oft_model(OFTConfig(vla=model_config), seed=self.config.seed)
 
     def save_model(self, model: OpenVLAOFT, path: Path) -> None:
-        save_oft_checkpoint(model, path, self.tokenizer, self.processor, self.data.norm_stats, max_shard_bytes=SHARD_BYTES)
+        save_oft_checkpoint(model, path, self.tokenizer, self.processor, self.data.norm_stats, step=self.step,
+                            max_shard_bytes=SHARD_BYTES)  # the reference names the .pt files by their step
 
     def loss_on(self, index: torch.Tensor, augment: bool) -> tuple[torch.Tensor, torch.Tensor]:
         pixel_values = torch.cat([self.pixels(self.data.frames[index], augment),
