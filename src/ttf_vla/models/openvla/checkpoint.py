@@ -104,8 +104,8 @@ def _open(path: Path, oft_vla: bool) -> tuple[OpenVLAConfig, dict[str, tuple], d
         raise CheckpointError(f"checkpoint directory {path} does not exist")
     if not oft_vla and any(path.glob(OFT_HEAD_PATTERN)):
         raise CheckpointError(f"{path} is an OpenVLA-OFT checkpoint (it has {OFT_HEAD_PATTERN}): load it with "
-                              f"ttf_vla.models.oft.load_oft_checkpoint (ttf-vla act and serve take it; the other commands run "
-                              f"OpenVLA checkpoints only)")
+                              f"ttf_vla.models.oft.load_oft_checkpoint (ttf-vla act, serve, eval libero and train --arch oft "
+                              f"--init take it; this one runs OpenVLA checkpoints only)")
     missing = [name for name in REQUIRED_FILES if not (path / name).is_file()]
     if missing:
         raise CheckpointError(f"checkpoint {path} is missing {', '.join(missing)}")
