@@ -18,6 +18,7 @@ from . import flops
 from .fusion import CameraFusion, FusionStats, TTFConfig
 from .models.openvla.actions import resolve_unnorm_key
 from .models.openvla.model import check_ttf_fits
+from .models.openvla.vision import TOWERS
 from .models.oft import OFTCheckpoint, OFTConfig, normalize_proprio, unnormalize_chunk
 from .models.oft.layout import camera_names
 from .policy import SwitchableTTF
@@ -128,7 +129,7 @@ class OFTPolicy(SwitchableTTF):
 
     def _record(self, out, chunk: np.ndarray, ms: float, meter: flops.Meter) -> ChunkRecord:
         n = self.model.config.patches_per_image
-        groups = [f"{camera}.{tower}" for camera in camera_names(self.model.config.num_images) for tower in ("dino", "siglip")]
+        groups = [f"{camera}.{tower}" for camera in camera_names(self.model.config.num_images) for tower in TOWERS]
         if out.fusion is not None:
             recompute = {f"{camera}.{tower}": torch.nonzero(mask[0]).flatten().tolist()
                          for camera, step in out.fusion.items() for tower, mask in step.recompute.items()}
