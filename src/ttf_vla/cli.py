@@ -253,7 +253,6 @@ def _make_tiny(args) -> int:
 
 def _act_oft(args, setting: str, frames: np.ndarray) -> int:
     """`act` on an OpenVLA-OFT checkpoint: one query per frame (third-person, wrist, proprio), one chunk per line."""
-    from .latency import format_tail, tail_latency
     from .models.oft import load_oft_checkpoint
     from .oft_policy import OFTPolicy
 
@@ -266,20 +265,31 @@ def _act_oft(args, setting: str, frames: np.ndarray) -> int:
                          f"{len(proprio)} proprio rows")
     device, dtype = resolve_placement(args.device, args.dtype)
     policy = OFTPolicy(load_oft_checkpoint(args.checkpoint, dtype=dtype, device=device), setting=setting)
-    step_ms = []
-    for frame, wrist_frame, state in zip(frames, wrist, proprio):
-        policy.act_chunk(frame, wrist_frame, state, args.instruction, args.unnorm_key)
-        record = policy.last.to_json()
-        step_ms.append(record["ms"])
-        if args.json:
-            print(json.dumps(record), flush=True)
-        else:
-            first = " ".join(f"{a:+.4f}" for a in record["chunk"][0])
-            print(f"query {record['step']:3d}  {record['ms']:7.1f} ms  {record['flops'] / 1e9:7.2f} GFLOPs  "
-                  f"{len(record['chunk'])} actions, the first {first}")
-    if not args.json:
-        print(f"policy query {format_tail(tail_latency(step_ms))} over {len(step_ms)} queries")
+
+    def records():
+        for frame, wrist_frame, state in zip(frames, wrist, proprio):
+            policy.act_chunk(frame, wrist_frame, state, args.instruction, args.unnorm_key)
+            yield policy.last.to_json()
+
+    def line(record: dict) -> str:
+        first = " ".join(f"{a:+.4f}" for a in record["chunk"][0])
+        return (f"query {record['step']:3d}  {record['ms']:7.1f} ms  {record['flops'] / 1e9:7.2f} GFLOPs  "
+                f"{len(record['chunk'])} actions, the first {first}")
+
+    _print_queries(records(), args.json, line, "query", "queries")
     return 0
+
+
+def _print_queries(records, as_json: bool, line, unit: str, units: str) -> None:
+    """Each query's record as one JSON line (or as `line(record)`), then the policy's tail latency over them."""
+    from .latency import format_tail, tail_latency
+
+    ms = []
+    for record in records:
+        ms.append(record["ms"])
+        print(json.dumps(record) if as_json else line(record), flush=True)
+    if not as_json:
+        print(f"policy {unit} {format_tail(tail_latency(ms))} over {len(ms)} {units}")
 
 
 def load_proprio(path: str | Path) -> np.ndarray:
@@ -314,7 +324,6 @@ def load_frames(path: str | Path) -> np.ndarray:
 
 
 def _act(args) -> int:
-    from .latency import format_tail, tail_latency
     from .settings import parse_setting_list
     from .models.openvla import load_checkpoint
     from .models.oft import is_oft_checkpoint
@@ -333,22 +342,19 @@ def _act(args) -> int:
     device, dtype = resolve_placement(args.device, args.dtype)
     checkpoint = load_checkpoint(args.checkpoint, dtype=dtype, device=device)
     policy = OpenVLAPolicy(checkpoint, setting=ttf)
-    step_ms = []
-    for frame in frames:
-        policy.act(frame, args.instruction, args.unnorm_key)
-        record = policy.last.to_json()
-        step_ms.append(record["ms"])
-        if args.json:
-            print(json.dumps(record), flush=True)
-        else:
-            reused = ", ".join(f"{t} {n}" for t, n in record["reused"].items())
-            action = " ".join(f"{a:+.4f}" for a in record["action"])
-            print(
-                f"step {record['step']:3d} {'key' if record['keyframe'] else '   '}  reused {reused}  "
-                f"{record['ms']:7.1f} ms  {record['flops'] / 1e9:7.2f} GFLOPs  action {action}"
-            )
-    if not args.json:
-        print(f"policy step {format_tail(tail_latency(step_ms))} over {len(step_ms)} steps")
+
+    def records():
+        for frame in frames:
+            policy.act(frame, args.instruction, args.unnorm_key)
+            yield policy.last.to_json()
+
+    def line(record: dict) -> str:
+        reused = ", ".join(f"{t} {n}" for t, n in record["reused"].items())
+        action = " ".join(f"{a:+.4f}" for a in record["action"])
+        return (f"step {record['step']:3d} {'key' if record['keyframe'] else '   '}  reused {reused}  "
+                f"{record['ms']:7.1f} ms  {record['flops'] / 1e9:7.2f} GFLOPs  action {action}")
+
+    _print_queries(records(), args.json, line, "step", "steps")
     if not args.json and policy.fusion is not None:
         print(f"fusion rate {policy.stats.fusion_rate:.1%} over {policy.stats.queries} queries")
     return 0

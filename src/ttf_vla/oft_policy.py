@@ -17,13 +17,12 @@ import torch
 from . import flops
 from .fusion import CameraFusion, FusionStats, TTFConfig
 from .models.openvla.actions import resolve_unnorm_key
-from .models.openvla.model import check_ttf_fits
 from .models.openvla.vision import TOWERS
 from .models.oft import OFTCheckpoint, OFTConfig, normalize_proprio, unnormalize_chunk
 from .models.oft.layout import camera_names
-from .policy import SwitchableTTF
+from .policy import OpenVLAPolicy, SwitchableTTF, setting_for
 from .reuse import InferenceSetting
-from .settings import parse_setting, with_checkpoint_defaults
+from .settings import parse_setting
 
 
 @dataclass
@@ -56,15 +55,13 @@ class ChunkRecord:
 def oft_setting(spec: TTFConfig | InferenceSetting | str | None, config: OFTConfig | None = None) -> InferenceSetting:
     """What `spec` means on OpenVLA-OFT: `off` or plain TTF (presets with overrides; per camera), with the
     checkpoint's attention layer when the label leaves it out. A clear error for what OFT cannot run."""
-    layer = config.vla.ttf_attention_layer if config is not None else None
-    setting = parse_setting(with_checkpoint_defaults(spec, layer))
+    setting = parse_setting(spec)
     if setting.kind not in ("off", "ttf"):
         raise ValueError(f"setting {setting.label or setting.kind!r} does not run on OpenVLA-OFT: it reuses decoder K/V, "
                          f"and under OFT's bidirectional attention every position's K/V depends on the whole new "
                          f"sequence (docs/oft.md); OFT runs off and the TTF presets")
-    if config is not None and setting.ttf is not None:
-        check_ttf_fits(config.vla, setting.ttf)
-    return setting
+    # Per camera, TTF is OpenVLA's: the same checkpoint defaults and fit checks, on the VLA's config.
+    return setting if config is None else setting_for(spec, config.vla)
 
 
 class OFTPolicy(SwitchableTTF):
@@ -138,3 +135,10 @@ class OFTPolicy(SwitchableTTF):
             recompute, keyframe = {group: list(range(n)) for group in groups}, False
         return ChunkRecord(self.step, chunk, ms, keyframe, {g: n - len(v) for g, v in recompute.items()}, recompute,
                            meter.total, dict(meter.flops), dict(meter.ms))
+
+
+def policy_for(checkpoint, setting: TTFConfig | InferenceSetting | str | None = None,
+               keep_history: bool = False) -> OpenVLAPolicy | OFTPolicy:
+    """The policy of either family a loaded checkpoint (`models.checkpoints.load_any_checkpoint`) runs."""
+    policy_type = OFTPolicy if isinstance(checkpoint, OFTCheckpoint) else OpenVLAPolicy
+    return policy_type(checkpoint, setting=setting, keep_history=keep_history)

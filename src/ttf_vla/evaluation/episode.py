@@ -23,7 +23,7 @@ from ..models.checkpoints import load_any_checkpoint
 from ..models.openvla import Checkpoint
 from ..models.openvla.vision import TOWERS
 from ..models.oft import OFTCheckpoint
-from ..oft_policy import OFTPolicy
+from ..oft_policy import OFTPolicy, policy_for
 from ..policy import OpenVLAPolicy
 from .simulators import EpisodeCamera, libero_env
 from .workers import first_line
@@ -109,10 +109,7 @@ class WorkerContext:
 
     def policy(self, setting: str) -> OpenVLAPolicy | OFTPolicy:
         if setting not in self._policies:
-            if self.oft:
-                self._policies[setting] = OFTPolicy(self.checkpoint, setting=setting, keep_history=self.video_dir is not None)
-            else:
-                self._policies[setting] = OpenVLAPolicy(self.checkpoint, setting=setting, keep_history=self.video_dir is not None)
+            self._policies[setting] = policy_for(self.checkpoint, setting=setting, keep_history=self.video_dir is not None)
         return self._policies[setting]
 
     def close_env(self) -> None:

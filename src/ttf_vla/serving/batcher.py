@@ -5,8 +5,9 @@ A single worker thread owns the model. It takes the first waiting query, waits u
 The wait is skipped while a single session is active (no other one asked within the last second, or three
 forwards if those are longer), so a lone robot pays no window.
 Queries whose setting cannot batch (ttf-kqv, VLA-Cache: one decoder cache per stream) and OpenVLA-OFT's
-queries (`run_alone`) run alone, one after another, as they did under the old model lock. Each session has at most one query in flight (the server
-holds the session's lock around it), so a session's queries keep their order.
+queries (`run_alone`) run alone, one after another, as they did under the old model lock. Each session has
+at most one query in flight (the server holds the session's lock around it), so a session's queries keep
+their order.
 
 Isolation: a batch that fails runs each of its queries alone, so only the query that fails fails. (A
 failure before the forward, such as a bad image, changes no TTF state; one inside it restarts the batch's
@@ -75,13 +76,13 @@ class Batcher:
 
     def act(self, policy: OpenVLAPolicy, image: np.ndarray, instruction: str, unnorm_key: str | None) -> tuple[np.ndarray, int]:
         """The action of one query (blocks until its batch has run) and the size of that batch."""
-        query = Query(policy, image, instruction, unnorm_key)
-        self._queue.put(query)
-        return query.done.result()
+        return self._submit(Query(policy, image, instruction, unnorm_key))
 
     def run_alone(self, policy, call: Callable[[], np.ndarray]) -> tuple[np.ndarray, int]:
         """`call()`'s answer, run by the worker thread between batches (it owns the model), and the batch size 1."""
-        query = Query(policy, None, None, None, call)
+        return self._submit(Query(policy, None, None, None, call))
+
+    def _submit(self, query: Query) -> tuple[np.ndarray, int]:
         self._queue.put(query)
         return query.done.result()
 

@@ -88,8 +88,7 @@ def _serve(args) -> int:
     import torch
 
     from ..settings import parse_setting_list
-    from ..models.openvla import load_checkpoint
-    from ..models.oft import is_oft_checkpoint, load_oft_checkpoint
+    from ..models.checkpoints import load_any_checkpoint
     from .server import serve
 
     settings = parse_setting_list(args.ttf)  # a bad setting fails before the (slow) model load
@@ -110,8 +109,7 @@ def _serve(args) -> int:
     if args.threads is not None:
         torch.set_num_threads(args.threads)
     device, dtype = resolve_placement(args.device, args.dtype)
-    load = load_oft_checkpoint if is_oft_checkpoint(args.checkpoint) else load_checkpoint
-    checkpoint = load(args.checkpoint, dtype=dtype, device=device)
+    checkpoint = load_any_checkpoint(args.checkpoint, dtype=dtype, device=device)
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
     auth = "API key required" if api_key else "no API key"
     print(f"serving {args.checkpoint} with TTF {args.ttf} on http://{args.host}:{args.port} ({auth})", file=sys.stderr)

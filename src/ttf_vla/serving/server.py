@@ -42,10 +42,10 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from ..client import DEFAULT_SESSION
 from ..fusion import TTFConfig
-from ..models.openvla.actions import ACTION_DIM, resolve_unnorm_key
+from ..models.openvla.actions import resolve_unnorm_key
 from ..models.openvla.checkpoint import Checkpoint
 from ..models.oft import OFTCheckpoint
-from ..oft_policy import OFTPolicy
+from ..oft_policy import OFTPolicy, policy_for
 from ..policy import OpenVLAPolicy
 from .batcher import Batcher
 from .jsonnumpy import JsonNumpyError, encode_array
@@ -195,18 +195,13 @@ def create_app(
     if api_key is not None and not api_key:
         raise ValueError("api_key must be a non-empty string (or None for no authentication)")
     oft = isinstance(checkpoint, OFTCheckpoint)
-    policy_type = OFTPolicy if oft else OpenVLAPolicy
     # Fail now, not at the first request, if the setting is invalid or the model cannot run it.
-    setting = policy_type(checkpoint, setting=ttf).setting
+    setting = policy_for(checkpoint, setting=ttf).setting
     unnorm_keys = sorted(checkpoint.norm_stats)
     model = checkpoint.model
-    if oft:  # the sequence around the prompt: BOS, both cameras, proprio, the placeholders and </s>
-        c = model.config
-        max_prompt_tokens = c.vla.text.max_position_embeddings - c.num_vision_tokens - c.num_action_positions - 2
-    else:
-        max_prompt_tokens = model.config.text.max_position_embeddings - model.num_patches - ACTION_DIM
+    max_prompt_tokens = model.max_prompt_tokens
     batcher = Batcher(max_batch, batch_window_ms)
-    registry = SessionRegistry(lambda: policy_type(checkpoint, setting=ttf), session_timeout_s, max_sessions)
+    registry = SessionRegistry(lambda: policy_for(checkpoint, setting=ttf), session_timeout_s, max_sessions)
 
     app = FastAPI(title="ttf-vla policy server", description=__doc__)
     app.state.registry = registry

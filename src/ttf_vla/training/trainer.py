@@ -202,6 +202,9 @@ class Trainer:
         self.generator = torch.Generator().manual_seed(config.seed)
         self.step = 0
         self.elapsed = 0.0
+        tokens = ActionTokenizer()
+        self.lowest_id = int(tokens.vocab_base - tokens.bin_centers.shape[0])
+        self.highest_id = int(tokens.vocab_base - 1)
         self._resume()
 
     # ----------------------------------------------------------------- what the architecture decides
@@ -221,9 +224,7 @@ class Trainer:
         rows, lengths = batch_sequences([self.prompts[i] for i in self.data.prompt_index[index].tolist()], targets, self.model.config.pad_token_id)
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.config.precision == "bf16"):
             logits = action_logits(self.model, self.pixels(self.data.frames[index], augment), rows, lengths)
-        tokens = ActionTokenizer()
-        lowest, highest = int(tokens.vocab_base - tokens.bin_centers.shape[0]), int(tokens.vocab_base - 1)
-        loss = soft_token_loss(logits, targets, self.config.label_sigma, lowest, highest)
+        loss = soft_token_loss(logits, targets, self.config.label_sigma, self.lowest_id, self.highest_id)
         accuracy = (logits.argmax(-1) == targets).float().mean()
         return loss, accuracy
 

@@ -63,6 +63,13 @@ class OpenVLAOFT(nn.Module):
         stop = embed(torch.full((b, 1), EOS_ID, dtype=torch.long, device=input_ids.device))
         return torch.cat([embed(input_ids[:, :1]), patches, proprio_token, embed(input_ids[:, 1:]), placeholders, stop], dim=1)
 
+    @property
+    def max_prompt_tokens(self) -> int:
+        """The longest prompt (ids with BOS) whose sequence fits the decoder's positions: around it BOS, every
+        camera's patches, the proprio token, the placeholders and </s>."""
+        c = self.config
+        return c.vla.text.max_position_embeddings - c.num_vision_tokens - c.num_action_positions - 2
+
     def action_rows(self, prompt_length: int) -> slice:
         """The rows the head reads: from the prompt's last token (29871) to the second-to-last placeholder."""
         start = VISION_START + self.config.num_vision_tokens + 1 + prompt_length - 2

@@ -16,6 +16,7 @@ from torch import nn
 from ... import flops
 from ...fusion import TemporalFusion
 from ...reuse import ImportanceFusion
+from .actions import ACTION_DIM
 from .adapter import ttf_step, ttf_step_batch
 from .config import OpenVLAConfig
 from .llama import LlamaForCausalLM
@@ -70,6 +71,11 @@ class OpenVLA(nn.Module):
     @property
     def num_patches(self) -> int:
         return self.config.num_patches
+
+    @property
+    def max_prompt_tokens(self) -> int:
+        """The longest prompt (ids with BOS) whose sequence, patches and action tokens fit the decoder's positions."""
+        return self.config.text.max_position_embeddings - self.num_patches - ACTION_DIM
 
     def check_fusion(self, fusion: TemporalFusion) -> None:
         """Fail early when a TTF config cannot apply to this architecture."""
