@@ -94,3 +94,21 @@ def test_ttf_keeps_each_cameras_own_tokens_and_switches_off_per_call(checkpoint)
     assert policy.stats.queries == 2 and policy.stats.reused_slots == 2 * (256 - 70)
     policy.reset()
     assert policy.fusion.step == 0 and policy.stats.queries == 0
+
+
+def test_ttf_on_one_camera_recomputes_the_other_every_query(checkpoint) -> None:
+    image, wrist = frames()
+    policy = OFTPolicy(checkpoint, setting="libero:cameras=primary")
+    policy.act_chunk(image, wrist, PROPRIO_Q01, "pick up the milk", KEY)
+    policy.act_chunk(image, wrist, PROPRIO_Q01, "pick up the milk", KEY)  # nothing moved
+    assert not policy.last.is_keyframe
+    assert policy.last.reused["primary.dino"] == 256 - 70 and policy.last.reused["wrist.dino"] == 0
+    with pytest.raises(ValueError, match="cameras hand, but this model sees primary, wrist"):
+        OFTPolicy(checkpoint, setting="libero:cameras=hand")
+
+
+def test_a_one_camera_model_refuses_a_camera_choice(tiny_checkpoint) -> None:
+    from ttf_vla.policy import OpenVLAPolicy
+
+    with pytest.raises(ValueError, match="fuses cameras wrist, but this model sees primary: cameras= chooses among several"):
+        OpenVLAPolicy(tiny_checkpoint, setting="libero:cameras=wrist")

@@ -16,6 +16,9 @@ DEFAULT_LABEL = (
     "cloning on scripted demos and DAgger rollouts, on libero_object tasks 2, 3, 5 and 9. At baseline, on the first "
     "20 initial states: tasks 2 and 9 in 20 of 20 episodes, task 5 in 19, task 3 in 8: see docs/training.md)"
 )
+# The embedded OpenVLA-OFT model (`ttf-vla recipe --model oft`), not shipped yet: docs/oft.md.
+OFT_NAME = "oft-object-small"
+OFT_CHECKPOINT = DEFAULT_CHECKPOINT.parent / OFT_NAME
 DEFAULT_TASKS = (2, 3, 5, 9)  # the libero_object tasks it was trained on (train.json)
 DEMO_TASK = 9  # the task `make demo` runs (orange juice; solved in 20 of 20 episodes at baseline)
 DEMO_INIT = 8  # an initial state where the baseline and `libero` both succeed

@@ -61,7 +61,7 @@ def oft_setting(spec: TTFConfig | InferenceSetting | str | None, config: OFTConf
                          f"and under OFT's bidirectional attention every position's K/V depends on the whole new "
                          f"sequence (docs/oft.md); OFT runs off and the TTF presets")
     # Per camera, TTF is OpenVLA's: the same checkpoint defaults and fit checks, on the VLA's config.
-    return setting if config is None else setting_for(spec, config.vla)
+    return setting if config is None else setting_for(spec, config.vla, camera_names(config.num_images))
 
 
 class OFTPolicy(SwitchableTTF):
@@ -130,7 +130,7 @@ class OFTPolicy(SwitchableTTF):
         if out.fusion is not None:
             recompute = {f"{camera}.{tower}": torch.nonzero(mask[0]).flatten().tolist()
                          for camera, step in out.fusion.items() for tower, mask in step.recompute.items()}
-            keyframe = next(iter(out.fusion.values())).is_keyframe
+            keyframe = all(step.is_keyframe for step in out.fusion.values())  # a camera left unfused always is
         else:
             recompute, keyframe = {group: list(range(n)) for group in groups}, False
         return ChunkRecord(self.step, chunk, ms, keyframe, {g: n - len(v) for g, v in recompute.items()}, recompute,

@@ -60,12 +60,18 @@ class StepRecord:
         }
 
 
-def setting_for(spec: TTFConfig | InferenceSetting | str | None, config: OpenVLAConfig) -> InferenceSetting:
-    """What `spec` means on a model of `config`: a label that leaves out the attention layer or VLA-Cache's
-    reuse layers gets the checkpoint's own (models not 32 layers deep state them). A clear error if the
-    setting does not fit the model; needs only the config, so evaluations check settings up front."""
+def setting_for(spec: TTFConfig | InferenceSetting | str | None, config: OpenVLAConfig,
+                cameras: tuple[str, ...] = ("primary",)) -> InferenceSetting:
+    """What `spec` means on a model of `config` that sees `cameras`: a label that leaves out the attention
+    layer or VLA-Cache's reuse layers gets the checkpoint's own (models not 32 layers deep state them). A
+    clear error if the setting does not fit the model; needs only the config, so evaluations check settings
+    up front."""
     setting = parse_setting(with_checkpoint_defaults(spec, config.ttf_attention_layer, config.vla_cache_reuse_layers))
     check_setting_fits(config, setting)
+    fused = setting.ttf.fused_cameras if setting.ttf is not None else None
+    if fused is not None and (len(cameras) == 1 or not set(fused) <= set(cameras)):
+        raise ValueError(f"setting {setting.label or 'TTF'!r} fuses cameras {'/'.join(fused)}, but this model sees "
+                         f"{', '.join(cameras)}: cameras= chooses among several (OpenVLA-OFT: primary, wrist)")
     return setting
 
 

@@ -106,6 +106,12 @@ def test_policy_driven_rollouts_are_kept_with_expert_labels(tmp_path, tiny_check
     episode = read_episode(kept_episodes(tmp_path / "dagger")[0])
     assert episode.frames.shape == (6, 224, 224, 3)
     assert np.all(episode.actions[:, 6] == -1.0) and np.all(np.abs(episode.actions[:, :3]) <= 1)  # the expert's: open, approach
+    # An OpenVLA-OFT checkpoint drives too (its chunks open loop: Driver's own test), in the same env.
+    from ttf_vla.models.oft import make_oft_checkpoint
+
+    oft = make_oft_checkpoint(tmp_path / "oft")
+    summary = C.collect(C.CollectConfig(tasks=(0,), episodes=1, noise=0.0, max_steps=10, policy=str(oft)), tmp_path / "oft-dagger")
+    assert summary[0]["kept"] == 1 and read_episode(kept_episodes(tmp_path / "oft-dagger")[0]).frames.shape[0] == 10
     with pytest.raises(ValueError, match="policy"):
         C.collect(C.CollectConfig(tasks=(0,), episodes=1, noise=0.0, max_steps=6), tmp_path / "dagger")
     with pytest.raises(CheckpointError, match="checkpoint"):
@@ -131,3 +137,38 @@ def test_expert_progress_reports_success_over_all_attempts(tmp_path):
     last = stream.getvalue().splitlines()[-1]
     assert last.startswith("[2/4] |") and "expert success 2/3 attempts (67%)" in last  # not the kept-only 100%
     assert "expert failed in 280 steps" in stream.getvalue()
+
+
+def test_an_oft_driver_runs_each_chunk_open_loop_and_an_openvla_one_acts_every_step(tiny_checkpoint):
+    import torch
+
+    from ttf_vla.envs.preprocess import postprocess_action, preprocess_libero_frame
+    from ttf_vla.models.oft import random_oft_checkpoint
+    from ttf_vla.oft_policy import OFTPolicy
+    from ttf_vla.policy import OpenVLAPolicy
+
+    torch.set_num_threads(1)
+    key = "libero_object_no_noops"
+    rng = np.random.default_rng(0)
+    frames = rng.integers(0, 256, (10, 2, 256, 256, 3), dtype=np.uint8)  # raw renders: third-person, wrist
+    states = rng.uniform(-0.5, 0.5, (10, 8))
+
+    def crop(frame):
+        return preprocess_libero_frame(frame, center_crop=True)
+
+    oft = random_oft_checkpoint("tiny", seed=0)
+    driver = C.Driver(oft, key)
+    driven = [driver.act(*frames[t], states[t], "pick up the milk") for t in range(10)]
+    reference = OFTPolicy(oft)
+    expected = [*reference.act_chunk(crop(frames[0, 0]), crop(frames[0, 1]), states[0], "pick up the milk", key),
+                *reference.act_chunk(crop(frames[8, 0]), crop(frames[8, 1]), states[8], "pick up the milk", key)[:2]]
+    assert driver.policy.step == 2  # queries at steps 0 and 8 only
+    np.testing.assert_array_equal(np.stack(driven), postprocess_action(np.stack(expected)))
+    driver.reset()
+    assert driver.policy.step == 0 and not driver.queue
+
+    driver = C.Driver(tiny_checkpoint, key)
+    single = OpenVLAPolicy(tiny_checkpoint, setting="off")
+    for t in range(3):
+        np.testing.assert_array_equal(driver.act(*frames[t], states[t], "pick up the milk"),
+                                      postprocess_action(single.act(crop(frames[t, 0]), "pick up the milk", key)))

@@ -100,6 +100,31 @@ def test_reset_and_history_and_bad_calls():
         single.observe_attention(torch.rand(1, N), topk=torch.ones(1, N))
 
 
-def test_the_default_scope_leaves_the_recorded_config_as_it_was():
-    assert "topk_scope" not in preset("libero").to_dict()
+@pytest.mark.parametrize("fused", ["primary", "wrist"])
+def test_a_camera_left_out_is_recomputed_at_every_step_and_the_other_fuses_as_alone(fused):
+    still = image(0)
+    config = preset("pixel-only").replace(cameras=fused)
+    both, alone = CameraFusion(config, CAMERAS), TemporalFusion(config)
+    for step in range(4):
+        feed = {c: tokens(10 * step + i) for i, c in enumerate(CAMERAS)}
+        views = pixels(still, lambda s: still if s < 2 else image(100 + s), step)  # the wrist moves from step 2
+        fused_tokens, steps = both.fuse(feed, views)
+        expected, expected_step = alone.fuse(feed[fused], views[fused])
+        other = next(c for c in CAMERAS if c != fused)
+        assert all(torch.equal(fused_tokens[fused][t], expected[t]) for t in TOWERS)
+        assert steps[fused].is_keyframe == expected_step.is_keyframe == (step in (0, 3))
+        assert all(steps[other].recompute[t].all() for t in TOWERS) and all(torch.equal(fused_tokens[other][t], feed[other][t]) for t in TOWERS)
+        both.observe_attention({c: torch.rand(1, N) for c in CAMERAS})
+        alone.observe_attention(torch.rand(1, N))
+    assert both.stats.keyframes == 2 and both.stats_per_camera[other].reused_slots == 0
+    assert both.stats.reused_slots == alone.stats.reused_slots > 0 and both.stats.total_slots == 2 * alone.stats.total_slots
+    with pytest.raises(ValueError, match="cameras='hand' names hand, which this stream lacks; its cameras: primary, wrist"):
+        CameraFusion(preset("libero").replace(cameras="hand"), CAMERAS)
+    with pytest.raises(ValueError, match="cameras must be 'all' or camera names joined by '/'"):
+        preset("libero").replace(cameras="primary/")
+
+
+def test_the_default_scope_and_cameras_leave_the_recorded_config_as_it_was():
+    assert "topk_scope" not in preset("libero").to_dict() and "cameras" not in preset("libero").to_dict()
     assert preset("libero").replace(topk_scope="joint").to_dict()["topk_scope"] == "joint"
+    assert preset("libero").replace(cameras="primary").to_dict()["cameras"] == "primary"

@@ -5,33 +5,53 @@ import json
 import pytest
 
 from ttf_vla.cli import build_parser
-from ttf_vla.training.recipe import EMBEDDED, FINAL_RUN, Stage, run_recipe, ship
+from ttf_vla.training.recipe import EMBEDDED, EMBEDDED_OFT, FINAL_RUN, OFT_RUN, RECIPES, Stage, run_recipe, ship
 
 
-def test_every_stage_is_a_command_line_the_cli_accepts():
+@pytest.mark.parametrize("model", sorted(RECIPES))
+def test_every_stage_is_a_command_line_the_cli_accepts(model):
     parser = build_parser()
-    for stage in EMBEDDED:
+    stages, _ = RECIPES[model]
+    for stage in stages:
         args = parser.parse_args(stage.argv("/w"))
         assert callable(args.run), stage.name
-    assert len({s.name for s in EMBEDDED}) == len(EMBEDDED)
+    assert len({s.name for s in stages}) == len(stages)
 
 
-def test_stages_read_only_what_earlier_stages_wrote():
+def _read_before_written(stages) -> set:
+    """The folders the stages write, asserting that each reads only what an earlier one wrote."""
     written = set()
     parser = build_parser()
-    for stage in EMBEDDED:
+    for stage in stages:
         args = parser.parse_args(stage.argv("/w"))
         reads = [getattr(args, "init", ""), getattr(args, "policy", ""), getattr(args, "checkpoint", "") or ""]
         reads += (getattr(args, "demos", "") or "").split(",")
         for path in filter(None, reads):
             assert path.removesuffix("/checkpoint") in written, f"stage {stage.name} reads {path} before any stage writes it"
         written.add(args.out)
-    assert f"/w/{FINAL_RUN}" in written
+    return written
+
+
+def test_stages_read_only_what_earlier_stages_wrote():
+    parser = build_parser()
+    assert f"/w/{FINAL_RUN}" in _read_before_written(EMBEDDED)
     evals = [parser.parse_args(s.argv("/w")) for s in EMBEDDED if s.args[:2] == ("eval", "libero")]
     # the table's episodes: one folder, the final run, 20 initial states, baseline first, four settings in all
     assert {(e.checkpoint, e.out, e.trials) for e in evals} == {(f"/w/{FINAL_RUN}/checkpoint", "/w/eval", 20)}
     settings = [s for e in evals for s in e.ttf.split(",")]
     assert settings[0] == "off" and sorted(settings) == ["attention-only", "libero", "off", "pixel-only"]
+
+
+def test_the_oft_recipe_trains_oft_on_all_ten_tasks_from_the_openvla_model():
+    parser = build_parser()
+    assert f"/w/{OFT_RUN}" in _read_before_written(EMBEDDED_OFT)
+    (train,) = [parser.parse_args(s.argv("/w")) for s in EMBEDDED_OFT if s.name == OFT_RUN]
+    assert train.arch == "oft" and train.init == f"/w/{FINAL_RUN}/checkpoint" and train.tasks == ""
+    collected = {t for s in EMBEDDED_OFT if s.args[:2] == ("demos", "collect") and "--policy" not in s.args
+                 for t in parser.parse_args(s.argv("/w")).tasks.split(",")}
+    assert collected == {str(t) for t in range(10)}
+    (evaluation,) = [parser.parse_args(s.argv("/w")) for s in EMBEDDED_OFT if s.args[:2] == ("eval", "libero")]
+    assert evaluation.checkpoint == f"/w/{OFT_RUN}/checkpoint" and evaluation.tasks == "0-9" and evaluation.trials == 20
 
 
 def test_the_recipe_runs_its_commands_in_order_stops_and_names_a_failing_stage(tmp_path, capsys):

@@ -93,20 +93,48 @@ def _init_worker(threads: int) -> None:
     _worker_threads = threads
 
 
-def _driving_policy(path: str, suite: str):
-    """The checkpoint at `path` as a policy (TTF off), with its statistics key for `suite`."""
+class Driver:
+    """A checkpoint driving the robot (TTF off) as the evaluation protocol runs it: OpenVLA one action per
+    step from the centre-cropped third-person image; OpenVLA-OFT a chunk per query (both cameras, the
+    proprio), executed open loop. `act` takes the raw camera frames and answers the LIBERO action."""
+
+    def __init__(self, checkpoint, unnorm_key: str):
+        from ..oft_policy import policy_for
+
+        self.policy = policy_for(checkpoint, setting="off")
+        self.unnorm_key = unnorm_key
+        self.chunked = hasattr(self.policy, "act_chunk")
+        self.queue: list[np.ndarray] = []
+
+    def reset(self) -> None:
+        self.policy.reset()
+        self.queue = []
+
+    def act(self, frame: np.ndarray, wrist_frame: np.ndarray, state: np.ndarray, instruction: str) -> np.ndarray:
+        from ..envs.preprocess import postprocess_action, preprocess_libero_frame
+
+        image = preprocess_libero_frame(frame, center_crop=True)
+        if not self.chunked:
+            return postprocess_action(self.policy.act(image, instruction, self.unnorm_key))
+        if not self.queue:
+            wrist = preprocess_libero_frame(wrist_frame, center_crop=True)
+            self.queue = list(self.policy.act_chunk(image, wrist, state, instruction, self.unnorm_key))
+        return postprocess_action(self.queue.pop(0))
+
+
+def _driver(path: str, suite: str) -> Driver:
+    """The checkpoint at `path` (either family) as this worker's `Driver`, with its statistics key for `suite`."""
     if path not in _policy_cache:
         import torch
 
         from ..envs.libero import unnorm_key_for_suite
-        from ..models.openvla import load_checkpoint
-        from ..policy import OpenVLAPolicy
+        from ..models.checkpoints import load_any_checkpoint
 
         if _worker_threads:
             torch.set_num_threads(_worker_threads)
-        checkpoint = load_checkpoint(path, dtype=torch.float32)
+        checkpoint = load_any_checkpoint(path, dtype=torch.float32)
         _policy_cache.clear()
-        _policy_cache[path] = OpenVLAPolicy(checkpoint, setting="off"), unnorm_key_for_suite(checkpoint.norm_stats, suite)
+        _policy_cache[path] = Driver(checkpoint, unnorm_key_for_suite(checkpoint.norm_stats, suite))
     return _policy_cache[path]
 
 
@@ -119,11 +147,11 @@ def run_attempt(root: str, config: CollectConfig, task: int, seed: int) -> dict:
     """
     suite, policy = config.suite, config.policy
     from ..envs.libero import LiberoEnv, max_steps as suite_steps, proprio
-    from ..envs.preprocess import postprocess_action, preprocess_libero_frame
+    from ..envs.preprocess import preprocess_libero_frame
     from .expert import Perturbation, ScriptedExpert
 
     # The model first: importing timm/torchvision after MuJoCo's EGL context is up segfaults.
-    driver, unnorm_key = _driving_policy(policy, suite) if policy else (None, None)
+    driver = _driver(policy, suite) if policy else None
     key = (suite, task)
     if key not in _env_cache:
         for env in _env_cache.values():
@@ -142,14 +170,14 @@ def run_attempt(root: str, config: CollectConfig, task: int, seed: int) -> dict:
         driver.reset()
     frames, wrist_frames, states, actions, done = [], [], [], [], False
     for _ in range(budget):
-        frame = env.frame(obs)
+        frame, wrist_frame, state = env.frame(obs), env.wrist_frame(obs), proprio(obs)
         frames.append(preprocess_libero_frame(frame, center_crop=False))
-        wrist_frames.append(preprocess_libero_frame(env.wrist_frame(obs), center_crop=False))
-        states.append(proprio(obs))
+        wrist_frames.append(preprocess_libero_frame(wrist_frame, center_crop=False))
+        states.append(state)
         action = expert.act(obs)
         actions.append(action)
         if driver is not None and not mixing.random() < config.beta:
-            action = postprocess_action(driver.act(preprocess_libero_frame(frame, center_crop=True), env.instruction, unnorm_key))
+            action = driver.act(frame, wrist_frame, state, env.instruction)
         obs, done = env.step(perturbation(action))
         if done:
             break
@@ -169,9 +197,9 @@ def collect(config: CollectConfig, out: str | Path, stream=None) -> dict[int, di
     """
     stream = stream or sys.stderr
     if config.policy:  # fail here, not in every worker
-        from ..models.openvla.checkpoint import inspect_checkpoint
+        from ..models.checkpoints import inspect_any_checkpoint
 
-        inspect_checkpoint(config.policy)
+        inspect_any_checkpoint(config.policy)
     root = Path(out)
     root.mkdir(parents=True, exist_ok=True)
     manifest = root / MANIFEST_FILE

@@ -4,7 +4,9 @@ The paper has one camera. With two, each camera keeps what TTF keeps for one: it
 fused tokens, its own relevance scores, so its masks follow its own motion (the wrist view moves with the
 hand, the third-person view mostly does not). One `TemporalFusion` per camera, stepped together: keyframes
 fall on the same steps. The attention top-k is per camera (config.topk_scope ``camera``: the k most relevant
-patches of each camera) or ``joint`` (the k x cameras most relevant of all cameras' patches together).
+patches of each camera) or ``joint`` (the k x cameras most relevant of all the fused cameras' patches
+together). config.cameras may leave a camera out of the fusion: it is recomputed at every step (its own
+`TemporalFusion` with K = 1, so its statistics still count its slots).
 """
 
 from __future__ import annotations
@@ -24,8 +26,16 @@ class CameraFusion:
     def __init__(self, config: TTFConfig, cameras: Sequence[str], keep_history: bool = False):
         if not cameras or len(set(cameras)) != len(cameras):
             raise ValueError(f"cameras must be distinct names, got {list(cameras)}")
+        fused = config.fused_cameras or tuple(cameras)
+        unknown = sorted(set(fused) - set(cameras))
+        if unknown:
+            raise ValueError(f"TTF cameras={config.cameras!r} names {', '.join(unknown)}, which this stream lacks; "
+                             f"its cameras: {', '.join(cameras)}")
         self.config = config
-        self.cameras = {name: TemporalFusion(config, keep_history=keep_history) for name in cameras}
+        self.fused = [name for name in cameras if name in fused]
+        always_fresh = config.replace(keyframe=1)
+        self.cameras = {name: TemporalFusion(config if name in fused else always_fresh, keep_history=keep_history)
+                        for name in cameras}
 
     def reset(self) -> None:
         """Forget everything on every camera: the next step is step 0, a keyframe."""
@@ -34,11 +44,11 @@ class CameraFusion:
 
     @property
     def step(self) -> int:
-        return next(iter(self.cameras.values())).step
+        return self.cameras[self.fused[0]].step
 
     @property
     def next_is_keyframe(self) -> bool:
-        return next(iter(self.cameras.values())).next_is_keyframe
+        return self.cameras[self.fused[0]].next_is_keyframe
 
     @property
     def needs_attention(self) -> bool:
@@ -58,7 +68,7 @@ class CameraFusion:
     def observe_attention(self, scores: Mapping[str, torch.Tensor]) -> None:
         """Each camera's relevance scores [B, N] from this step's forward; the next step's top-k follows topk_scope."""
         self._check_cameras(scores, "scores")
-        names = list(self.cameras)
+        names = self.fused
         if self.config.topk_scope == "joint":
             masks = joint_topk_masks([scores[n] for n in names], self.config.topk * len(names))
             for name, mask in zip(names, masks):
@@ -66,12 +76,14 @@ class CameraFusion:
         else:
             for name in names:
                 self.cameras[name].observe_attention(scores[name])
+        for name in set(self.cameras) - set(names):  # recomputed anyway; their scores are kept all the same
+            self.cameras[name].observe_attention(scores[name])
 
     @property
     def stats(self) -> FusionStats:
         """All cameras together: one query per step (not per camera), every camera's slots; towers as camera.tower."""
         per_camera = self.stats_per_camera
-        first = next(iter(per_camera.values()))
+        first = per_camera[self.fused[0]]
         return FusionStats(
             queries=first.queries,
             keyframes=first.keyframes,

@@ -28,6 +28,8 @@ class TTFConfig:
     topk_scope: with several cameras (OpenVLA-OFT: third-person and wrist), ``camera`` = the k most relevant
         patches of each camera's N; ``joint`` = the k x cameras most relevant of all cameras' patches together,
         so the camera the prompt attends to more gets more of them. One camera: the same.
+    cameras: with several cameras, which ones TTF fuses: ``all``, or camera names joined by ``/`` (OpenVLA-OFT:
+        ``primary``, ``wrist``); the others are recomputed at every step. One camera: ``all``.
     tau: pixel threshold; a patch changed when its mean |delta gray| is strictly greater than tau. Units
         follow ``pixel_space``: with ``normalized`` tau is in units of each tower's normalised input
         (SigLIP: (x - 0.5) / 0.5, so tau 0.03 = 0.015 in [0, 1] pixel units; DINO: ImageNet std ~0.226, so
@@ -52,6 +54,7 @@ class TTFConfig:
     refresh: str = "keyframe"
     topk: int = 70
     topk_scope: str = "camera"
+    cameras: str = "all"
     tau: float = 0.03
     pixel_floor: str = "none"
     attention_source: str = "text"
@@ -77,6 +80,8 @@ class TTFConfig:
             fail(f"pixel_space {self.pixel_space!r} is unknown; accepted: {', '.join(PIXEL_SPACES)}")
         if self.topk_scope not in TOPK_SCOPES:
             fail(f"topk_scope {self.topk_scope!r} is unknown; accepted: {', '.join(TOPK_SCOPES)}")
+        if not isinstance(self.cameras, str) or not all(name.strip() for name in self.cameras.split("/")):
+            fail(f"cameras must be 'all' or camera names joined by '/' (e.g. primary), got {self.cameras!r}")
         if not is_int(self.keyframe) or self.keyframe < 1:
             fail(f"keyframe (K) must be an integer >= 1, got {self.keyframe!r}")
         if not is_int(self.num_patches) or self.num_patches < 1:
@@ -93,6 +98,11 @@ class TTFConfig:
             fail(f"patch_size must be an integer >= 1, got {self.patch_size!r}")
 
     @property
+    def fused_cameras(self) -> tuple[str, ...] | None:
+        """The cameras TTF fuses, or None for all."""
+        return None if self.cameras == "all" else tuple(name.strip() for name in self.cameras.split("/"))
+
+    @property
     def uses_pixels(self) -> bool:
         return self.mode in ("hybrid", "pixel")
 
@@ -105,8 +115,9 @@ class TTFConfig:
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
-        if d["topk_scope"] == "camera":  # the default (and the only meaning with one camera): lines stay as before it
-            del d["topk_scope"]
+        for key, default in (("topk_scope", "camera"), ("cameras", "all")):
+            if d[key] == default:  # the defaults (and the only meaning with one camera): lines stay as before them
+                del d[key]
         return d
 
 

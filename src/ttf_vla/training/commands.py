@@ -27,7 +27,8 @@ def register(subparsers) -> None:
     collect.add_argument("--gripper-noise", type=float, default=0.0,
                          help="per-step chance of a 5-15 step burst of inverted gripper commands, so the demos show recoveries")
     collect.add_argument("--policy", default="", metavar="CHECKPOINT",
-                         help="DAgger: this checkpoint drives (TTF off) and the expert labels each state; every rollout is kept")
+                         help="DAgger: this checkpoint drives (TTF off; OpenVLA-OFT runs each chunk open loop, as its protocol) "
+                              "and the expert labels each state; every rollout is kept")
     collect.add_argument("--beta", type=float, default=0.0,
                          help="with --policy: per-step chance of executing the expert's action instead of the policy's")
     collect.add_argument("--side-approach", type=float, default=0.0, metavar="METRES",
@@ -77,7 +78,7 @@ def register(subparsers) -> None:
     train.add_argument("--max-minutes", type=float, default=None, help="save and stop after this long (resume with the same command)")
     train.set_defaults(run=_train)
 
-    from .recipe import DEFAULT_WORK, stage_names
+    from .recipe import DEFAULT_WORK, RECIPES, stage_names
 
     recipe = subparsers.add_parser(
         "recipe",
@@ -86,7 +87,11 @@ def register(subparsers) -> None:
         "Example: ttf-vla recipe --work /work/data/embedded, then ttf-vla recipe --work /work/data/embedded --ship.",
     )
     recipe.add_argument("--work", default=DEFAULT_WORK, help=f"folder for the demos, runs and evaluation (default {DEFAULT_WORK})")
-    recipe.add_argument("--until", default=None, choices=stage_names(), help="stop after this stage")
+    recipe.add_argument("--model", default="openvla", choices=sorted(RECIPES),
+                        help="openvla (the embedded default, the default) or oft (the OpenVLA-OFT model, whose recipe "
+                             "starts with the openvla one's stages up to its final run)")
+    every_stage = list(dict.fromkeys(name for stages, _ in RECIPES.values() for name in stage_names(stages)))
+    recipe.add_argument("--until", default=None, choices=every_stage, help="stop after this stage")
     recipe.add_argument("--list", action="store_true", help="print the commands and their expected wall time, run nothing")
     recipe.add_argument("--ship", action="store_true",
                         help="run nothing; copy the finished model into the package's embedded checkpoint folder")
@@ -132,17 +137,21 @@ def _train(args) -> int:
 
 
 def _recipe(args) -> int:
-    from ..defaults import DEFAULT_CHECKPOINT
-    from .recipe import EMBEDDED, run_recipe, ship
+    from ..defaults import DEFAULT_CHECKPOINT, OFT_CHECKPOINT
+    from .recipe import RECIPES, run_recipe, ship
 
+    stages, final_run = RECIPES[args.model]
     if args.list:
-        for stage in EMBEDDED:
+        for stage in stages:
             print(f"# {stage.name}: {stage.what} (about {stage.minutes:.0f} min)\nttf-vla {' '.join(stage.argv(args.work))}")
-        print(f"# total: about {sum(s.minutes for s in EMBEDDED) / 60:.1f} h on a 2-core CPU")
+        print(f"# total: about {sum(s.minutes for s in stages) / 60:.1f} h on a 2-core CPU")
         return 0
     if args.ship:
-        path = ship(args.work, DEFAULT_CHECKPOINT)
+        if args.model == "oft":
+            print(f"shipped {ship(args.work, OFT_CHECKPOINT, run=final_run)}")
+            return 0
+        path = ship(args.work, DEFAULT_CHECKPOINT, run=final_run)
         print(f"shipped {path}; regenerate the regression frames with .venv/bin/python tests/data/make_heldout_demo_frames.py")
         return 0
-    run_recipe(args.work, until=args.until)
+    run_recipe(args.work, stages, until=args.until)
     return 0

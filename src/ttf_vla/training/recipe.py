@@ -8,6 +8,7 @@ where it was. `{work}` in a command is the work folder; nothing is written outsi
     make embedded-model                       # = ttf-vla recipe --work /work/data/embedded
     ttf-vla recipe --work DIR --list          # the commands, with their expected wall time here
     ttf-vla recipe --work DIR --ship          # then copy the result into the package (assets/)
+    ttf-vla recipe --model oft --work DIR     # the OpenVLA-OFT model: the same stages up to run8, then its own
 
 The DAgger rollouts depend on the checkpoint that drives them, so a rebuild gives a close model, not the
 same bits. Minutes are measured on this project's 2-core CPU machine (docs/training.md).
@@ -113,6 +114,34 @@ EMBEDDED: tuple[Stage, ...] = (
     Stage("eval", _eval("off,libero"), 30, "the README's closed-loop table: 20 initial states per task, baseline and TTF, paired"),
     Stage("ablation", _eval("pixel-only,attention-only"), 30, "the same episodes with one detector each (the paper's Table 4)"),
 )
+
+
+# The OpenVLA-OFT model (docs/oft.md) on all ten libero_object tasks: the five the recipe above leaves out get
+# demonstrations of their own (the expert demonstrates them all: 15 of 15 in a check), and the VLA starts from
+# the OpenVLA model's (the action head and the proprio projector from random weights).
+OFT_NEW_TASKS = "0,4,6,7,8"
+OFT_DEMOS = "{work}/demos,{work}/demos-bbq,{work}/demos-oft"
+OFT_RUN = "oft1"
+
+
+def _oft_eval(settings: str) -> tuple[str, ...]:
+    return ("eval", "libero", "--checkpoint", f"{{work}}/{OFT_RUN}/checkpoint", "--tasks", "0-9", "--ttf", settings,
+            "--trials", "20", "--workers", "2", "--out", "{work}/oft-eval")
+
+
+EMBEDDED_OFT: tuple[Stage, ...] = (
+    *(s for s in EMBEDDED if s.args[:2] != ("eval", "libero")),  # the demos and the OpenVLA model it starts from
+    Stage("demos-oft", ("demos", "collect", *EXPERT, "--tasks", OFT_NEW_TASKS, "--episodes", "40", "--noise", "0.1",
+                        "--gripper-noise", "0.01", "--out", "{work}/demos-oft"),
+          45, "40 expert demonstrations for each of the five other tasks, the same noise"),
+    Stage(OFT_RUN, ("train", "--arch", "oft", "--demos", OFT_DEMOS, "--task-folders", "3=demos-bbq", "--out",
+                    f"{{work}}/{OFT_RUN}", "--init", f"{{work}}/{FINAL_RUN}/checkpoint", "--steps", "3000",
+                    "--save-every", "250", "--precision", "bf16"),
+          240, "OpenVLA-OFT on the ten tasks' demonstrations: L1 on 8-step chunks from both cameras and the proprio"),
+    Stage("oft-eval", _oft_eval("off,libero"), 60, "its closed-loop table: 20 initial states per task, baseline and TTF, paired"),
+)
+
+RECIPES = {"openvla": (EMBEDDED, FINAL_RUN), "oft": (EMBEDDED_OFT, OFT_RUN)}
 
 
 def stage_names(stages=EMBEDDED) -> list[str]:
