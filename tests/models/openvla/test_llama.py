@@ -163,11 +163,19 @@ def test_bidirectional_capture_matches_transformers_eager_and_sees_later_keys() 
     assert bool((cap.probs[..., later] > 0).all())
 
 
-def test_bidirectional_attention_refuses_a_cache_and_per_row_positions() -> None:
+@torch.no_grad()
+def test_bidirectional_rows_read_the_others_keys_from_the_cache_and_per_row_positions_are_refused() -> None:
     model = random_model()
-    x = embeds(1, 6)
-    with pytest.raises(ValueError, match="bidirectional attention"):
-        model(x, torch.arange(6), KVCache.for_config(model.config, 1, 8), causal=False)
+    x, pos = embeds(1, 12), torch.arange(12)
+    full = model(x, pos, logits_for=None, causal=False)
+    cache = KVCache.for_config(model.config, 1, 12)
+    torch.testing.assert_close(model(x, pos, cache, logits_for=None, causal=False), full, atol=ATOL, rtol=0)
+    # Nothing changed: rows 3, 7, 11 recomputed on the cached K/V of the others give the full forward's rows.
+    rows = torch.tensor([3, 7, 11])
+    torch.testing.assert_close(model(x[:, rows], rows, cache, logits_for=None, causal=False), full[:, rows], atol=ATOL, rtol=0)
+    # Those rows see the cached rows after them too (bidirectional): a stale key there changes row 3.
+    cache.k[0][:, :, 9] += 1.0
+    assert (model(x[:, rows], rows, cache, logits_for=None, causal=False)[:, 0] - full[:, 3]).abs().max() > 1e-4
     with pytest.raises(ValueError, match="bidirectional attention"):
         attention_plan(torch.arange(6)[None], model.config.head_dim, 1e4, x.dtype, cached=True, causal=False)
 

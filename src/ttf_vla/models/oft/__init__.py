@@ -6,6 +6,7 @@ from .adapter import OFTStepOutput
 from .checkpoint import (OFTCheckpoint, inspect_oft_checkpoint, is_oft_checkpoint, load_oft_checkpoint,
                          save_oft_checkpoint)
 from .config import OFTConfig
+from .kv_reuse import KVReuse
 from .heads import L1RegressionActionHead, MLPResNet, ProprioProjector
 from .layout import camera_names
 from .model import OpenVLAOFT
@@ -15,6 +16,7 @@ __all__ = [
     "L1RegressionActionHead",
     "MLPResNet",
     "OFTCheckpoint",
+    "KVReuse",
     "OFTConfig",
     "OFTStepOutput",
     "OpenVLAOFT",

@@ -9,8 +9,8 @@
    relevance reads the prompt's own rows (after BOS, the patches and the proprio token; never the
    placeholders after the prompt), and action mode the rows the action head reads. The scores over all
    cameras' patches are split per camera.
-3. No decoder rows are skipped: with bidirectional attention a reused position's K/V would still depend on
-   every new token (see docs/oft.md).
+3. **Decoder rows** are all run, unless a `kv_reuse.KVReuse` is passed: then the patches fused in both
+   towers of their camera skip the decoder, their K/V from the cache (an approximation: see that module).
 """
 
 from __future__ import annotations
@@ -23,6 +23,7 @@ from ...fusion import CameraFusion, FusionStep, TTFConfig, relevance_scores
 from ..openvla.llama import AttentionCapture
 from ..openvla.records import VISION_START
 from ..openvla.vision import split_towers
+from .kv_reuse import KVReuse
 from .layout import camera_names, split_images
 
 
@@ -84,9 +85,12 @@ def relevance(model, probs: torch.Tensor, prompt_length: int, source: str = "tex
 
 
 def oft_ttf_step(model, pixel_values: torch.Tensor, input_ids: torch.Tensor, proprio: torch.Tensor,
-                 fusion: CameraFusion | None, rgb: torch.Tensor | None = None) -> OFTStepOutput:
+                 fusion: CameraFusion | None, rgb: torch.Tensor | None = None, reuse: KVReuse | None = None) -> OFTStepOutput:
     """One OFT query with plain TTF (or none): towers, per-camera fusion, projector, the bidirectional
-    decoder, the action head, and the next step's relevance per camera."""
+    decoder (with `reuse`, the fused patches' rows skipped), the action head, and the next step's relevance
+    per camera."""
+    if reuse is not None and fusion is None:
+        raise ValueError("OFT K/V reuse skips the rows of the tokens TTF fused: it needs the TTF state (fusion=)")
     features = camera_tokens(model, pixel_values)
     steps = None
     if fusion is not None:
@@ -96,7 +100,8 @@ def oft_ttf_step(model, pixel_values: torch.Tensor, input_ids: torch.Tensor, pro
     capture = None
     if fusion is not None and fusion.needs_attention:
         capture = attention_capture(model, fusion.config.attention_layer)
-    actions = model.decode_actions(embeds, input_ids.shape[1], capture)
+    cache, rows = reuse.plan(model, steps, embeds) if reuse is not None else (None, None)
+    actions = model.decode_actions(embeds, input_ids.shape[1], capture, cache, rows)
     if capture is not None:
         c = fusion.config
         fusion.observe_attention(relevance(model, capture.probs, input_ids.shape[1], c.attention_source, c.max_text_rows))

@@ -18,7 +18,7 @@ from torch import nn
 
 from ... import flops
 from ...fusion import CameraFusion
-from ..openvla.llama import AttentionCapture
+from ..openvla.llama import AttentionCapture, KVCache
 from ..openvla.model import OpenVLA, check_ttf_fits
 from ..openvla.records import VISION_START
 from ..openvla.tokenizer import EOS_ID
@@ -26,6 +26,7 @@ from ..openvla.vision import TOWERS
 from .adapter import OFTStepOutput, oft_ttf_step
 from .config import OFTConfig
 from .heads import L1RegressionActionHead, ProprioProjector
+from .kv_reuse import KVReuse
 from .layout import camera_names, split_images
 
 
@@ -84,13 +85,15 @@ class OpenVLAOFT(nn.Module):
 
     @torch.inference_mode()
     def step(self, pixel_values: torch.Tensor, input_ids: torch.Tensor, proprio: torch.Tensor,
-             fusion: CameraFusion | None = None, rgb: torch.Tensor | None = None) -> OFTStepOutput:
+             fusion: CameraFusion | None = None, rgb: torch.Tensor | None = None, reuse: KVReuse | None = None
+             ) -> OFTStepOutput:
         """`predict` with the episode's TTF state (`CameraFusion` over this model's cameras, or None); `rgb`
-        [B, 3 * cameras, H, W] for a config that compares [0, 1] RGB images. TTF's touch points: `adapter`."""
+        [B, 3 * cameras, H, W] for a config that compares [0, 1] RGB images; `reuse` the episode's K/V reuse
+        state (`kv_reuse`, an approximation being measured). TTF's touch points: `adapter`."""
         pixel_values, proprio = self._check_inputs(pixel_values, input_ids, proprio)
         if fusion is not None:
             self.check_fusion(fusion)
-        return oft_ttf_step(self, pixel_values, input_ids, proprio, fusion, rgb)
+        return oft_ttf_step(self, pixel_values, input_ids, proprio, fusion, rgb, reuse)
 
     def check_fusion(self, fusion: CameraFusion) -> None:
         check_ttf_fits(self.config.vla, fusion.config)  # per camera: its 256 patches, the decoder's layers
@@ -98,14 +101,29 @@ class OpenVLAOFT(nn.Module):
             raise ValueError(f"the TTF state has cameras {list(fusion.cameras)}, this model takes "
                              f"{list(camera_names(self.config.num_images))}")
 
-    def decode_actions(self, embeds: torch.Tensor, prompt_length: int, capture: AttentionCapture | None = None) -> torch.Tensor:
+    def decode_actions(self, embeds: torch.Tensor, prompt_length: int, capture: AttentionCapture | None = None,
+                       cache: KVCache | None = None, rows: torch.Tensor | None = None) -> torch.Tensor:
         """The bidirectional decoder over the whole sequence (`capture`: one layer's probabilities beside it),
-        then the action head."""
-        positions = torch.arange(embeds.shape[1], device=embeds.device)
+        then the action head. With `cache`, every row's K/V is written there; with `rows` too (sorted
+        positions, the action rows and the last among them), only those rows run and the others' K/V are the
+        cache's, from an earlier query: K/V reuse, an approximation under bidirectional attention."""
+        action_rows = self.action_rows(prompt_length)
+        if rows is None:
+            positions, index = torch.arange(embeds.shape[1], device=embeds.device), action_rows
+        else:
+            if cache is None:
+                raise ValueError("rows= reads the other rows' K/V from a cache: pass cache=")
+            wanted = torch.arange(action_rows.start, embeds.shape[1], device=embeds.device)
+            positions = rows.to(embeds.device)
+            if not bool(torch.isin(wanted, positions).all()):
+                raise ValueError("rows= must include every row from the action rows to the sequence's end")
+            embeds = embeds[:, positions]
+            start = int(torch.searchsorted(positions, torch.tensor(action_rows.start, device=embeds.device)))
+            index = slice(start, start + self.config.num_action_positions)
         with flops.phase("prefill"):
-            hidden = self.vla.language_model(embeds, positions, capture=capture, logits_for=None, causal=False)
+            hidden = self.vla.language_model(embeds, positions, cache=cache, capture=capture, logits_for=None, causal=False)
         with flops.phase("head"):
-            return self.action_head(hidden[:, self.action_rows(prompt_length)])
+            return self.action_head(hidden[:, index])
 
     def _check_inputs(self, pixel_values: torch.Tensor, input_ids: torch.Tensor, proprio: torch.Tensor):
         if input_ids.dim() != 2 or input_ids.shape[1] < 2:

@@ -198,7 +198,9 @@ def attention_plan(positions: torch.Tensor, head_dim: int, rope_theta: float,
 
     Positions are [S], shared by the batch, or [B, S], one row of positions per batch row (batched
     streams decoding at their own lengths; needs the cache): a row attends to its slots up to its position.
-    `causal=False` (OpenVLA-OFT's bidirectional attention) needs neither: one forward sees the whole sequence.
+    `causal=False` (OpenVLA-OFT's bidirectional attention): every row attends to every key, the rows
+    themselves, or with a cache slots 0..last (the caller writes them all, as a full forward does; a later
+    forward of some rows then reads the others' K/V from it: OFT's K/V reuse, an approximation).
     """
     per_row = positions.ndim == 2
     if positions.ndim not in (1, 2) or positions.numel() == 0:
@@ -217,10 +219,10 @@ def attention_plan(positions: torch.Tensor, head_dim: int, rope_theta: float,
     cos, sin = emb.cos().to(dtype), emb.sin().to(dtype)
     last = int(positions.max())
     if not causal:
-        if cached or per_row:
-            raise ValueError("bidirectional attention (causal=False) runs without a KV cache and with positions "
-                             "[S] shared by the batch: every row sees the whole sequence in one forward")
-        return AttentionPlan(cos, sin, None, False, positions, last + 1, causal=False)
+        if per_row:
+            raise ValueError("bidirectional attention (causal=False) takes positions [S] shared by the batch")
+        keys = torch.arange(last + 1, device=positions.device) if cached else positions
+        return AttentionPlan(cos, sin, None, False, keys, last + 1, causal=False)
     if per_row:
         key_positions = torch.arange(last + 1, device=positions.device)
         mask = key_positions[None, None, None, :] <= positions[:, None, :, None]
