@@ -50,8 +50,9 @@ def test_the_oft_recipe_trains_oft_on_all_ten_tasks_from_the_openvla_model():
     collected = {t for s in EMBEDDED_OFT if s.args[:2] == ("demos", "collect") and "--policy" not in s.args
                  for t in parser.parse_args(s.argv("/w")).tasks.split(",")}
     assert collected == {str(t) for t in range(10)}
-    (evaluation,) = [parser.parse_args(s.argv("/w")) for s in EMBEDDED_OFT if s.args[:2] == ("eval", "libero")]
-    assert evaluation.checkpoint == f"/w/{OFT_RUN}/checkpoint" and evaluation.tasks == "0-9" and evaluation.trials == 20
+    evals = [parser.parse_args(s.argv("/w")) for s in EMBEDDED_OFT if s.args[:2] == ("eval", "libero")]
+    assert {(e.checkpoint, e.out, e.tasks, e.trials) for e in evals} == {(f"/w/{OFT_RUN}/checkpoint", "/w/oft-eval", "0-9", 20)}
+    assert [e.ttf for e in evals] == ["off,libero", "libero:cameras=primary,libero:topk_scope=joint"]
 
 
 def test_the_recipe_runs_its_commands_in_order_stops_and_names_a_failing_stage(tmp_path, capsys):

@@ -139,6 +139,8 @@ EMBEDDED_OFT: tuple[Stage, ...] = (
                     "--save-every", "250", "--precision", "bf16"),
           240, "OpenVLA-OFT on the ten tasks' demonstrations: L1 on 8-step chunks from both cameras and the proprio"),
     Stage("oft-eval", _oft_eval("off,libero"), 60, "its closed-loop table: 20 initial states per task, baseline and TTF, paired"),
+    Stage("oft-cameras", _oft_eval("libero:cameras=primary,libero:topk_scope=joint"), 60,
+          "the same episodes with the per-camera variants: the wrist recomputed every query, one top-k over both cameras"),
 )
 
 RECIPES = {"openvla": (EMBEDDED, FINAL_RUN), "oft": (EMBEDDED_OFT, OFT_RUN)}
