@@ -41,6 +41,9 @@ def test_wrist_frames_and_proprio_round_trip_and_can_be_left_unread(tmp_path):
     back = read_episode(path)
     assert np.array_equal(back.wrist_frames, episode.wrist_frames) and np.array_equal(back.proprio, episode.proprio)
     assert read_episode(path, wrist=False).wrist_frames is None
+    labels = read_episode(path, frames=False)  # a first pass over many episodes: no frame decompressed
+    assert labels.frames is None and labels.wrist_frames is None and np.array_equal(labels.proprio, episode.proprio)
+    assert np.array_equal(labels.actions, episode.actions)
     assert read_episode(write_episode(tmp_path / "old", _episode())).proprio is None  # a format-1 episode still reads
     np.savez(tmp_path / "bad.npz", frames=episode.frames, actions=episode.actions, instruction=np.array("a"), task=np.array(0),
              seed=np.array(0), wrist_frames=episode.wrist_frames[:2], proprio=episode.proprio)
@@ -50,6 +53,8 @@ def test_wrist_frames_and_proprio_round_trip_and_can_be_left_unread(tmp_path):
              seed=np.array(0), proprio=episode.proprio[:, :7])
     with pytest.raises(ValueError, match=r"proprio must be \[T, 8\]"):
         read_episode(tmp_path / "bad2.npz")
+    with pytest.raises(ValueError, match=r"proprio must be \[T, 8\]"):
+        read_episode(tmp_path / "bad2.npz", frames=False)
 
 
 def test_collect_refuses_to_extend_a_folder_of_another_format(tmp_path):

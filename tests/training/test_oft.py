@@ -31,6 +31,12 @@ def test_demos_carry_both_cameras_proprio_and_chunks(fake_oft_demos, fake_demos)
     stats = data.norm_stats["libero_object_no_noops"]
     assert set(stats["proprio"]) >= {"q01", "q99"} and set(stats["action"]["mask"]) == {True, False}
     assert set(data.chunks[..., 6].unique().tolist()) == {0.0, 1.0}  # the gripper raw, OpenVLA's convention
+    # The frames filled row by row (the second pass) are the episodes' own, in order.
+    from ttf_vla.demos.store import kept_episodes, read_episode
+
+    episodes = [read_episode(p) for p in kept_episodes(fake_oft_demos)]
+    assert torch.equal(data.wrist_frames, torch.from_numpy(np.concatenate([e.wrist_frames for e in episodes])))
+    assert torch.equal(data.frames, torch.from_numpy(np.concatenate([e.frames for e in episodes])))
     with pytest.raises(ValueError, match="OpenVLA-OFT trains on the wrist camera and the proprio, which 6 episodes lack"):
         load_oft_demos(fake_demos, "libero_object_no_noops", 8)
 

@@ -27,7 +27,7 @@ PROPRIO_DIM = 8
 
 @dataclass
 class Episode:
-    frames: np.ndarray  # [T, H, W, 3] uint8
+    frames: np.ndarray | None  # [T, H, W, 3] uint8; None when read without frames
     actions: np.ndarray  # [T, 7] float32, LIBERO convention
     instruction: str
     task: int
@@ -63,15 +63,24 @@ def write_episode(root: str | Path, episode: Episode) -> Path:
     return path
 
 
-def read_episode(path: str | Path, wrist: bool = True) -> Episode:
-    """One stored episode; `wrist=False` leaves the wrist frames unread (they double the memory)."""
+def read_episode(path: str | Path, wrist: bool = True, frames: bool = True) -> Episode:
+    """One stored episode; `wrist=False` leaves the wrist frames unread (they double the memory), `frames=False`
+    every frame (both are None then: the labels alone, for a first pass over many episodes)."""
     with np.load(path) as data:
         missing = {"frames", "actions", "instruction", "task", "seed"} - set(data.files)
         if missing:
             raise ValueError(f"{path} is not a demo episode: missing {', '.join(sorted(missing))}")
-        episode = Episode(data["frames"], data["actions"], str(data["instruction"]), int(data["task"]), int(data["seed"]),
-                          wrist_frames=data["wrist_frames"] if wrist and "wrist_frames" in data.files else None,
+        episode = Episode(data["frames"] if frames else None, data["actions"], str(data["instruction"]), int(data["task"]),
+                          int(data["seed"]),
+                          wrist_frames=data["wrist_frames"] if frames and wrist and "wrist_frames" in data.files else None,
                           proprio=data["proprio"] if "proprio" in data.files else None)
+    if episode.frames is None:
+        steps = episode.actions.shape[0]
+        if episode.actions.ndim != 2 or episode.actions.shape[1] != 7:
+            raise ValueError(f"{path}: actions must be [T, 7], got {episode.actions.shape}")
+        if episode.proprio is not None and episode.proprio.shape != (steps, PROPRIO_DIM):
+            raise ValueError(f"{path}: proprio must be [T, {PROPRIO_DIM}] for {steps} actions, got {episode.proprio.shape}")
+        return episode
     steps = episode.frames.shape[0]
     if episode.frames.ndim != 4 or episode.frames.shape[-1] != 3 or episode.frames.dtype != np.uint8:
         raise ValueError(f"{path}: frames must be [T, H, W, 3] uint8, got {episode.frames.shape} {episode.frames.dtype}")

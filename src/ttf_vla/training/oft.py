@@ -59,8 +59,10 @@ def load_oft_demos(roots: str | Path | list, unnorm_key: str, chunk: int, tasks:
     """Every kept episode (as `data.load_demos`) with its wrist frames and proprio, which format-2 folders hold."""
     roots = [roots] if isinstance(roots, (str, Path)) else list(roots)
     paths = [p for _, p in select_episodes(roots, tasks, task_folders)]
-    episodes = [read_episode(path) for path in paths]
-    lacking = [str(path) for path, e in zip(paths, episodes) if e.wrist_frames is None or e.proprio is None]
+    # Two passes, so the frames of both cameras sit in memory once (ten tasks of demos are ~14 GB): the labels
+    # first, then each episode's frames straight into their rows.
+    episodes = [read_episode(path, frames=False) for path in paths]
+    lacking = [str(path) for path, e in zip(paths, episodes) if e.proprio is None]
     if lacking:
         raise ValueError(f"OpenVLA-OFT trains on the wrist camera and the proprio, which {len(lacking)} episodes lack "
                          f"(e.g. {lacking[0]}): collect them again with this version of `ttf-vla demos collect` (format 2)")
@@ -69,13 +71,27 @@ def load_oft_demos(roots: str | Path | list, unnorm_key: str, chunk: int, tasks:
     stats = action_statistics(np.concatenate(actions), len(paths))
     stats["proprio"] = proprio_statistics(np.concatenate([e.proprio for e in episodes]))
     chunks = [chunk_targets(normalize(a, stats), chunk) for a in actions]
+    frames = wrist_frames = None
+    row = 0
+    for path in paths:
+        episode = read_episode(path)
+        if episode.wrist_frames is None:
+            raise ValueError(f"OpenVLA-OFT trains on the wrist camera, which {path} lacks (its proprio is there): "
+                             f"collect it again with this version of `ttf-vla demos collect` (format 2)")
+        if frames is None:
+            shape = (sum(len(a) for a in actions), *episode.frames.shape[1:])
+            frames, wrist_frames = torch.empty(shape, dtype=torch.uint8), torch.empty(shape, dtype=torch.uint8)
+        steps = len(episode.actions)
+        frames[row : row + steps] = torch.from_numpy(episode.frames)
+        wrist_frames[row : row + steps] = torch.from_numpy(episode.wrist_frames)
+        row += steps
 
     def column(values) -> torch.Tensor:
         return torch.from_numpy(np.concatenate(values))
 
     return OFTDemoData(
-        frames=column([e.frames for e in episodes]),
-        wrist_frames=column([e.wrist_frames for e in episodes]),
+        frames=frames,
+        wrist_frames=wrist_frames,
         proprio=column([normalize_proprio(e.proprio, stats).astype(np.float32) for e in episodes]),
         chunks=column([c.astype(np.float32) for c in chunks]),
         prompt_index=column([np.full(len(e.actions), instructions.index(e.instruction)) for e in episodes]),
