@@ -112,3 +112,27 @@ def test_a_one_camera_model_refuses_a_camera_choice(tiny_checkpoint) -> None:
 
     with pytest.raises(ValueError, match="fuses cameras wrist, but this model sees primary: cameras= chooses among several"):
         OpenVLAPolicy(tiny_checkpoint, setting="libero:cameras=wrist")
+
+
+def test_a_batch_of_streams_gives_each_its_own_chunks(checkpoint) -> None:
+    from ttf_vla.oft_policy import act_chunk_batch
+
+    settings = ("libero", "off", "libero:cameras=primary")
+    texts = ("pick up the milk", "pick up the milk", "pick up the alphabet soup and place it in the basket")  # two lengths
+    batched = [OFTPolicy(checkpoint, setting=s) for s in settings]
+    alone = [OFTPolicy(checkpoint, setting=s) for s in settings]
+    images = [frames(i) for i in range(3)]  # still cameras: the fused queries keep tokens
+    for query in range(3):  # a keyframe, then two fused queries
+        states = [np.array(PROPRIO_Q01) + 0.01 * (query + i) for i in range(3)]
+        chunks = act_chunk_batch(batched, [im for im, _ in images], [w for _, w in images], states, list(texts), [KEY] * 3)
+        for policy, own, (image, wrist), state, text, chunk in zip(batched, alone, images, states, texts, chunks):
+            np.testing.assert_allclose(chunk, own.act_chunk(image, wrist, state, text, KEY), atol=1e-5, rtol=0)
+            assert policy.last.batch == 3 and policy.last.reused == own.last.reused
+    assert batched[0].stats.reused_slots == alone[0].stats.reused_slots > 0
+    image, wrist = frames()
+    with pytest.raises(ValueError, match="appears twice"):
+        act_chunk_batch([batched[0], batched[0]], [image] * 2, [wrist] * 2, [PROPRIO_Q01] * 2, ["x"] * 2, [KEY] * 2)
+    step = batched[0].fusion.step
+    with pytest.raises(ValueError, match="proprio must be 8 finite values"):  # refused before any state changes
+        act_chunk_batch(batched[:2], [image] * 2, [wrist] * 2, [PROPRIO_Q01, np.zeros(7)], ["x"] * 2, [KEY] * 2)
+    assert batched[0].fusion.step == step

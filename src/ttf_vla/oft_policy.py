@@ -20,7 +20,7 @@ from .models.openvla.actions import resolve_unnorm_key
 from .models.openvla.vision import TOWERS
 from .models.oft import OFTCheckpoint, OFTConfig, normalize_proprio, unnormalize_chunk
 from .models.oft.layout import camera_names
-from .policy import OpenVLAPolicy, SwitchableTTF, setting_for
+from .policy import OpenVLAPolicy, SwitchableTTF, restart_on_failure, setting_for, shared_model
 from .reuse import InferenceSetting
 from .settings import parse_setting
 
@@ -38,7 +38,7 @@ class ChunkRecord:
     flops: int = 0
     flops_by_phase: dict[str, int] = field(default_factory=dict)
     phase_ms: dict[str, float] = field(default_factory=dict)
-    batch: int = 1  # OFT queries run alone (the server's batcher does not batch them)
+    batch: int = 1  # streams that shared the forward (act_chunk_batch)
 
     def to_json(self) -> dict:
         return {
@@ -97,6 +97,15 @@ class OFTPolicy(SwitchableTTF):
 
     def act_chunk(self, image, wrist_image, proprio, instruction: str, unnorm_key: str | None = None) -> np.ndarray:
         start = time.perf_counter()
+        prepared = self._prepare(image, wrist_image, proprio, instruction, unnorm_key)
+        fusion = self.fusion if self._ttf_enabled else None
+        meter = flops.Meter(sync=self.profile)
+        with restart_on_failure([self]), flops.metering(meter):
+            out = self.model.step(prepared.pixel_values, prepared.input_ids, prepared.proprio, fusion, prepared.rgb)
+        return self._finish(out, prepared, (time.perf_counter() - start) * 1000.0, meter)
+
+    def _prepare(self, image, wrist_image, proprio, instruction: str, unnorm_key: str | None) -> "PreparedQuery":
+        """Everything before the forward (and every input check): no TTF state changes here."""
         stats = self.checkpoint.norm_stats[resolve_unnorm_key(self.checkpoint.norm_stats, unnorm_key)]
         state = np.asarray(proprio, dtype=np.float64)
         if state.shape != (self.model.config.proprio_dim,) or not np.all(np.isfinite(state)):
@@ -105,26 +114,21 @@ class OFTPolicy(SwitchableTTF):
         prompt = self.checkpoint.tokenizer.prompt_ids(instruction)
         processed = [self.checkpoint.processor(image), self.checkpoint.processor(wrist_image)]
         device = self.model.device
-        pixel_values = torch.cat([p.pixel_values for p in processed], dim=1).to(device)
-        rgb = torch.cat([p.rgb for p in processed], dim=1)
-        input_ids = torch.tensor([prompt], device=device)
-        normalized_proprio = torch.from_numpy(normalize_proprio(state, stats)).float()[None].to(device)
-        fusion = self.fusion if self._ttf_enabled else None
-        meter = flops.Meter(sync=self.profile)
-        steps_before = fusion.step if fusion is not None else None
-        try:
-            with flops.metering(meter):
-                out = self.model.step(pixel_values, input_ids, normalized_proprio, fusion, rgb)
-        except Exception:
-            if fusion is not None and fusion.step != steps_before:
-                fusion.reset()  # half a step (tokens fused, no attention yet): the next query is a keyframe
-            raise
-        chunk = unnormalize_chunk(out.actions[0].float().cpu().numpy(), stats)
-        self.last = self._record(out, chunk, (time.perf_counter() - start) * 1000.0, meter)
+        return PreparedQuery(
+            stats=stats,
+            pixel_values=torch.cat([p.pixel_values for p in processed], dim=1).to(device),
+            rgb=torch.cat([p.rgb for p in processed], dim=1),
+            input_ids=torch.tensor([prompt], device=device),
+            proprio=torch.from_numpy(normalize_proprio(state, stats)).float()[None].to(device),
+        )
+
+    def _finish(self, out, prepared: "PreparedQuery", ms: float, meter: flops.Meter, batch: int = 1) -> np.ndarray:
+        chunk = unnormalize_chunk(out.actions[0].float().cpu().numpy(), prepared.stats)
+        self.last = self._record(out, chunk, ms, meter, batch)
         self.step += 1
         return chunk
 
-    def _record(self, out, chunk: np.ndarray, ms: float, meter: flops.Meter) -> ChunkRecord:
+    def _record(self, out, chunk: np.ndarray, ms: float, meter: flops.Meter, batch: int = 1) -> ChunkRecord:
         n = self.model.config.patches_per_image
         groups = [f"{camera}.{tower}" for camera in camera_names(self.model.config.num_images) for tower in TOWERS]
         if out.fusion is not None:
@@ -134,7 +138,39 @@ class OFTPolicy(SwitchableTTF):
         else:
             recompute, keyframe = {group: list(range(n)) for group in groups}, False
         return ChunkRecord(self.step, chunk, ms, keyframe, {g: n - len(v) for g, v in recompute.items()}, recompute,
-                           meter.total, dict(meter.flops), dict(meter.ms))
+                           meter.total // batch, {k: v // batch for k, v in meter.flops.items()}, dict(meter.ms), batch)
+
+
+@dataclass
+class PreparedQuery:
+    stats: dict  # the unnorm key's statistics (action and proprio)
+    pixel_values: torch.Tensor  # [1, 12, H, W]: both cameras
+    rgb: torch.Tensor  # [1, 6, H, W]
+    input_ids: torch.Tensor  # [1, L]
+    proprio: torch.Tensor  # [1, proprio_dim], normalised
+
+
+def act_chunk_batch(policies: list[OFTPolicy], images: list, wrist_images: list, proprios: list, instructions: list[str],
+                    unnorm_keys: list[str | None] | None = None) -> list[np.ndarray]:
+    """One query of each OFT policy (each its own episode stream and TTF state) with their shared model: the
+    towers batched, the decoder once per prompt length. The chunks equal those of `act_chunk` per policy within
+    float tolerance (tested); each ChunkRecord has the batch's time and its share of the batch's FLOPs."""
+    start = time.perf_counter()
+    b = len(policies)
+    unnorm_keys = [None] * b if unnorm_keys is None else list(unnorm_keys)
+    if not b or not len(images) == len(wrist_images) == len(proprios) == len(instructions) == len(unnorm_keys) == b:
+        raise ValueError(f"act_chunk_batch needs one image, wrist image, proprio, instruction and unnorm key per policy: "
+                         f"got {b} policies, {len(images)}, {len(wrist_images)}, {len(proprios)}, {len(instructions)}, "
+                         f"{len(unnorm_keys)}")
+    model = shared_model(policies)
+    prepared = [p._prepare(*query) for p, query in zip(policies, zip(images, wrist_images, proprios, instructions, unnorm_keys))]
+    meter = flops.Meter(sync=any(p.profile for p in policies))
+    with restart_on_failure(policies), flops.metering(meter):
+        outs = model.step_batch(torch.cat([q.pixel_values for q in prepared]), [q.input_ids[0] for q in prepared],
+                                torch.cat([q.proprio for q in prepared]),
+                                [p.fusion if p._ttf_enabled else None for p in policies], torch.cat([q.rgb for q in prepared]))
+    ms = (time.perf_counter() - start) * 1000.0
+    return [p._finish(out, q, ms, meter, batch=b) for p, out, q in zip(policies, outs, prepared)]
 
 
 def policy_for(checkpoint, setting: TTFConfig | InferenceSetting | str | None = None,

@@ -147,7 +147,7 @@ class OpenVLAPolicy(SwitchableTTF):
         fusion = self.fusion if self._ttf_enabled else None
         reuse = self.reuse if self._ttf_enabled else None
         meter = flops.Meter(sync=self.profile)
-        with _restart_on_failure([self]):
+        with restart_on_failure([self]):
             pixel_values = processed.pixel_values.to(self.model.device)
             with flops.metering(meter):
                 if reuse is None:
@@ -193,7 +193,7 @@ class OpenVLAPolicy(SwitchableTTF):
 
 
 @contextlib.contextmanager
-def _restart_on_failure(policies: list[OpenVLAPolicy]) -> Iterator[None]:
+def restart_on_failure(policies: list) -> Iterator[None]:
     """A failure after TTF advanced leaves half a step (fused tokens stored, no attention yet): restart the
     episode state, so the next query is a keyframe rather than built on a broken one."""
     steps = [p.fusion.step if p.fusion is not None else None for p in policies]
@@ -202,7 +202,7 @@ def _restart_on_failure(policies: list[OpenVLAPolicy]) -> Iterator[None]:
     except Exception:
         for policy, step in zip(policies, steps):
             if policy.fusion is not None and policy.fusion.step != step:
-                for state in (policy.fusion, policy.reuse):
+                for state in (policy.fusion, getattr(policy, "reuse", None)):  # OFT policies keep no reuse state
                     if state is not None:
                         state.reset()
         raise
@@ -212,6 +212,17 @@ def batchable(policy: OpenVLAPolicy) -> bool:
     """Whether `act_batch` can run this policy's next query with others: the reuse settings (ttf-kqv,
     VLA-Cache) keep one decoder cache per stream and run alone."""
     return policy.reuse is None or not policy._ttf_enabled
+
+
+def shared_model(policies: list) -> torch.nn.Module:
+    """The one loaded model that policies batched together share; a clear error when they do not, or when a
+    policy appears twice (its episode would advance twice)."""
+    model = policies[0].model
+    if any(p.model is not model for p in policies):
+        raise ValueError("policies batched together must share one loaded model")
+    if len({id(p) for p in policies}) != len(policies):
+        raise ValueError("a policy appears twice in the batch: its episode would advance twice")
+    return model
 
 
 def act_batch(policies: list[OpenVLAPolicy], images: list, instructions: list[str],
@@ -225,11 +236,7 @@ def act_batch(policies: list[OpenVLAPolicy], images: list, instructions: list[st
     if not b or len(images) != b or len(instructions) != b or len(unnorm_keys) != b:
         raise ValueError(f"act_batch needs one image, instruction and unnorm key per policy: got {b} policies, "
                          f"{len(images)} images, {len(instructions)} instructions, {len(unnorm_keys)} keys")
-    model = policies[0].model
-    if any(p.model is not model for p in policies):
-        raise ValueError("policies batched together must share one loaded model")
-    if len({id(p) for p in policies}) != b:
-        raise ValueError("a policy appears twice in the batch: its episode would advance twice")
+    model = shared_model(policies)
     alone = [p.setting.label or p.setting.kind for p in policies if not batchable(p)]
     if alone:
         raise ValueError(f"{', '.join(sorted(set(alone)))} keep a decoder cache per stream and do not batch: call act() per policy")
@@ -238,7 +245,7 @@ def act_batch(policies: list[OpenVLAPolicy], images: list, instructions: list[st
     fusions = [p.fusion if p._ttf_enabled else None for p in policies]
     rgbs = [processed.rgb for _, _, processed in prepared]
     meter = flops.Meter(sync=any(p.profile for p in policies))
-    with _restart_on_failure(policies):
+    with restart_on_failure(policies):
         pixel_values = torch.cat([processed.pixel_values for _, _, processed in prepared]).to(model.device)
         rgb = torch.cat(rgbs) if all(r is not None for r in rgbs) else None
         with flops.metering(meter):

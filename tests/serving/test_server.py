@@ -370,15 +370,20 @@ def test_serve_refuses_an_open_host_without_a_key_and_defaults_to_the_embedded_m
 
 
 def _at_once(url: str, requests: dict[str, tuple]) -> dict[str, tuple[int, bytes, dict]]:
-    """POST /act for every session at the same moment; {session: (status, body, headers)}."""
-    answers, start = {}, threading.Barrier(len(requests))
+    """POST /act (image, instruction) for every session at the same moment; {session: (status, body, headers)}."""
+    return _payloads_at_once(url, {s: {"image": image, "instruction": text, "unnorm_key": KEY, "session": s}
+                                   for s, (image, text) in requests.items()})
 
-    def send(session, image, instruction):
-        body = jsonnumpy.dumps({"image": image, "instruction": instruction, "unnorm_key": KEY, "session": session}).encode()
+
+def _payloads_at_once(url: str, payloads: dict[str, dict]) -> dict[str, tuple[int, bytes, dict]]:
+    answers, start = {}, threading.Barrier(len(payloads))
+
+    def send(session, payload):
+        body = jsonnumpy.dumps(payload).encode()
         start.wait()
         answers[session] = http(url, "/act", body)
 
-    threads = [threading.Thread(target=send, args=(s, *r)) for s, r in requests.items()]
+    threads = [threading.Thread(target=send, args=item) for item in payloads.items()]
     for t in threads:
         t.start()
     for t in threads:
@@ -498,3 +503,28 @@ def test_an_openvla_server_refuses_oft_fields(server, moving_frames):
     payload = {"image": moving_frames[0], "instruction": "pick up", "unnorm_key": KEY, "state": [0.0] * 8}
     status, body, _ = http(url, "/act", jsonnumpy.dumps(payload).encode())
     assert status == 400 and "state: OpenVLA-OFT inputs" in json.loads(body)["error"]
+
+
+def test_oft_sessions_that_ask_together_share_the_towers_and_get_their_own_chunks(moving_frames):
+    from ttf_vla.models.oft import random_oft_checkpoint
+    from ttf_vla.oft_policy import OFTPolicy
+
+    checkpoint = random_oft_checkpoint("tiny", seed=0)
+    texts = {"oft-1": "pick up the milk", "oft-2": "pick up the milk", "oft-3": "put the bowl on the plate"}
+    own = {s: OFTPolicy(checkpoint, setting=TTF) for s in texts}
+    sizes = []
+    with serve_in_thread(create_app(checkpoint, TTF, batch_window_ms=300.0, max_batch=4)) as url:
+        for step in range(2):
+            payloads = {s: {"full_image": moving_frames[step + i], "wrist_image": moving_frames[step + i + 1],
+                            "state": np.full(8, 0.1 * i), "instruction": text, "unnorm_key": KEY, "session": s}
+                        for i, (s, text) in enumerate(texts.items())}
+            answers = _payloads_at_once(url, payloads)
+            for session, payload in payloads.items():
+                status, body, headers = answers[session]
+                assert status == 200, body
+                sizes.append(int(headers["x-ttf-batch"]))
+                expected = own[session].act_chunk(payload["full_image"], payload["wrist_image"], payload["state"],
+                                                  payload["instruction"], KEY)
+                np.testing.assert_allclose(jsonnumpy.loads(body), expected, atol=1e-5, rtol=0)
+        batching = json.loads(http(url, "/health")[1])["batching"]
+    assert max(sizes) > 1 and batching["queries"] == 6 and batching["forwards"] < 6

@@ -4,8 +4,9 @@ A single worker thread owns the model. It takes the first waiting query, waits u
 (at most `max_batch` in all), and runs them with `policy.act_batch`; each session's TTF state stays its own.
 The wait is skipped while a single session is active (no other one asked within the last second, or three
 forwards if those are longer), so a lone robot pays no window.
-Queries whose setting cannot batch (ttf-kqv, VLA-Cache: one decoder cache per stream) and OpenVLA-OFT's
-queries (`run_alone`) run alone, one after another, as they did under the old model lock. Each session has
+Queries batch with queries of their own model family (OpenVLA with OpenVLA, OpenVLA-OFT chunks with OFT
+chunks: `oft_policy.act_chunk_batch`). Queries whose setting cannot batch (ttf-kqv, VLA-Cache: one decoder
+cache per stream) run alone, one after another, as they did under the old model lock. Each session has
 at most one query in flight (the server holds the session's lock around it), so a session's queries keep
 their order.
 
@@ -22,10 +23,11 @@ import threading
 import time
 from concurrent.futures import Future
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
+from ..oft_policy import OFTPolicy, act_chunk_batch
 from ..policy import OpenVLAPolicy, act_batch, batchable
 
 log = logging.getLogger("ttf_vla.serving")
@@ -35,16 +37,27 @@ ACTIVE_S = 1.0  # a session that asked this recently (or within 3 forwards) may 
 
 @dataclass
 class Query:
-    policy: Any  # an OpenVLAPolicy, or whatever `call` steps
-    image: np.ndarray | None
-    instruction: str | None
-    unnorm_key: str | None
-    call: Callable[[], np.ndarray] | None = None  # a query that runs alone, as it is (OpenVLA-OFT's chunk)
+    policy: Any  # an OpenVLAPolicy or an OFTPolicy
+    inputs: tuple  # OpenVLA: (image, instruction, unnorm_key); OFT: (image, wrist_image, proprio, instruction, unnorm_key)
     done: Future = field(default_factory=Future)
 
     @property
+    def chunked(self) -> bool:
+        return isinstance(self.policy, OFTPolicy)
+
+    @property
     def batchable(self) -> bool:
-        return self.call is None and batchable(self.policy)
+        return self.chunked or batchable(self.policy)
+
+    def run_alone(self) -> np.ndarray:
+        return self.policy.act_chunk(*self.inputs) if self.chunked else self.policy.act(*self.inputs)
+
+
+def _run_together(queries: list[Query]) -> list[np.ndarray]:
+    """One batched forward of queries of one family."""
+    columns = [list(column) for column in zip(*(q.inputs for q in queries))]
+    run = act_chunk_batch if queries[0].chunked else act_batch
+    return run([q.policy for q in queries], *columns)
 
 
 @dataclass
@@ -76,11 +89,12 @@ class Batcher:
 
     def act(self, policy: OpenVLAPolicy, image: np.ndarray, instruction: str, unnorm_key: str | None) -> tuple[np.ndarray, int]:
         """The action of one query (blocks until its batch has run) and the size of that batch."""
-        return self._submit(Query(policy, image, instruction, unnorm_key))
+        return self._submit(Query(policy, (image, instruction, unnorm_key)))
 
-    def run_alone(self, policy, call: Callable[[], np.ndarray]) -> tuple[np.ndarray, int]:
-        """`call()`'s answer, run by the worker thread between batches (it owns the model), and the batch size 1."""
-        return self._submit(Query(policy, None, None, None, call))
+    def act_chunk(self, policy: OFTPolicy, image: np.ndarray, wrist_image: np.ndarray, proprio, instruction: str,
+                  unnorm_key: str | None) -> tuple[np.ndarray, int]:
+        """The chunk of one OpenVLA-OFT query and the size of the batch that computed it."""
+        return self._submit(Query(policy, (image, wrist_image, proprio, instruction, unnorm_key)))
 
     def _submit(self, query: Query) -> tuple[np.ndarray, int]:
         self._queue.put(query)
@@ -119,27 +133,26 @@ class Batcher:
             self._forward_s = time.monotonic() - began
 
     def _run(self, batch: list[Query]) -> None:
-        together = [q for q in batch if q.batchable]
         alone = [q for q in batch if not q.batchable]
-        if len(together) > 1:
+        for family in (False, True):  # OpenVLA's queries, then OFT's: each batches with its own
+            together = [q for q in batch if q.batchable and q.chunked == family]
+            if len(together) < 2:
+                alone += together
+                continue
             try:
-                actions = act_batch([q.policy for q in together], [q.image for q in together],
-                                    [q.instruction for q in together], [q.unnorm_key for q in together])
+                answers = _run_together(together)
             except Exception:
                 log.exception("a batch of %d failed; running its queries alone", len(together))
                 self.stats.fallbacks += 1
-                alone = together + alone
+                alone += together
             else:
                 self._count(len(together))
-                for query, action in zip(together, actions):
-                    query.done.set_result((action, len(together)))
-        else:
-            alone = together + alone
+                for query, answer in zip(together, answers):
+                    query.done.set_result((answer, len(together)))
         for query in alone:
             self._count(1)
             try:
-                answer = query.call() if query.call is not None else query.policy.act(query.image, query.instruction, query.unnorm_key)
-                query.done.set_result((answer, 1))
+                query.done.set_result((query.run_alone(), 1))
             except Exception as error:
                 query.done.set_exception(error)
 

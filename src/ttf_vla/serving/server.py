@@ -103,10 +103,9 @@ class Session:
             self.start_episode()  # a new instruction is a new episode
             self.instruction = request.instruction
         try:
-            if isinstance(self.policy, OFTPolicy):  # one chunk per query, alone: OFT does not batch (yet)
-                policy = self.policy
-                action, batch = batcher.run_alone(policy, lambda: policy.act_chunk(
-                    request.image, request.wrist_image, request.proprio, request.instruction, request.unnorm_key))
+            if isinstance(self.policy, OFTPolicy):  # one chunk per query
+                action, batch = batcher.act_chunk(self.policy, request.image, request.wrist_image, request.proprio,
+                                                  request.instruction, request.unnorm_key)
             else:
                 action, batch = batcher.act(self.policy, request.image, request.instruction, request.unnorm_key)
         except Exception:

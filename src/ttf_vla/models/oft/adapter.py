@@ -106,3 +106,46 @@ def oft_ttf_step(model, pixel_values: torch.Tensor, input_ids: torch.Tensor, pro
         c = fusion.config
         fusion.observe_attention(relevance(model, capture.probs, input_ids.shape[1], c.attention_source, c.max_text_rows))
     return OFTStepOutput(actions, steps)
+
+
+def oft_ttf_step_batch(model, pixel_values: torch.Tensor, prompts: list[torch.Tensor], proprio: torch.Tensor,
+                       fusions: list[CameraFusion | None], rgb: torch.Tensor | None = None) -> list[OFTStepOutput]:
+    """`oft_ttf_step` for B episode streams at once, one OFTStepOutput each: the towers and the projector run
+    batched; each stream's TTF state fuses its own row; the decoder runs once per prompt length (every row
+    sees every row, so padding would be read), each stream reading its own attention rows."""
+    b = pixel_values.shape[0]
+    if len(prompts) != b or len(fusions) != b or proprio.shape[0] != b:
+        raise ValueError(f"a batch of {b} images needs {b} prompts, proprio rows and TTF states; got {len(prompts)}, "
+                         f"{proprio.shape[0]} and {len(fusions)}")
+    layers = {f.config.attention_layer for f in fusions if f is not None and f.needs_attention}
+    if len(layers) > 1:
+        raise ValueError(f"streams batched together must read one attention layer, got layers {sorted(layers)}")
+    names = camera_names(model.config.num_images)
+    features = camera_tokens(model, pixel_values)
+    steps: list[dict[str, FusionStep] | None] = [None] * b
+    rows = {c: {t: list(x.split(1)) for t, x in towers.items()} for c, towers in features.items()}
+    for i, fusion in enumerate(fusions):
+        if fusion is not None:
+            own_rgb = None if rgb is None else rgb[i : i + 1]
+            own = {c: {t: rows[c][t][i] for t in towers} for c, towers in rows.items()}
+            fused, steps[i] = fusion.fuse(own, fusion_pixels(model, fusion.config, pixel_values[i : i + 1], own_rgb))
+            for c in names:
+                for t in fused[c]:
+                    rows[c][t][i] = fused[c][t]
+    patches = model.vision_embeddings([{t: torch.cat(x) for t, x in rows[c].items()} for c in names])
+    actions = [None] * b
+    lengths = [len(p) for p in prompts]
+    for length in sorted(set(lengths)):
+        group = [i for i in range(b) if lengths[i] == length]
+        ids = torch.stack([torch.as_tensor(prompts[i], device=pixel_values.device) for i in group])
+        embeds = model.embed_sequence(ids, patches[group], proprio[group])
+        watching = [i for i in group if fusions[i] is not None and fusions[i].needs_attention]
+        capture = attention_capture(model, next(iter(layers))) if watching else None
+        out = model.decode_actions(embeds, length, capture)
+        for row, i in enumerate(group):
+            actions[i] = out[row : row + 1]
+            if i in watching:
+                c = fusions[i].config
+                fusions[i].observe_attention(relevance(model, capture.probs[row : row + 1], length, c.attention_source,
+                                                       c.max_text_rows))
+    return [OFTStepOutput(actions[i], steps[i]) for i in range(b)]

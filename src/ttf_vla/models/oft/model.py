@@ -23,7 +23,7 @@ from ..openvla.model import OpenVLA, check_ttf_fits
 from ..openvla.records import VISION_START
 from ..openvla.tokenizer import EOS_ID
 from ..openvla.vision import TOWERS
-from .adapter import OFTStepOutput, oft_ttf_step
+from .adapter import OFTStepOutput, oft_ttf_step, oft_ttf_step_batch
 from .config import OFTConfig
 from .heads import L1RegressionActionHead, ProprioProjector
 from .kv_reuse import KVReuse
@@ -94,6 +94,21 @@ class OpenVLAOFT(nn.Module):
         if fusion is not None:
             self.check_fusion(fusion)
         return oft_ttf_step(self, pixel_values, input_ids, proprio, fusion, rgb, reuse)
+
+    @torch.inference_mode()
+    def step_batch(self, pixel_values: torch.Tensor, prompts: list[torch.Tensor], proprio: torch.Tensor,
+                   fusions: list[CameraFusion | None], rgb: torch.Tensor | None = None) -> list[OFTStepOutput]:
+        """`step` for B episode streams, each with its own prompt ids [L_i] and TTF state (or None): one
+        OFTStepOutput each, equal to `step` per stream within float tolerance."""
+        if len(prompts) != pixel_values.shape[0] or any(p.dim() != 1 or p.shape[0] < 2 for p in prompts):
+            raise ValueError(f"prompts must be one [L>=2] id tensor per image ({pixel_values.shape[0]}), BOS first")
+        pixel_values, proprio = self._check_inputs(pixel_values, prompts[0][None].expand(pixel_values.shape[0], -1), proprio)
+        live = [f for f in fusions if f is not None]
+        if len({id(f) for f in live}) != len(live):
+            raise ValueError("one TTF state appears twice in the batch: each stream needs its own")
+        for fusion in live:
+            self.check_fusion(fusion)
+        return oft_ttf_step_batch(self, pixel_values, prompts, proprio, fusions, rgb)
 
     def check_fusion(self, fusion: CameraFusion) -> None:
         check_ttf_fits(self.config.vla, fusion.config)  # per camera: its 256 patches, the decoder's layers
