@@ -76,3 +76,58 @@ def comparable(lines: list[dict]) -> list[dict]:
     """The lines without what legitimately differs: timings (`*_ms`, `*_s`) and the worker's name."""
     kept = ({k: v for k, v in line.items() if not k.endswith(("_ms", "_s")) and k != "worker"} for line in lines)
     return sorted(kept, key=lambda line: (line["init_state"], line["setting"]))
+
+
+class ScriptedEnv:
+    """Moves a block across the frame; succeeds at `succeed_at` policy steps, raises at `fail_at`."""
+
+    instruction = "pick up the alphabet soup and place it in the basket"
+    task_name = "scripted"
+
+    def __init__(self, suite, task, resolution=256, succeed_at=None, fail_at=None):
+        self.resolution, self.succeed_at, self.fail_at = resolution, succeed_at, fail_at
+        self.t = 0
+        self.inits = []
+
+    def reset(self, init_state):
+        self.t = 0
+        self.inits.append(init_state)
+        return {"t": 0, "init": init_state}
+
+    def frame(self, obs):
+        image = np.full((self.resolution, self.resolution, 3), 120 + obs["init"], np.uint8)
+        x = 10 + 8 * obs["t"]
+        image[100:140, x : x + 30] = (200, 30, 30)
+        return image
+
+    def step(self, action):
+        assert action.shape == (7,) and action[-1] in (-1.0, 0.0, 1.0)
+        self.t += 1
+        if self.fail_at is not None and self.t == self.fail_at:
+            raise RuntimeError("simulated physics blow-up")
+        return {"t": self.t, "init": self.inits[-1]}, self.succeed_at is not None and self.t >= self.succeed_at
+
+    def close(self):
+        pass
+
+
+class TwoCameraEnv(ScriptedEnv):
+    """ScriptedEnv with OFT's second camera (the block seen from the hand) and proprio; records each action."""
+
+    def __init__(self, suite, task, resolution=256, wrist=False, **kwargs):
+        super().__init__(suite, task, resolution, **kwargs)
+        self.wrist, self.executed = wrist, []
+
+    def wrist_frame(self, obs):
+        return np.ascontiguousarray(self.frame(obs)[::-1])
+
+    def proprio(self, obs):
+        return np.array([0.0, 0.1, 1.0, 3.1, 0.0, 0.0, 0.03, -0.03]) + 0.01 * obs["t"]
+
+    def step(self, action):
+        self.executed.append(np.array(action))
+        return super().step(action)
+
+
+def two_camera_env(suite, task, resolution, wrist=False):
+    return TwoCameraEnv(suite, task, resolution, wrist=wrist)

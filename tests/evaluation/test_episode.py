@@ -1,6 +1,7 @@
 """The harness on a scripted stand-in env (fast); the real LIBERO loop is in test_libero_eval.py."""
 
 import json
+from dataclasses import replace
 from functools import partial
 
 import numpy as np
@@ -10,38 +11,7 @@ from ttf_vla.evaluation.episode import EpisodeSpec, ModelSource, WorkerContext, 
 from ttf_vla.evaluation.local import run_local
 from ttf_vla.evaluation.store import ResultsStore, read_lines
 
-
-class ScriptedEnv:
-    """Moves a block across the frame; succeeds at `succeed_at` policy steps, raises at `fail_at`."""
-
-    instruction = "pick up the alphabet soup and place it in the basket"
-    task_name = "scripted"
-
-    def __init__(self, suite, task, resolution=256, succeed_at=None, fail_at=None):
-        self.resolution, self.succeed_at, self.fail_at = resolution, succeed_at, fail_at
-        self.t = 0
-        self.inits = []
-
-    def reset(self, init_state):
-        self.t = 0
-        self.inits.append(init_state)
-        return {"t": 0, "init": init_state}
-
-    def frame(self, obs):
-        image = np.full((self.resolution, self.resolution, 3), 120 + obs["init"], np.uint8)
-        x = 10 + 8 * obs["t"]
-        image[100:140, x : x + 30] = (200, 30, 30)
-        return image
-
-    def step(self, action):
-        assert action.shape == (7,) and action[-1] in (-1.0, 0.0, 1.0)
-        self.t += 1
-        if self.fail_at is not None and self.t == self.fail_at:
-            raise RuntimeError("simulated physics blow-up")
-        return {"t": self.t, "init": self.inits[-1]}, self.succeed_at is not None and self.t >= self.succeed_at
-
-    def close(self):
-        pass
+from fake_env import ScriptedEnv, TwoCameraEnv, two_camera_env
 
 
 def spec(setting="libero", init=0, max_steps=6):
@@ -183,24 +153,6 @@ def test_a_scene_perturbation_reaches_the_env_reset_and_frames_stay_untouched(so
 # --------------------------------------------------------------------------- OpenVLA-OFT
 
 
-class TwoCameraEnv(ScriptedEnv):
-    """ScriptedEnv with OFT's second camera (the block seen from the hand) and proprio; records each action."""
-
-    def __init__(self, suite, task, resolution=256, wrist=False, **kwargs):
-        super().__init__(suite, task, resolution, **kwargs)
-        self.wrist, self.executed = wrist, []
-
-    def wrist_frame(self, obs):
-        return np.ascontiguousarray(self.frame(obs)[::-1])
-
-    def proprio(self, obs):
-        return np.array([0.0, 0.1, 1.0, 3.1, 0.0, 0.0, 0.03, -0.03]) + 0.01 * obs["t"]
-
-    def step(self, action):
-        self.executed.append(np.array(action))
-        return super().step(action)
-
-
 @pytest.fixture(scope="module")
 def oft_source(tmp_path_factory):
     from ttf_vla.models.oft import make_oft_checkpoint
@@ -251,14 +203,36 @@ def test_ttf_on_an_oft_episode_fuses_per_camera_and_draws_both(oft_source, tmp_p
         assert gif.n_frames == 3 and gif.size == (2 * 224, 224)  # one frame per query, both cameras
 
 
-def test_an_oft_run_refuses_kv_reuse_settings_and_envs_before_any_episode(oft_source, tmp_path):
+def test_an_oft_run_refuses_kv_reuse_settings_before_any_episode(oft_source, tmp_path):
     from ttf_vla.evaluation.libero_eval import EvalConfig, plan
-    from ttf_vla.evaluation.vector import VectorExecutor
 
     pytest.importorskip("libero")
     config = EvalConfig(checkpoint=oft_source.checkpoint, suites=["libero_object"], settings=["off", "ttf-kqv"], out=str(tmp_path))
     with pytest.raises(ValueError, match="--ttf ttf-kqv: setting 'ttf-kqv' does not run on OpenVLA-OFT"):
         plan(config)
     assert len(plan(config.__class__(**{**config.__dict__, "settings": ["off", "libero"], "trials": 1, "tasks": [0]}))) == 2
-    with pytest.raises(ValueError, match="an OpenVLA-OFT checkpoint runs with --workers"):
-        VectorExecutor(2)([spec("off")], oft_source, 1, lambda line: None)
+
+
+def test_envs_give_an_oft_run_the_local_executors_lines(oft_source):
+    from ttf_vla.evaluation.vector import VectorExecutor
+
+    # Perturbed too: each camera's perturbation sees every step's frame in both executors.
+    specs = [replace(spec(s, init=i, max_steps=19), perturb=p) for i in (0, 1) for s in ("off", "libero")
+             for p in ("", "stall:p=0.5")]
+    local = []
+    run_local(specs, oft_source, 1, local.append, env_factory=two_camera_env)
+    assert all(line["error"] is None and line["steps"] == 19 and line["queries"] == 3 for line in local)
+
+    def comparable(lines, drop=()):
+        drop = ("worker", "policy_ms", "policy_step_ms", "env_ms", "episode_s", "reset_ms", "env_build_ms", *drop)
+        return sorted((json.dumps({k: v for k, v in line.items() if k not in drop}, sort_keys=True) for line in lines))
+
+    one = []  # one simulator: every query alone, so the chunks are bit for bit the local ones
+    VectorExecutor(1)(specs, oft_source, 1, one.append, env_factory=two_camera_env)
+    assert comparable(one) == comparable(local)  # the action digests included
+    shared, executor = [], VectorExecutor(3)
+    executor(specs, oft_source, 1, shared.append, env_factory=two_camera_env)
+    assert max(executor.batches) > 1  # OFT episodes shared forwards
+    # A batched chunk equals its query alone within float tolerance (test_oft_policy), not bit for bit: its
+    # continuous actions then digest differently; everything else is the local line.
+    assert comparable(shared, drop=("actions",)) == comparable(local, drop=("actions",))

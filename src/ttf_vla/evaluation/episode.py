@@ -149,8 +149,8 @@ def run_episode(spec: EpisodeSpec, context: WorkerContext) -> dict:
         for step in range(spec.max_steps):
             image = camera.image(env, obs, step)
             if isinstance(policy, OFTPolicy):
+                wrist = camera.wrist_image(env, obs, step, query=not chunk)  # every step: the camera's stream
                 if not chunk:
-                    wrist = camera.wrist_image(env, obs, step)
                     if context.video_dir is not None:
                         frames.append((image, wrist))
                     t = time.perf_counter()

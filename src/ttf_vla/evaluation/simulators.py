@@ -50,20 +50,34 @@ class EpisodeCamera:
             frame = self.perturb_frame(frame, step)
         return preprocess_libero_frame(frame, center_crop=self.center_crop)
 
-    def wrist_image(self, env, obs, step: int) -> np.ndarray:
-        """OpenVLA-OFT's second image: the wrist camera, through the same preprocessing (centre crop too)."""
+    def wrist_image(self, env, obs, step: int, query: bool = True) -> np.ndarray | None:
+        """OpenVLA-OFT's second image: the wrist camera, through the same preprocessing (centre crop too). Call it
+        at every step: the camera delivers a frame at each (its perturbation sees them all, and a stall repeats
+        the last one delivered); only a query's step (`query`) preprocesses it, the others answer None."""
         frame = env.wrist_frame(obs)
         if self.perturb_wrist is not None:
             frame = self.perturb_wrist(frame, step)
-        return preprocess_libero_frame(frame, center_crop=self.center_crop)
+        return preprocess_libero_frame(frame, center_crop=self.center_crop) if query else None
 
 
 def _simulator_main(conn: Connection, env_factory: Callable | None) -> None:
-    """A simulator process: resets and steps one episode at a time, as told (the episode spec as a dict)."""
+    """A simulator process: resets and steps one episode at a time, as told (the episode spec as a dict).
+
+    Messages: ("reset", spec[, chunked]) and ("step", action[, query_next]). A chunked episode (OpenVLA-OFT)
+    gets the wrist camera, and its observation is (image, wrist image, proprio), the last two only where the
+    next policy query reads them (at the reset, and after a step told `query_next`), as the local executor
+    reads them (None otherwise)."""
     die_with_parent()
     os.environ.setdefault("LP_NUM_THREADS", "1")  # Mesa's renderer: one thread per process, not per core
     factory = env_factory or libero_env
-    env, key, spec, camera, step = None, None, None, None, 0
+    env, key, spec, camera, step, chunked = None, None, None, None, 0, False
+
+    def observe(obs, query: bool):
+        image = camera.image(env, obs, step)
+        if not chunked:
+            return image
+        return image, camera.wrist_image(env, obs, step, query), env.proprio(obs) if query else None
+
     while True:
         message = conn.recv()
         if message is None:
@@ -71,13 +85,15 @@ def _simulator_main(conn: Connection, env_factory: Callable | None) -> None:
         try:
             if message[0] == "reset":
                 spec, info = message[1], {}
-                if key != (spec["suite"], spec["task"], spec["resolution"]):
+                chunked = len(message) > 2 and bool(message[2])
+                if key != (spec["suite"], spec["task"], spec["resolution"], chunked):
                     if env is not None:
                         env.close()
                     env, key = None, None
                     start = time.perf_counter()
-                    env = factory(spec["suite"], spec["task"], resolution=spec["resolution"])
-                    key = (spec["suite"], spec["task"], spec["resolution"])
+                    wrist = {"wrist": True} if chunked else {}  # OFT's second camera
+                    env = factory(spec["suite"], spec["task"], resolution=spec["resolution"], **wrist)
+                    key = (spec["suite"], spec["task"], spec["resolution"], chunked)
                     info["env_build_ms"] = round((time.perf_counter() - start) * 1000, 3)
                 np.random.seed(spec["seed"])
                 camera = EpisodeCamera(spec)
@@ -86,14 +102,15 @@ def _simulator_main(conn: Connection, env_factory: Callable | None) -> None:
                 info.update(reset_ms=round((time.perf_counter() - start) * 1000, 3),
                             task_name=getattr(env, "task_name", ""), instruction=env.instruction)
                 step = 0
-                conn.send(("obs", camera.image(env, obs, step), info))
-            else:  # ("step", action)
+                conn.send(("obs", observe(obs, True), info))
+            else:  # ("step", action[, query_next])
                 start = time.perf_counter()
                 obs, done = env.step(postprocess_action(message[1]))
                 env_ms = (time.perf_counter() - start) * 1000
                 step += 1
                 finished = done or step >= spec["max_steps"]
-                conn.send(("done", done, env_ms) if finished else ("obs", camera.image(env, obs, step), env_ms))
+                query_next = len(message) < 3 or bool(message[2])
+                conn.send(("done", done, env_ms) if finished else ("obs", observe(obs, query_next), env_ms))
         except Exception as error:
             conn.send(("error", first_line(error), traceback.format_exc()))
             if env is not None:  # an env that raised may be broken; build a fresh one next time

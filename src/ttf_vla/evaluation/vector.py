@@ -3,8 +3,9 @@
 With `--workers N` every worker holds its own copy of the model (15 GB each for the 7B model) and the model
 idles while its simulator steps. Here the simulators run in N processes that hold no model; this process
 holds one, gathers the observations of every episode waiting for an action, and answers them with one
-batched forward (`policy.act_batch`; each episode its own policy and TTF state). Settings that cannot batch
-(ttf-kqv, VLA-Cache) answer their episodes one by one. An in-process queue and pipes rather than the HTTP
+batched forward (`policy.act_batch`, or `oft_policy.act_chunk_batch` for OpenVLA-OFT; each episode its own
+policy and TTF state). Settings that cannot batch (ttf-kqv, VLA-Cache) answer their episodes one by one. An
+OFT episode is queried when its chunk runs out; the steps in between take the chunk's next action at once. An in-process queue and pipes rather than the HTTP
 server: no serialisation to JSON, no network stack, and the evaluation stays one command.
 
 Episode lines are those of the local executor: the same fields, paired design and action digests (the
@@ -45,6 +46,10 @@ class Episode:
     attempts: int = 0
     result: dict = field(default_factory=dict)
     image: np.ndarray | None = None  # the observation waiting for an action
+    wrist: np.ndarray | None = None  # OFT: the wrist image and proprio of a step that queries
+    proprio: np.ndarray | None = None
+    chunk: list = field(default_factory=list)  # OFT: the actions of the last chunk not yet executed
+    sent: int = 0  # actions sent to the simulator
     instruction: str = ""
     step_ms: list[float] = field(default_factory=list)
     env_ms: float = 0.0
@@ -69,21 +74,20 @@ class VectorExecutor:
 
     def __call__(self, specs: Iterable[EpisodeSpec], source: ModelSource, workers: int, on_result: Callable[[dict], None],
                  video_dir: str | None = None, env_factory: Callable | None = None) -> None:
-        from ..models.oft import is_oft_checkpoint
-        from ..policy import OpenVLAPolicy
+        from ..models.oft import OFTCheckpoint
+        from ..oft_policy import policy_for
 
         if workers != 1:
             raise ValueError("--envs runs one model in this process: leave --workers at 1")
-        if is_oft_checkpoint(source.checkpoint):
-            raise ValueError("--envs batches OpenVLA's queries; an OpenVLA-OFT checkpoint runs with --workers (local or Ray)")
         self._queue = sorted(specs)
         if not self._queue:
             return
         checkpoint = WorkerContext(source, env_factory=_no_env).checkpoint  # loaded and warmed up once
         self._on_result, self._video_dir = on_result, video_dir
         self._running: dict[int, Episode] = {}
-        self._policies: dict[tuple[int, str], OpenVLAPolicy] = {}  # one per simulator and setting, reset per episode
-        self._new_policy = lambda setting: OpenVLAPolicy(checkpoint, setting=setting, keep_history=video_dir is not None)
+        self._policies: dict[tuple[int, str], Any] = {}  # one per simulator and setting, reset per episode
+        self._new_policy = lambda setting: policy_for(checkpoint, setting=setting, keep_history=video_dir is not None)
+        self._chunked = isinstance(checkpoint, OFTCheckpoint)  # OpenVLA-OFT: chunks, two cameras, proprio
         self._simulators = [Simulator(env_factory) for _ in range(min(self.envs, len(self._queue)))]
         try:
             for slot in range(len(self._simulators)):
@@ -109,7 +113,7 @@ class VectorExecutor:
     def _start(self, slot: int, episode: Episode) -> None:
         episode.policy.reset()
         self._running[slot] = episode
-        self._simulators[slot].conn.send(("reset", asdict(episode.spec)))  # plain data: no torch import there
+        self._simulators[slot].conn.send(("reset", asdict(episode.spec), self._chunked))  # plain data: no torch there
 
     def _finish(self, slot: int) -> None:
         episode = self._running.pop(slot)
@@ -140,9 +144,14 @@ class VectorExecutor:
                     episode.instruction = second["instruction"]
                 else:
                     episode.env_ms += second
-                episode.image = first
-                if self._video_dir is not None:
-                    episode.frames.append(first)
+                if self._chunked:
+                    episode.image, episode.wrist, episode.proprio = first
+                    if self._video_dir is not None and not episode.chunk:  # one frame pair per query, as local
+                        episode.frames.append((episode.image, episode.wrist))
+                else:
+                    episode.image = first
+                    if self._video_dir is not None:
+                        episode.frames.append(first)
                 continue
             if kind == "done":
                 episode.result["success"], episode.env_ms = bool(first), episode.env_ms + second
@@ -151,23 +160,32 @@ class VectorExecutor:
             self._finish(slot)
 
     def _act(self, ready: list[int]) -> None:
-        """Answer every waiting episode: batchable policies reading the same attention layer together."""
-        from ..policy import act_batch, batchable
+        """Answer every waiting episode: batchable policies reading the same attention layer together. An OFT
+        episode with actions of its chunk left takes the next one without a query."""
+        from ..policy import batchable
 
         groups: dict[Any, list[int]] = {}
+        for slot in list(ready):
+            episode = self._running[slot]
+            if episode.chunk:
+                self._send(slot, episode, episode.chunk.pop(0))
+                ready.remove(slot)
+        # OFT episodes answer most steps from their chunk at once, so their queries drift apart: a query waits
+        # for the episodes whose next observation also asks one (their chunks spent), then they batch.
+        if self._chunked and any(e.image is None and not e.chunk for e in self._running.values()):
+            return
         for slot in ready:
-            policy = self._running[slot].policy
-            fusion = policy.fusion
+            episode = self._running[slot]
+            policy, fusion = episode.policy, episode.policy.fusion
             layer = fusion.config.attention_layer if fusion is not None and fusion.needs_attention else None
-            groups.setdefault(("batch", layer) if batchable(policy) else ("alone", slot), []).append(slot)
+            groups.setdefault(("batch", layer) if self._chunked or batchable(policy) else ("alone", slot), []).append(slot)
         for key, slots in groups.items():
             episodes = [self._running[slot] for slot in slots]
             answers: list = []
             if key[0] == "batch" and len(slots) > 1:
                 start = time.perf_counter()
                 try:
-                    answers = act_batch([e.policy for e in episodes], [e.image for e in episodes],
-                                        [e.instruction for e in episodes], [e.spec.unnorm_key for e in episodes])
+                    answers = self._batch(episodes)
                 except Exception:
                     answers = []  # run them alone: only the one that fails fails
                 else:
@@ -179,23 +197,49 @@ class VectorExecutor:
                 for episode in episodes:
                     start = time.perf_counter()
                     try:
-                        answers.append(episode.policy.act(episode.image, episode.instruction, episode.spec.unnorm_key))
+                        answers.append(self._alone(episode))
                     except Exception as error:
                         answers.append(error)
                     self.batches.append(1)
                     episode.step_ms.append((time.perf_counter() - start) * 1000)
-            for slot, episode, action in zip(slots, episodes, answers):
-                episode.image = None
-                if isinstance(action, Exception):  # the policy failed: the episode ends with its error
-                    episode.result.update(error=first_line(action), traceback="".join(traceback.format_exception(action)))
+            for slot, episode, answer in zip(slots, episodes, answers):
+                if isinstance(answer, Exception):  # the policy failed: the episode ends with its error
+                    episode.image = None
+                    episode.result.update(error=first_line(answer), traceback="".join(traceback.format_exception(answer)))
                     episode.step_ms.pop()
                     self._finish(slot)  # the simulator takes the next episode's reset
                     continue
-                episode.digest.update(np.asarray(action, dtype=np.float64).tobytes())
-                self._simulators[slot].conn.send(("step", action))
+                if self._chunked:
+                    episode.chunk = list(answer)
+                    answer = episode.chunk.pop(0)
+                self._send(slot, episode, answer)
+
+    def _batch(self, episodes: list[Episode]) -> list:
+        from ..oft_policy import act_chunk_batch
+        from ..policy import act_batch
+
+        policies, images = [e.policy for e in episodes], [e.image for e in episodes]
+        texts, keys = [e.instruction for e in episodes], [e.spec.unnorm_key for e in episodes]
+        if self._chunked:
+            return act_chunk_batch(policies, images, [e.wrist for e in episodes], [e.proprio for e in episodes], texts, keys)
+        return act_batch(policies, images, texts, keys)
+
+    def _alone(self, episode: Episode):
+        if self._chunked:
+            return episode.policy.act_chunk(episode.image, episode.wrist, episode.proprio, episode.instruction,
+                                            episode.spec.unnorm_key)
+        return episode.policy.act(episode.image, episode.instruction, episode.spec.unnorm_key)
+
+    def _send(self, slot: int, episode: Episode, action) -> None:
+        """One action to the simulator (OFT: saying whether the next observation is a query's)."""
+        episode.image = None
+        episode.digest.update(np.asarray(action, dtype=np.float64).tobytes())
+        episode.sent += 1
+        message = ("step", action, not episode.chunk) if self._chunked else ("step", action)
+        self._simulators[slot].conn.send(message)
 
     def _line(self, episode: Episode, pid: int) -> dict:
-        steps = len(episode.step_ms)  # the actions sent to the simulator
+        steps = episode.sent  # the actions sent to the simulator (OpenVLA: one per query)
         result = {**episode.spec.to_dict(), "success": False, "steps": steps, "error": None, "simulator": simulator_stack()}
         result.update(episode.result)
         result.update(episode_fields(episode.policy, episode.digest, episode.step_ms, episode.env_ms,
