@@ -5,11 +5,13 @@ idles while its simulator steps. Here the simulators run in N processes that hol
 holds one, gathers the observations of every episode waiting for an action, and answers them with one
 batched forward (`policy.act_batch`, or `oft_policy.act_chunk_batch` for OpenVLA-OFT; each episode its own
 policy and TTF state). Settings that cannot batch (ttf-kqv, VLA-Cache) answer their episodes one by one. An
-OFT episode is queried when its chunk runs out; the steps in between take the chunk's next action at once. An in-process queue and pipes rather than the HTTP
-server: no serialisation to JSON, no network stack, and the evaluation stays one command.
+OFT episode is queried when its chunk runs out; the steps in between take the chunk's next action at once.
+An in-process queue and pipes rather than the HTTP server: no serialisation to JSON, no network stack, and
+the evaluation stays one command.
 
 Episode lines are those of the local executor: the same fields, paired design and action digests (the
-batched forward gives each stream its own tokens; tested). Two differences, stated in the line: `worker` is
+batched forward gives each stream its own tokens; tested). OFT's actions are continuous, and a batched chunk
+equals the lone one within float tolerance, not bit for bit: batched OFT lines differ in their digests. Two differences, stated in the line: `worker` is
 the simulator process, and a policy step's time (`policy_step_ms`) is the time of the batch that answered it.
 A simulator process that dies costs no episode: it is restarted and its episode runs again from its reset
 (twice at most, then the episode is recorded as an error, as the local executor does).
