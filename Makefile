@@ -10,7 +10,12 @@ PIP := $(BIN)/python -m pip install --quiet --disable-pip-version-check
 # Where `make embedded-model` keeps its demos, runs and evaluation (rerun the target to resume).
 WORK ?= /work/data/embedded
 
-.PHONY: demo test bench embedded-model clean
+# Where `make robustness-study` keeps its episodes (rerun the target to resume).
+STUDY ?= runs/robustness-study
+STUDY_EVAL = $(BIN)/ttf-vla eval libero --tasks 2,3,5,9 --trials 10 --workers 2 --out $(STUDY)
+STUDY_SETTINGS = off,libero,pixel-only,attention-only,ttf-kqv
+
+.PHONY: demo test bench embedded-model robustness-study clean
 
 demo: $(VENV)/.core
 	$(BIN)/ttf-vla demo
@@ -25,6 +30,16 @@ bench: $(VENV)/.core
 # `$(BIN)/ttf-vla recipe --work $(WORK) --ship` puts it into the package.
 embedded-model: $(VENV)/.core
 	$(BIN)/ttf-vla recipe --work $(WORK)
+
+# The robustness study of docs/robustness.md on the embedded model: clean and noise arms (with the noise-aware
+# preset), occluders, scene light, camera shake, two LIBERO-PRO suites; 40 paired episodes per cell. About
+# 16 h on 2 CPU cores (failing episodes run all 280 steps); resumable; `ttf-vla report $(STUDY)` at any time.
+robustness-study: $(VENV)/.core
+	$(STUDY_EVAL) --ttf $(STUDY_SETTINGS),noise-aware --perturb noise:std=0.05,noise:std=0.1
+	$(STUDY_EVAL) --ttf $(STUDY_SETTINGS) --perturb-only --perturb occlude:size=0.3,p=0.1,frames=10,occlude:size=0.4,p=0.2,frames=20
+	$(STUDY_EVAL) --ttf $(STUDY_SETTINGS) --perturb-only --perturb light:scale=0.5,light:scale=1.4
+	$(STUDY_EVAL) --ttf $(STUDY_SETTINGS) --perturb-only --perturb jitter:px=8,jitter:px=12
+	$(STUDY_EVAL) --ttf $(STUDY_SETTINGS) --suite libero_object_lan,libero_object_swap
 
 $(VENV)/.torch:
 	$(PYTHON) -m venv $(VENV)
