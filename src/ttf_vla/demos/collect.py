@@ -99,11 +99,11 @@ class Driver:
     proprio), executed open loop. `act` takes the raw camera frames and answers the LIBERO action."""
 
     def __init__(self, checkpoint, unnorm_key: str):
-        from ..oft_policy import policy_for
+        from ..oft_policy import OFTPolicy, policy_for
 
         self.policy = policy_for(checkpoint, setting="off")
         self.unnorm_key = unnorm_key
-        self.chunked = hasattr(self.policy, "act_chunk")
+        self.chunked = isinstance(self.policy, OFTPolicy)
         self.queue: list[np.ndarray] = []
 
     def reset(self) -> None:
