@@ -54,3 +54,27 @@ def test_regression_on_held_out_demo_frames(shipped):
     assert {str(i) for i in data["instructions"]} == set(trained)
     # action units (1 = a 5 cm command): 0.04 as shipped, about 0.9 with random weights
     assert np.all(gripper_agrees) and np.mean(errors) < 0.1
+
+
+def test_an_embedded_model_name_stands_for_its_folder(tmp_path, monkeypatch):
+    import argparse
+
+    from ttf_vla.defaults import DEFAULT_NAME, EMBEDDED_MODELS, OFT_NAME, checkpoint_arg
+
+    assert checkpoint_arg(DEFAULT_NAME) == str(default_checkpoint())
+    assert checkpoint_arg("runs/x/checkpoint") == "runs/x/checkpoint"  # a path stays as given
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / DEFAULT_NAME).mkdir()
+    assert checkpoint_arg(DEFAULT_NAME) == DEFAULT_NAME  # a folder of that name here wins over the package's
+    if not (EMBEDDED_MODELS[OFT_NAME] / "config.json").is_file():
+        with pytest.raises(argparse.ArgumentTypeError, match="not shipped yet.*recipe --model oft"):
+            checkpoint_arg(OFT_NAME)
+
+
+def test_the_cli_takes_the_name_wherever_it_takes_a_checkpoint():
+    from ttf_vla.cli import build_parser
+
+    parser, folder = build_parser(), str(default_checkpoint())
+    assert parser.parse_args(["eval", "libero", "--out", "o", "--checkpoint", "libero-object-small"]).checkpoint == folder
+    assert parser.parse_args(["train", "--demos", "d", "--out", "o", "--init", "libero-object-small"]).init == folder
+    assert parser.parse_args(["demos", "collect", "--out", "o", "--policy", "libero-object-small"]).policy == folder

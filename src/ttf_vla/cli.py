@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .defaults import DEFAULT_TASKS
+from .defaults import DEFAULT_TASKS, checkpoint_arg
 from .placement import add_placement_args, resolve_placement
 
 
@@ -43,7 +43,8 @@ def build_parser() -> argparse.ArgumentParser:
     tiny.set_defaults(run=_make_tiny)
 
     act = commands.add_parser("act", help="run a frame sequence through the policy, one line per frame")
-    act.add_argument("--checkpoint", required=True, help="OpenVLA or OpenVLA-OFT checkpoint directory")
+    act.add_argument("--checkpoint", required=True, type=checkpoint_arg,
+                     help="OpenVLA or OpenVLA-OFT checkpoint directory, or an embedded model's name (libero-object-small, oft-object-small)")
     act.add_argument("--frames", required=True, help="a folder of PNG/JPEG frames (sorted by name) or a [T,H,W,3] uint8 .npy")
     act.add_argument("--wrist-frames", default=None, help="OpenVLA-OFT: the wrist camera's frames, as --frames (one per frame)")
     act.add_argument("--proprio", default=None, help="OpenVLA-OFT: a [T, 8] .npy of raw proprio (eef position, axis-angle, finger joints)")
@@ -62,7 +63,8 @@ def build_parser() -> argparse.ArgumentParser:
         description="Example: ttf-vla eval libero --checkpoint DIR --suite libero_object --ttf off,libero "
         "--trials 20 --tasks 0-9 --workers 2 --out runs/object. Keyframe sweep: --ttf off,libero:K=2,libero,libero:K=5,libero:K=10.",
     )
-    libero.add_argument("--checkpoint", default=None, help="OpenVLA checkpoint directory (default: the embedded libero-object-small model)")
+    libero.add_argument("--checkpoint", default=None, type=checkpoint_arg,
+                        help="OpenVLA or OpenVLA-OFT checkpoint directory, or an embedded model's name (libero-object-small, oft-object-small) (default: libero-object-small, on its tasks)")
     libero.add_argument("--suite", default="libero_object", help="one or more suites, comma-separated (libero_spatial, libero_object, libero_goal, libero_10, or a LIBERO-PRO variant)")
     libero.add_argument("--ttf", default="off,libero", help="comma-separated settings: off, presets, vla-cache, vla-cache+ttf, ttf-kqv, each with :key=value (default: off,libero)")
     libero.add_argument("--trials", type=int, default=20, help="initial states per task: the first N (paper: 20, OpenVLA: 50)")

@@ -7,6 +7,7 @@ rebuild it, `docs/training.md` what it does and does not do yet.
 
 from __future__ import annotations
 
+import argparse
 from pathlib import Path
 
 DEFAULT_NAME = "libero-object-small"
@@ -24,11 +25,33 @@ DEMO_TASK = 9  # the task `make demo` runs (orange juice; solved in 20 of 20 epi
 DEMO_INIT = 8  # an initial state where the baseline and `libero` both succeed
 
 
+# What --checkpoint (and --init, --policy) accept by name instead of a folder.
+EMBEDDED_MODELS = {DEFAULT_NAME: DEFAULT_CHECKPOINT, OFT_NAME: OFT_CHECKPOINT}
+
+
+def embedded_checkpoint(name: str) -> Path:
+    """An embedded model's folder by name; a clear error if it is not in this package."""
+    if name not in EMBEDDED_MODELS:
+        raise ValueError(f"no embedded model named {name!r}; the embedded models: {', '.join(EMBEDDED_MODELS)}")
+    folder = EMBEDDED_MODELS[name]
+    if not (folder / "config.json").is_file():
+        hint = ("it is not shipped yet: `ttf-vla recipe --model oft --ship` builds it (docs/oft.md)" if name == OFT_NAME
+                else "reinstall ttf-vla with its package data (pip install -e . from the repository)")
+        raise FileNotFoundError(f"the embedded checkpoint {name} is missing from {folder}; {hint}, or pass a checkpoint folder")
+    return folder
+
+
 def default_checkpoint() -> Path:
     """The shipped checkpoint folder; a clear error if the package was installed without it."""
-    if not (DEFAULT_CHECKPOINT / "config.json").is_file():
-        raise FileNotFoundError(
-            f"the embedded checkpoint is missing from {DEFAULT_CHECKPOINT}; reinstall ttf-vla with its package data "
-            "(pip install -e . from the repository) or pass --checkpoint"
-        )
-    return DEFAULT_CHECKPOINT
+    return embedded_checkpoint(DEFAULT_NAME)
+
+
+def checkpoint_arg(value: str) -> str:
+    """An argparse type: an embedded model's name becomes its folder; anything else is a path, kept as given
+    (an existing folder of the same name wins, so no name can hide a user's checkpoint)."""
+    if value not in EMBEDDED_MODELS or Path(value).exists():
+        return value
+    try:
+        return str(embedded_checkpoint(value))
+    except FileNotFoundError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None

@@ -1,10 +1,12 @@
 """The embedded model's recipe: its commands are valid `ttf-vla` command lines that chain, and it runs and resumes."""
 
 import json
+from pathlib import Path
 
 import pytest
 
 from ttf_vla.cli import build_parser
+from ttf_vla.defaults import DEFAULT_CHECKPOINT, EMBEDDED_MODELS
 from ttf_vla.training.recipe import EMBEDDED, EMBEDDED_OFT, FINAL_RUN, OFT_RUN, RECIPES, Stage, run_recipe, ship
 
 
@@ -26,7 +28,7 @@ def _read_before_written(stages) -> set:
         args = parser.parse_args(stage.argv("/w"))
         reads = [getattr(args, "init", ""), getattr(args, "policy", ""), getattr(args, "checkpoint", "") or ""]
         reads += (getattr(args, "demos", "") or "").split(",")
-        for path in filter(None, reads):
+        for path in (p for p in reads if p and Path(p) not in EMBEDDED_MODELS.values()):  # the package's own models
             assert path.removesuffix("/checkpoint") in written, f"stage {stage.name} reads {path} before any stage writes it"
         written.add(args.out)
     return written
@@ -42,11 +44,12 @@ def test_stages_read_only_what_earlier_stages_wrote():
     assert settings[0] == "off" and sorted(settings) == ["attention-only", "libero", "off", "pixel-only"]
 
 
-def test_the_oft_recipe_trains_oft_on_all_ten_tasks_from_the_openvla_model():
+def test_the_oft_recipe_trains_oft_on_all_ten_tasks_from_the_shipped_openvla_model():
     parser = build_parser()
     assert f"/w/{OFT_RUN}" in _read_before_written(EMBEDDED_OFT)
     (train,) = [parser.parse_args(s.argv("/w")) for s in EMBEDDED_OFT if s.name == OFT_RUN]
-    assert train.arch == "oft" and train.init == f"/w/{FINAL_RUN}/checkpoint" and train.tasks == ""
+    assert train.arch == "oft" and train.init == str(DEFAULT_CHECKPOINT) and train.tasks == ""
+    assert train.task_folders == "3=demos-bbq"  # task 3 from its own folder: the shared demos skip it
     collected = {t for s in EMBEDDED_OFT if s.args[:2] == ("demos", "collect") and "--policy" not in s.args
                  for t in parser.parse_args(s.argv("/w")).tasks.split(",")}
     assert collected == {str(t) for t in range(10)}

@@ -13,6 +13,7 @@ import os
 import sys
 
 from ..client import API_KEY_ENV
+from ..defaults import checkpoint_arg
 from ..placement import add_placement_args, resolve_placement
 
 
@@ -33,7 +34,8 @@ def register(subparsers) -> None:
         description="Example: ttf-vla serve --checkpoint DIR --ttf real-robot --host 127.0.0.1 --port 8000. "
         "POST /act, POST /reset, GET /health, GET /sessions/{id}; see docs/serving.md.",
     )
-    serve.add_argument("--checkpoint", default=None, help="OpenVLA or OpenVLA-OFT checkpoint directory (default: the embedded libero-object-small model)")
+    serve.add_argument("--checkpoint", default=None, type=checkpoint_arg,
+                       help="OpenVLA or OpenVLA-OFT checkpoint directory, or an embedded model's name (libero-object-small, oft-object-small) (default: libero-object-small)")
     serve.add_argument("--ttf", default="real-robot", help="preset, 'off', or preset:key=value,... (default: real-robot, tau 0.01, k 100)")
     serve.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1; 0.0.0.0 exposes it to the network)")
     serve.add_argument("--port", type=int, default=8000)
@@ -71,8 +73,9 @@ def register(subparsers) -> None:
     robot.add_argument("--no-center-crop", action="store_true", help="skip the 0.9-area centre crop")
     robot.add_argument("--json", action="store_true", help="one JSON line per tick, then one per episode")
     robot.add_argument("--api-key", default=None, help=f"the server's API key (default: ${API_KEY_ENV} if set)")
-    robot.add_argument("--checkpoint", default=None,
-                       help="run the policy in this process instead of a server: a checkpoint directory, or 'embedded'")
+    robot.add_argument("--checkpoint", default=None, type=checkpoint_arg,
+                       help="run the policy in this process instead of a server: a checkpoint directory, or "
+                            "an embedded model's name (libero-object-small, oft-object-small), or 'embedded' (the default one)")
     robot.add_argument("--ttf", default="off,libero",
                        help="with --checkpoint: comma-separated settings, in turn on each episode (overruns per setting)")
     add_placement_args(robot)

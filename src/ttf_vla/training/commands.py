@@ -7,6 +7,7 @@ import json
 import sys
 from pathlib import Path
 
+from ..defaults import checkpoint_arg
 from ..demos.store import parse_task_indices
 
 
@@ -26,7 +27,7 @@ def register(subparsers) -> None:
     collect.add_argument("--noise", type=float, default=0.1, help="std of the Gaussian added to the executed translation (DART); the stored action is clean")
     collect.add_argument("--gripper-noise", type=float, default=0.0,
                          help="per-step chance of a 5-15 step burst of inverted gripper commands, so the demos show recoveries")
-    collect.add_argument("--policy", default="", metavar="CHECKPOINT",
+    collect.add_argument("--policy", default="", metavar="CHECKPOINT", type=checkpoint_arg,
                          help="DAgger: this checkpoint drives (TTF off; OpenVLA-OFT runs each chunk open loop, as its protocol) "
                               "and the expert labels each state; every rollout is kept")
     collect.add_argument("--beta", type=float, default=0.0,
@@ -61,7 +62,8 @@ def register(subparsers) -> None:
     helps = {"arch": "openvla (action tokens, the third-person camera) or oft (L1 on 8-step chunks from both cameras and the "
                      "proprio; needs format-2 demos; docs/oft.md)",
              "tasks": "comma-separated task indices to train on (default: every task in the --demos folders)",
-             "init": "a checkpoint folder of the same --size to start from (fine-tuning; default: random weights)",
+             "init": "a checkpoint folder of the same --size to start from, or an embedded model's name (fine-tuning; "
+                     "default: random weights)",
              "brightness": "photometric jitter as OpenVLA's fine-tuning: max added brightness delta (default 0.2; 0 = off)",
              "contrast": "contrast factor in [1 - c, 1 + c] (default 0.2; 0 = off)",
              "saturation": "saturation factor in [1 - s, 1 + s] (default 0.2; 0 = off)",
@@ -73,7 +75,8 @@ def register(subparsers) -> None:
                           "(1.4x samples/s on a CPU with avx512_bf16)"}
     for field in dataclasses.fields(TrainConfig):
         flag = "--" + field.name.replace("_", "-")
-        train.add_argument(flag, type=type(getattr(defaults, field.name)), default=getattr(defaults, field.name),
+        kind = checkpoint_arg if field.name == "init" else type(getattr(defaults, field.name))
+        train.add_argument(flag, type=kind, default=getattr(defaults, field.name),
                            help=helps.get(field.name, f"(default {getattr(defaults, field.name)})"))
     train.add_argument("--max-minutes", type=float, default=None, help="save and stop after this long (resume with the same command)")
     train.set_defaults(run=_train)

@@ -8,7 +8,7 @@ where it was. `{work}` in a command is the work folder; nothing is written outsi
     make embedded-model                       # = ttf-vla recipe --work /work/data/embedded
     ttf-vla recipe --work DIR --list          # the commands, with their expected wall time here
     ttf-vla recipe --work DIR --ship          # then copy the result into the package (assets/)
-    ttf-vla recipe --model oft --work DIR     # the OpenVLA-OFT model: the same stages up to run8, then its own
+    ttf-vla recipe --model oft --work DIR     # the OpenVLA-OFT model: the same demos, its own, then OFT training
 
 The DAgger rollouts depend on the checkpoint that drives them, so a rebuild gives a close model, not the
 same bits. Minutes are measured on this project's 2-core CPU machine (docs/training.md).
@@ -78,15 +78,20 @@ BEFORE_BBQ = "{work}/demos,{work}/dagger1,{work}/dagger2,{work}/dagger3"
 FINAL_RUN = "run8"
 
 
+def _demos(tasks: str, minutes: float) -> Stage:
+    """The expert demonstrations both models learn from (a task list may grow: collection resumes per task)."""
+    return Stage("demos", ("demos", "collect", *EXPERT, "--tasks", tasks, "--episodes", "40", "--noise", "0.1",
+                           "--gripper-noise", "0.01", "--out", "{work}/demos"),
+                 minutes, "40 expert demonstrations per task, with DART and gripper-burst noise")
+
+
 def _eval(settings: str) -> tuple[str, ...]:
     return ("eval", "libero", "--checkpoint", f"{{work}}/{FINAL_RUN}/checkpoint", "--tasks", SHIPPED_TASKS, "--ttf", settings,
             "--trials", "20", "--workers", "2", "--out", "{work}/eval")
 
 
 EMBEDDED: tuple[Stage, ...] = (
-    Stage("demos", ("demos", "collect", *EXPERT, "--tasks", TASKS, "--episodes", "40", "--noise", "0.1",
-                    "--gripper-noise", "0.01", "--out", "{work}/demos"),
-          45, "40 expert demonstrations per task, with DART and gripper-burst noise"),
+    _demos(TASKS, 45),
     Stage("run1", ("train", "--demos", "{work}/demos", "--out", "{work}/run1", "--steps", "5000", "--save-every", "500",
                    *TRAIN),
           90, "behaviour cloning from random weights, with OpenVLA's crop and photometric augmentation"),
@@ -118,10 +123,13 @@ EMBEDDED: tuple[Stage, ...] = (
 
 # The OpenVLA-OFT model (docs/oft.md) on all ten libero_object tasks: the five the recipe above leaves out get
 # demonstrations of their own (the expert demonstrates them all: 15 of 15 in a check), and the VLA starts from
-# the OpenVLA model's (the action head and the proprio projector from random weights).
+# the shipped OpenVLA model's weights (the action head and the proprio projector from random weights).
 OFT_NEW_TASKS = "0,4,6,7,8"
 OFT_DEMOS = "{work}/demos,{work}/demos-bbq,{work}/demos-oft"
 OFT_RUN = "oft1"
+# The shipped OpenVLA model is this recipe's run8 (`ttf-vla recipe --ship`); starting from it saves the 5 h of
+# rebuilding it. `--init {work}/run8/checkpoint` after `--until run8` starts from a fresh one instead.
+OFT_INIT = "libero-object-small"
 
 
 def _oft_eval(settings: str) -> tuple[str, ...]:
@@ -130,12 +138,13 @@ def _oft_eval(settings: str) -> tuple[str, ...]:
 
 
 EMBEDDED_OFT: tuple[Stage, ...] = (
-    *(s for s in EMBEDDED if s.args[:2] != ("eval", "libero")),  # the demos and the OpenVLA model it starts from
+    _demos("1,2,5,9", 36),  # task 3's episodes come from demos-bbq alone
+    next(s for s in EMBEDDED if s.name == "demos-bbq"),
     Stage("demos-oft", ("demos", "collect", *EXPERT, "--tasks", OFT_NEW_TASKS, "--episodes", "40", "--noise", "0.1",
                         "--gripper-noise", "0.01", "--out", "{work}/demos-oft"),
           45, "40 expert demonstrations for each of the five other tasks, the same noise"),
     Stage(OFT_RUN, ("train", "--arch", "oft", "--demos", OFT_DEMOS, "--task-folders", "3=demos-bbq", "--out",
-                    f"{{work}}/{OFT_RUN}", "--init", f"{{work}}/{FINAL_RUN}/checkpoint", "--steps", "3000",
+                    f"{{work}}/{OFT_RUN}", "--init", OFT_INIT, "--steps", "3000",
                     "--save-every", "250", "--precision", "bf16"),
           240, "OpenVLA-OFT on the ten tasks' demonstrations: L1 on 8-step chunks from both cameras and the proprio"),
     Stage("oft-eval", _oft_eval("off,libero"), 60, "its closed-loop table: 20 initial states per task, baseline and TTF, paired"),
