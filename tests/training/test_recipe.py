@@ -94,3 +94,34 @@ def test_the_recipe_is_listed_with_its_wall_time(capsys):
     assert main(["recipe", "--work", "/w", "--list"]) == 0
     out = capsys.readouterr().out
     assert out.count("\nttf-vla ") + out.startswith("ttf-vla ") == len(EMBEDDED) and "total: about" in out
+
+
+def test_a_stage_past_the_time_limit_is_stopped_and_the_recipe_says_so(tmp_path, capsys):
+    import sys
+    import time
+
+    from ttf_vla.training.recipe import run_command
+
+    start = time.monotonic()
+    assert run_command([sys.executable, "-c", "import time; time.sleep(60)"], 0.5) is None
+    assert time.monotonic() - start < 30
+    assert run_command([sys.executable, "-c", "raise SystemExit(4)"], 30) == 4
+    stages = (Stage("first", ("make-tiny-checkpoint", "{work}/first"), 0.1, "a checkpoint"),)
+    assert run_recipe(tmp_path, stages, max_minutes=1e-4) is False  # stopped in its first stage
+    assert "out of time (--max-minutes 0.0001) in stage first" in capsys.readouterr().err
+    assert run_recipe(tmp_path, stages, max_minutes=10) is True  # the rerun finishes it
+    with pytest.raises(ValueError, match="max_minutes must be > 0"):
+        run_recipe(tmp_path, stages, max_minutes=0)
+
+
+def test_a_training_stage_gets_the_time_left_and_saves_itself(tmp_path, monkeypatch):
+    from ttf_vla.training import recipe
+
+    commands = []
+    monkeypatch.setattr(recipe, "run_command", lambda command, seconds: commands.append((command, seconds)) or 0)
+    stages = (Stage("run", ("train", "--demos", "d", "--out", "{work}/run"), 1, "training"),
+              Stage("eval", ("report", "{work}/run"), 1, "a report"))
+    assert run_recipe(tmp_path, stages, max_minutes=30) is True
+    (train, no_limit), (report, limit) = commands
+    assert no_limit is None and train[-2] == "--max-minutes" and 29.9 < float(train[-1]) <= 30
+    assert "--max-minutes" not in report and 0 < limit <= 30 * 60

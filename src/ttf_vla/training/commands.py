@@ -91,10 +91,13 @@ def register(subparsers) -> None:
     )
     recipe.add_argument("--work", default=DEFAULT_WORK, help=f"folder for the demos, runs and evaluation (default {DEFAULT_WORK})")
     recipe.add_argument("--model", default="openvla", choices=sorted(RECIPES),
-                        help="openvla (the embedded default, the default) or oft (the OpenVLA-OFT model, whose recipe "
-                             "starts with the openvla one's stages up to its final run)")
+                        help="openvla (the embedded default, the default) or oft (the OpenVLA-OFT model: the shared "
+                             "demos and its own, its VLA started from the shipped OpenVLA model)")
     every_stage = list(dict.fromkeys(name for stages, _ in RECIPES.values() for name in stage_names(stages)))
     recipe.add_argument("--until", default=None, choices=every_stage, help="stop after this stage")
+    recipe.add_argument("--max-minutes", type=float, default=None,
+                        help="stop after this long: training saves its state, other stages stop where they are; rerun "
+                             "the same command to resume (exit code 3 when time ran out first)")
     recipe.add_argument("--list", action="store_true", help="print the commands and their expected wall time, run nothing")
     recipe.add_argument("--ship", action="store_true",
                         help="run nothing; copy the finished model into the package's embedded checkpoint folder")
@@ -156,5 +159,4 @@ def _recipe(args) -> int:
         path = ship(args.work, DEFAULT_CHECKPOINT, run=final_run)
         print(f"shipped {path}; regenerate the regression frames with .venv/bin/python tests/data/make_heldout_demo_frames.py")
         return 0
-    run_recipe(args.work, stages, until=args.until)
-    return 0
+    return 0 if run_recipe(args.work, stages, until=args.until, max_minutes=args.max_minutes) else 3

@@ -159,24 +159,68 @@ def stage_names(stages=EMBEDDED) -> list[str]:
     return [s.name for s in stages]
 
 
-def run_recipe(work: str | Path, stages=EMBEDDED, until: str | None = None, stream: TextIO | None = None) -> None:
-    """Run the stages in order (each resumes itself) up to and including `until`."""
+def run_recipe(work: str | Path, stages=EMBEDDED, until: str | None = None, stream: TextIO | None = None,
+               max_minutes: float | None = None) -> bool:
+    """Run the stages in order (each resumes itself) up to and including `until`.
+
+    With `max_minutes`, no stage runs past that time from now: a training stage gets the time left as its
+    own --max-minutes (it saves at its next log step after it), any other stage is stopped there (each
+    writes its results as they come, so a rerun resumes it). Returns False when time ran out first.
+    """
     stream = stream or sys.stderr
     names = stage_names(stages)
     if until is not None and until not in names:
         raise ValueError(f"unknown stage {until!r}; the recipe's stages: {', '.join(names)}")
+    if max_minutes is not None and max_minutes <= 0:
+        raise ValueError(f"max_minutes must be > 0, got {max_minutes}")
+    deadline = None if max_minutes is None else time.monotonic() + 60 * max_minutes
     Path(work).mkdir(parents=True, exist_ok=True)
     for stage in stages:
         argv = stage.argv(work)
+        left = None if deadline is None else deadline - time.monotonic()
+        if left is not None and left <= 0:
+            print(f"\n== out of time (--max-minutes {max_minutes}) before stage {stage.name}; rerun the recipe to resume",
+                  file=stream, flush=True)
+            return False
+        training = argv[0] == "train"
+        if training and left is not None:
+            argv += ["--max-minutes", f"{left / 60:.2f}"]
         print(f"\n== stage {stage.name}: {stage.what} (about {stage.minutes:.0f} min here)\n   ttf-vla {' '.join(argv)}",
               file=stream, flush=True)
         start = time.monotonic()
-        code = subprocess.call([sys.executable, "-m", "ttf_vla.cli", *argv])
+        code = run_command([sys.executable, "-m", "ttf_vla.cli", *argv], None if training else left)
+        if code is None:
+            print(f"== out of time (--max-minutes {max_minutes}) in stage {stage.name}, stopped after "
+                  f"{(time.monotonic() - start) / 60:.1f} min; rerun the recipe to resume", file=stream, flush=True)
+            return False
         if code != 0:
             raise RuntimeError(f"stage {stage.name} failed (exit {code}); fix the cause and rerun the recipe to resume")
+        if training and deadline is not None and time.monotonic() >= deadline:
+            print(f"== out of time (--max-minutes {max_minutes}) in stage {stage.name} (its state is saved); rerun the "
+                  "recipe to resume", file=stream, flush=True)
+            return False
         print(f"== stage {stage.name} done in {(time.monotonic() - start) / 60:.1f} min", file=stream, flush=True)
         if stage.name == until:
-            return
+            return True
+    return True
+
+
+def run_command(command: list[str], seconds: float | None) -> int | None:
+    """A stage's process; its exit code, or None when stopped after `seconds` (its workers die with it)."""
+    process = subprocess.Popen(command)
+    try:
+        return process.wait(timeout=seconds)
+    except subprocess.TimeoutExpired:
+        process.terminate()
+        try:
+            process.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait()
+        return None
+    except BaseException:  # the recipe interrupted: its stage goes with it
+        process.terminate()
+        raise
 
 
 def ship(work: str | Path, assets: str | Path, run: str = FINAL_RUN) -> Path:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import sys
+import time
 from pathlib import Path
 
 from .oft import OFTTrainer
@@ -10,9 +11,10 @@ from .trainer import TrainConfig, Trainer, finished_run
 
 
 def train(demos: str | Path | list, out: str | Path, config: TrainConfig, max_minutes: float | None = None, stream=None) -> dict:
+    started = time.monotonic()  # --max-minutes counts the data loading too
     done = finished_run(demos, out, config)
     if done is not None:
         print(f"{out} is already trained to step {done['step']} on these demonstrations", file=stream or sys.stderr)
         return done
     trainer = OFTTrainer if config.arch == "oft" else Trainer
-    return trainer(demos, out, config, stream).train(max_minutes)
+    return trainer(demos, out, config, stream).train(max_minutes, started)

@@ -317,12 +317,14 @@ class Trainer:
         return {"val_loss": round(sum(losses) / len(index), 4), f"val_{self.METRIC}": round(sum(accs) / len(index), 4)}
 
     # ----------------------------------------------------------------- loop
-    def train(self, max_minutes: float | None = None) -> dict:
+    def train(self, max_minutes: float | None = None, started: float | None = None) -> dict:
+        """Train to `config.steps`; with `max_minutes`, save and stop at the first log step that long after
+        `started` (a `time.monotonic()`; default now: give the command's start so loading the data counts)."""
         c = self.config
         if self.step >= c.steps:
             print(f"{self.out} is already trained to step {self.step} (of {c.steps})", file=self.stream)
             return self.write_info()
-        start = time.monotonic()
+        start = time.monotonic() if started is None else started
         window_start, window_samples, window_loss, window_acc, window_n = time.monotonic(), 0, 0.0, 0.0, 0
         log = self.out / LOG_FILE
         self.out.mkdir(parents=True, exist_ok=True)
