@@ -1,6 +1,6 @@
 """LIBERO episodes per hour: an OpenVLA-OFT checkpoint against an OpenVLA one on the same episodes, one run.
 
-    MUJOCO_GL=egl .venv/bin/python benchmarks/oft_episodes.py --oft OFT_DIR [--openvla DIR] [--tasks 2,3,5,9] [--trials 5]
+    MUJOCO_GL=egl .venv/bin/python benchmarks/oft_episodes.py [--oft OFT_DIR] [--openvla DIR] [--tasks 2,3,5,9] [--trials 5]
 
 Both run at baseline (`off`) on one worker, task by task in turns (OpenVLA's episodes of a task, then OFT's),
 so the machine's load meets both alike. Each evaluation writes its own resumable run folder under --out.
@@ -19,7 +19,7 @@ import sys
 import time
 from pathlib import Path
 
-from ttf_vla.defaults import default_checkpoint
+from ttf_vla.defaults import checkpoint_arg
 from ttf_vla.evaluation.libero_eval import EvalConfig, evaluate, parse_tasks
 
 
@@ -43,14 +43,16 @@ def model_row(name: str, lines: list[dict]) -> dict:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--oft", required=True, help="an OpenVLA-OFT checkpoint folder")
-    parser.add_argument("--openvla", default=None, help="an OpenVLA checkpoint folder (default: the embedded model)")
+    parser.add_argument("--oft", default="oft-object-small", type=checkpoint_arg,
+                        help="an OpenVLA-OFT checkpoint folder (default: the embedded oft-object-small)")
+    parser.add_argument("--openvla", default="libero-object-small", type=checkpoint_arg,
+                        help="an OpenVLA checkpoint folder (default: the embedded libero-object-small)")
     parser.add_argument("--tasks", default="2,3,5,9", help="libero_object tasks both were trained on (default 2,3,5,9)")
     parser.add_argument("--trials", type=int, default=5, help="initial states per task (default 5)")
     parser.add_argument("--max-steps", type=int, default=None, help="cap below the suite's budget, for quick runs")
     parser.add_argument("--out", default="runs/oft-episodes", help="parent of the two run folders (resumable)")
     args = parser.parse_args()
-    models = {"openvla": args.openvla or str(default_checkpoint()), "oft": args.oft}
+    models = {"openvla": args.openvla, "oft": args.oft}
     start = time.monotonic()
     for task in parse_tasks(args.tasks):
         for name, checkpoint in models.items():

@@ -1,6 +1,6 @@
 """Does K/V reuse hold on OpenVLA-OFT? How far it moves the chunk, in closed loop on LIBERO (docs/oft.md).
 
-    MUJOCO_GL=egl .venv/bin/python benchmarks/oft_kv_reuse.py --checkpoint OFT_DIR [--tasks 0,4] [--inits 0,1]
+    MUJOCO_GL=egl .venv/bin/python benchmarks/oft_kv_reuse.py [--checkpoint OFT_DIR] [--tasks 0,4] [--inits 0,1]
 
 TTF (`libero`, per camera) drives the robot. At every query the same fused tokens also run through the decoder
 with the fused patches' rows skipped, their K/V from the cache (`models.oft.kv_reuse`), and the unfused tokens
@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ttf_vla.defaults import checkpoint_arg
 from ttf_vla.envs.libero import LiberoEnv, max_steps
 from ttf_vla.envs.preprocess import postprocess_action, preprocess_libero_frame
 from ttf_vla.fusion import CameraFusion
@@ -113,7 +114,8 @@ def summary(lines: list[dict]) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--checkpoint", required=True, help="an OpenVLA-OFT checkpoint folder")
+    parser.add_argument("--checkpoint", default="oft-object-small", type=checkpoint_arg,
+                        help="an OpenVLA-OFT checkpoint folder (default: the embedded oft-object-small)")
     parser.add_argument("--suite", default="libero_object")
     parser.add_argument("--tasks", default="0", help="comma-separated task indices")
     parser.add_argument("--inits", default="0", help="comma-separated initial-state indices")
