@@ -74,8 +74,8 @@ def register(subparsers) -> None:
     robot.add_argument("--json", action="store_true", help="one JSON line per tick, then one per episode")
     robot.add_argument("--api-key", default=None, help=f"the server's API key (default: ${API_KEY_ENV} if set)")
     robot.add_argument("--checkpoint", default=None, type=checkpoint_arg,
-                       help="run the policy in this process instead of a server: a checkpoint directory, or "
-                            "an embedded model's name (libero-object-small, oft-object-small), or 'embedded' (the default one)")
+                       help="run the policy in this process instead of a server: an OpenVLA checkpoint directory, "
+                            "or 'libero-object-small' (or 'embedded': the same)")
     robot.add_argument("--ttf", default="off,libero",
                        help="with --checkpoint: comma-separated settings, in turn on each episode (overruns per setting)")
     add_placement_args(robot)
