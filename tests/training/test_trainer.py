@@ -76,6 +76,15 @@ def test_bf16_autocast_trains_fp32_weights_close_to_fp32_and_may_change_on_resum
     assert resumed.step == CONFIG.steps
 
 
+def test_the_time_limit_counts_from_the_given_start(fake_demos, tmp_path):
+    import time
+
+    trainer = Trainer(fake_demos, tmp_path / "late", CONFIG)
+    trainer.train(max_minutes=60.0, started=time.monotonic() - 3600)  # the hour went to loading the data
+    assert trainer.step == CONFIG.log_every < CONFIG.steps  # so it stops at its first log step
+    assert Trainer(fake_demos, tmp_path / "late", CONFIG).step == trainer.step  # and saved there
+
+
 def test_init_starts_from_a_checkpoint_and_refuses_another_size(fake_demos, tmp_path):
     train(fake_demos, tmp_path / "first", CONFIG)
     start = load_checkpoint(tmp_path / "first" / CHECKPOINT_DIR, dtype=torch.float32).model.state_dict()
