@@ -88,7 +88,8 @@ def build_parser() -> argparse.ArgumentParser:
     libero.add_argument("--perturb", default=None, metavar="SPEC[,SPEC...]",
                         help="perturbed arms beside the unperturbed one, every setting paired on the same perturbed frames: "
                         "noise:std=S, flicker:amp=A, occlude:size=P,p=Q,frames=F, stall:p=Q, jitter:px=N, jpeg:q=Q (the camera frame); "
-                        "light:scale=X, camera:dx=..,dy=..,dz=.. (the scene, at reset). docs/robustness.md")
+                        "light:scale=X, camera:dx=..,dy=..,dz=.., texture:srgb=P,gain=G,marked=M (the scene, at reset; "
+                        "texture:marked=1 renders as MuJoCo >= 3.3.3 does). docs/robustness.md, docs/simulator.md")
     libero.add_argument("--perturb-only", action="store_true", help="run the --perturb arms alone, without the unperturbed one")
     add_placement_args(libero)
     libero.set_defaults(run=_eval_libero)

@@ -6,9 +6,15 @@ It records the scripted expert's closed-loop pick-and-place of the cream cheese 
 initial state 0, no noise, the side approach) as the open-loop action sequence, checks that replaying it gives the same end
 state, then stores the three signatures of `ttf_vla.envs.fidelity` and checks the bowl's seating on all 50
 initial states of libero_spatial task 5.
+
+    PYTHONPATH=DIR .venv/bin/python tests/data/make_simulator_reference.py --drift
+
+with DIR holding MuJoCo 3.17 (`pip install --no-deps --target DIR mujoco==3.17.0`) records only the `drift`
+part: the reset frames of `fidelity.DRIFT_SCENES` under that renderer, kept beside the rest.
 """
 
 import json
+import sys
 import time
 
 import numpy as np
@@ -16,7 +22,7 @@ import numpy as np
 from ttf_vla.demos.expert import ScriptedExpert
 from ttf_vla.envs import fidelity
 from ttf_vla.envs.libero import LiberoEnv
-from ttf_vla.envs.simulator import check_simulator
+from ttf_vla.envs.simulator import BENCHMARK_STACK, check_simulator, simulator_stack
 
 
 def expert_actions(suite: str, task: int, init: int) -> tuple[np.ndarray, dict]:
@@ -39,11 +45,25 @@ def expert_actions(suite: str, task: int, init: int) -> tuple[np.ndarray, dict]:
     return np.stack(actions), end
 
 
+def record_drift() -> None:
+    stack = simulator_stack()
+    if stack["mujoco"] == BENCHMARK_STACK["mujoco"]:
+        sys.exit(f"--drift records another renderer's frames; this is MuJoCo {stack['mujoco']}")
+    reference = fidelity.load_reference()
+    reference["drift"] = {"simulator": stack, "reset_grey": fidelity.reset_grey(fidelity.DRIFT_SCENES)}
+    fidelity.REFERENCE_FILE.write_text(json.dumps(reference, sort_keys=True) + "\n")
+    print(f"wrote the drift frames of MuJoCo {stack['mujoco']} into {fidelity.REFERENCE_FILE}")
+
+
 def main() -> None:
+    if "--drift" in sys.argv[1:]:
+        return record_drift()
     stack = check_simulator()  # refuses anything but the benchmark's stack
     start = time.time()
     actions, _ = expert_actions(*fidelity.OPEN_LOOP_SCENE)
     reference = {"simulator": stack, "open_loop": {"actions": actions.tolist()}}
+    if "drift" in fidelity.load_reference():
+        reference["drift"] = fidelity.load_reference()["drift"]
     measured = fidelity.measure(reference)
     reference.update(reset_grey=measured["reset_grey"], seating=measured["seating"])
     reference["open_loop"].update(measured["open_loop"])

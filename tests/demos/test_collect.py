@@ -1,5 +1,7 @@
 """Collection on the real LIBERO env (slow: builds an env and runs one expert episode)."""
 
+import json
+
 import numpy as np
 import pytest
 
@@ -18,6 +20,9 @@ def test_config_is_checked():
     with pytest.raises(ValueError, match=r"grip_below_top is in metres, within \[0.005, 0.03\]"):
         C.CollectConfig(grip_below_top=0.05)
     assert C.CollectConfig(episodes=7).attempt_cap == 14
+    with pytest.raises(ValueError, match="perturbs frames; demonstrations take a scene perturbation"):
+        C.CollectConfig(scene="noise:std=0.1")
+    assert C.CollectConfig(scene="texture:srgb=0.5").scene == "texture:srgb=0.5,gain=0,marked=0"
 
 
 @pytest.mark.slow
@@ -172,3 +177,19 @@ def test_an_oft_driver_runs_each_chunk_open_loop_and_an_openvla_one_acts_every_s
     for t in range(3):
         np.testing.assert_array_equal(driver.act(*frames[t], states[t], "pick up the milk"),
                                       postprocess_action(single.act(crop(frames[t, 0]), "pick up the milk", key)))
+
+
+@pytest.mark.slow
+def test_a_scene_randomised_collection_changes_each_attempts_scene_and_keeps_its_label(tmp_path, tiny_checkpoint_dir):
+    def first_frame(out, scene):
+        config = C.CollectConfig(tasks=(0,), episodes=1, noise=0.0, max_steps=2, policy=str(tiny_checkpoint_dir), scene=scene)
+        C.collect(config, out)
+        return read_episode(kept_episodes(out)[0]).frames[0].astype(float)
+
+    plain = first_frame(tmp_path / "plain", "")
+    textured = first_frame(tmp_path / "textured", "texture:srgb=0.5,gain=0.2")
+    again = first_frame(tmp_path / "again", "texture:srgb=0.5,gain=0.2")
+    assert abs(textured - plain).mean() > 5 and abs(textured - again).max() == 0  # drawn from the attempt's seed
+    assert json.loads((tmp_path / "textured" / "demos.json").read_text())["scene"] == "texture:srgb=0.5,gain=0.2,marked=0"
+    with pytest.raises(ValueError, match="scene="):
+        C.collect(C.CollectConfig(tasks=(0,), episodes=1, noise=0.0, max_steps=2, policy=str(tiny_checkpoint_dir)), tmp_path / "textured")

@@ -3,7 +3,8 @@
 The reference (src/ttf_vla/envs/simulator_reference.json) was written under MuJoCo 3.3.2 by
 tests/data/make_simulator_reference.py. Under MuJoCo 3.17 every check here fails: the libero_object floor
 is 36 grey levels darker, the bowl settles 6.2 cm from the ramekin, and the replayed pick-and-place of a box
-leaves it 0.9 mm from where it ends under 3.3.2.
+leaves it 0.9 mm from where it ends under 3.3.2. The rendering drift is all in how the textures are read:
+3.3.2 reading the PNGs marked sRGB as sRGB (`texture:marked=1`) reproduces 3.17's frames.
 """
 
 import copy
@@ -47,3 +48,14 @@ def test_the_installed_simulator_reproduces_the_stored_reference():
     assert fidelity.compare(measured) == []
     # The sampled initial states of libero_spatial task 5 (0, 10, 20, 30, 40) seat the bowl in the ramekin.
     assert max(measured["seating"].values()) < 0.02
+
+
+@pytest.mark.slow
+def test_reading_the_pngs_marked_srgb_as_srgb_reproduces_the_stored_317_frames():
+    drift = fidelity.load_reference()["drift"]
+    assert drift["simulator"]["mujoco"] == "3.17.0" and set(drift["reset_grey"]) == {f"{s}/{t}/{i}" for s, t, i in fidelity.DRIFT_SCENES}
+    plain = fidelity.reset_grey(fidelity.DRIFT_SCENES)
+    emulated = fidelity.reset_grey(fidelity.DRIFT_SCENES, fidelity.DRIFT_EMULATION)
+    for scene, grey in drift["reset_grey"].items():
+        assert np.abs(np.subtract(plain[scene], grey)).mean() > 20  # the benchmark's picture is not 3.17's
+        assert np.abs(np.subtract(emulated[scene], grey)).max() < fidelity.DRIFT_TOLERANCE  # its emulation is

@@ -3,7 +3,17 @@
 import numpy as np
 import pytest
 
-from ttf_vla.envs.perturb import KINDS, FramePerturber, apply_scene, episode_seed, parse_perturbation, parse_perturbation_list
+from ttf_vla.envs.perturb import (
+    KINDS,
+    FramePerturber,
+    apply_scene,
+    episode_seed,
+    marked_srgb_textures,
+    parse_perturbation,
+    parse_perturbation_list,
+    png_marks_srgb,
+    srgb_to_linear,
+)
 
 FRAME_LABELS = ["noise:std=0.05", "flicker:amp=0.2", "occlude:size=0.3,p=1,frames=3", "stall:p=1", "jitter:px=4", "jpeg:q=10"]
 
@@ -26,7 +36,9 @@ def test_labels_are_canonical_with_defaults_filled_in():
     assert parse_perturbation("camera:dx=0.03,dy=-0.04").strength == pytest.approx(0.05)
     assert parse_perturbation("jpeg:q=20").strength == 20 and parse_perturbation("jpeg:q=20").scene is False
     assert parse_perturbation("light:scale=0.5").scene is True
-    assert set(KINDS) == {"noise", "flicker", "occlude", "stall", "jitter", "jpeg", "light", "camera"}
+    assert set(KINDS) == {"noise", "flicker", "occlude", "stall", "jitter", "jpeg", "light", "camera", "texture"}
+    assert parse_perturbation("texture:srgb=0.5").label == "texture:srgb=0.5,gain=0,marked=0"
+    assert parse_perturbation("texture:srgb=0.5").strength == 0.5 and parse_perturbation("texture:marked=1").strength == 1
 
 
 def test_a_list_splits_at_commas_and_keeps_each_labels_keys():
@@ -47,6 +59,9 @@ def test_a_list_splits_at_commas_and_keeps_each_labels_keys():
         ("jpeg:q=0", r"outside \[1, 100\]"),
         ("blur:radius=2", "unknown perturbation 'blur'.*accepted: noise:std=.."),
         ("camera:dx=0", "moves the camera by nothing"),
+        ("texture:gain=0", "changes no texture"),
+        ("texture:srgb=1.5", r"srgb=1.5 is outside \[0, 1\]"),
+        ("texture:marked=2", r"outside \[0, 1\]"),
         ("occlude:size", "write key=value"),
     ],
 )
@@ -178,3 +193,86 @@ def test_light_and_camera_change_the_model():
     assert np.allclose(model.cam_pos[0], [1.1, 0, 1.3])
     with pytest.raises(ValueError, match="no camera 'frontview'"):
         apply_scene(model, parse_perturbation("camera:dx=0.1"), "frontview")
+
+
+TEXTURED = """
+<mujoco>
+  <asset>
+    <texture name="floor" type="2d" builtin="checker" rgb1="0.8 0.5 0.2" rgb2="0.1 0.6 0.9" width="8" height="8"/>
+    <texture name="wall" type="2d" builtin="flat" rgb1="0.5 0.5 0.5" width="4" height="4"/>
+    <material name="floor" texture="floor"/>
+  </asset>
+  <worldbody><geom type="plane" size="1 1 0.1" material="floor"/></worldbody>
+</mujoco>
+"""
+
+
+def _textures(model):
+    return model.tex_data.copy().astype(int)
+
+
+def test_an_srgb_reading_decodes_every_byte_by_the_srgb_curve():
+    mujoco = pytest.importorskip("mujoco")
+    model = mujoco.MjModel.from_xml_string(TEXTURED)
+    before = _textures(model)
+    apply_scene(model, parse_perturbation("texture:srgb=1"), "agentview", np.random.default_rng(0))
+    expected = np.rint(srgb_to_linear(before / 255.0) * 255)
+    assert np.array_equal(_textures(model), expected) and (expected <= before).all() and (expected < before).any()
+    assert srgb_to_linear(np.array([0.0, 0.5, 1.0])) == pytest.approx([0.0, 0.21404, 1.0], abs=1e-5)
+
+
+def test_texture_draws_repeat_with_the_seed_and_differ_across_seeds():
+    mujoco = pytest.importorskip("mujoco")
+    label = parse_perturbation("texture:srgb=0.5,gain=0.3")
+    results = []
+    for seed in (1, 1, 2):
+        model = mujoco.MjModel.from_xml_string(TEXTURED)
+        apply_scene(model, label, "agentview", np.random.default_rng(seed))
+        results.append(_textures(model))
+    assert np.array_equal(results[0], results[1]) and not np.array_equal(results[0], results[2])
+    plain = _textures(mujoco.MjModel.from_xml_string(TEXTURED))
+    # Each byte lies between its sRGB reading at gain 0.7 and itself at gain 1.3.
+    assert (results[0] <= np.minimum(255, np.rint(1.3 * plain))).all()
+    assert (results[0] >= np.floor(0.7 * srgb_to_linear(plain / 255.0) * 255)).all()
+    with pytest.raises(ValueError, match="pass the episode's rng"):
+        apply_scene(mujoco.MjModel.from_xml_string(TEXTURED), label, "agentview")
+
+
+def test_marked_reads_as_srgb_only_the_pngs_with_an_srgb_chunk(tmp_path):
+    mujoco = pytest.importorskip("mujoco")
+    from PIL import Image
+
+    pixels = np.random.default_rng(0).integers(30, 250, (8, 8, 3), dtype=np.uint8)
+    marked, plain = tmp_path / "marked.png", tmp_path / "plain.png"
+    _png_with_srgb_chunk(pixels, marked)
+    Image.fromarray(pixels).save(plain)
+    assert png_marks_srgb(marked) and not png_marks_srgb(plain)
+    xml = f"""<mujoco><asset>
+      <texture name="a" type="2d" file="{marked}"/><texture name="b" type="2d" file="{plain}"/>
+      </asset><worldbody><geom type="sphere" size="0.1"/></worldbody></mujoco>"""
+    assert marked_srgb_textures(xml) == {"a"}
+    model = mujoco.MjModel.from_xml_string(xml)
+    before = _textures(model)
+    apply_scene(model, parse_perturbation("texture:marked=1"), "agentview", xml=xml)
+    after, size = _textures(model), pixels.size
+    assert np.array_equal(after[:size], np.rint(srgb_to_linear(before[:size] / 255.0) * 255))
+    assert np.array_equal(after[size:], before[size:])
+    with pytest.raises(ValueError, match="pass the model's XML"):
+        apply_scene(model, parse_perturbation("texture:marked=1"), "agentview")
+
+
+def _png_with_srgb_chunk(pixels, path):
+    """A PNG with an sRGB chunk after IHDR, as image editors write them."""
+    import io
+    import struct
+    import zlib
+
+    from PIL import Image
+
+    buffer = io.BytesIO()
+    Image.fromarray(pixels).save(buffer, format="PNG")
+    data = buffer.getvalue()
+    ihdr_end = 8 + 8 + 13 + 4
+    chunk = b"sRGB" + b"\x00"
+    srgb = struct.pack(">I", 1) + chunk + struct.pack(">I", zlib.crc32(chunk))
+    path.write_bytes(data[:ihdr_end] + srgb + data[ihdr_end:])

@@ -139,8 +139,9 @@ def test_a_scene_perturbation_reaches_the_env_reset_and_frames_stay_untouched(so
     class SceneEnv(ScriptedEnv):
         scenes = []
 
-        def reset(self, init_state, scene=None):
+        def reset(self, init_state, scene=None, scene_seed=()):
             self.scenes.append(None if scene is None else scene.label)
+            assert (scene is None) == (scene_seed == ())  # a scene gets the episode's seed
             return super().reset(init_state)
 
     context = WorkerContext(source, env_factory=SceneEnv)

@@ -177,6 +177,12 @@ def test_a_scene_perturbation_changes_the_render_and_does_not_outlive_its_reset(
         dark = env.frame(env.reset(0, scene=parse_perturbation("light:scale=0.3"))).astype(float)
         moved = env.frame(env.reset(0, scene=parse_perturbation("camera:dx=0.1"))).astype(float)
         again = env.frame(env.reset(0)).astype(float)
+        texture = parse_perturbation("texture:srgb=0.5,gain=0.2")
+        drawn = [env.frame(env.reset(0, scene=texture, scene_seed=seed)).astype(float) for seed in ((1,), (1,), (2,))]
+        last = env.frame(env.reset(0)).astype(float)
     assert dark.mean() < 0.7 * clean.mean()
     assert abs(moved - clean).mean() > 5
     assert abs(again - clean).max() == 0  # the next reset reloads the scene: nothing carries over
+    # Textures reach the picture (they change before the render context copies them), drawn from the seed.
+    assert abs(drawn[0] - clean).mean() > 5 and abs(drawn[0] - drawn[1]).max() == 0 and abs(drawn[0] - drawn[2]).mean() > 5
+    assert abs(last - clean).max() == 0

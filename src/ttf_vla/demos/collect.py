@@ -44,6 +44,7 @@ class CollectConfig:
     seed: int = 0
     max_steps: int = 0  # 0 means the suite's evaluation budget
     workers: int = 1
+    scene: str = ""  # a scene perturbation drawn per attempt from its seed (`texture:srgb=0.5`: domain randomisation)
 
     def __post_init__(self) -> None:
         if self.episodes < 1:
@@ -65,6 +66,14 @@ class CollectConfig:
                              f"got {self.grip_below_top}")
         if self.workers < 1:
             raise ValueError(f"workers must be >= 1, got {self.workers}")
+        if self.scene:
+            from ..envs.perturb import parse_perturbation
+
+            perturbation = parse_perturbation(self.scene)
+            if not perturbation.scene:
+                raise ValueError(f"scene {self.scene!r} perturbs frames; demonstrations take a scene perturbation "
+                                 "(light:.., camera:.., texture:..), applied at each reset")
+            object.__setattr__(self, "scene", perturbation.label)  # canonical, so a resume compares like with like
 
     @property
     def attempt_cap(self) -> int:
@@ -73,7 +82,7 @@ class CollectConfig:
     def manifest(self) -> dict:
         return {"format": FORMAT, "suite": self.suite, "tasks": list(self.tasks), "noise": self.noise,
                 "gripper_noise": self.gripper_noise, "policy": self.policy, "beta": self.beta, "seed": self.seed,
-                "side_approach": self.side_approach, "grip_below_top": self.grip_below_top,
+                "side_approach": self.side_approach, "grip_below_top": self.grip_below_top, "scene": self.scene,
                 "frames": "rotated 180, JPEG q95 round trip, Lanczos-3 to 224 (no centre crop); wrist_frames the same",
                 "proprio": "eef position (3), eef orientation as axis-angle (3), finger joints (2)",
                 "actions": "expert's clean 7-D LIBERO action (OSC_POSE deltas; gripper -1 open, +1 close)"}
@@ -147,6 +156,7 @@ def run_attempt(root: str, config: CollectConfig, task: int, seed: int) -> dict:
     """
     suite, policy = config.suite, config.policy
     from ..envs.libero import LiberoEnv, max_steps as suite_steps, proprio
+    from ..envs.perturb import parse_perturbation
     from ..envs.preprocess import preprocess_libero_frame
     from .expert import Perturbation, ScriptedExpert
 
@@ -163,7 +173,7 @@ def run_attempt(root: str, config: CollectConfig, task: int, seed: int) -> dict:
     start = time.perf_counter()
     perturbation = Perturbation(np.random.default_rng(seed), config.noise, config.gripper_noise)
     mixing = np.random.default_rng([seed, 1])
-    obs = env.reset_random(seed)
+    obs = env.reset_random(seed, scene=parse_perturbation(config.scene) if config.scene else None)
     expert = ScriptedExpert(env, side_approach=config.side_approach, grip_below_top=config.grip_below_top)
     expert.reset(obs)
     if driver is not None:

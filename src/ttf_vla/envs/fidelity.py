@@ -14,6 +14,8 @@ Three signatures, each cheap and each known to change between MuJoCo 3.3.2 and n
 
 `measure()` takes all three on the installed stack; `compare()` checks them against
 `simulator_reference.json`, which `tests/data/make_simulator_reference.py` wrote under the benchmark's stack.
+Its `drift` part holds reset frames of libero_object under MuJoCo 3.17, which the benchmark's stack reproduces
+when it reads the PNGs marked sRGB as sRGB (`texture:marked=1`): that reading is the whole rendering drift.
 """
 
 from __future__ import annotations
@@ -33,11 +35,15 @@ SEATING_TASK = ("libero_spatial", 5)
 SEATING_BODIES = ("akita_black_bowl_1_main", "glazed_rim_porcelain_ramekin_1_main")
 SEATED_WITHIN = 0.03  # m between the bowl's and the ramekin's centres, horizontally (seated: 0.015, off: 0.06)
 
+DRIFT_SCENES = (("libero_object", 0, 0), ("libero_object", 2, 0))  # task 2's salad dressing is marked sRGB too
+DRIFT_EMULATION = "texture:marked=1"
+
 OPEN_LOOP_SCENE = ("libero_object", 1, 0)
 OPEN_LOOP_SIDE_APPROACH = 0.06  # the expert of the embedded model's recipe (`ScriptedExpert(side_approach=...)`)
 
 # Tolerances: what two runs of the same stack may differ by (rendering is software, physics deterministic).
 GREY_TOLERANCE = 1.0  # grey levels, per patch
+DRIFT_TOLERANCE = 1.5  # grey levels per patch between 3.17 and its emulation under 3.3.2 (measured: 0.9 at most)
 POSITION_TOLERANCE = 1e-5  # m (a replay on one stack: 1e-15; under MuJoCo 3.17 the box ends 0.9 mm away)
 
 
@@ -49,6 +55,20 @@ def patch_grey(frame: np.ndarray, patch: int = PATCH) -> np.ndarray:
     grey = frame.astype(np.float64) @ np.array([0.299, 0.587, 0.114])
     h, w = grey.shape
     return grey.reshape(h // patch, patch, w // patch, patch).mean(axis=(1, 3))
+
+
+def reset_grey(scenes, scene: str = "") -> dict[str, list]:
+    """`patch_grey` of each (suite, task, init) scene's reset frame, keyed "suite/task/init"; `scene` is a scene
+    perturbation label applied at the reset (e.g. `DRIFT_EMULATION`)."""
+    from .libero import LiberoEnv
+    from .perturb import parse_perturbation
+
+    perturbation = parse_perturbation(scene) if scene else None
+    out = {}
+    for suite, task, init in scenes:
+        with LiberoEnv(suite, task) as env:
+            out[f"{suite}/{task}/{init}"] = np.round(patch_grey(env.frame(env.reset(init, scene=perturbation))), 3).tolist()
+    return out
 
 
 def _body_positions(env: Any) -> dict[str, list[float]]:

@@ -341,6 +341,20 @@ class LiberoEnv:
             )
             env.seed(0)
         self._env = env
+        self._scene_change: Any = None  # called on the model of the next hard reset, before it renders
+        self._scene_changed = False
+        simulation = env.env
+        initialize_sim = simulation._initialize_sim
+
+        def initialize_then_change(*args: Any, **kwargs: Any) -> None:
+            # robosuite's reset: load the XML, make the sim (here), then the render context, which copies
+            # the textures to the GPU: a scene change must land between the two.
+            initialize_sim(*args, **kwargs)
+            if self._scene_change is not None:
+                self._scene_change(simulation.sim.model._model)
+                self._scene_changed = True
+
+        simulation._initialize_sim = initialize_then_change
 
     # ----------------------------------------------------------------- properties
     @property
@@ -363,10 +377,11 @@ class LiberoEnv:
             raise RuntimeError("LiberoEnv is closed")
 
     # ----------------------------------------------------------------- episode
-    def reset(self, init_state_index: int, scene: Perturbation | None = None) -> dict[str, Any]:
+    def reset(self, init_state_index: int, scene: Perturbation | None = None, scene_seed: Sequence[int] = ()) -> dict[str, Any]:
         """Reset, set initial state ``init_state_index``, run the wait steps; return the observation.
 
-        ``scene`` (a light or camera `Perturbation`) changes the freshly loaded scene before the state is set.
+        ``scene`` (a light, camera or texture `Perturbation`) changes the freshly loaded scene before it is
+        rendered; a random one (texture) draws from ``scene_seed`` (the episode's `episode_seed`).
         """
         self._require_open()
         n = self.num_init_states
@@ -378,32 +393,48 @@ class LiberoEnv:
                 f"{self.task_index}: valid 0..{n - 1}"
             )
         with _stdout_to_stderr():
-            self._env.reset()
-            if scene is not None:
-                from .perturb import apply_scene
-
-                apply_scene(self._env.env.sim.model._model, scene, self.camera)
+            self._reset_scene(scene, scene_seed)
             obs = self._env.set_init_state(self._states[int(init_state_index)])
             wait = np.asarray(WAIT_ACTION, dtype=np.float64)
             for _ in range(NUM_WAIT_STEPS):
                 obs, _reward, _done, _info = self._env.step(wait)
         return obs
 
-    def reset_random(self, seed: int) -> dict[str, Any]:
+    def reset_random(self, seed: int, scene: Perturbation | None = None) -> dict[str, Any]:
         """Reset to a fresh placement drawn from the task's own placement sampler, then wait.
 
         Demonstrations are collected from such placements so that the 50 fixed evaluation states
-        stay unseen. LIBERO's samplers draw from NumPy's global RNG, so ``seed`` fixes the layout.
+        stay unseen. LIBERO's samplers draw from NumPy's global RNG, so ``seed`` fixes the layout;
+        ``scene`` (as in `reset`) draws from the same seed.
         """
         self._require_open()
         if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
             raise TypeError(f"seed must be an int, got {type(seed).__name__}")
         with _stdout_to_stderr():
             np.random.seed(int(seed))
-            obs = self._env.reset()
+            obs = self._reset_scene(scene, (int(seed),))
             wait = np.asarray(WAIT_ACTION, dtype=np.float64)
             for _ in range(NUM_WAIT_STEPS):
                 obs, _reward, _done, _info = self._env.step(wait)
+        return obs
+
+    def _reset_scene(self, scene: Perturbation | None, seed: Sequence[int]) -> dict[str, Any]:
+        """The env's reset, with ``scene`` applied to the model it loads (none: LIBERO's scene untouched)."""
+        if scene is None:
+            return self._env.reset()
+        from .perturb import apply_scene
+
+        rng = np.random.default_rng([*map(int, seed), 7])
+        simulation = self._env.env
+        self._scene_change = lambda model: apply_scene(model, scene, self.camera, rng, simulation.model.get_xml())
+        self._scene_changed = False
+        try:
+            obs = self._env.reset()
+        finally:
+            self._scene_change = None
+        if not self._scene_changed:
+            raise RuntimeError(f"{scene.label} needs robosuite's hard reset (a fresh model per reset); this env "
+                               "reset without reloading its model")
         return obs
 
     def step(self, action7: Sequence[float] | np.ndarray) -> tuple[dict[str, Any], bool]:

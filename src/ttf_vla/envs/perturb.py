@@ -17,6 +17,11 @@ Scene perturbations change the simulated scene at reset, through MuJoCo's model 
     light:scale=X                    every light's ambient, diffuse and specular colour (and the headlight's)
                                      scaled by X
     camera:dx=..,dy=..,dz=..         the policy's camera moved by (dx, dy, dz) metres in its parent's frame
+    texture:srgb=P,gain=G,marked=M   each texture of the scene, independently: with probability P read as sRGB
+                                     (decoded to linear, as OpenGL samples an sRGB texture), its colour channels
+                                     scaled by gains drawn in [1 - G, 1 + G] (both drawn from the episode's seed);
+                                     marked=1 reads as sRGB the textures whose PNG carries an sRGB chunk, as
+                                     MuJoCo >= 3.3.3 does: its renderer drift, under 3.3.2 (docs/simulator.md)
 
 A label's canonical form lists every key of its kind in the order above, defaults filled in
 (`occlude:size=0.25` -> `occlude:size=0.25,p=0.05,frames=10`): episode lines, resume and the report key on it.
@@ -26,9 +31,12 @@ from __future__ import annotations
 
 import io
 import math
+import struct
 import zlib
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
+from xml.etree import ElementTree
 
 import numpy as np
 
@@ -73,6 +81,13 @@ KINDS: dict[str, _Kind] = {
         "distance",
         "camera offset in metres",
     ),
+    "texture": _Kind(
+        True,
+        {"srgb": _Param(float, 0.0, 0.0, 1.0, True), "gain": _Param(float, 0.0, 0.0, 0.9, True),
+         "marked": _Param(int, 0, 0, 1, True)},
+        "srgb",
+        "per-texture probability of an sRGB reading, per-channel gain range, 1: PNGs marked sRGB read so",
+    ),
 }
 
 
@@ -94,9 +109,12 @@ class Perturbation:
 
     @property
     def strength(self) -> float:
-        """The kind's strength axis: its main key's value (camera: the offset's length in metres)."""
+        """The kind's strength axis: its main key's value (camera: the offset's length in metres; texture: srgb,
+        or 1 with marked=1)."""
         if self.kind == "camera":
             return math.sqrt(sum(float(v) ** 2 for _, v in self.params))
+        if self.kind == "texture":  # marked=1 reads its textures as sRGB for sure: 1 on the srgb axis
+            return max(float(self["srgb"]), float(self["marked"]))
         return float(self[KINDS[self.kind].strength])
 
 
@@ -137,6 +155,8 @@ def parse_perturbation(label: str) -> Perturbation:
     params = tuple((key, given.get(key, param.default)) for key, param in kind.params.items())
     if name == "camera" and not any(value for _, value in params):
         raise ValueError(f"perturbation {label!r} moves the camera by nothing; give dx, dy or dz")
+    if name == "texture" and not any(value for _, value in params):
+        raise ValueError(f"perturbation {label!r} changes no texture; give srgb=P (a probability), gain=G or marked=1")
     return Perturbation(name, params)
 
 
@@ -222,10 +242,66 @@ class FramePerturber:
         return np.asarray(Image.open(io.BytesIO(buffer.getvalue())).convert("RGB"))
 
 
-def apply_scene(model: Any, perturbation: Perturbation, camera: str) -> None:
-    """Change a freshly loaded MuJoCo model (`mujoco.MjModel`) in place; call it before the reset's forward.
+def srgb_to_linear(values: np.ndarray) -> np.ndarray:
+    """The sRGB transfer curve undone (values in [0, 1]): what OpenGL samples from an sRGB texture."""
+    values = np.asarray(values, dtype=np.float64)
+    return np.where(values <= 0.04045, values / 12.92, ((values + 0.055) / 1.055) ** 2.4)
+
+
+def png_marks_srgb(path: str | Path) -> bool:
+    """Whether a PNG file carries an sRGB chunk (what MuJoCo >= 3.3.3's `colorspace="auto"` reads as sRGB)."""
+    with open(path, "rb") as file:
+        if file.read(8) != b"\x89PNG\r\n\x1a\n":
+            return False
+        while header := file.read(8):
+            length, name = struct.unpack(">I4s", header)
+            if name == b"sRGB":
+                return True
+            if name in (b"IDAT", b"IEND"):  # sRGB must come before the image data
+                return False
+            file.seek(length + 4, io.SEEK_CUR)
+    return False
+
+
+def marked_srgb_textures(xml: str) -> set[str]:
+    """Names of the model's file textures whose PNG is marked sRGB (paths as the XML gives them)."""
+    root = ElementTree.fromstring(xml)
+    return {t.get("name", "") for t in root.iter("texture") if (t.get("file") or "").lower().endswith(".png")
+            and Path(t.get("file")).is_file() and png_marks_srgb(t.get("file"))}
+
+
+def _change_textures(model: Any, perturbation: Perturbation, rng: np.random.Generator | None, marked: set[str]) -> None:
+    """Each texture in turn draws (sRGB or not, three gains) whether or not it changes, so a texture's draw
+    does not depend on the others'; the change is one lookup table per channel over its bytes."""
+    srgb, gain = float(perturbation["srgb"]), float(perturbation["gain"])
+    if rng is None and (srgb or gain):
+        raise ValueError(f"{perturbation.label} draws its changes at random: pass the episode's rng")
+    levels = np.arange(256) / 255.0
+    for texture in range(model.ntex):
+        decode = bool(srgb) and rng.random() < srgb
+        gains = rng.uniform(1.0 - gain, 1.0 + gain, 3) if gain else np.ones(3)
+        decode = decode or (bool(perturbation["marked"]) and model.texture(texture).name in marked)
+        if not decode and not gain:
+            continue
+        curve = srgb_to_linear(levels) if decode else levels
+        tables = np.clip(np.rint(gains[:, None] * curve[None, :] * 255.0), 0, 255).astype(np.uint8)
+        channels = int(model.tex_nchannel[texture])
+        start = int(model.tex_adr[texture])
+        size = int(model.tex_width[texture]) * int(model.tex_height[texture]) * channels
+        pixels = model.tex_data[start : start + size].reshape(-1, channels)
+        for channel in range(min(channels, 3)):  # an alpha channel stays
+            pixels[:, channel] = tables[channel][pixels[:, channel]]
+        model.tex_data[start : start + size] = pixels.reshape(-1)
+
+
+def apply_scene(model: Any, perturbation: Perturbation, camera: str, rng: np.random.Generator | None = None,
+                xml: str = "") -> None:
+    """Change a freshly loaded MuJoCo model (`mujoco.MjModel`) in place, before its render context exists
+    (textures are copied to the GPU when it is made; `LiberoEnv.reset` calls this at the right moment).
 
     robosuite's hard reset reloads the model from XML on every reset, so nothing carries over to the next one.
+    `rng` (the episode's: `episode_seed`) draws what a random kind (texture) changes; `xml`, the model's
+    source, names the texture files that `texture:marked=1` reads.
     """
     if not perturbation.scene:
         raise ValueError(f"{perturbation.label} perturbs frames, not the scene (FramePerturber)")
@@ -243,5 +319,9 @@ def apply_scene(model: Any, perturbation: Perturbation, camera: str) -> None:
         except KeyError:
             raise ValueError(f"the scene has no camera {camera!r} to move") from None
         model.cam_pos[camera_id] += np.array([perturbation["dx"], perturbation["dy"], perturbation["dz"]])
+    elif perturbation.kind == "texture":
+        if perturbation["marked"] and not xml:
+            raise ValueError(f"{perturbation.label} reads the texture files: pass the model's XML")
+        _change_textures(model, perturbation, rng, marked_srgb_textures(xml) if perturbation["marked"] else set())
     else:  # pragma: no cover - KINDS and this function list the same scene kinds
         raise AssertionError(perturbation.kind)

@@ -32,6 +32,8 @@ class EpisodeCamera:
         self.init_state, self.center_crop = spec["init_state"], spec["center_crop"]
         perturbation = parse_perturbation(spec["perturb"]) if spec["perturb"] else None
         self.scene = perturbation if perturbation is not None and perturbation.scene else None
+        self.scene_seed = () if self.scene is None else episode_seed(spec["seed"], spec["suite"], spec["task"],
+                                                                      spec["init_state"], self.scene.label)
         self.perturb_frame = self.perturb_wrist = None
         if perturbation is not None and not perturbation.scene:
             seed = episode_seed(spec["seed"], spec["suite"], spec["task"], spec["init_state"], perturbation.label)
@@ -42,7 +44,9 @@ class EpisodeCamera:
 
     def reset(self, env):
         """The first observation, after the wait steps."""
-        return env.reset(self.init_state) if self.scene is None else env.reset(self.init_state, scene=self.scene)
+        if self.scene is None:
+            return env.reset(self.init_state)
+        return env.reset(self.init_state, scene=self.scene, scene_seed=self.scene_seed)
 
     def image(self, env, obs, step: int) -> np.ndarray:
         frame = env.frame(obs)

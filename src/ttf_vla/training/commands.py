@@ -39,6 +39,9 @@ def register(subparsers) -> None:
                          help="with --side-approach: how far below the object's top the hand grips, at most (default "
                               "0.02; the palm, 33 mm above the grip, then clears the top by 13 mm)")
     collect.add_argument("--max-steps", type=int, default=0, help="steps per attempt (default: the suite's evaluation budget)")
+    collect.add_argument("--scene", default="", metavar="PERTURBATION",
+                         help="a scene perturbation drawn anew at each attempt's reset, from its seed, e.g. "
+                              "texture:srgb=0.5,gain=0.15 (domain randomisation against renderer drift; docs/training.md)")
     collect.add_argument("--seed", type=int, default=0, help="base of the placement seeds")
     collect.add_argument("--workers", type=int, default=1, help="processes, each with its own env")
     collect.add_argument("--out", required=True)
@@ -112,8 +115,7 @@ def _collect(args) -> int:
     config = demos.CollectConfig(suite=args.suite, tasks=parse_task_indices(args.tasks), episodes=args.episodes, max_attempts=args.max_attempts,
                                  noise=args.noise, gripper_noise=args.gripper_noise, policy=args.policy, beta=args.beta,
                                  side_approach=args.side_approach, grip_below_top=args.grip_below_top,
-                                 max_steps=args.max_steps, seed=args.seed,
-                                 workers=args.workers)
+                                 max_steps=args.max_steps, seed=args.seed, workers=args.workers, scene=args.scene)
     summary = demos.collect(config, args.out)
     print(demos.summary_table(summary, policy_driven=bool(args.policy)))
     short = [t for t, s in summary.items() if s["kept"] < args.episodes]
