@@ -125,3 +125,22 @@ def test_a_training_stage_gets_the_time_left_and_saves_itself(tmp_path, monkeypa
     (train, no_limit), (report, limit) = commands
     assert no_limit is None and train[-2] == "--max-minutes" and 29.9 < float(train[-1]) <= 30
     assert "--max-minutes" not in report and 0 < limit <= 30 * 60
+
+
+def test_precision_overrides_the_training_stages_alone(tmp_path, monkeypatch, capsys):
+    from ttf_vla.cli import main
+    from ttf_vla.training import recipe
+
+    run1 = next(s for s in EMBEDDED if s.name == "run1")
+    assert run1.argv("/w")[run1.argv("/w").index("--precision") + 1] == "bf16"
+    fp32 = run1.argv("/w", "fp32")
+    assert fp32.count("--precision") == 1 and fp32[fp32.index("--precision") + 1] == "fp32"
+    demos = next(s for s in EMBEDDED if s.name == "demos")
+    assert demos.argv("/w", "fp32") == demos.argv("/w")
+    assert Stage("t", ("train", "--demos", "d"), 1, "").argv("/w", "fp32")[-2:] == ["--precision", "fp32"]
+    commands = []
+    monkeypatch.setattr(recipe, "run_command", lambda command, seconds: commands.append(command) or 0)
+    assert run_recipe(tmp_path, (run1,), precision="fp32") is True
+    assert commands[0][commands[0].index("--precision") + 1] == "fp32"
+    assert main(["recipe", "--work", "/w", "--list", "--precision", "fp32"]) == 0
+    assert "--precision bf16" not in capsys.readouterr().out

@@ -193,3 +193,14 @@ def test_a_finished_run_is_recognised_without_reading_its_frames(fake_demos, tmp
                   TrainConfig(**{**CONFIG.__dict__, "tasks": "1"})):
         with pytest.raises(AssertionError, match="loaded its demonstrations"):
             train(fake_demos, tmp_path / "run", other)
+
+
+def test_bf16_on_a_cpu_that_would_emulate_it_is_warned_about(monkeypatch):
+    from ttf_vla.training.trainer import bf16_warning
+
+    monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: False)
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: False)
+    assert "emulated" in bf16_warning("bf16") and "--precision fp32" in bf16_warning("bf16")
+    assert bf16_warning("fp32") is None
+    monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: True)
+    assert bf16_warning("bf16") is None

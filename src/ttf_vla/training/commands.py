@@ -101,6 +101,9 @@ def register(subparsers) -> None:
     recipe.add_argument("--max-minutes", type=float, default=None,
                         help="stop after this long: training saves its state, other stages stop where they are; rerun "
                              "the same command to resume (exit code 3 when time ran out first)")
+    recipe.add_argument("--precision", default=None, choices=("bf16", "fp32"),
+                        help="the training stages' precision instead of the recipe's bf16 (fp32 on a CPU without "
+                             "AVX512-BF16 or AMX, where bf16 is emulated and over 20x slower; the numbers differ a little)")
     recipe.add_argument("--list", action="store_true", help="print the commands and their expected wall time, run nothing")
     recipe.add_argument("--ship", action="store_true",
                         help="run nothing; copy the finished model into the package's embedded checkpoint folder")
@@ -151,7 +154,8 @@ def _recipe(args) -> int:
     stages, final_run = RECIPES[args.model]
     if args.list:
         for stage in stages:
-            print(f"# {stage.name}: {stage.what} (about {stage.minutes:.0f} min)\nttf-vla {' '.join(stage.argv(args.work))}")
+            print(f"# {stage.name}: {stage.what} (about {stage.minutes:.0f} min)\n"
+                  f"ttf-vla {' '.join(stage.argv(args.work, args.precision))}")
         print(f"# total: about {sum(s.minutes for s in stages) / 60:.1f} h on a 2-core CPU")
         return 0
     if args.ship:
@@ -161,4 +165,4 @@ def _recipe(args) -> int:
         path = ship(args.work, DEFAULT_CHECKPOINT, run=final_run)
         print(f"shipped {path}; regenerate the regression frames with .venv/bin/python tests/data/make_heldout_demo_frames.py")
         return 0
-    return 0 if run_recipe(args.work, stages, until=args.until, max_minutes=args.max_minutes) else 3
+    return 0 if run_recipe(args.work, stages, until=args.until, max_minutes=args.max_minutes, precision=args.precision) else 3

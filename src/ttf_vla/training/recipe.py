@@ -37,8 +37,15 @@ class Stage:
     minutes: float  # expected wall time on the 2-core machine
     what: str
 
-    def argv(self, work: str | Path) -> list[str]:
-        return [a.replace("{work}", str(work)) for a in self.args]
+    def argv(self, work: str | Path, precision: str | None = None) -> list[str]:
+        """The command line; `precision` replaces a training stage's own (`--precision bf16` -> fp32)."""
+        argv = [a.replace("{work}", str(work)) for a in self.args]
+        if precision is not None and argv[0] == "train":
+            if "--precision" in argv:
+                argv[argv.index("--precision") + 1] = precision
+            else:
+                argv += ["--precision", precision]
+        return argv
 
 
 def _finetune(run: str, driver: str, demos: str, steps: int, save_every: int, options: tuple[str, ...]) -> tuple[str, ...]:
@@ -160,12 +167,13 @@ def stage_names(stages=EMBEDDED) -> list[str]:
 
 
 def run_recipe(work: str | Path, stages=EMBEDDED, until: str | None = None, stream: TextIO | None = None,
-               max_minutes: float | None = None) -> bool:
+               max_minutes: float | None = None, precision: str | None = None) -> bool:
     """Run the stages in order (each resumes itself) up to and including `until`.
 
     With `max_minutes`, no stage runs past that time from now: a training stage gets the time left as its
     own --max-minutes (it saves at its next log step after it), any other stage is stopped there (each
-    writes its results as they come, so a rerun resumes it). Returns False when time ran out first.
+    writes its results as they come, so a rerun resumes it). `precision` overrides the training stages'
+    (`Stage.argv`). Returns False when time ran out first.
     """
     stream = stream or sys.stderr
     names = stage_names(stages)
@@ -176,7 +184,7 @@ def run_recipe(work: str | Path, stages=EMBEDDED, until: str | None = None, stre
     deadline = None if max_minutes is None else time.monotonic() + 60 * max_minutes
     Path(work).mkdir(parents=True, exist_ok=True)
     for stage in stages:
-        argv = stage.argv(work)
+        argv = stage.argv(work, precision)
         left = None if deadline is None else deadline - time.monotonic()
         if left is not None and left <= 0:
             print(f"\n== out of time (--max-minutes {max_minutes}) before stage {stage.name}; rerun the recipe to resume",

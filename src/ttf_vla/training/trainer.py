@@ -42,6 +42,16 @@ SHARD_BYTES = 16 * 1024**2  # git-friendly shard files
 
 
 PRECISIONS = ("fp32", "bf16")
+
+
+def bf16_warning(precision: str) -> str | None:
+    """A warning when bf16 autocast would be emulated: a CPU without AVX512-BF16 or AMX runs it many times
+    slower than fp32 (an AVX2 EPYC here: over 20x), which no progress bar makes obvious."""
+    if precision != "bf16" or torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported():
+        return None
+    return (f"warning: --precision bf16 on a CPU without AVX512-BF16 or AMX ({torch.backends.cpu.get_cpu_capability()}) "
+            "is emulated, far slower than fp32 (over 20x measured on an AVX2 CPU); --precision fp32 trains the same model "
+            "in fp32 arithmetic")
 ARCHS = ("openvla", "oft")  # OFT: L1 on 8-step chunks from both cameras and the proprio (training.oft)
 
 
@@ -167,6 +177,9 @@ class Trainer:
         self.config = config
         self.out = Path(out)
         self.stream = stream or sys.stderr
+        warning = bf16_warning(config.precision)
+        if warning:
+            print(warning, file=self.stream, flush=True)
         torch.set_num_threads(config.threads)
         self.demos = [demos] if isinstance(demos, (str, Path)) else list(demos)
         self.data = self.load_data()
