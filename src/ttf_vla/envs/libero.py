@@ -341,8 +341,7 @@ class LiberoEnv:
             )
             env.seed(0)
         self._env = env
-        self._scene_change: Any = None  # called on the model of the next hard reset, before it renders
-        self._scene_changed = False
+        self._scene_change: Any = None  # called once, on the model of the next hard reset, before it renders
         simulation = env.env
         initialize_sim = simulation._initialize_sim
 
@@ -350,9 +349,9 @@ class LiberoEnv:
             # robosuite's reset: load the XML, make the sim (here), then the render context, which copies
             # the textures to the GPU: a scene change must land between the two.
             initialize_sim(*args, **kwargs)
-            if self._scene_change is not None:
-                self._scene_change(simulation.sim.model._model)
-                self._scene_changed = True
+            change, self._scene_change = self._scene_change, None
+            if change is not None:
+                change(simulation.sim.model._model)
 
         simulation._initialize_sim = initialize_then_change
 
@@ -424,15 +423,15 @@ class LiberoEnv:
             return self._env.reset()
         from .perturb import apply_scene
 
-        rng = np.random.default_rng([*map(int, seed), 7])
+        rng = np.random.default_rng([*map(int, seed), 7])  # 7: apart from the streams the same seed starts elsewhere
         simulation = self._env.env
         self._scene_change = lambda model: apply_scene(model, scene, self.camera, rng, simulation.model.get_xml())
-        self._scene_changed = False
         try:
             obs = self._env.reset()
+            missed = self._scene_change is not None  # the hook clears it when it runs
         finally:
             self._scene_change = None
-        if not self._scene_changed:
+        if missed:
             raise RuntimeError(f"{scene.label} needs robosuite's hard reset (a fresh model per reset); this env "
                                "reset without reloading its model")
         return obs

@@ -31,12 +31,12 @@ class EpisodeCamera:
     def __init__(self, spec: dict):
         self.init_state, self.center_crop = spec["init_state"], spec["center_crop"]
         perturbation = parse_perturbation(spec["perturb"]) if spec["perturb"] else None
+        seed = () if perturbation is None else episode_seed(spec["seed"], spec["suite"], spec["task"], spec["init_state"],
+                                                            perturbation.label)
         self.scene = perturbation if perturbation is not None and perturbation.scene else None
-        self.scene_seed = () if self.scene is None else episode_seed(spec["seed"], spec["suite"], spec["task"],
-                                                                      spec["init_state"], self.scene.label)
+        self.scene_seed = seed if self.scene is not None else ()
         self.perturb_frame = self.perturb_wrist = None
         if perturbation is not None and not perturbation.scene:
-            seed = episode_seed(spec["seed"], spec["suite"], spec["task"], spec["init_state"], perturbation.label)
             self.perturb_frame = FramePerturber(perturbation, seed)
             # OFT's wrist camera: the same kind of perturbation, drawn independently of the third-person one.
             self.perturb_wrist = FramePerturber(perturbation, episode_seed(spec["seed"], spec["suite"], spec["task"],

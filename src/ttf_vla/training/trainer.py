@@ -42,6 +42,7 @@ SHARD_BYTES = 16 * 1024**2  # git-friendly shard files
 
 
 PRECISIONS = ("fp32", "bf16")
+ARCHS = ("openvla", "oft")  # OFT: L1 on 8-step chunks from both cameras and the proprio (training.oft)
 
 
 def bf16_warning(precision: str) -> str | None:
@@ -52,7 +53,6 @@ def bf16_warning(precision: str) -> str | None:
     return (f"warning: --precision bf16 on a CPU without AVX512-BF16 or AMX ({torch.backends.cpu.get_cpu_capability()}) "
             "is emulated, far slower than fp32 (over 20x measured on an AVX2 CPU); --precision fp32 trains the same model "
             "in fp32 arithmetic")
-ARCHS = ("openvla", "oft")  # OFT: L1 on 8-step chunks from both cameras and the proprio (training.oft)
 
 
 @dataclass(frozen=True)
