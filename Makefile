@@ -32,14 +32,16 @@ embedded-model: $(VENV)/.core
 	$(BIN)/ttf-vla recipe --work $(WORK)
 
 # The robustness study of docs/robustness.md on the embedded model: clean and noise arms (with the noise-aware
-# preset), occluders, scene light, camera shake, two LIBERO-PRO suites; 40 paired episodes per cell. About
-# 16 h on 2 CPU cores (failing episodes run all 280 steps); resumable; `ttf-vla report $(STUDY)` at any time.
+# preset), occluders, scene light, camera shake, two LIBERO-PRO suites, MuJoCo 3.17's renderer drift (reproduced
+# under 3.3.2); 40 paired episodes per cell. About 18 h on 2 CPU cores (failing episodes run all 280 steps);
+# resumable; `ttf-vla report $(STUDY)` at any time.
 robustness-study: $(VENV)/.core
 	$(STUDY_EVAL) --ttf $(STUDY_SETTINGS),noise-aware --perturb noise:std=0.05,noise:std=0.1
 	$(STUDY_EVAL) --ttf $(STUDY_SETTINGS) --perturb-only --perturb occlude:size=0.3,p=0.1,frames=10,occlude:size=0.4,p=0.2,frames=20
 	$(STUDY_EVAL) --ttf $(STUDY_SETTINGS) --perturb-only --perturb light:scale=0.5,light:scale=1.4
 	$(STUDY_EVAL) --ttf $(STUDY_SETTINGS) --perturb-only --perturb jitter:px=8,jitter:px=12
 	$(STUDY_EVAL) --ttf $(STUDY_SETTINGS) --suite libero_object_lan,libero_object_swap
+	$(STUDY_EVAL) --ttf $(STUDY_SETTINGS) --perturb-only --perturb texture:marked=1
 
 $(VENV)/.torch:
 	$(PYTHON) -m venv $(VENV)

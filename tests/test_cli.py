@@ -111,3 +111,25 @@ def test_make_tiny_checkpoint_writes_the_oft_layout_that_act_runs(capsys, tmp_pa
     np.save(tmp_path / "proprio.npy", np.zeros((2, 8), np.float32))
     assert main(base + oft_inputs) != 0
     assert "got 3 frames, 3 wrist frames, 2 proprio rows" in capsys.readouterr().err
+
+
+def test_every_command_of_the_robustness_study_parses():
+    """`make robustness-study` runs for many hours: a typo in a setting or a perturbation must fail here, not there."""
+    import shlex
+    import subprocess
+    from pathlib import Path
+
+    from ttf_vla.cli import build_parser
+    from ttf_vla.envs.perturb import parse_perturbation, parse_perturbation_list
+    from ttf_vla.settings import parse_setting_list
+
+    root = Path(__file__).resolve().parents[1]
+    dry = subprocess.run(["make", "-n", "-s", "robustness-study"], cwd=root, capture_output=True, text=True, check=True)
+    commands = [shlex.split(line)[1:] for line in dry.stdout.splitlines() if "ttf-vla eval libero" in line]
+    assert len(commands) == 6
+    arms = []
+    for argv in commands:
+        args = build_parser().parse_args(argv)
+        assert {label for label, _ in parse_setting_list(args.ttf)} >= {"off", "libero", "ttf-kqv"}
+        arms += [p.label for p in parse_perturbation_list(args.perturb)] if args.perturb else args.suite.split(",")
+    assert parse_perturbation("texture:marked=1").label in arms and "libero_object_swap" in arms

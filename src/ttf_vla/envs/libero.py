@@ -425,7 +425,9 @@ class LiberoEnv:
 
         rng = np.random.default_rng([*map(int, seed), 7])  # 7: apart from the streams the same seed starts elsewhere
         simulation = self._env.env
-        self._scene_change = lambda model: apply_scene(model, scene, self.camera, rng, simulation.model.get_xml())
+        reads_files = scene.kind == "texture" and bool(scene["marked"])  # only marked=1 needs the model's XML
+        self._scene_change = lambda model: apply_scene(model, scene, self.camera, rng,
+                                                       simulation.model.get_xml() if reads_files else "")
         try:
             obs = self._env.reset()
             missed = self._scene_change is not None  # the hook clears it when it runs
