@@ -193,3 +193,14 @@ def test_a_scene_randomised_collection_changes_each_attempts_scene_and_keeps_its
     assert json.loads((tmp_path / "textured" / "demos.json").read_text())["scene"] == "texture:srgb=0.5,gain=0.2,marked=0"
     with pytest.raises(ValueError, match="scene="):
         C.collect(C.CollectConfig(tasks=(0,), episodes=1, noise=0.0, max_steps=2, policy=str(tiny_checkpoint_dir)), tmp_path / "textured")
+
+
+def test_a_resume_compares_the_recorded_scene_by_meaning_and_refuses_another(tmp_path):
+    config = C.CollectConfig(tasks=(2,), scene="texture:srgb=0.5,gain=0.15")
+    (tmp_path / C.MANIFEST_FILE).write_text(json.dumps({**config.manifest(), "tasks": [5], "scene": "texture:srgb=0.5,gain=0.15"}))
+    C.write_manifest(tmp_path, config)  # written before texture had `marked`: the same scene
+    assert json.loads((tmp_path / C.MANIFEST_FILE).read_text())["tasks"] == [2, 5]
+    with pytest.raises(ValueError, match=r"scene='texture:srgb=0.5,gain=0.15'; this run asks 'texture:srgb=0.4"):
+        C.write_manifest(tmp_path, C.CollectConfig(tasks=(2,), scene="texture:srgb=0.4,gain=0.15"))
+    with pytest.raises(ValueError, match="noise="):
+        C.write_manifest(tmp_path, C.CollectConfig(tasks=(2,), noise=0.3, scene="texture:srgb=0.5,gain=0.15"))

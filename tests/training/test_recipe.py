@@ -7,7 +7,8 @@ import pytest
 
 from ttf_vla.cli import build_parser
 from ttf_vla.defaults import DEFAULT_CHECKPOINT, EMBEDDED_MODELS
-from ttf_vla.training.recipe import EMBEDDED, EMBEDDED_OFT, FINAL_RUN, OFT_RUN, RECIPES, Stage, run_recipe, ship
+from ttf_vla.training.recipe import (DRIFT_RUN, EMBEDDED, EMBEDDED_DRIFT, EMBEDDED_OFT, FINAL_RUN, OFT_RUN, RECIPES, Stage,
+                                    run_recipe, ship)
 
 
 @pytest.mark.parametrize("model", sorted(RECIPES))
@@ -56,6 +57,24 @@ def test_the_oft_recipe_trains_oft_on_all_ten_tasks_from_the_shipped_openvla_mod
     evals = [parser.parse_args(s.argv("/w")) for s in EMBEDDED_OFT if s.args[:2] == ("eval", "libero")]
     assert {(e.checkpoint, e.out, e.tasks, e.trials) for e in evals} == {(f"/w/{OFT_RUN}/checkpoint", "/w/oft-eval", "0-9", 20)}
     assert [e.ttf for e in evals] == ["off,libero", "libero:cameras=primary,libero:topk_scope=joint"]
+
+
+def test_the_drift_recipe_collects_every_episode_in_randomised_scenes_and_measures_the_drifted_look():
+    from ttf_vla.envs.perturb import parse_perturbation
+
+    parser = build_parser()
+    assert f"/w/{DRIFT_RUN}" in _read_before_written(EMBEDDED_DRIFT)
+    collections = [parser.parse_args(s.argv("/w")) for s in EMBEDDED_DRIFT if s.args[:2] == ("demos", "collect")]
+    assert {c.scene for c in collections} == {"texture:srgb=0.5,gain=0.15"}
+    assert all((c.grip_below_top == 0.025) == (c.tasks == "3") for c in collections)  # the bbq sauce's deeper grip
+    trains = [parser.parse_args(s.argv("/w")) for s in EMBEDDED_DRIFT if s.args[0] == "train"]
+    assert trains[0].init == str(DEFAULT_CHECKPOINT)  # from the shipped model
+    assert set(trains[0].demos.split(",")) == {c.out for c in collections if c.policy in ("", trains[0].init)}
+    assert set(trains[-1].demos.split(",")) == {c.out for c in collections}  # the last run sees every episode
+    evals = [parser.parse_args(s.argv("/w")) for s in EMBEDDED_DRIFT if s.args[:2] == ("eval", "libero")]
+    assert {(e.checkpoint, e.out, e.trials) for e in evals} == {(f"/w/{DRIFT_RUN}/checkpoint", "/w/drift-eval", 20)}
+    assert [e.perturb for e in evals] == [None, "texture:marked=1"] and evals[1].perturb_only
+    assert parse_perturbation(evals[1].perturb).label == parse_perturbation("texture:marked=1").label
 
 
 def test_the_recipe_runs_its_commands_in_order_stops_and_names_a_failing_stage(tmp_path, capsys):

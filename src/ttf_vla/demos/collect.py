@@ -200,6 +200,31 @@ def run_attempt(root: str, config: CollectConfig, task: int, seed: int) -> dict:
     return line
 
 
+def write_manifest(root: Path, config: CollectConfig) -> None:
+    """Start `root`'s manifest, or check that the demos it holds were collected with `config`'s settings
+    (every one but the task list, which a rerun may extend) and add the config's tasks to it."""
+    root.mkdir(parents=True, exist_ok=True)
+    manifest = root / MANIFEST_FILE
+    if not manifest.is_file():
+        manifest.write_text(json.dumps(config.manifest(), indent=2))
+        return
+    old, wanted = json.loads(manifest.read_text()), config.manifest()
+    if old.get("format") != FORMAT:
+        raise ValueError(f"{root} holds demos of format {old.get('format')} (this version writes format {FORMAT}, "
+                         "with wrist frames and proprio); collect into another --out")
+    fields = CollectConfig.__dataclass_fields__
+    for field in (f for f in wanted if f in fields and f != "tasks"):
+        recorded = old.get(field, fields[field].default)
+        if field == "scene" and recorded:  # by meaning: a label written before its kind gained a key still matches
+            from ..envs.perturb import parse_perturbation
+
+            recorded = parse_perturbation(recorded).label
+        if recorded != wanted[field]:
+            raise ValueError(f"{root} holds demos with {field}={old.get(field)!r}; this run asks {wanted[field]!r}. Use another --out.")
+    tasks = sorted(set(old.get("tasks", [])) | set(config.tasks))
+    manifest.write_text(json.dumps({**old, "tasks": tasks}, indent=2))
+
+
 def collect(config: CollectConfig, out: str | Path, stream=None) -> dict[int, dict]:
     """Collect until every task has `episodes` kept episodes (or its attempt cap); resumable.
 
@@ -211,22 +236,7 @@ def collect(config: CollectConfig, out: str | Path, stream=None) -> dict[int, di
 
         inspect_any_checkpoint(config.policy)
     root = Path(out)
-    root.mkdir(parents=True, exist_ok=True)
-    manifest = root / MANIFEST_FILE
-    if manifest.is_file():
-        old, wanted = json.loads(manifest.read_text()), config.manifest()
-        if old.get("format") != FORMAT:
-            raise ValueError(f"{root} holds demos of format {old.get('format')} (this version writes format {FORMAT}, "
-                             "with wrist frames and proprio); collect into another --out")
-        fields = CollectConfig.__dataclass_fields__
-        # Every recorded setting but the task list (which a rerun may extend) must match.
-        for field in (f for f in wanted if f in fields and f != "tasks"):
-            if old.get(field, fields[field].default) != wanted[field]:
-                raise ValueError(f"{root} holds demos with {field}={old.get(field)!r}; this run asks {wanted[field]!r}. Use another --out.")
-        tasks = sorted(set(old.get("tasks", [])) | set(config.tasks))
-        manifest.write_text(json.dumps({**old, "tasks": tasks}, indent=2))
-    else:
-        manifest.write_text(json.dumps(config.manifest(), indent=2))
+    write_manifest(root, config)
     done = {(a["task"], a["seed"]): a for a in read_attempts(root)}
     # A kept attempt whose file is gone (deleted by hand) is run again.
     done = {k: a for k, a in done.items() if not a["kept"] or episode_file(root, *k).is_file()}
