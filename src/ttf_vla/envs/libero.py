@@ -421,11 +421,11 @@ class LiberoEnv:
         """The env's reset, with ``scene`` applied to the model it loads (none: LIBERO's scene untouched)."""
         if scene is None:
             return self._env.reset()
-        from .perturb import apply_scene
+        from .perturb import apply_scene, reads_texture_files
 
         rng = np.random.default_rng([*map(int, seed), 7])  # 7: apart from the streams the same seed starts elsewhere
         simulation = self._env.env
-        reads_files = scene.kind == "texture" and bool(scene["marked"])  # only marked=1 needs the model's XML
+        reads_files = reads_texture_files(scene)
         self._scene_change = lambda model: apply_scene(model, scene, self.camera, rng,
                                                        simulation.model.get_xml() if reads_files else "")
         try:

@@ -294,6 +294,11 @@ def _change_textures(model: Any, perturbation: Perturbation, rng: np.random.Gene
         model.tex_data[start : start + size] = pixels.reshape(-1)
 
 
+def reads_texture_files(perturbation: Perturbation) -> bool:
+    """Whether `apply_scene` needs the model's XML (`texture:marked=1` looks up the PNG files it names)."""
+    return perturbation.kind == "texture" and bool(perturbation["marked"])
+
+
 def apply_scene(model: Any, perturbation: Perturbation, camera: str, rng: np.random.Generator | None = None,
                 xml: str = "") -> None:
     """Change a freshly loaded MuJoCo model (`mujoco.MjModel`) in place, before its render context exists
@@ -320,7 +325,7 @@ def apply_scene(model: Any, perturbation: Perturbation, camera: str, rng: np.ran
             raise ValueError(f"the scene has no camera {camera!r} to move") from None
         model.cam_pos[camera_id] += np.array([perturbation["dx"], perturbation["dy"], perturbation["dz"]])
     elif perturbation.kind == "texture":
-        if perturbation["marked"] and not xml:
+        if reads_texture_files(perturbation) and not xml:
             raise ValueError(f"{perturbation.label} reads the texture files: pass the model's XML")
         _change_textures(model, perturbation, rng, marked_srgb_textures(xml) if perturbation["marked"] else set())
     else:  # pragma: no cover - KINDS and this function list the same scene kinds

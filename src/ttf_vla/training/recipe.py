@@ -93,9 +93,14 @@ def _demos(tasks: str, minutes: float) -> Stage:
                  minutes, "40 expert demonstrations per task, with DART and gripper-burst noise")
 
 
+def _closed_loop(run: str, tasks: str, out: str, settings: str, *extra: str) -> tuple[str, ...]:
+    """`eval libero` of `run`'s checkpoint: 20 initial states per task, two workers, into `{work}/out`."""
+    return ("eval", "libero", "--checkpoint", f"{{work}}/{run}/checkpoint", "--tasks", tasks, "--ttf", settings,
+            "--trials", "20", "--workers", "2", *extra, "--out", f"{{work}}/{out}")
+
+
 def _eval(settings: str) -> tuple[str, ...]:
-    return ("eval", "libero", "--checkpoint", f"{{work}}/{FINAL_RUN}/checkpoint", "--tasks", SHIPPED_TASKS, "--ttf", settings,
-            "--trials", "20", "--workers", "2", "--out", "{work}/eval")
+    return _closed_loop(FINAL_RUN, SHIPPED_TASKS, "eval", settings)
 
 
 EMBEDDED: tuple[Stage, ...] = (
@@ -150,9 +155,8 @@ def _randomised(name: str, tasks: str, options: tuple[str, ...], minutes: tuple[
             Stage(f"{name}-bbq", collect(f"{name}-bbq", "3", BBQ_EXPERT), minutes[1], f"{what}: the bbq sauce, gripped 5 mm deeper")]
 
 
-def _drift_eval(settings: str, perturb: tuple[str, ...] = ()) -> tuple[str, ...]:
-    return ("eval", "libero", "--checkpoint", f"{{work}}/{DRIFT_RUN}/checkpoint", "--tasks", SHIPPED_TASKS, "--ttf", settings,
-            "--trials", "20", "--workers", "2", *perturb, "--out", "{work}/drift-eval")
+def _drift_eval(settings: str, *perturb: str) -> tuple[str, ...]:
+    return _closed_loop(DRIFT_RUN, SHIPPED_TASKS, "drift-eval", settings, *perturb)
 
 
 def _drift_stages(init: str) -> tuple[Stage, ...]:
@@ -170,7 +174,7 @@ def _drift_stages(init: str) -> tuple[Stage, ...]:
                           "--lr", "2e-4", "--warmup", "30", "--save-every", "400", *DRIFT),
               27, "fine-tune run8 on the randomised scenes alone"),
         Stage("drift-eval", _drift_eval("off,libero"), 60, "the README's closed-loop table: 20 initial states per task, baseline and TTF, paired"),
-        Stage("drift-317", _drift_eval("off,libero", ("--perturb-only", "--perturb", "texture:marked=1")), 70,
+        Stage("drift-317", _drift_eval("off,libero", "--perturb-only", "--perturb", "texture:marked=1"), 70,
               "the same episodes in MuJoCo 3.17's look (its two sRGB textures, under 3.3.2): the drift robustness"),
     )
 
@@ -190,8 +194,7 @@ OFT_INIT = "libero-object-small"
 
 
 def _oft_eval(settings: str) -> tuple[str, ...]:
-    return ("eval", "libero", "--checkpoint", f"{{work}}/{OFT_RUN}/checkpoint", "--tasks", "0-9", "--ttf", settings,
-            "--trials", "20", "--workers", "2", "--out", "{work}/oft-eval")
+    return _closed_loop(OFT_RUN, "0-9", "oft-eval", settings)
 
 
 EMBEDDED_OFT: tuple[Stage, ...] = (
