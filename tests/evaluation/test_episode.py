@@ -91,6 +91,23 @@ def test_resuming_with_another_protocol_is_refused(tmp_path):
         ResultsStore(tmp_path).check_protocol({"checkpoint": "/a", "max_steps": 20})
 
 
+def test_resuming_on_other_weights_under_the_same_path_is_refused(tmp_path, tiny_checkpoint_dir):
+    from ttf_vla.evaluation.libero_eval import EvalConfig, protocol
+    from ttf_vla.models.checkpoints import weights_fingerprint
+
+    run = protocol(EvalConfig(checkpoint=str(tiny_checkpoint_dir), suites=["libero_object"], settings=["off"], out=""))
+    assert run["weights"] == weights_fingerprint(tiny_checkpoint_dir)
+    store = ResultsStore(tmp_path)
+    store.check_protocol(run)
+    store.append({"suite": "a", "task": 0, "init_state": 0, "setting": "off"})
+    with pytest.raises(ValueError, match="weights: .* the checkpoint's weights changed since"):
+        ResultsStore(tmp_path).check_protocol({**run, "weights": "0123456789abcdef"})
+    before = ResultsStore(tmp_path / "before")  # a folder from before the fingerprint resumes
+    before.check_protocol({k: v for k, v in run.items() if k != "weights"})
+    before.append({"suite": "a", "task": 0, "init_state": 0, "setting": "off"})
+    ResultsStore(tmp_path / "before").check_protocol(run)
+
+
 # Recorded with the code before perturbations existed (3f3e3bc): tiny checkpoint seed 0, ScriptedEnv, init 2, 6 steps.
 UNPERTURBED_DIGESTS = {"off": "94066a41235d10b0", "libero": "94066a41235d10b0"}
 

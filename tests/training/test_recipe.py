@@ -7,8 +7,7 @@ import pytest
 
 from ttf_vla.cli import build_parser
 from ttf_vla.defaults import DEFAULT_CHECKPOINT, EMBEDDED_MODELS
-from ttf_vla.training.recipe import (DRIFT_RUN, EMBEDDED, EMBEDDED_DRIFT, EMBEDDED_OFT, FINAL_RUN, OFT_RUN, RECIPES, Stage,
-                                    run_recipe, ship)
+from ttf_vla.training.recipe import EMBEDDED, EMBEDDED_OFT, FINAL_RUN, OFT_RUN, RECIPES, Stage, run_recipe, ship
 
 
 @pytest.mark.parametrize("model", sorted(RECIPES))
@@ -41,7 +40,7 @@ def test_stages_read_only_what_earlier_stages_wrote():
     evals = [parser.parse_args(s.argv("/w")) for s in EMBEDDED if s.args[:2] == ("eval", "libero")]
     # the table's episodes: one folder, the final run, 20 initial states, baseline first, four settings in all
     assert {(e.checkpoint, e.out, e.trials) for e in evals} == {(f"/w/{FINAL_RUN}/checkpoint", "/w/eval", 20)}
-    settings = [s for e in evals for s in e.ttf.split(",")]
+    settings = [s for e in evals if not e.perturb for s in e.ttf.split(",")]
     assert settings[0] == "off" and sorted(settings) == ["attention-only", "libero", "off", "pixel-only"]
 
 
@@ -59,22 +58,23 @@ def test_the_oft_recipe_trains_oft_on_all_ten_tasks_from_the_shipped_openvla_mod
     assert [e.ttf for e in evals] == ["off,libero", "libero:cameras=primary,libero:topk_scope=joint"]
 
 
-def test_the_drift_recipe_collects_every_episode_in_randomised_scenes_and_measures_the_drifted_look():
+def test_the_final_run_learns_only_randomised_scenes_from_run8_and_is_measured_in_the_drifted_look():
     from ttf_vla.envs.perturb import parse_perturbation
 
     parser = build_parser()
-    assert f"/w/{DRIFT_RUN}" in _read_before_written(EMBEDDED_DRIFT)
-    collections = [parser.parse_args(s.argv("/w")) for s in EMBEDDED_DRIFT if s.args[:2] == ("demos", "collect")]
+    names = [s.name for s in EMBEDDED]
+    drift = EMBEDDED[names.index("run8") + 1:names.index(FINAL_RUN) + 1]
+    collections = [parser.parse_args(s.argv("/w")) for s in drift if s.args[:2] == ("demos", "collect")]
     assert {c.scene for c in collections} == {"texture:srgb=0.5,gain=0.15"}
     assert all((c.grip_below_top == 0.025) == (c.tasks == "3") for c in collections)  # the bbq sauce's deeper grip
-    trains = [parser.parse_args(s.argv("/w")) for s in EMBEDDED_DRIFT if s.args[0] == "train"]
-    assert trains[0].init == str(DEFAULT_CHECKPOINT)  # from the shipped model
-    assert set(trains[0].demos.split(",")) == {c.out for c in collections if c.policy in ("", trains[0].init)}
-    assert set(trains[-1].demos.split(",")) == {c.out for c in collections}  # the last run sees every episode
-    evals = [parser.parse_args(s.argv("/w")) for s in EMBEDDED_DRIFT if s.args[:2] == ("eval", "libero")]
-    assert {(e.checkpoint, e.out, e.trials) for e in evals} == {(f"/w/{DRIFT_RUN}/checkpoint", "/w/drift-eval", 20)}
-    assert [e.perturb for e in evals] == [None, "texture:marked=1"] and evals[1].perturb_only
-    assert parse_perturbation(evals[1].perturb).label == parse_perturbation("texture:marked=1").label
+    (train,) = [parser.parse_args(s.argv("/w")) for s in drift if s.args[0] == "train"]
+    assert train.out == f"/w/{FINAL_RUN}" and train.init == "/w/run8/checkpoint"
+    assert {c.policy for c in collections} == {"", train.init}  # demos, and rollouts of run8
+    assert set(train.demos.split(",")) == {c.out for c in collections}
+    (drifted,) = [parser.parse_args(s.argv("/w")) for s in EMBEDDED if "--perturb" in s.args]
+    assert (drifted.checkpoint, drifted.out, drifted.ttf, drifted.perturb_only) == (f"/w/{FINAL_RUN}/checkpoint", "/w/eval",
+                                                                                   "off,libero", True)
+    assert parse_perturbation(drifted.perturb).label == parse_perturbation("texture:marked=1").label
 
 
 def test_the_recipe_runs_its_commands_in_order_stops_and_names_a_failing_stage(tmp_path, capsys):

@@ -8,7 +8,7 @@ from pathlib import Path
 from ..envs.perturb import parse_perturbation_list
 from ..envs.simulator import check_simulator, describe_stack
 from ..settings import parse_setting_list
-from ..models.checkpoints import inspect_any_checkpoint, norm_stats_of
+from ..models.checkpoints import inspect_any_checkpoint, norm_stats_of, weights_fingerprint
 from ..models.oft import OFTConfig
 from ..oft_policy import oft_setting
 from ..policy import setting_for
@@ -109,6 +109,7 @@ def protocol(config: EvalConfig, simulator: dict | None = None) -> dict:
     return {
         "simulator": simulator,
         "checkpoint": str(Path(config.checkpoint).resolve()),
+        "weights": weights_fingerprint(config.checkpoint),
         "dtype": config.dtype,
         "max_steps": config.max_steps,
         "center_crop": config.center_crop,

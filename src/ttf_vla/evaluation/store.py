@@ -11,7 +11,8 @@ RUN_FILE = "run.json"
 LOG_FILE = "eval.log"
 
 # What must not change between a run and its resumption: a different value would mix incomparable episodes.
-PROTOCOL_FIELDS = ("checkpoint", "dtype", "max_steps", "center_crop", "seed", "resolution")
+# `weights` (models.checkpoints.weights_fingerprint) tells a new model shipped under the same path from the old.
+PROTOCOL_FIELDS = ("checkpoint", "weights", "dtype", "max_steps", "center_crop", "seed", "resolution")
 
 
 def episode_key(line: dict) -> tuple:
@@ -56,6 +57,8 @@ class ResultsStore:
             changed = [f for f in PROTOCOL_FIELDS if f in previous and previous[f] != run.get(f)]
             if changed and self.lines:
                 details = ", ".join(f"{f}: {previous[f]!r} -> {run.get(f)!r}" for f in changed)
+                if changed == ["weights"]:
+                    details += ": the checkpoint's weights changed since (a new model in the same folder?)"
                 raise ValueError(
                     f"{self.dir} holds episodes of a run with a different protocol ({details}); use another --out"
                 )

@@ -94,10 +94,8 @@ def register(subparsers) -> None:
     )
     recipe.add_argument("--work", default=DEFAULT_WORK, help=f"folder for the demos, runs and evaluation (default {DEFAULT_WORK})")
     recipe.add_argument("--model", default="openvla", choices=sorted(RECIPES),
-                        help="openvla (the embedded default, the default); openvla-drift (the shipped model "
-                             "fine-tuned in randomised scenes against MuJoCo 3.17's renderer drift; not shipped yet); "
-                             "or oft (the OpenVLA-OFT model: the shared demos and its own, its VLA started from the "
-                             "shipped OpenVLA model)")
+                        help="openvla (the embedded default, the default) or oft (the OpenVLA-OFT model: the shared "
+                             "demos and its own, its VLA started from the shipped OpenVLA model)")
     every_stage = list(dict.fromkeys(name for stages, _ in RECIPES.values() for name in stage_names(stages)))
     recipe.add_argument("--until", default=None, choices=every_stage, help="stop after this stage")
     recipe.add_argument("--max-minutes", type=float, default=None,

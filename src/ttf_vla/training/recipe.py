@@ -9,7 +9,6 @@ where it was. `{work}` in a command is the work folder; nothing is written outsi
     ttf-vla recipe --work DIR --list          # the commands, with their expected wall time here
     ttf-vla recipe --work DIR --ship          # then copy the result into the package (assets/)
     ttf-vla recipe --model oft --work DIR     # the OpenVLA-OFT model: the same demos, its own, then OFT training
-    ttf-vla recipe --model openvla-drift ...  # the shipped model fine-tuned in randomised scenes (renderer drift)
 
 The DAgger rollouts depend on the checkpoint that drives them, so a rebuild gives a close model, not the
 same bits. Minutes are measured on this project's 2-core CPU machine (docs/training.md).
@@ -83,7 +82,7 @@ SHIPPED = ("--precision", "bf16", "--tasks", SHIPPED_TASKS)
 # roll out the bbq sauce alone, drawn twice as often in training.
 BBQ_EXPERT = ("--grip-below-top", "0.025")
 BEFORE_BBQ = "{work}/demos,{work}/dagger1,{work}/dagger2,{work}/dagger3"
-FINAL_RUN = "run8"
+FINAL_RUN = "run9"  # the shipped model: run8 fine-tuned in randomised scenes (below)
 
 
 def _demos(tasks: str, minutes: float) -> Stage:
@@ -99,8 +98,43 @@ def _closed_loop(run: str, tasks: str, out: str, settings: str, *extra: str) -> 
             "--trials", "20", "--workers", "2", *extra, "--out", f"{{work}}/{out}")
 
 
-def _eval(settings: str) -> tuple[str, ...]:
-    return _closed_loop(FINAL_RUN, SHIPPED_TASKS, "eval", settings)
+def _eval(settings: str, *extra: str) -> tuple[str, ...]:
+    return _closed_loop(FINAL_RUN, SHIPPED_TASKS, "eval", settings, *extra)
+
+
+# Renderer drift (docs/training.md section 5): MuJoCo 3.3.3+ reads two of libero_object's textures as sRGB, and
+# run8 fails every episode under that look. Demonstrations and DAgger rollouts in scenes whose textures are
+# randomised in that family (read as sRGB or not, channel gains) teach run9 to look past it. They ran in fp32,
+# on a CPU that emulates bf16.
+SCENE = ("--scene", "texture:srgb=0.5,gain=0.15")
+DRIFT = ("--precision", "fp32", "--tasks", SHIPPED_TASKS, "--task-weights", "3=2")
+
+
+def _randomised(name: str, tasks: str, options: tuple[str, ...], minutes: tuple[float, float], what: str) -> list[Stage]:
+    """A collection in randomised scenes: `tasks` with the recipe's expert, then the bbq sauce with its deeper grip."""
+    def collect(folder: str, task_list: str, expert: tuple[str, ...]) -> tuple[str, ...]:
+        return ("demos", "collect", *EXPERT, *expert, "--tasks", task_list, "--episodes", "15", *options, *SCENE,
+                "--out", f"{{work}}/{folder}")
+
+    return [Stage(name, collect(name, tasks, ()), minutes[0], what),
+            Stage(f"{name}-bbq", collect(f"{name}-bbq", "3", BBQ_EXPERT), minutes[1], f"{what}: the bbq sauce, gripped 5 mm deeper")]
+
+
+def _drift_stages(init: str) -> tuple[Stage, ...]:
+    """From `init` (run8): randomised demos and a DAgger round, then run9 fine-tuned on them. A second round
+    on the two weakest tasks (run9's own rollouts) made it worse on every task, clean and drifted
+    (docs/training.md section 6), so the model stops at run9."""
+    folders = ",".join(f"{{work}}/{name}" for name in ("demos-scene", "demos-scene-bbq", "dagger6", "dagger6-bbq"))
+    return (
+        *_randomised("demos-scene", "2,5,9", ("--noise", "0.1", "--gripper-noise", "0.01", "--seed", "20000"), (15, 6),
+                     "15 expert demonstrations per task in randomised scenes"),
+        *_randomised("dagger6", "2,5,9", ("--policy", init, "--beta", "0.3", "--noise", "0.03", "--max-steps", "200",
+                                          "--seed", "21000"), (23, 8),
+                     "rollouts of run8 in randomised scenes (the expert's action on 30% of the steps), labelled by the expert"),
+        Stage(FINAL_RUN, ("train", "--demos", folders, "--out", f"{{work}}/{FINAL_RUN}", "--init", init, "--steps", "800",
+                          "--lr", "2e-4", "--warmup", "30", "--save-every", "400", *DRIFT),
+              28, "fine-tune run8 on the randomised scenes alone"),
+    )
 
 
 EMBEDDED: tuple[Stage, ...] = (
@@ -128,58 +162,13 @@ EMBEDDED: tuple[Stage, ...] = (
              episodes=20, expert=BBQ_EXPERT,
              train=("--task-folders", "3=demos-bbq+dagger4+dagger5", "--task-weights", "3=2", *SHIPPED), steps=600,
              run="run8"),
-    # One folder, two stages: the README's headline pair first, then the ablation pairs beside it.
-    Stage("eval", _eval("off,libero"), 30, "the README's closed-loop table: 20 initial states per task, baseline and TTF, paired"),
-    Stage("ablation", _eval("pixel-only,attention-only"), 30, "the same episodes with one detector each (the paper's Table 4)"),
+    *_drift_stages("{work}/run8/checkpoint"),
+    # One folder, three stages: the README's headline pair first, then the ablation pairs and the drifted look.
+    Stage("eval", _eval("off,libero"), 60, "the README's closed-loop table: 20 initial states per task, baseline and TTF, paired"),
+    Stage("ablation", _eval("pixel-only,attention-only"), 60, "the same episodes with one detector each (the paper's Table 4)"),
+    Stage("drift", _eval("off,libero", "--perturb-only", "--perturb", "texture:marked=1"), 70,
+          "the same episodes in MuJoCo 3.17's look (its two sRGB textures, under 3.3.2): the drift robustness"),
 )
-
-
-# Renderer drift (docs/training.md section 5): MuJoCo 3.3.3+ reads two of libero_object's textures as sRGB, and
-# run8 fails every episode under that look. Demonstrations and DAgger rollouts in scenes whose textures are
-# randomised in that family (read as sRGB or not, channel gains) teach it to look past it. Not shipped yet, so
-# these stages start from the shipped model (run8); once their model ships they follow run8 in EMBEDDED
-# (`_drift_stages("{work}/run8/checkpoint")`). They ran in fp32, on a CPU that emulates bf16.
-SCENE = ("--scene", "texture:srgb=0.5,gain=0.15")
-DRIFT = ("--precision", "fp32", "--tasks", SHIPPED_TASKS, "--task-weights", "3=2")
-DRIFT_INIT = "libero-object-small"
-DRIFT_RUN = "run9"
-
-
-def _randomised(name: str, tasks: str, options: tuple[str, ...], minutes: tuple[float, float], what: str) -> list[Stage]:
-    """A collection in randomised scenes: `tasks` with the recipe's expert, then the bbq sauce with its deeper grip."""
-    def collect(folder: str, task_list: str, expert: tuple[str, ...]) -> tuple[str, ...]:
-        return ("demos", "collect", *EXPERT, *expert, "--tasks", task_list, "--episodes", "15", *options, *SCENE,
-                "--out", f"{{work}}/{folder}")
-
-    return [Stage(name, collect(name, tasks, ()), minutes[0], what),
-            Stage(f"{name}-bbq", collect(f"{name}-bbq", "3", BBQ_EXPERT), minutes[1], f"{what}: the bbq sauce, gripped 5 mm deeper")]
-
-
-def _drift_eval(settings: str, *perturb: str) -> tuple[str, ...]:
-    return _closed_loop(DRIFT_RUN, SHIPPED_TASKS, "drift-eval", settings, *perturb)
-
-
-def _drift_stages(init: str) -> tuple[Stage, ...]:
-    """From `init` (run8): randomised demos and a DAgger round, then the README's table and the drifted look.
-    A second round on the two weakest tasks (run9's own rollouts) made it worse on every task, clean and
-    drifted (docs/training.md section 5), so the model stops at run9."""
-    folders = ",".join(f"{{work}}/{name}" for name in ("demos-scene", "demos-scene-bbq", "dagger6", "dagger6-bbq"))
-    return (
-        *_randomised("demos-scene", "2,5,9", ("--noise", "0.1", "--gripper-noise", "0.01", "--seed", "20000"), (21, 7),
-                     "15 expert demonstrations per task in randomised scenes"),
-        *_randomised("dagger6", "2,5,9", ("--policy", init, "--beta", "0.3", "--noise", "0.03", "--max-steps", "200",
-                                          "--seed", "21000"), (25, 9),
-                     "rollouts of run8 in randomised scenes (the expert's action on 30% of the steps), labelled by the expert"),
-        Stage(DRIFT_RUN, ("train", "--demos", folders, "--out", f"{{work}}/{DRIFT_RUN}", "--init", init, "--steps", "800",
-                          "--lr", "2e-4", "--warmup", "30", "--save-every", "400", *DRIFT),
-              27, "fine-tune run8 on the randomised scenes alone"),
-        Stage("drift-eval", _drift_eval("off,libero"), 60, "the README's closed-loop table: 20 initial states per task, baseline and TTF, paired"),
-        Stage("drift-317", _drift_eval("off,libero", "--perturb-only", "--perturb", "texture:marked=1"), 70,
-              "the same episodes in MuJoCo 3.17's look (its two sRGB textures, under 3.3.2): the drift robustness"),
-    )
-
-
-EMBEDDED_DRIFT = _drift_stages(DRIFT_INIT)
 
 
 # The OpenVLA-OFT model (docs/oft.md) on all ten libero_object tasks: the five the recipe above leaves out get
@@ -188,8 +177,8 @@ EMBEDDED_DRIFT = _drift_stages(DRIFT_INIT)
 OFT_NEW_TASKS = "0,4,6,7,8"
 OFT_DEMOS = "{work}/demos,{work}/demos-bbq,{work}/demos-oft"
 OFT_RUN = "oft1"
-# The shipped OpenVLA model is this recipe's run8 (`ttf-vla recipe --ship`); starting from it saves the 5 h of
-# rebuilding it. `--init {work}/run8/checkpoint` after `--until run8` starts from a fresh one instead.
+# The shipped OpenVLA model is this recipe's run9 (`ttf-vla recipe --ship`); starting from it saves the 7 h of
+# rebuilding it. `--init {work}/run9/checkpoint` after `--until run9` starts from a fresh one instead.
 OFT_INIT = "libero-object-small"
 
 
@@ -212,7 +201,7 @@ EMBEDDED_OFT: tuple[Stage, ...] = (
           "the same episodes with the per-camera variants: the wrist recomputed every query, one top-k over both cameras"),
 )
 
-RECIPES = {"openvla": (EMBEDDED, FINAL_RUN), "openvla-drift": (EMBEDDED_DRIFT, DRIFT_RUN), "oft": (EMBEDDED_OFT, OFT_RUN)}
+RECIPES = {"openvla": (EMBEDDED, FINAL_RUN), "oft": (EMBEDDED_OFT, OFT_RUN)}
 
 
 def stage_names(stages=EMBEDDED) -> list[str]:
