@@ -45,11 +45,11 @@ def main() -> None:
             raise SystemExit("--inherit: the shipped run started from random weights, so no earlier run's frames are held out of it")
         inherited = np.load(args.inherit)
         own = {Path(root).name for root in run["data"]["folders"]}
-        keep = [str(name) not in own for name in inherited["folders"]]
-        frames += [f for f, k in zip(inherited["frames"], keep) if k]
-        instructions += [str(i) for i, k in zip(inherited["instructions"], keep) if k]
-        experts += [e for e, k in zip(inherited["expert_actions"], keep) if k]
-        sources += [str(n) for n, k in zip(inherited["folders"], keep) if k]
+        keep = np.array([str(name) not in own for name in inherited["folders"]], dtype=bool)
+        frames += list(inherited["frames"][keep])
+        instructions += [str(i) for i in inherited["instructions"][keep]]
+        experts += list(inherited["expert_actions"][keep])
+        sources += [str(n) for n in inherited["folders"][keep]]
     folders = run["data"]["folders"]
     expert_only = {Path(root): not json.loads((Path(root) / MANIFEST_FILE).read_text()).get("policy") for root in folders}
     numbered = select_episodes(folders, config.task_list(), config.folders())

@@ -7,7 +7,7 @@ import pytest
 
 from ttf_vla.cli import build_parser
 from ttf_vla.defaults import DEFAULT_CHECKPOINT, EMBEDDED_MODELS
-from ttf_vla.training.recipe import EMBEDDED, EMBEDDED_OFT, FINAL_RUN, OFT_RUN, RECIPES, Stage, run_recipe, ship
+from ttf_vla.training.recipe import EMBEDDED, EMBEDDED_OFT, FINAL_RUN, OFT_RUN, RECIPES, Stage, run_recipe, ship, stage_names
 
 
 @pytest.mark.parametrize("model", sorted(RECIPES))
@@ -62,7 +62,7 @@ def test_the_final_run_learns_only_randomised_scenes_from_run8_and_is_measured_i
     from ttf_vla.envs.perturb import parse_perturbation
 
     parser = build_parser()
-    names = [s.name for s in EMBEDDED]
+    names = stage_names(EMBEDDED)
     drift = EMBEDDED[names.index("run8") + 1:names.index(FINAL_RUN) + 1]
     collections = [parser.parse_args(s.argv("/w")) for s in drift if s.args[:2] == ("demos", "collect")]
     assert {c.scene for c in collections} == {"texture:srgb=0.5,gain=0.15"}
