@@ -31,3 +31,12 @@ def moving_frames():
     from ttf_vla.demo import moving_object_frames
 
     return moving_object_frames(num_frames=7)
+
+
+@pytest.fixture
+def mujoco_317(monkeypatch):
+    """Pretend the installed MuJoCo is 3.17.0 (what an unpinned install gets), the rest as installed."""
+    from ttf_vla.envs import simulator
+
+    real = simulator._version
+    monkeypatch.setattr(simulator, "_version", lambda name: "3.17.0" if name == "mujoco" else real(name))

@@ -204,3 +204,22 @@ def test_a_resume_compares_the_recorded_scene_by_meaning_and_refuses_another(tmp
         C.write_manifest(tmp_path, C.CollectConfig(tasks=(2,), scene="texture:srgb=0.4,gain=0.15"))
     with pytest.raises(ValueError, match="noise="):
         C.write_manifest(tmp_path, C.CollectConfig(tasks=(2,), noise=0.3, scene="texture:srgb=0.5,gain=0.15"))
+
+
+def test_another_mujoco_is_refused_unless_allowed_and_a_folder_keeps_one_stack(tmp_path, mujoco_317):
+    from ttf_vla.envs.simulator import SimulatorDrift, simulator_stack
+
+    with pytest.raises(SimulatorDrift, match=r"mujoco 3.17.0 \(benchmark: 3.3.2\).*--allow-sim-drift"):
+        C.collect(C.CollectConfig(tasks=(2,)), tmp_path / "refused")
+    assert not (tmp_path / "refused").exists()  # refused before anything is written
+    drifted = simulator_stack()
+    C.write_manifest(tmp_path, C.CollectConfig(tasks=(2,)), drifted)
+    assert json.loads((tmp_path / C.MANIFEST_FILE).read_text())["simulator"]["mujoco"] == "3.17.0"
+    C.write_manifest(tmp_path, C.CollectConfig(tasks=(5,)), drifted)  # the same stack resumes
+    with pytest.raises(ValueError, match=r"another stack \(mujoco 3.17.0.*this run is on mujoco 3.3.2"):
+        C.write_manifest(tmp_path, C.CollectConfig(tasks=(2,)), {**drifted, "mujoco": "3.3.2"})
+    old = tmp_path / "old"  # written before manifests recorded the stack: it resumes, and stays unrecorded
+    old.mkdir()
+    (old / C.MANIFEST_FILE).write_text(json.dumps(C.CollectConfig(tasks=(2,)).manifest()))
+    C.write_manifest(old, C.CollectConfig(tasks=(2,)), drifted)
+    assert "simulator" not in json.loads((old / C.MANIFEST_FILE).read_text())

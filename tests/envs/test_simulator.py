@@ -10,13 +10,6 @@ from ttf_vla.envs.simulator import BENCHMARK_STACK, SimulatorDrift, check_simula
 from ttf_vla.evaluation.store import ResultsStore
 
 
-@pytest.fixture
-def mujoco_317(monkeypatch):
-    """Pretend the installed MuJoCo is 3.17.0 (what an unpinned install gets), the rest as installed."""
-    real = simulator._version
-    monkeypatch.setattr(simulator, "_version", lambda name: "3.17.0" if name == "mujoco" else real(name))
-
-
 def test_the_installed_stack_is_the_benchmarks():
     # The project's own install (both README commands) pins it; this fails on an unpinned one.
     stack = simulator_stack()

@@ -45,6 +45,7 @@ class CollectConfig:
     max_steps: int = 0  # 0 means the suite's evaluation budget
     workers: int = 1
     scene: str = ""  # a scene perturbation drawn per attempt from its seed (`texture:srgb=0.5`: domain randomisation)
+    allow_sim_drift: bool = False  # collect on a simulator stack that is not the benchmark's (the manifest records it)
 
     def __post_init__(self) -> None:
         if self.episodes < 1:
@@ -200,15 +201,21 @@ def run_attempt(root: str, config: CollectConfig, task: int, seed: int) -> dict:
     return line
 
 
-def write_manifest(root: Path, config: CollectConfig) -> None:
+def write_manifest(root: Path, config: CollectConfig, simulator: dict | None = None) -> None:
     """Start `root`'s manifest, or check that the demos it holds were collected with `config`'s settings
-    (every one but the task list, which a rerun may extend) and add the config's tasks to it."""
+    (every one but the task list, which a rerun may extend) and on the `simulator` stack it records, and add
+    the config's tasks to it. A folder written before manifests recorded the stack keeps no record."""
     root.mkdir(parents=True, exist_ok=True)
     manifest = root / MANIFEST_FILE
     if not manifest.is_file():
-        manifest.write_text(json.dumps(config.manifest(), indent=2))
+        manifest.write_text(json.dumps({**config.manifest(), "simulator": simulator}, indent=2))
         return
     old, wanted = json.loads(manifest.read_text()), config.manifest()
+    if "simulator" in old and old["simulator"] != simulator:
+        from ..envs.simulator import describe_stack
+
+        raise ValueError(f"{root} holds demos simulated on another stack ({describe_stack(old['simulator'])}); this run "
+                         f"is on {describe_stack(simulator)}. One demos folder holds one simulator stack: use another --out")
     if old.get("format") != FORMAT:
         raise ValueError(f"{root} holds demos of format {old.get('format')} (this version writes format {FORMAT}, "
                          "with wrist frames and proprio); collect into another --out")
@@ -230,13 +237,16 @@ def collect(config: CollectConfig, out: str | Path, stream=None) -> dict[int, di
 
     Returns per task: attempts, successes, kept, expert success rate, mean steps of kept episodes.
     """
+    from ..envs.simulator import check_simulator
+
     stream = stream or sys.stderr
+    simulator = check_simulator(config.allow_sim_drift)  # a model trained on these frames learns this stack's look
     if config.policy:  # fail here, not in every worker
         from ..models.checkpoints import inspect_any_checkpoint
 
         inspect_any_checkpoint(config.policy)
     root = Path(out)
-    write_manifest(root, config)
+    write_manifest(root, config, simulator)
     done = {(a["task"], a["seed"]): a for a in read_attempts(root)}
     # A kept attempt whose file is gone (deleted by hand) is run again.
     done = {k: a for k, a in done.items() if not a["kept"] or episode_file(root, *k).is_file()}

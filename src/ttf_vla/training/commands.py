@@ -43,6 +43,8 @@ def register(subparsers) -> None:
                          help="a scene perturbation drawn anew at each attempt's reset, from its seed, e.g. "
                               "texture:srgb=0.5,gain=0.15 (domain randomisation against renderer drift; docs/training.md)")
     collect.add_argument("--seed", type=int, default=0, help="base of the placement seeds")
+    collect.add_argument("--allow-sim-drift", action="store_true",
+                         help="collect on a simulator stack that is not the benchmark's (MuJoCo 3.3.2); demos.json records it")
     collect.add_argument("--workers", type=int, default=1, help="processes, each with its own env")
     collect.add_argument("--out", required=True)
     collect.set_defaults(run=_collect)
@@ -118,7 +120,8 @@ def _collect(args) -> int:
     config = demos.CollectConfig(suite=args.suite, tasks=parse_task_indices(args.tasks), episodes=args.episodes, max_attempts=args.max_attempts,
                                  noise=args.noise, gripper_noise=args.gripper_noise, policy=args.policy, beta=args.beta,
                                  side_approach=args.side_approach, grip_below_top=args.grip_below_top,
-                                 max_steps=args.max_steps, seed=args.seed, workers=args.workers, scene=args.scene)
+                                 max_steps=args.max_steps, seed=args.seed, workers=args.workers, scene=args.scene,
+                                 allow_sim_drift=args.allow_sim_drift)
     summary = demos.collect(config, args.out)
     print(demos.summary_table(summary, policy_driven=bool(args.policy)))
     short = [t for t, s in summary.items() if s["kept"] < args.episodes]
