@@ -26,7 +26,8 @@ test: $(VENV)/.dev
 bench: $(VENV)/.core
 	$(BIN)/python benchmarks/step_time.py
 
-# Rebuild the embedded model from nothing (docs/training.md: about 6.5 h on 2 CPU cores, resumable), then
+# Rebuild the embedded model from nothing (docs/training.md: about 7 h of collection and training on 2 CPU
+# cores, 10 h with its three evaluations; resumable), then
 # `$(BIN)/ttf-vla recipe --work $(WORK) --ship` puts it into the package.
 embedded-model: $(VENV)/.core
 	$(BIN)/ttf-vla recipe --work $(WORK)
