@@ -7,6 +7,7 @@ import pytest
 
 from ttf_vla.demos import collect as C
 from ttf_vla.demos.store import kept_episodes, read_attempts, read_episode
+from ttf_vla.envs.simulator import SimulatorDrift, simulator_stack
 from ttf_vla.models.openvla.checkpoint import CheckpointError
 
 
@@ -198,17 +199,15 @@ def test_a_scene_randomised_collection_changes_each_attempts_scene_and_keeps_its
 def test_a_resume_compares_the_recorded_scene_by_meaning_and_refuses_another(tmp_path):
     config = C.CollectConfig(tasks=(2,), scene="texture:srgb=0.5,gain=0.15")
     (tmp_path / C.MANIFEST_FILE).write_text(json.dumps({**config.manifest(), "tasks": [5], "scene": "texture:srgb=0.5,gain=0.15"}))
-    C.write_manifest(tmp_path, config)  # written before texture had `marked`: the same scene
+    C.write_manifest(tmp_path, config, simulator_stack())  # written before texture had `marked`: the same scene
     assert json.loads((tmp_path / C.MANIFEST_FILE).read_text())["tasks"] == [2, 5]
     with pytest.raises(ValueError, match=r"scene='texture:srgb=0.5,gain=0.15'; this run asks 'texture:srgb=0.4"):
-        C.write_manifest(tmp_path, C.CollectConfig(tasks=(2,), scene="texture:srgb=0.4,gain=0.15"))
+        C.write_manifest(tmp_path, C.CollectConfig(tasks=(2,), scene="texture:srgb=0.4,gain=0.15"), simulator_stack())
     with pytest.raises(ValueError, match="noise="):
-        C.write_manifest(tmp_path, C.CollectConfig(tasks=(2,), noise=0.3, scene="texture:srgb=0.5,gain=0.15"))
+        C.write_manifest(tmp_path, C.CollectConfig(tasks=(2,), noise=0.3, scene="texture:srgb=0.5,gain=0.15"), simulator_stack())
 
 
 def test_another_mujoco_is_refused_unless_allowed_and_a_folder_keeps_one_stack(tmp_path, mujoco_317):
-    from ttf_vla.envs.simulator import SimulatorDrift, simulator_stack
-
     with pytest.raises(SimulatorDrift, match=r"mujoco 3.17.0 \(benchmark: 3.3.2\).*--allow-sim-drift"):
         C.collect(C.CollectConfig(tasks=(2,)), tmp_path / "refused")
     assert not (tmp_path / "refused").exists()  # refused before anything is written

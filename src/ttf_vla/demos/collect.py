@@ -201,7 +201,7 @@ def run_attempt(root: str, config: CollectConfig, task: int, seed: int) -> dict:
     return line
 
 
-def write_manifest(root: Path, config: CollectConfig, simulator: dict | None = None) -> None:
+def write_manifest(root: Path, config: CollectConfig, simulator: dict) -> None:
     """Start `root`'s manifest, or check that the demos it holds were collected with `config`'s settings
     (every one but the task list, which a rerun may extend) and on the `simulator` stack it records, and add
     the config's tasks to it. A folder written before manifests recorded the stack keeps no record."""
