@@ -237,6 +237,7 @@ def collect(config: CollectConfig, out: str | Path, stream=None) -> dict[int, di
 
     Returns per task: attempts, successes, kept, expert success rate, mean steps of kept episodes.
     """
+    from ..envs import libero  # noqa: F401  (sets MUJOCO_GL's headless default, part of the stack recorded below)
     from ..envs.simulator import check_simulator
 
     stream = stream or sys.stderr
