@@ -21,3 +21,31 @@ def test_demos_commands_explain_bad_input(tmp_path, capsys):
     assert "libero_object only" in capsys.readouterr().err
     assert main(["train", "--demos", str(tmp_path / "nothing"), "--out", str(tmp_path / "run"), "--size", "tiny"]) == 2
     assert "demos.json" in capsys.readouterr().err
+
+
+def test_train_refuses_demos_of_another_simulator_stack_unless_allowed(tmp_path, capsys):
+    from ttf_vla.envs.simulator import BENCHMARK_STACK
+
+    from .conftest import write_fake_demos
+
+    benchmark = write_fake_demos(tmp_path / "benchmark", episodes_per_task=1, steps=3)
+    drifted = write_fake_demos(tmp_path / "drifted", episodes_per_task=1, steps=3, seed=1)
+    unrecorded = write_fake_demos(tmp_path / "unrecorded", episodes_per_task=1, steps=3, seed=2)
+    for root, mujoco in ((benchmark, BENCHMARK_STACK["mujoco"]), (drifted, "3.17.0")):
+        manifest = json.loads((root / "demos.json").read_text())
+        stack = {**BENCHMARK_STACK, "mujoco": mujoco, "MUJOCO_GL": "egl"}
+        (root / "demos.json").write_text(json.dumps({**manifest, "simulator": stack}))
+    args = ["train", "--demos", f"{benchmark},{drifted},{unrecorded}", "--out", str(tmp_path / "run"), "--size", "tiny",
+            "--steps", "1", "--batch-size", "2", "--save-every", "1", "--threads", "1", "--val-every-nth-episode", "0"]
+
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert f"{drifted} (mujoco 3.17.0 (benchmark: {BENCHMARK_STACK['mujoco']}))" in err and "--allow-sim-drift" in err
+    assert str(benchmark) + " (" not in err and not (tmp_path / "run").exists()
+
+    assert main(args + ["--allow-sim-drift"]) == 0
+    err = capsys.readouterr().err
+    assert f"warning: {unrecorded} records no simulator stack" in err and f"{benchmark} records" not in err
+    recorded = json.loads((tmp_path / "run" / "train.json").read_text())["data"]["simulators"]
+    assert recorded[str(drifted)]["mujoco"] == "3.17.0" and recorded[str(unrecorded)] is None
+    assert recorded[str(benchmark)]["mujoco"] == BENCHMARK_STACK["mujoco"]

@@ -126,11 +126,18 @@ def parse_task_indices(text: str) -> tuple[int, ...]:
     return values
 
 
+def read_manifest(root: str | Path) -> dict:
+    """`root`'s demos.json; a folder without one is not a demos folder."""
+    path = Path(root) / MANIFEST_FILE
+    if not path.is_file():
+        raise FileNotFoundError(f"{root} is not a demos folder: {MANIFEST_FILE} is missing (make one with `ttf-vla demos collect`)")
+    return json.loads(path.read_text())
+
+
 def kept_episodes(root: str | Path, tasks: Iterable[int] | None = None) -> list[Path]:
     """The kept episodes that the attempts file vouches for, in (task, seed) order; only those of `tasks` if given."""
     root = Path(root)
-    if not (root / MANIFEST_FILE).is_file():
-        raise FileNotFoundError(f"{root} is not a demos folder: {MANIFEST_FILE} is missing (make one with `ttf-vla demos collect`)")
+    read_manifest(root)
     wanted = None if tasks is None else set(tasks)
     paths = sorted({episode_file(root, a["task"], a["seed"]) for a in read_attempts(root)
                     if a.get("kept") and (wanted is None or a["task"] in wanted)})

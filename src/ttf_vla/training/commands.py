@@ -84,6 +84,9 @@ def register(subparsers) -> None:
         train.add_argument(flag, type=kind, default=getattr(defaults, field.name),
                            help=helps.get(field.name, f"(default {getattr(defaults, field.name)})"))
     train.add_argument("--max-minutes", type=float, default=None, help="save and stop after this long (resume with the same command)")
+    train.add_argument("--allow-sim-drift", action="store_true",
+                       help="train on demos collected on a simulator stack that is not the benchmark's (MuJoCo 3.3.2); "
+                            "train.json records every folder's stack")
     train.set_defaults(run=_train)
 
     from .recipe import DEFAULT_WORK, RECIPES, stage_names
@@ -145,7 +148,7 @@ def _train(args) -> int:
 
     config = TrainConfig(**{f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)})
     folders = [d for d in args.demos.split(",") if d.strip()]
-    info = train(folders, args.out, config, max_minutes=args.max_minutes)
+    info = train(folders, args.out, config, max_minutes=args.max_minutes, allow_sim_drift=args.allow_sim_drift)
     print(json.dumps({k: info[k] for k in ("step", "train_seconds", "parameters", "data")}, indent=2))
     return 0
 

@@ -10,8 +10,9 @@ from typing import Iterable
 import numpy as np
 import torch
 
-from ..demos.store import kept_episodes, read_attempts, read_episode
+from ..demos.store import kept_episodes, read_attempts, read_episode, read_manifest
 from ..envs.preprocess import policy_action
+from ..envs.simulator import BENCHMARK_STACK, SimulatorDrift, stack_drift
 from ..models.openvla.actions import ActionTokenizer
 
 # OpenVLA's RLDS normalisation: the gripper is not normalised, the rest maps [q01, q99] onto [-1, 1].
@@ -103,6 +104,31 @@ def select_episodes(roots: list, tasks: Iterable[int] | None = None,
             raise ValueError(f"{', '.join(map(str, roots))} hold no kept episodes of tasks {tasks}; they hold tasks {every}")
         raise ValueError(f"{', '.join(map(str, roots))} hold no kept episodes; collect some with `ttf-vla demos collect`")
     return chosen
+
+
+def demo_simulators(roots: list) -> dict[str, dict | None]:
+    """{folder: the simulator stack its demos.json records}; None for a folder collected before collections
+    recorded it."""
+    return {str(root): read_manifest(root).get("simulator") for root in roots}
+
+
+def check_demo_simulators(roots: list, allow_drift: bool = False) -> tuple[dict[str, dict | None], list[str]]:
+    """The stacks `roots` were collected on, and a warning per folder that records none; raises
+    `SimulatorDrift` for folders collected on a stack that is not the benchmark's, unless `allow_drift`: a
+    policy learns the look of the renderer it was shown (docs/simulator.md)."""
+    stacks = demo_simulators(roots)
+    drifted = {root: stack for root, stack in stacks.items() if stack is not None and stack_drift(stack)}
+    if drifted and not allow_drift:
+        listed = "; ".join(f"{root} ({', '.join(stack_drift(stack))})" for root, stack in drifted.items())
+        expected = ", ".join(f"{name} {version}" for name, version in BENCHMARK_STACK.items())
+        raise SimulatorDrift(
+            f"these demos were collected on a simulator stack that is not the LIBERO benchmark's ({expected}): "
+            f"{listed}. A model trained on them learns that renderer's look and is evaluated on the benchmark's; "
+            "recollect them on the benchmark's stack, or pass --allow-sim-drift to train on them anyway "
+            "(train.json records every folder's stack)")
+    warnings = [f"warning: {root} records no simulator stack (collected before demos.json recorded it); "
+                f"it cannot be vouched for" for root, stack in stacks.items() if stack is None]
+    return stacks, warnings
 
 
 def episodes_digest(paths: Iterable[Path]) -> str:

@@ -30,7 +30,7 @@ from ..models.openvla.tiny_tokenizer import tiny_prompt_tokenizer
 from ..demos.store import parse_task_indices
 from ..reuse import VLACacheConfig
 from .augment import OPENVLA, Photometric, photometric
-from .data import episodes_digest, load_demos, select_episodes
+from .data import check_demo_simulators, episodes_digest, load_demos, select_episodes
 from .objective import action_logits, batch_sequences, crops, soft_token_loss
 from .widen import widen_state_dict
 
@@ -173,7 +173,8 @@ def scaled_reuse_layers(depth: int) -> tuple[int, ...]:
 class Trainer:
     METRIC = "token_acc"  # what each log line and validation report beside the loss
 
-    def __init__(self, demos: str | Path | list, out: str | Path, config: TrainConfig, stream=None):
+    def __init__(self, demos: str | Path | list, out: str | Path, config: TrainConfig, stream=None,
+                 allow_sim_drift: bool = False):
         self.config = config
         self.out = Path(out)
         self.stream = stream or sys.stderr
@@ -182,6 +183,9 @@ class Trainer:
             print(warning, file=self.stream, flush=True)
         torch.set_num_threads(config.threads)
         self.demos = [demos] if isinstance(demos, (str, Path)) else list(demos)
+        self.simulators, warnings = check_demo_simulators(self.demos, allow_sim_drift)  # before any frame is read
+        for line in warnings:
+            print(line, file=self.stream, flush=True)
         self.data = self.load_data()
         self.tokenizer = tiny_prompt_tokenizer()
         self.processor = ImageProcessor()
@@ -387,7 +391,8 @@ class Trainer:
             "step": self.step,
             "train_seconds": round(self.elapsed, 1),
             "data": {"folders": [str(d) for d in self.demos], "episodes": self.data.episodes, "samples": len(self.data), "train_samples": int(self.train_index.numel()),
-                     "val_samples": int(self.val_index.numel()), "instructions": self.data.instructions, "digest": self.data.digest},
+                     "val_samples": int(self.val_index.numel()), "instructions": self.data.instructions, "digest": self.data.digest,
+                     "simulators": self.simulators},
             "parameters": sum(p.numel() for p in self.model.parameters()),
             "torch": torch.__version__,
             "threads": self.config.threads,
