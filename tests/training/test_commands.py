@@ -49,3 +49,22 @@ def test_train_refuses_demos_of_another_simulator_stack_unless_allowed(tmp_path,
     recorded = json.loads((tmp_path / "run" / "train.json").read_text())["data"]["simulators"]
     assert recorded[str(drifted)]["mujoco"] == "3.17.0" and recorded[str(unrecorded)] is None
     assert recorded[str(benchmark)]["mujoco"] == BENCHMARK_STACK["mujoco"]
+
+
+def test_demos_summary_says_which_simulator_stack_collected_them(tmp_path, capsys):
+    from ttf_vla.envs.simulator import BENCHMARK_STACK
+
+    from .conftest import write_fake_demos
+
+    root = write_fake_demos(tmp_path / "demos", episodes_per_task=1, steps=3)
+    assert main(["demos", "summary", str(root)]) == 0
+    out = capsys.readouterr().out
+    assert "| 0 | pick up the butter" in out and "simulator: not recorded" in out
+    manifest = json.loads((root / "demos.json").read_text())
+    for mujoco, verdict in ((BENCHMARK_STACK["mujoco"], "(the benchmark's)"), ("3.17.0", "(not the benchmark's: mujoco 3.17.0")):
+        (root / "demos.json").write_text(json.dumps({**manifest, "simulator": {**BENCHMARK_STACK, "mujoco": mujoco}}))
+        assert main(["demos", "summary", str(root)]) == 0
+        line = capsys.readouterr().out.splitlines()[-1]
+        assert line.startswith(f"simulator: mujoco {mujoco}, robosuite") and verdict in line
+    assert main(["demos", "summary", str(tmp_path / "nothing")]) == 2
+    assert "demos.json is missing" in capsys.readouterr().err

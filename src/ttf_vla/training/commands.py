@@ -5,7 +5,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import sys
-from pathlib import Path
 
 from ..defaults import checkpoint_arg
 from ..demos.store import parse_task_indices
@@ -135,10 +134,18 @@ def _collect(args) -> int:
 
 def _summary(args) -> int:
     from ..demos import collect as demos
+    from ..demos.store import read_manifest
+    from ..envs.simulator import describe_stack, stack_drift
 
-    manifest = Path(args.dir) / demos.MANIFEST_FILE
-    policy = json.loads(manifest.read_text()).get("policy") if manifest.is_file() else None
-    print(demos.summary_table(demos.summarize(args.dir), policy_driven=bool(policy)))
+    manifest = read_manifest(args.dir)
+    print(demos.summary_table(demos.summarize(args.dir), policy_driven=bool(manifest.get("policy"))))
+    stack = manifest.get("simulator")
+    if stack is None:
+        print("simulator: not recorded (collected before demos.json recorded it)")
+    else:
+        drift = stack_drift(stack)
+        verdict = f"not the benchmark's: {'; '.join(drift)}" if drift else "the benchmark's"
+        print(f"simulator: {describe_stack(stack)} ({verdict})")
     return 0
 
 
