@@ -27,7 +27,8 @@ bench: $(VENV)/.core
 	$(BIN)/python benchmarks/step_time.py
 
 # Rebuild the embedded model from nothing (docs/training.md: about 7 h of collection and training on 2 CPU
-# cores, 10 h with its three evaluations; resumable), then
+# cores with native bf16, 10 h with its three evaluations; on a CPU that emulates bf16 the training runs in
+# fp32, run1 alone nearer 3 h than 1.5; resumable), then
 # `$(BIN)/ttf-vla recipe --work $(WORK) --ship` puts it into the package.
 embedded-model: $(VENV)/.core
 	$(BIN)/ttf-vla recipe --work $(WORK)

@@ -163,3 +163,22 @@ def test_precision_overrides_the_training_stages_alone(tmp_path, monkeypatch, ca
     assert commands[0][commands[0].index("--precision") + 1] == "fp32"
     assert main(["recipe", "--work", "/w", "--list", "--precision", "fp32"]) == 0
     assert "--precision bf16" not in capsys.readouterr().out
+
+
+def test_auto_precision_runs_fp32_where_bf16_would_be_emulated(monkeypatch, capsys):
+    import torch
+
+    from ttf_vla.cli import main
+
+    for native in (False, True):
+        monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: native)
+        monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: False)
+        assert main(["recipe", "--work", "/w", "--list"]) == 0
+        out, err = capsys.readouterr()
+        run1 = next(line for line in out.splitlines() if line.startswith("ttf-vla train") and "/w/run1" in line)
+        assert ("--precision bf16" in run1) is native and ("--precision fp32" in run1) is not native
+        assert ("emulated" in err) is not native
+    monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: False)
+    assert main(["recipe", "--work", "/w", "--list", "--precision", "bf16"]) == 0  # forced on an emulating CPU
+    out, err = capsys.readouterr()
+    assert "--precision fp32" not in out and "--precision bf16" in out and "emulated" not in err

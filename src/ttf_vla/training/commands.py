@@ -105,9 +105,10 @@ def register(subparsers) -> None:
     recipe.add_argument("--max-minutes", type=float, default=None,
                         help="stop after this long: training saves its state, other stages stop where they are; rerun "
                              "the same command to resume (exit code 3 when time ran out first)")
-    recipe.add_argument("--precision", default=None, choices=("bf16", "fp32"),
-                        help="the training stages' precision instead of the recipe's bf16 (fp32 on a CPU without "
-                             "AVX512-BF16 or AMX, where bf16 is emulated and over 20x slower; the numbers differ a little)")
+    recipe.add_argument("--precision", default="auto", choices=("auto", "bf16", "fp32"),
+                        help="the training stages' precision: auto (the default) keeps the recipe's bf16 on a CPU with "
+                             "AVX512-BF16 or AMX and runs fp32 on one without, where bf16 is emulated and over 20x "
+                             "slower (the numbers differ a little); bf16 or fp32 force one")
     recipe.add_argument("--list", action="store_true", help="print the commands and their expected wall time, run nothing")
     recipe.add_argument("--ship", action="store_true",
                         help="run nothing; copy the finished model into the package's embedded checkpoint folder")
@@ -165,17 +166,32 @@ def _recipe(args) -> int:
     from .recipe import RECIPES, run_recipe, ship
 
     stages, final_run = RECIPES[args.model]
-    if args.list:
-        for stage in stages:
-            print(f"# {stage.name}: {stage.what} (about {stage.minutes:.0f} min)\n"
-                  f"ttf-vla {' '.join(stage.argv(args.work, args.precision))}")
-        print(f"# total: about {sum(s.minutes for s in stages) / 60:.1f} h on a 2-core CPU")
-        return 0
-    if args.ship:
+    if args.ship and not args.list:
         if args.model == "oft":
             print(f"shipped {ship(args.work, OFT_CHECKPOINT, run=final_run)}")
             return 0
         path = ship(args.work, DEFAULT_CHECKPOINT, run=final_run)
         print(f"shipped {path}; regenerate the regression frames with .venv/bin/python tests/data/make_heldout_demo_frames.py")
         return 0
-    return 0 if run_recipe(args.work, stages, until=args.until, max_minutes=args.max_minutes, precision=args.precision) else 3
+    precision = _recipe_precision(args.precision)
+    if args.list:
+        for stage in stages:
+            print(f"# {stage.name}: {stage.what} (about {stage.minutes:.0f} min)\n"
+                  f"ttf-vla {' '.join(stage.argv(args.work, precision))}")
+        print(f"# total: about {sum(s.minutes for s in stages) / 60:.1f} h on a 2-core CPU")
+        return 0
+    return 0 if run_recipe(args.work, stages, until=args.until, max_minutes=args.max_minutes, precision=precision) else 3
+
+
+def _recipe_precision(requested: str) -> str | None:
+    """The precision the recipe's training stages get: None keeps each stage's own (`auto` on a CPU that runs
+    bf16 natively), `fp32` where bf16 would be emulated, said on stderr."""
+    if requested != "auto":
+        return requested
+    from .trainer import bf16_is_native
+
+    if bf16_is_native():
+        return None
+    print("this CPU has neither AVX512-BF16 nor AMX, so bf16 would be emulated (over 20x slower): the recipe's "
+          "training stages run in fp32 (--precision bf16 keeps the recipe's)", file=sys.stderr)
+    return "fp32"

@@ -45,10 +45,15 @@ PRECISIONS = ("fp32", "bf16")
 ARCHS = ("openvla", "oft")  # OFT: L1 on 8-step chunks from both cameras and the proprio (training.oft)
 
 
+def bf16_is_native() -> bool:
+    """Whether this CPU runs bf16 autocast natively (AVX512-BF16 or AMX); without them PyTorch emulates it."""
+    return bool(torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported())
+
+
 def bf16_warning(precision: str) -> str | None:
     """A warning when bf16 autocast would be emulated: a CPU without AVX512-BF16 or AMX runs it many times
     slower than fp32 (an AVX2 EPYC here: over 20x), which no progress bar makes obvious."""
-    if precision != "bf16" or torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported():
+    if precision != "bf16" or bf16_is_native():
         return None
     return (f"warning: --precision bf16 on a CPU without AVX512-BF16 or AMX ({torch.backends.cpu.get_cpu_capability()}) "
             "is emulated, far slower than fp32 (over 20x measured on an AVX2 CPU); --precision fp32 trains the same model "
