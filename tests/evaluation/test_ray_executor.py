@@ -31,7 +31,9 @@ from fake_env import StepEnv, comparable, recorded_actions, specs_for  # noqa: E
 ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
 ray.cloudpickle.register_pickle_by_value(fake_env)
 
-LIMIT_S = 150
+# Hang guards, not timings: sized for a loaded 2-core machine (a busy one took over 60 s to start an actor).
+START_S = 180
+LIMIT_S = 3 * START_S
 MARKER = "TTF_VLA_RAY_TEST"
 
 
@@ -102,7 +104,7 @@ def test_ray_and_local_give_the_same_lines(source, tmp_path):
         (tmp_path / name).mkdir()
     local, remote = [], []
     run_local(specs, source, 1, local.append, env_factory=partial(StepEnv, record=tmp_path / "local"))
-    executor = RayExecutor(start_timeout_s=60)
+    executor = RayExecutor(start_timeout_s=START_S)
     executor(specs, source, 2, remote.append, env_factory=partial(StepEnv, record=tmp_path / "ray"))
     assert len(remote) == len(specs)
     assert comparable(remote) == comparable(local)
@@ -119,7 +121,7 @@ def test_an_actor_killed_mid_episode_is_replaced_and_nothing_is_lost(source, tmp
 
     def kill_the_hung_actor():
         pid_file = tmp_path / "hung.pid"
-        deadline = time.monotonic() + 60
+        deadline = time.monotonic() + START_S
         while not pid_file.exists() and time.monotonic() < deadline:
             time.sleep(0.05)
         if pid_file.exists():
@@ -128,7 +130,7 @@ def test_an_actor_killed_mid_episode_is_replaced_and_nothing_is_lost(source, tmp
     killer = threading.Thread(target=kill_the_hung_actor, daemon=True)
     killer.start()
     lines, progress = [], []
-    executor = RayExecutor(start_timeout_s=60)
+    executor = RayExecutor(start_timeout_s=START_S)
 
     def on_result(line):
         lines.append(line)
@@ -150,7 +152,7 @@ def test_faults_retry_deaths_boundedly_and_never_retry_exceptions(source, tmp_pa
     specs = specs_for(inits=(0, 1)) + specs_for(settings=("libero",), inits=(2, 3))
     lines = []
     env = partial(StepEnv, record=tmp_path, raise_init=3, die_init=2, die_times=99)
-    RayExecutor(start_timeout_s=60, max_attempts=2)(specs, source, 2, lines.append, env_factory=env)
+    RayExecutor(start_timeout_s=START_S, max_attempts=2)(specs, source, 2, lines.append, env_factory=env)
     by_init = {l["init_state"]: l for l in lines}
     assert sorted(l["init_state"] for l in lines) == [0, 0, 1, 1, 2, 3]  # every episode exactly once
     assert by_init[2]["error"].startswith("WorkerDied: the worker process died 2 times while running this episode; last: ")
@@ -166,8 +168,8 @@ def test_a_checkpoint_missing_on_the_workers_fails_before_any_episode(tmp_path):
     missing = ModelSource(str(tmp_path / "not-on-this-node"))
     start = time.monotonic()
     with pytest.raises(RuntimeError, match="checkpoint not readable on Ray node .*not-on-this-node does not exist"):
-        RayExecutor(start_timeout_s=60)(specs_for(), missing, 2, lines.append, env_factory=partial(StepEnv, record=tmp_path))
-    assert lines == [] and time.monotonic() - start < 60
+        RayExecutor(start_timeout_s=START_S)(specs_for(), missing, 2, lines.append, env_factory=partial(StepEnv, record=tmp_path))
+    assert lines == [] and time.monotonic() - start < START_S  # refused, not timed out
     with pytest.raises(ValueError, match="--gpus-per-worker"):
         RayExecutor()(specs_for(), ModelSource("x", device="cuda"), 1, lines.append)
 
@@ -198,10 +200,10 @@ def test_real_libero_same_lines_and_report_on_both_executors(tiny_checkpoint_dir
         return evaluate(config, executor=executor)
 
     local = run(tmp_path / "local", 1)
-    remote = run(tmp_path / "ray", 2, RayExecutor(start_timeout_s=90))
+    remote = run(tmp_path / "ray", 2, RayExecutor(start_timeout_s=START_S))
     assert comparable(remote.lines) == comparable(local.lines)
     assert all(l["error"] is None and l["steps"] == 3 for l in remote.lines)
-    again = run(tmp_path / "ray", 2, RayExecutor(start_timeout_s=90))  # resume: nothing left, nothing written twice
+    again = run(tmp_path / "ray", 2, RayExecutor(start_timeout_s=START_S))  # resume: nothing left, nothing written twice
     assert len(again.lines) == 2 and len((tmp_path / "ray" / "episodes.jsonl").read_text().splitlines()) == 2
     summaries = []
     for name in ("local", "ray"):
@@ -224,7 +226,7 @@ from ttf_vla.evaluation.libero_eval import EvalConfig, evaluate
 from ttf_vla.evaluation.ray_executor import RayExecutor
 config = EvalConfig(checkpoint={checkpoint!r}, suites=["libero_object"], settings=["off,libero"], out={out!r},
                     trials=4, tasks=[0], max_steps=4, workers=2)
-evaluate(config, executor=partial(RayExecutor(start_timeout_s=60), env_factory=partial(t.StepEnv, record={record!r})))
+evaluate(config, executor=partial(RayExecutor(start_timeout_s={START_S}), env_factory=partial(t.StepEnv, record={record!r})))
 """
 
 
@@ -233,7 +235,8 @@ def test_a_killed_driver_resumes_with_the_same_out(tiny_checkpoint_dir, tmp_path
     pytest.importorskip("libero")
     out, record = tmp_path / "out", tmp_path / "record"
     record.mkdir()
-    script = DRIVER.format(tests=str(Path(__file__).parent), checkpoint=str(tiny_checkpoint_dir), out=str(out), record=str(record))
+    script = DRIVER.format(tests=str(Path(__file__).parent), checkpoint=str(tiny_checkpoint_dir), out=str(out), record=str(record),
+                           START_S=START_S)
     (tmp_path / "driver.py").write_text(script)
     episodes = out / "episodes.jsonl"
 
@@ -242,7 +245,7 @@ def test_a_killed_driver_resumes_with_the_same_out(tiny_checkpoint_dir, tmp_path
 
     driver = subprocess.Popen([sys.executable, str(tmp_path / "driver.py")], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
-        deadline = time.monotonic() + 90
+        deadline = time.monotonic() + START_S
         while written() < 2 and driver.poll() is None and time.monotonic() < deadline:
             time.sleep(0.05)
         assert driver.poll() is None and written() >= 2, "the driver ended or wrote nothing in time"
@@ -260,7 +263,7 @@ def test_a_killed_driver_resumes_with_the_same_out(tiny_checkpoint_dir, tmp_path
     assert not ray_core(), "the killed driver's Ray instance is still running"
     _stop(_marked_processes(bounded_and_leak_free))
 
-    driver = subprocess.run([sys.executable, str(tmp_path / "driver.py")], capture_output=True, text=True, timeout=120)
+    driver = subprocess.run([sys.executable, str(tmp_path / "driver.py")], capture_output=True, text=True, timeout=START_S + 60)
     assert driver.returncode == 0, driver.stderr[-3000:]
     lines = [json.loads(l) for l in episodes.read_text().splitlines()]
     keys = [(l["init_state"], l["setting"]) for l in lines]
