@@ -9,7 +9,9 @@ import torch
 from ttf_vla.models.oft import is_oft_checkpoint, load_oft_checkpoint
 from ttf_vla.oft_policy import OFTPolicy
 from ttf_vla.training import OFTTrainer, TrainConfig, load_oft_demos
-from ttf_vla.training.oft import chunk_targets
+from ttf_vla.models.oft.tiny import build_oft_model, oft_config
+from ttf_vla.models.openvla.tiny_tokenizer import tiny_prompt_tokenizer
+from ttf_vla.training.oft import chunk_targets, predicted_chunks
 from ttf_vla.training.trainer import CHECKPOINT_DIR, LOG_FILE
 
 CONFIG = TrainConfig(arch="oft", size="tiny", steps=4, batch_size=4, save_every=2, log_every=1, warmup=2,
@@ -21,6 +23,21 @@ def test_chunk_targets_repeat_the_last_action_past_the_end():
     chunks = chunk_targets(actions, 3)
     assert chunks.shape == (5, 3, 2)
     assert chunks[:, :, 0].tolist() == [[0, 1, 2], [1, 2, 3], [2, 3, 4], [3, 4, 4], [4, 4, 4]]
+
+
+def test_the_training_forward_is_the_inference_forward_for_prompts_of_several_lengths():
+    torch.manual_seed(0)
+    model = build_oft_model(oft_config(), seed=0).eval()
+    tokens = tiny_prompt_tokenizer()
+    texts = ["pick up the milk", "pick up the orange juice and place it in the basket", "pick up the milk", "go"]
+    prompts = [tokens.prompt_ids(t) for t in texts]
+    assert len({len(p) for p in prompts}) == 3
+    pixel_values, proprio = torch.randn(4, 12, 224, 224), torch.randn(4, 8)
+    with torch.no_grad():
+        batched = predicted_chunks(model, pixel_values, prompts, proprio)
+        alone = [model.predict(pixel_values[i : i + 1], torch.tensor([prompts[i]]), proprio[i : i + 1]) for i in range(4)]
+    assert batched.shape == (4, 8, 7)
+    torch.testing.assert_close(batched, torch.cat(alone), rtol=1e-4, atol=1e-5)
 
 
 def test_demos_carry_both_cameras_proprio_and_chunks(fake_oft_demos, fake_demos):

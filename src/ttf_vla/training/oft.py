@@ -106,14 +106,15 @@ def load_oft_demos(roots: str | Path | list, unnorm_key: str, chunk: int, tasks:
 
 def predicted_chunks(model: OpenVLAOFT, pixel_values: torch.Tensor, prompts: list[list[int]], proprio: torch.Tensor) -> torch.Tensor:
     """The normalised chunks [B, chunk, 7] of a batch (the inference path, with grad). Every row sees every
-    row, so padding would be read: samples run in groups of one prompt length."""
+    row, so padding would be read: the decoder runs in groups of one prompt length, the towers on the whole
+    batch (ten tasks' prompts have seven lengths; one tower pass made a step about 12% faster)."""
     out = proprio.new_empty(len(prompts), model.config.chunk, model.config.action_dim)
     lengths = torch.tensor([len(p) for p in prompts])
+    patches = model.vision_embeddings(model.image_features(pixel_values))
     for length in lengths.unique().tolist():
         rows = torch.nonzero(lengths == length).flatten()
         ids = torch.tensor([prompts[i] for i in rows.tolist()], device=pixel_values.device)
-        patches = model.vision_embeddings(model.image_features(pixel_values[rows]))
-        out[rows] = model.decode_actions(model.embed_sequence(ids, patches, proprio[rows]), length).to(out.dtype)
+        out[rows] = model.decode_actions(model.embed_sequence(ids, patches[rows], proprio[rows]), length).to(out.dtype)
     return out
 
 
