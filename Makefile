@@ -26,8 +26,8 @@ test: $(VENV)/.dev
 bench: $(VENV)/.core
 	$(BIN)/python benchmarks/step_time.py
 
-# Rebuild the embedded model from nothing (docs/training.md: about 7 h of collection and training on 2 CPU
-# cores with native bf16, 10 h with its three evaluations; on a CPU that emulates bf16 the training runs in
+# Rebuild the embedded model from nothing (docs/training.md: about 7.5 h of collection and training on 2 CPU
+# cores with native bf16, nearly 11 h with its three evaluations; on a CPU that emulates bf16 the training runs in
 # fp32, run1 alone nearer 3 h than 1.5; resumable), then
 # `$(BIN)/ttf-vla recipe --work $(WORK) --ship` puts it into the package.
 embedded-model: $(VENV)/.core

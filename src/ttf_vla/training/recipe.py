@@ -138,7 +138,7 @@ def _drift_stages(init: str) -> tuple[Stage, ...]:
 
 
 EMBEDDED: tuple[Stage, ...] = (
-    _demos(TASKS, 45),
+    _demos(TASKS, 85),
     Stage("run1", ("train", "--demos", "{work}/demos", "--out", "{work}/run1", "--steps", "5000", "--save-every", "500",
                    *TRAIN),
           90, "behaviour cloning from random weights, with OpenVLA's crop and photometric augmentation"),
@@ -177,7 +177,7 @@ EMBEDDED: tuple[Stage, ...] = (
 OFT_NEW_TASKS = "0,4,6,7,8"
 OFT_DEMOS = "{work}/demos,{work}/demos-bbq,{work}/demos-oft"
 OFT_RUN = "oft1"
-# The shipped OpenVLA model is this recipe's run9 (`ttf-vla recipe --ship`); starting from it saves the 7 h of
+# The shipped OpenVLA model is this recipe's run9 (`ttf-vla recipe --ship`); starting from it saves the 7.5 h of
 # rebuilding it. `--init {work}/run9/checkpoint` after `--until run9` starts from a fresh one instead.
 OFT_INIT = "libero-object-small"
 
@@ -187,15 +187,16 @@ def _oft_eval(settings: str) -> tuple[str, ...]:
 
 
 EMBEDDED_OFT: tuple[Stage, ...] = (
-    _demos("1,2,5,9", 36),  # task 3's episodes come from demos-bbq alone
+    _demos("1,2,5,9", 70),  # task 3's episodes come from demos-bbq alone
     next(s for s in EMBEDDED if s.name == "demos-bbq"),
     Stage("demos-oft", ("demos", "collect", *EXPERT, "--tasks", OFT_NEW_TASKS, "--episodes", "40", "--noise", "0.1",
                         "--gripper-noise", "0.01", "--out", "{work}/demos-oft"),
-          45, "40 expert demonstrations for each of the five other tasks, the same noise"),
+          100, "40 expert demonstrations for each of the five other tasks, the same noise"),
     Stage(OFT_RUN, ("train", "--arch", "oft", "--demos", OFT_DEMOS, "--task-folders", "3=demos-bbq", "--out",
                     f"{{work}}/{OFT_RUN}", "--init", OFT_INIT, "--steps", "3000",
                     "--save-every", "250", "--precision", "bf16"),
-          240, "OpenVLA-OFT on the ten tasks' demonstrations: L1 on 8-step chunks from both cameras and the proprio"),
+          215,  # measured in fp32 (7.5 samples/s); native bf16 was not measured
+          "OpenVLA-OFT on the ten tasks' demonstrations: L1 on 8-step chunks from both cameras and the proprio"),
     Stage("oft-eval", _oft_eval("off,libero"), 60, "its closed-loop table: 20 initial states per task, baseline and TTF, paired"),
     Stage("oft-cameras", _oft_eval("libero:cameras=primary,libero:topk_scope=joint"), 60,
           "the same episodes with the per-camera variants: the wrist recomputed every query, one top-k over both cameras"),
