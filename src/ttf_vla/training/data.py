@@ -1,11 +1,11 @@
-"""Demonstrations as training samples: frames in memory, actions as OpenVLA's normalised action tokens."""
+"""Demonstrations as training samples: frames (`frames.stack_frames`), actions as OpenVLA's normalised action tokens."""
 
 from __future__ import annotations
 
 import hashlib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterable
+from typing import Iterable, TextIO
 
 import numpy as np
 import torch
@@ -14,6 +14,7 @@ from ..demos.store import kept_episodes, read_attempts, read_episode, read_manif
 from ..envs.preprocess import policy_action
 from ..envs.simulator import BENCHMARK_STACK, SimulatorDrift, stack_drift
 from ..models.openvla.actions import ActionTokenizer
+from .frames import stack_frames
 
 # OpenVLA's RLDS normalisation: the gripper is not normalised, the rest maps [q01, q99] onto [-1, 1].
 ACTION_MASK = [True] * 6 + [False]
@@ -140,35 +141,34 @@ def episodes_digest(paths: Iterable[Path]) -> str:
 
 
 def load_demos(roots: str | Path | list, unnorm_key: str, tasks: Iterable[int] | None = None,
-               task_folders: dict[int, set[str]] | None = None) -> DemoData:
+               task_folders: dict[int, set[str]] | None = None, cache: str | Path | None = None,
+               stream: TextIO | None = None) -> DemoData:
     """Every kept episode of one or more demos folders (expert demos, DAgger rollouts), or only those of
     `tasks`, with action statistics computed from all of them under `unnorm_key`. `task_folders` takes a
     task's episodes from the named folders alone (select_sources): data collected with another expert
-    replaces the old without copying folders."""
+    replaces the old without copying folders. The third-person frames alone, memory-mapped under `cache` if
+    given (`frames.stack_frames`)."""
     roots = [roots] if isinstance(roots, (str, Path)) else list(roots)
     paths = [p for _, p in select_episodes(roots, tasks, task_folders)]
-    frames, actions, prompts, episode_ids, task_ids, instructions = [], [], [], [], [], []
-    for i, path in enumerate(paths):
-        episode = read_episode(path, wrist=False)  # training reads the third-person view alone
-        if episode.instruction not in instructions:
-            instructions.append(episode.instruction)
-        frames.append(episode.frames)
-        actions.append(policy_action(episode.actions))
-        prompts.append(np.full(len(episode.actions), instructions.index(episode.instruction)))
-        episode_ids.append(np.full(len(episode.actions), i))
-        task_ids.append(np.full(len(episode.actions), episode.task))
+    digest = episodes_digest(paths)
+    episodes = [read_episode(path, frames=False) for path in paths]  # the labels first, then the frames into their rows
+    instructions = list(dict.fromkeys(e.instruction for e in episodes))
+    actions = [policy_action(e.actions) for e in episodes]
     actions_all = np.concatenate(actions)
     stats = {unnorm_key: action_statistics(actions_all, len(paths))}
     tokens = ActionTokenizer().encode(normalize(actions_all, stats[unnorm_key]))
+
+    def column(values) -> torch.Tensor:
+        return torch.from_numpy(np.concatenate(values))
+
     return DemoData(
-        frames=torch.from_numpy(np.concatenate(frames)),
+        frames=stack_frames(paths, [len(a) for a in actions], ("frames",), digest, cache, stream)["frames"],
         action_tokens=torch.from_numpy(tokens.astype(np.int64)),
-        prompt_index=torch.from_numpy(np.concatenate(prompts)),
-        episode_index=torch.from_numpy(np.concatenate(episode_ids)),
+        prompt_index=column([np.full(len(e.actions), instructions.index(e.instruction)) for e in episodes]),
+        episode_index=column([np.full(len(e.actions), i) for i, e in enumerate(episodes)]),
         instructions=instructions,
         norm_stats=stats,
         episodes=len(paths),
-        digest=episodes_digest(paths),
-        task_index=torch.from_numpy(np.concatenate(task_ids)),
+        digest=digest,
+        task_index=column([np.full(len(e.actions), e.task) for e in episodes]),
     )
-

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterable
+from typing import Iterable, TextIO
 
 import numpy as np
 import torch
@@ -20,7 +20,8 @@ from ..models.openvla.checkpoint import load_checkpoint
 from ..models.oft import (OFTConfig, OpenVLAOFT, build_oft_model, is_oft_checkpoint, load_oft_checkpoint,
                           normalize_proprio, save_oft_checkpoint)
 from .data import action_statistics, episodes_digest, normalize, select_episodes
-from .trainer import SHARD_BYTES, Trainer
+from .frames import stack_frames
+from .trainer import FRAMES_DIR, SHARD_BYTES, Trainer
 
 
 @dataclass
@@ -55,12 +56,14 @@ def chunk_targets(actions: np.ndarray, chunk: int) -> np.ndarray:
 
 
 def load_oft_demos(roots: str | Path | list, unnorm_key: str, chunk: int, tasks: Iterable[int] | None = None,
-                   task_folders: dict[int, set[str]] | None = None) -> OFTDemoData:
-    """Every kept episode (as `data.load_demos`) with its wrist frames and proprio, which format-2 folders hold."""
+                   task_folders: dict[int, set[str]] | None = None, cache: str | Path | None = None,
+                   stream: TextIO | None = None) -> OFTDemoData:
+    """Every kept episode (as `data.load_demos`) with its wrist frames and proprio, which format-2 folders hold;
+    the frames memory-mapped under `cache` if given (`frames.stack_frames`)."""
     roots = [roots] if isinstance(roots, (str, Path)) else list(roots)
     paths = [p for _, p in select_episodes(roots, tasks, task_folders)]
-    # Two passes, so the frames of both cameras sit in memory once (ten tasks of demos are ~14 GB): the labels
-    # first, then each episode's frames straight into their rows.
+    digest = episodes_digest(paths)
+    # The labels first, without frames; then the frames of each episode straight into their rows.
     episodes = [read_episode(path, frames=False) for path in paths]
     lacking = [str(path) for path, e in zip(paths, episodes) if e.proprio is None]
     if lacking:
@@ -71,27 +74,14 @@ def load_oft_demos(roots: str | Path | list, unnorm_key: str, chunk: int, tasks:
     stats = action_statistics(np.concatenate(actions), len(paths))
     stats["proprio"] = proprio_statistics(np.concatenate([e.proprio for e in episodes]))
     chunks = [chunk_targets(normalize(a, stats), chunk) for a in actions]
-    frames = wrist_frames = None
-    row = 0
-    for path in paths:
-        episode = read_episode(path)
-        if episode.wrist_frames is None:
-            raise ValueError(f"OpenVLA-OFT trains on the wrist camera, which {path} lacks (its proprio is there): "
-                             f"collect it again with this version of `ttf-vla demos collect` (format 2)")
-        if frames is None:
-            shape = (sum(len(a) for a in actions), *episode.frames.shape[1:])
-            frames, wrist_frames = torch.empty(shape, dtype=torch.uint8), torch.empty(shape, dtype=torch.uint8)
-        steps = len(episode.actions)
-        frames[row : row + steps] = torch.from_numpy(episode.frames)
-        wrist_frames[row : row + steps] = torch.from_numpy(episode.wrist_frames)
-        row += steps
+    stacked = stack_frames(paths, [len(a) for a in actions], ("frames", "wrist_frames"), digest, cache, stream)
 
     def column(values) -> torch.Tensor:
         return torch.from_numpy(np.concatenate(values))
 
     return OFTDemoData(
-        frames=frames,
-        wrist_frames=wrist_frames,
+        frames=stacked["frames"],
+        wrist_frames=stacked["wrist_frames"],
         proprio=column([normalize_proprio(e.proprio, stats).astype(np.float32) for e in episodes]),
         chunks=column([c.astype(np.float32) for c in chunks]),
         prompt_index=column([np.full(len(e.actions), instructions.index(e.instruction)) for e in episodes]),
@@ -100,7 +90,7 @@ def load_oft_demos(roots: str | Path | list, unnorm_key: str, chunk: int, tasks:
         instructions=instructions,
         norm_stats={unnorm_key: stats},
         episodes=len(paths),
-        digest=episodes_digest(paths),
+        digest=digest,
     )
 
 
@@ -136,7 +126,8 @@ class OFTTrainer(Trainer):
 
     def load_data(self) -> OFTDemoData:
         c = self.config
-        return load_oft_demos(self.demos, c.unnorm_key, OFTConfig.chunk, c.task_list(), c.folders())
+        return load_oft_demos(self.demos, c.unnorm_key, OFTConfig.chunk, c.task_list(), c.folders(), self.out / FRAMES_DIR,
+                              self.stream)
 
     def build_model(self, model_config) -> OpenVLAOFT:
         return build_oft_model(OFTConfig(vla=model_config), seed=self.config.seed)

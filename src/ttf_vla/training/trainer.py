@@ -38,6 +38,7 @@ STATE_FILE = "train_state.pt"
 LOG_FILE = "train_log.jsonl"
 INFO_FILE = "train.json"
 CHECKPOINT_DIR = "checkpoint"
+FRAMES_DIR = "frames"  # the demonstrations' frames, memory-mapped while the run trains (frames.stack_frames)
 SHARD_BYTES = 16 * 1024**2  # git-friendly shard files
 
 
@@ -232,7 +233,7 @@ class Trainer:
     # ----------------------------------------------------------------- what the architecture decides
     def load_data(self):
         c = self.config
-        return load_demos(self.demos, c.unnorm_key, c.task_list(), c.folders())
+        return load_demos(self.demos, c.unnorm_key, c.task_list(), c.folders(), self.out / FRAMES_DIR, self.stream)
 
     def build_model(self, model_config):
         return build_model(model_config, seed=self.config.seed)
@@ -345,7 +346,7 @@ class Trainer:
         c = self.config
         if self.step >= c.steps:
             print(f"{self.out} is already trained to step {self.step} (of {c.steps})", file=self.stream)
-            return self.write_info()
+            return self.finish()
         start = time.monotonic() if started is None else started
         window_start, window_samples, window_loss, window_acc, window_n = time.monotonic(), 0, 0.0, 0.0, 0
         log = self.out / LOG_FILE
@@ -380,6 +381,11 @@ class Trainer:
                     print(f"\nstopped at step {self.step} after --max-minutes {max_minutes}; run the same command to resume", file=self.stream)
                     return self.write_info()
                 window_start, window_samples, window_loss, window_acc, window_n = time.monotonic(), 0, 0.0, 0.0, 0
+        return self.finish()
+
+    def finish(self) -> dict:
+        """train.json of the finished run; its frame files go (a resume needs them, a finished run does not)."""
+        shutil.rmtree(self.out / FRAMES_DIR, ignore_errors=True)
         return self.write_info()
 
     def _progress(self, line: dict) -> None:
