@@ -10,7 +10,7 @@ from typing import Iterable, TextIO
 import numpy as np
 import torch
 
-from ..demos.store import kept_episodes, read_attempts, read_episode, read_manifest
+from ..demos.store import Episode, kept_episodes, read_attempts, read_episode, read_manifest
 from ..envs.preprocess import policy_action
 from ..envs.simulator import BENCHMARK_STACK, SimulatorDrift, stack_drift
 from ..models.openvla.actions import ActionTokenizer
@@ -140,6 +140,30 @@ def episodes_digest(paths: Iterable[Path]) -> str:
     return digest.hexdigest()[:16]
 
 
+def read_labels(roots: str | Path | list, tasks: Iterable[int] | None = None,
+                task_folders: dict[int, set[str]] | None = None) -> tuple[list[Path], list[Episode], list[str], str]:
+    """The episodes to train on (select_episodes), their labels read without frames (the frames follow, into
+    their rows: `frames.stack_frames`), their instructions in order of first appearance, and their digest."""
+    roots = [roots] if isinstance(roots, (str, Path)) else list(roots)
+    paths = [p for _, p in select_episodes(roots, tasks, task_folders)]
+    episodes = [read_episode(path, frames=False) for path in paths]
+    return paths, episodes, list(dict.fromkeys(e.instruction for e in episodes)), episodes_digest(paths)
+
+
+def column(values) -> torch.Tensor:
+    """Per-episode arrays as one tensor of rows."""
+    return torch.from_numpy(np.concatenate(values))
+
+
+def row_indices(episodes: list[Episode], instructions: list[str]) -> dict[str, torch.Tensor]:
+    """Each row's instruction, episode and LIBERO task, as the data classes' fields of those names."""
+    return {
+        "prompt_index": column([np.full(len(e.actions), instructions.index(e.instruction)) for e in episodes]),
+        "episode_index": column([np.full(len(e.actions), i) for i, e in enumerate(episodes)]),
+        "task_index": column([np.full(len(e.actions), e.task) for e in episodes]),
+    }
+
+
 def load_demos(roots: str | Path | list, unnorm_key: str, tasks: Iterable[int] | None = None,
                task_folders: dict[int, set[str]] | None = None, cache: str | Path | None = None,
                stream: TextIO | None = None) -> DemoData:
@@ -148,27 +172,17 @@ def load_demos(roots: str | Path | list, unnorm_key: str, tasks: Iterable[int] |
     task's episodes from the named folders alone (select_sources): data collected with another expert
     replaces the old without copying folders. The third-person frames alone, memory-mapped under `cache` if
     given (`frames.stack_frames`)."""
-    roots = [roots] if isinstance(roots, (str, Path)) else list(roots)
-    paths = [p for _, p in select_episodes(roots, tasks, task_folders)]
-    digest = episodes_digest(paths)
-    episodes = [read_episode(path, frames=False) for path in paths]  # the labels first, then the frames into their rows
-    instructions = list(dict.fromkeys(e.instruction for e in episodes))
+    paths, episodes, instructions, digest = read_labels(roots, tasks, task_folders)
     actions = [policy_action(e.actions) for e in episodes]
     actions_all = np.concatenate(actions)
     stats = {unnorm_key: action_statistics(actions_all, len(paths))}
     tokens = ActionTokenizer().encode(normalize(actions_all, stats[unnorm_key]))
-
-    def column(values) -> torch.Tensor:
-        return torch.from_numpy(np.concatenate(values))
-
     return DemoData(
         frames=stack_frames(paths, [len(a) for a in actions], ("frames",), digest, cache, stream)["frames"],
         action_tokens=torch.from_numpy(tokens.astype(np.int64)),
-        prompt_index=column([np.full(len(e.actions), instructions.index(e.instruction)) for e in episodes]),
-        episode_index=column([np.full(len(e.actions), i) for i, e in enumerate(episodes)]),
         instructions=instructions,
         norm_stats=stats,
         episodes=len(paths),
         digest=digest,
-        task_index=column([np.full(len(e.actions), e.task) for e in episodes]),
+        **row_indices(episodes, instructions),
     )

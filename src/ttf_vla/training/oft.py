@@ -14,12 +14,11 @@ from typing import Iterable, TextIO
 import numpy as np
 import torch
 
-from ..demos.store import read_episode
 from ..envs.preprocess import policy_action
 from ..models.openvla.checkpoint import load_checkpoint
 from ..models.oft import (OFTConfig, OpenVLAOFT, build_oft_model, is_oft_checkpoint, load_oft_checkpoint,
                           normalize_proprio, save_oft_checkpoint)
-from .data import action_statistics, episodes_digest, normalize, select_episodes
+from .data import action_statistics, column, normalize, read_labels, row_indices
 from .frames import stack_frames
 from .trainer import FRAMES_DIR, SHARD_BYTES, Trainer
 
@@ -60,37 +59,26 @@ def load_oft_demos(roots: str | Path | list, unnorm_key: str, chunk: int, tasks:
                    stream: TextIO | None = None) -> OFTDemoData:
     """Every kept episode (as `data.load_demos`) with its wrist frames and proprio, which format-2 folders hold;
     the frames memory-mapped under `cache` if given (`frames.stack_frames`)."""
-    roots = [roots] if isinstance(roots, (str, Path)) else list(roots)
-    paths = [p for _, p in select_episodes(roots, tasks, task_folders)]
-    digest = episodes_digest(paths)
-    # The labels first, without frames; then the frames of each episode straight into their rows.
-    episodes = [read_episode(path, frames=False) for path in paths]
+    paths, episodes, instructions, digest = read_labels(roots, tasks, task_folders)
     lacking = [str(path) for path, e in zip(paths, episodes) if e.proprio is None]
     if lacking:
         raise ValueError(f"OpenVLA-OFT trains on the wrist camera and the proprio, which {len(lacking)} episodes lack "
                          f"(e.g. {lacking[0]}): collect them again with this version of `ttf-vla demos collect` (format 2)")
-    instructions = list(dict.fromkeys(e.instruction for e in episodes))
     actions = [policy_action(e.actions) for e in episodes]
     stats = action_statistics(np.concatenate(actions), len(paths))
     stats["proprio"] = proprio_statistics(np.concatenate([e.proprio for e in episodes]))
     chunks = [chunk_targets(normalize(a, stats), chunk) for a in actions]
     stacked = stack_frames(paths, [len(a) for a in actions], ("frames", "wrist_frames"), digest, cache, stream)
-
-    def column(values) -> torch.Tensor:
-        return torch.from_numpy(np.concatenate(values))
-
     return OFTDemoData(
         frames=stacked["frames"],
         wrist_frames=stacked["wrist_frames"],
         proprio=column([normalize_proprio(e.proprio, stats).astype(np.float32) for e in episodes]),
         chunks=column([c.astype(np.float32) for c in chunks]),
-        prompt_index=column([np.full(len(e.actions), instructions.index(e.instruction)) for e in episodes]),
-        episode_index=column([np.full(len(e.actions), i) for i, e in enumerate(episodes)]),
-        task_index=column([np.full(len(e.actions), e.task) for e in episodes]),
         instructions=instructions,
         norm_stats={unnorm_key: stats},
         episodes=len(paths),
         digest=digest,
+        **row_indices(episodes, instructions),
     )
 
 
