@@ -281,6 +281,7 @@ class Trainer:
         self.optimizer.load_state_dict(state["optimizer"])
         self.generator.set_state(state["generator"])
         self.step, self.elapsed = state["step"], state["elapsed_s"]
+        _drop_log_after(self.out / LOG_FILE, self.step)
         print(f"resuming {self.out} at step {self.step}", file=self.stream)
 
     def save(self) -> None:
@@ -412,6 +413,18 @@ class Trainer:
         self.out.mkdir(parents=True, exist_ok=True)
         (self.out / INFO_FILE).write_text(json.dumps(info, indent=2))
         return info
+
+
+def _drop_log_after(log: Path, step: int) -> None:
+    """Drop the lines a killed run logged past its last save: the resume trains those steps again."""
+    if not log.is_file():
+        return
+    lines = log.read_text().splitlines(keepends=True)
+    kept = [line for line in lines if json.loads(line)["step"] <= step]
+    if len(kept) < len(lines):
+        partial = log.with_name(f"{log.name}.partial")
+        partial.write_text("".join(kept))
+        partial.replace(log)
 
 
 def _changed_settings(old: dict, config: TrainConfig) -> list[str]:
