@@ -7,7 +7,7 @@ import pytest
 
 from ttf_vla.cli import build_parser
 from ttf_vla.defaults import DEFAULT_CHECKPOINT, EMBEDDED_MODELS
-from ttf_vla.training.recipe import EMBEDDED, EMBEDDED_OFT, FINAL_RUN, OFT_RUN, RECIPES, Stage, run_recipe, ship, stage_names
+from ttf_vla.training.recipe import EMBEDDED, EMBEDDED_OFT, FINAL_RUN, OFT_BC_RUN, OFT_RUN, RECIPES, Stage, run_recipe, ship, stage_names
 
 
 @pytest.mark.parametrize("model", sorted(RECIPES))
@@ -47,9 +47,20 @@ def test_stages_read_only_what_earlier_stages_wrote():
 def test_the_oft_recipe_trains_oft_on_all_ten_tasks_from_the_shipped_openvla_model():
     parser = build_parser()
     assert f"/w/{OFT_RUN}" in _read_before_written(EMBEDDED_OFT)
-    (train,) = [parser.parse_args(s.argv("/w")) for s in EMBEDDED_OFT if s.name == OFT_RUN]
+    (train,) = [parser.parse_args(s.argv("/w")) for s in EMBEDDED_OFT if s.name == OFT_BC_RUN]
     assert train.arch == "oft" and train.init == str(DEFAULT_CHECKPOINT) and train.tasks == ""
     assert train.task_folders == "3=demos-bbq"  # task 3 from its own folder: the shared demos skip it
+    # the DAgger round: the behaviour-cloned model drives on all ten tasks (the bbq sauce with its own expert,
+    # as demos-bbq), and the model that ships learns from it
+    rollouts = [parser.parse_args(s.argv("/w")) for s in EMBEDDED_OFT if "--policy" in s.args]
+    (finetune,) = [parser.parse_args(s.argv("/w")) for s in EMBEDDED_OFT if s.name == OFT_RUN]
+    assert {r.policy for r in rollouts} == {finetune.init} == {f"/w/{OFT_BC_RUN}/checkpoint"}
+    assert sorted(t for r in rollouts for t in r.tasks.split(",")) == [str(t) for t in range(10)]
+    (bbq,) = [r for r in rollouts if r.tasks == "3"]
+    assert bbq.grip_below_top == 0.025 and all(r.grip_below_top != 0.025 for r in rollouts if r is not bbq)
+    assert finetune.arch == "oft" and finetune.tasks == ""
+    assert set(finetune.demos.split(",")) == set(train.demos.split(",")) | {r.out for r in rollouts}
+    assert finetune.task_folders == f"3=demos-bbq+{Path(bbq.out).name}"
     collected = {t for s in EMBEDDED_OFT if s.args[:2] == ("demos", "collect") and "--policy" not in s.args
                  for t in parser.parse_args(s.argv("/w")).tasks.split(",")}
     assert collected == {str(t) for t in range(10)}

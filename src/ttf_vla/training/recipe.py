@@ -54,20 +54,26 @@ def _finetune(run: str, driver: str, demos: str, steps: int, save_every: int, op
             "--steps", str(steps), "--lr", "2e-4", "--warmup", "30", "--save-every", str(save_every), *options)
 
 
+def _rollouts(folder: str, driver: str, tasks: str, episodes: int, beta: float, noise: float, seed: int,
+              expert: tuple[str, ...] = (), max_steps: int = 200) -> tuple[str, ...]:
+    """`demos collect` arguments: `driver` runs the robot (the expert's action executed on a share `beta` of the
+    steps, at most `max_steps` per rollout; 0 is the suite's budget), the expert (with the `expert` options)
+    labels every state reached, into `{work}/folder`."""
+    return ("demos", "collect", *EXPERT, *expert, "--tasks", tasks, "--episodes", str(episodes),
+            "--policy", f"{{work}}/{driver}/checkpoint", "--beta", str(beta), "--noise", str(noise),
+            "--max-steps", str(max_steps), "--seed", str(seed), "--out", f"{{work}}/{folder}")
+
+
 def _dagger(round_: int, driver: str, beta: float, noise: float, seed: int, demos: str, minutes: tuple[float, float],
             tasks: str = TASKS, episodes: int = 10, expert: tuple[str, ...] = (), train: tuple[str, ...] = TRAIN,
             steps: int = 800, run: str = "") -> list[Stage]:
-    """One DAgger round: `driver` runs the robot (the expert's action executed on a share `beta` of the
-    steps), the expert (with the `expert` options) labels every state reached; then a fine-tune of `steps`
+    """One DAgger round: rollouts of `driver` labelled by the expert (`_rollouts`), then a fine-tune of `steps`
     on everything so far, into `run` (default: run{round + 1})."""
-    folder = f"{{work}}/dagger{round_}"
     run = run or f"run{round_ + 1}"
     return [
-        Stage(f"dagger{round_}", ("demos", "collect", *EXPERT, *expert, "--tasks", tasks, "--episodes", str(episodes),
-                                  "--policy", f"{{work}}/{driver}/checkpoint", "--beta", str(beta), "--noise", str(noise),
-                                  "--max-steps", "200", "--seed", str(seed), "--out", folder),
+        Stage(f"dagger{round_}", _rollouts(f"dagger{round_}", driver, tasks, episodes, beta, noise, seed, expert),
               minutes[0], f"rollouts of {driver}, labelled by the expert"),
-        Stage(run, _finetune(run, driver, f"{demos},{folder}", steps, steps // 2, train),
+        Stage(run, _finetune(run, driver, f"{demos},{{work}}/dagger{round_}", steps, steps // 2, train),
               minutes[1], f"fine-tune {driver} on the demos and rollouts so far"),
     ]
 
@@ -176,7 +182,9 @@ EMBEDDED: tuple[Stage, ...] = (
 # the shipped OpenVLA model's weights (the action head and the proprio projector from random weights).
 OFT_NEW_TASKS = "0,4,6,7,8"
 OFT_DEMOS = "{work}/demos,{work}/demos-bbq,{work}/demos-oft"
-OFT_RUN = "oft1"
+OFT_BC_RUN = "oft1"  # behaviour cloning alone
+OFT_RUN = "oft2"  # the model that ships: oft1 after a DAgger round on all ten tasks
+ALL_TASKS = ",".join(map(str, range(10)))
 # The shipped OpenVLA model is this recipe's run9 (`ttf-vla recipe --ship`); starting from it saves the 7.5 h of
 # rebuilding it. `--init {work}/run9/checkpoint` after `--until run9` starts from a fresh one instead.
 OFT_INIT = "libero-object-small"
@@ -186,19 +194,38 @@ def _oft_eval(settings: str) -> tuple[str, ...]:
     return _closed_loop(OFT_RUN, "0-9", "oft-eval", settings)
 
 
+def _oft_dagger(driver: str, run: str, seed: int, minutes: tuple[float, float, float]) -> list[Stage]:
+    """A DAgger round on all ten tasks for the OFT model: `driver`'s rollouts over the suite's whole step budget
+    (the bbq sauce labelled by its deeper-grip expert, as its demonstrations were), then `run` fine-tuned on them."""
+    rollouts, bbq = f"dagger-{driver}", f"dagger-{driver}-bbq"
+    others = ",".join(t for t in ALL_TASKS.split(",") if t != "3")
+    return [
+        Stage(rollouts, _rollouts(rollouts, driver, others, 10, 0.3, 0.03, seed, max_steps=0), minutes[0],
+              f"rollouts of {driver} (the expert's action on 30% of the steps), labelled by the expert"),
+        Stage(bbq, _rollouts(bbq, driver, "3", 10, 0.3, 0.03, seed, BBQ_EXPERT, max_steps=0), minutes[1],
+              "the same for the bbq sauce, labelled with its 5 mm deeper grip"),
+        Stage(run, _finetune(run, driver, f"{OFT_DEMOS},{{work}}/{rollouts},{{work}}/{bbq}", 800, 400,
+                             ("--arch", "oft", "--task-folders", f"3=demos-bbq+{bbq}", "--precision", "bf16")),
+              minutes[2], f"fine-tune {driver} on the demonstrations and its rollouts"),
+    ]
+
+
 EMBEDDED_OFT: tuple[Stage, ...] = (
     _demos("1,2,5,9", 70),  # task 3's episodes come from demos-bbq alone
     next(s for s in EMBEDDED if s.name == "demos-bbq"),
     Stage("demos-oft", ("demos", "collect", *EXPERT, "--tasks", OFT_NEW_TASKS, "--episodes", "40", "--noise", "0.1",
                         "--gripper-noise", "0.01", "--out", "{work}/demos-oft"),
           100, "40 expert demonstrations for each of the five other tasks, the same noise"),
-    Stage(OFT_RUN, ("train", "--arch", "oft", "--demos", OFT_DEMOS, "--task-folders", "3=demos-bbq", "--out",
-                    f"{{work}}/{OFT_RUN}", "--init", OFT_INIT, "--steps", "3000",
-                    "--save-every", "250", "--precision", "bf16"),
-          215,  # measured in fp32 (7.5 samples/s); native bf16 was not measured
+    Stage(OFT_BC_RUN, ("train", "--arch", "oft", "--demos", OFT_DEMOS, "--task-folders", "3=demos-bbq", "--out",
+                       f"{{work}}/{OFT_BC_RUN}", "--init", OFT_INIT, "--steps", "3000",
+                       "--save-every", "250", "--precision", "bf16"),
+          280,  # measured in fp32 (5-8 samples/s, with the host's steal time); native bf16 was not measured
           "OpenVLA-OFT on the ten tasks' demonstrations: L1 on 8-step chunks from both cameras and the proprio"),
-    Stage("oft-eval", _oft_eval("off,libero"), 60, "its closed-loop table: 20 initial states per task, baseline and TTF, paired"),
-    Stage("oft-cameras", _oft_eval("libero:cameras=primary,libero:topk_scope=joint"), 60,
+    # oft1 follows the expert closely on the expert's own states (benchmarks/expert_agreement.py) yet succeeds in
+    # 2 of its first 46 episodes: it carries the object past the basket, where no demonstration went.
+    *_oft_dagger(OFT_BC_RUN, OFT_RUN, 30000, (42, 7, 80)),
+    Stage("oft-eval", _oft_eval("off,libero"), 300, "its closed-loop table: 20 initial states per task, baseline and TTF, paired"),
+    Stage("oft-cameras", _oft_eval("libero:cameras=primary,libero:topk_scope=joint"), 300,
           "the same episodes with the per-camera variants: the wrist recomputed every query, one top-k over both cameras"),
 )
 
