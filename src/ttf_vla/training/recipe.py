@@ -223,9 +223,9 @@ EMBEDDED_OFT: tuple[Stage, ...] = (
           "OpenVLA-OFT on the ten tasks' demonstrations: L1 on 8-step chunks from both cameras and the proprio"),
     # oft1 follows the expert closely on the expert's own states (benchmarks/expert_agreement.py) yet succeeds in
     # 2 of its first 46 episodes: it carries the object past the basket, where no demonstration went.
-    *_oft_dagger(OFT_BC_RUN, OFT_RUN, 30000, (42, 7, 80)),
-    Stage("oft-eval", _oft_eval("off,libero"), 300, "its closed-loop table: 20 initial states per task, baseline and TTF, paired"),
-    Stage("oft-cameras", _oft_eval("libero:cameras=primary,libero:topk_scope=joint"), 300,
+    *_oft_dagger(OFT_BC_RUN, OFT_RUN, 30000, (42, 7, 87)),
+    Stage("oft-eval", _oft_eval("off,libero"), 200, "its closed-loop table: 20 initial states per task, baseline and TTF, paired"),
+    Stage("oft-cameras", _oft_eval("libero:cameras=primary,libero:topk_scope=joint"), 200,
           "the same episodes with the per-camera variants: the wrist recomputed every query, one top-k over both cameras"),
 )
 
