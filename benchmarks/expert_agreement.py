@@ -41,18 +41,18 @@ def main() -> None:
     driver = Driver(checkpoint, unnorm_key_for_suite(checkpoint.norm_stats, "libero_object"))
 
     from ttf_vla.demos.expert import ScriptedExpert
-    from ttf_vla.envs.libero import LiberoEnv, proprio
+    from ttf_vla.envs.libero import LiberoEnv, max_steps, proprio
 
     with LiberoEnv("libero_object", args.task, wrist=True) as env:
         obs = env.reset(args.init)
         expert = ScriptedExpert(env, side_approach=args.side_approach)
         expert.reset(obs)
         answers, actions, done = {}, [], False
-        for step in range(280):
+        for step in range(max_steps("libero_object")):
             if step % args.every == 0:
                 driver.reset()  # a fresh query here, not the rest of an earlier chunk
                 frame, wrist, state = env.frame(obs), env.wrist_frame(obs), proprio(obs)
-                chunk = 8 if driver.chunked else 1
+                chunk = driver.policy.chunk_size if driver.chunked else 1
                 answers[step] = np.stack([driver.act(frame, wrist, state, env.instruction) for _ in range(chunk)])
             actions.append(expert.act(obs))
             obs, done = env.step(actions[-1])

@@ -184,7 +184,6 @@ OFT_NEW_TASKS = "0,4,6,7,8"
 OFT_DEMOS = "{work}/demos,{work}/demos-bbq,{work}/demos-oft"
 OFT_BC_RUN = "oft1"  # behaviour cloning alone
 OFT_RUN = "oft2"  # the model that ships: oft1 after a DAgger round on all ten tasks
-ALL_TASKS = ",".join(map(str, range(10)))
 # The shipped OpenVLA model is this recipe's run9 (`ttf-vla recipe --ship`); starting from it saves the 7.5 h of
 # rebuilding it. `--init {work}/run9/checkpoint` after `--until run9` starts from a fresh one instead.
 OFT_INIT = "libero-object-small"
@@ -198,7 +197,7 @@ def _oft_dagger(driver: str, run: str, seed: int, minutes: tuple[float, float, f
     """A DAgger round on all ten tasks for the OFT model: `driver`'s rollouts over the suite's whole step budget
     (the bbq sauce labelled by its deeper-grip expert, as its demonstrations were), then `run` fine-tuned on them."""
     rollouts, bbq = f"dagger-{driver}", f"dagger-{driver}-bbq"
-    others = ",".join(t for t in ALL_TASKS.split(",") if t != "3")
+    others = ",".join(str(t) for t in range(10) if t != 3)
     return [
         Stage(rollouts, _rollouts(rollouts, driver, others, 10, 0.3, 0.03, seed, max_steps=0), minutes[0],
               f"rollouts of {driver} (the expert's action on 30% of the steps), labelled by the expert"),
