@@ -83,10 +83,12 @@ def test_attempts_survive_a_torn_line_and_vouch_for_files(tmp_path):
     with (tmp_path / ATTEMPTS_FILE).open("a") as f:
         f.write('{"task": 0, "se')  # killed mid-write
     assert [a["seed"] for a in read_attempts(tmp_path)] == [1, 2]
+    append_attempt(tmp_path, {"task": 0, "seed": 3, "success": False, "kept": False, "steps": 280, "instruction": "a"})
+    assert [a["seed"] for a in read_attempts(tmp_path)] == [1, 2, 3]  # not glued onto the torn line
     assert kept_episodes(tmp_path) == [episode_file(tmp_path, 0, 1)]
     summary = summarize(tmp_path)
-    assert summary[0]["attempts"] == 2 and summary[0]["success_rate"] == 0.5 and summary[0]["frames"] == 4
-    assert "| 0 | a | 2 | 50% | 1 | 4 | 4 |" in summary_table(summary)
+    assert summary[0]["attempts"] == 3 and summary[0]["success_rate"] == 1 / 3 and summary[0]["frames"] == 4
+    assert "| 0 | a | 3 | 33% | 1 | 4 | 4 |" in summary_table(summary)
     episode_file(tmp_path, 0, 1).unlink()
     with pytest.raises(FileNotFoundError, match="missing"):
         kept_episodes(tmp_path)

@@ -42,7 +42,8 @@ def fake_oft_demos(tmp_path):
 @pytest.fixture
 def resumed_equals_whole():
     """`check(trainer_type, demos, tmp_path, config)`: train `config` in one go and, in `split`, stopped after
-    its first step, killed after logging a step it did not save, and resumed; asserts the same model and returns the split run's log lines."""
+    its first step, killed in the middle of logging a step after one it did not save, and resumed; asserts the
+    same model and returns the split run's log lines."""
     return _resumed_equals_whole
 
 
@@ -56,8 +57,8 @@ def _resumed_equals_whole(trainer_type, demos, tmp_path, config) -> list[dict]:
     first = trainer_type(demos, tmp_path / "split", config)
     first.train(max_minutes=0.0)  # stops (and saves) at the first log line
     assert first.step == 1
-    with (tmp_path / "split" / LOG_FILE).open("a") as log:  # a kill after a log line, before the next save
-        log.write(json.dumps({"step": 2, "loss": 1.0}) + "\n")
+    with (tmp_path / "split" / LOG_FILE).open("a") as log:  # a kill after a log line, before the next save,
+        log.write(json.dumps({"step": 2, "loss": 1.0}) + "\n" + '{"step": 3, "lo')  # in the middle of the next one
     resumed = trainer_type(demos, tmp_path / "split", config)
     assert resumed.step == 1
     resumed.train()

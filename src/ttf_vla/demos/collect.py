@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..evaluation.workers import die_with_parent
+from ..processes import die_with_parent, exclusive
 from ..evaluation.progress import Progress
 from .expert import SIDE_GRIP_BELOW_TOP
 from .store import MANIFEST_FILE, FORMAT, Episode, append_attempt, episode_file, read_attempts, write_episode
@@ -246,7 +246,11 @@ def collect(config: CollectConfig, out: str | Path, stream=None) -> dict[int, di
         from ..models.checkpoints import inspect_any_checkpoint
 
         inspect_any_checkpoint(config.policy)
-    root = Path(out)
+    with exclusive(out, "ttf-vla demos collect"):
+        return _collect(config, Path(out), simulator, stream)
+
+
+def _collect(config: CollectConfig, root: Path, simulator: dict, stream) -> dict[int, dict]:
     write_manifest(root, config, simulator)
     done = {(a["task"], a["seed"]): a for a in read_attempts(root)}
     # A kept attempt whose file is gone (deleted by hand) is run again.

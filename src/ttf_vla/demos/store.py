@@ -18,6 +18,8 @@ from typing import Iterable
 
 import numpy as np
 
+from ..jsonl import append_line, read_lines
+
 MANIFEST_FILE = "demos.json"
 ATTEMPTS_FILE = "attempts.jsonl"
 EPISODES_DIR = "episodes"
@@ -95,24 +97,12 @@ def read_episode(path: str | Path, wrist: bool = True, frames: bool = True) -> E
 
 
 def read_attempts(root: str | Path) -> list[dict]:
-    """Every complete attempt line; a torn last line (a kill mid-write) is dropped."""
-    path = Path(root) / ATTEMPTS_FILE
-    if not path.is_file():
-        return []
-    lines = []
-    for text in path.read_text(encoding="utf-8").splitlines():
-        try:
-            lines.append(json.loads(text))
-        except json.JSONDecodeError:
-            continue
-    return lines
+    """Every complete attempt line; a torn last line (a kill mid-write) is dropped and cut from the file."""
+    return read_lines(Path(root) / ATTEMPTS_FILE)
 
 
 def append_attempt(root: str | Path, line: dict) -> None:
-    with (Path(root) / ATTEMPTS_FILE).open("a", encoding="utf-8") as f:
-        f.write(json.dumps(line, sort_keys=True) + "\n")
-        f.flush()
-        os.fsync(f.fileno())
+    append_line(Path(root) / ATTEMPTS_FILE, line)
 
 
 def parse_task_indices(text: str) -> tuple[int, ...]:

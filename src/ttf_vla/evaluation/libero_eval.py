@@ -10,6 +10,7 @@ from ..envs.simulator import check_simulator, describe_stack
 from ..settings import parse_setting_list
 from ..models.checkpoints import inspect_any_checkpoint, norm_stats_of, weights_fingerprint
 from ..models.oft import OFTConfig
+from ..processes import exclusive
 from ..oft_policy import oft_setting
 from ..policy import setting_for
 from .episode import SEED, EpisodeSpec, ModelSource
@@ -128,10 +129,15 @@ def protocol(config: EvalConfig, simulator: dict | None = None) -> dict:
 
 def evaluate(config: EvalConfig, executor=None) -> ResultsStore:
     """Run every planned episode not already in `out/episodes.jsonl`; return the store."""
-    from .local import run_local
-
     simulator = check_simulator(config.allow_sim_drift)  # before anything else: every figure depends on it
     specs = plan(config)
+    with exclusive(config.out, "ttf-vla eval libero"):
+        return _run_planned(config, specs, simulator, executor)
+
+
+def _run_planned(config: EvalConfig, specs: list, simulator: dict, executor) -> ResultsStore:
+    from .local import run_local
+
     store = ResultsStore(config.out)
     store.check_protocol(protocol(config, simulator))
     done = store.done()

@@ -31,7 +31,8 @@ from .figures import plot_robustness, plot_summary, plot_sweep
 from .markdown import format_markdown, suite_name
 from .robustness import has_arms, summarize_robustness
 from .stats import CI_METHOD, TEST_METHOD
-from .store import episode_key, read_lines
+from ..jsonl import read_lines
+from .store import episode_key
 
 Episode = dict[str, Any]
 SweepRow = tuple[int, Optional[float], Optional[float], int]

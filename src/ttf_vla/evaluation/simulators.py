@@ -14,7 +14,8 @@ import numpy as np
 
 from ..envs.perturb import FramePerturber, episode_seed, parse_perturbation
 from ..envs.preprocess import postprocess_action, preprocess_libero_frame
-from .workers import die_with_parent, first_line
+from ..processes import die_with_parent
+from .workers import first_line
 
 
 def libero_env(suite: str, task: int, resolution: int, wrist: bool = False):

@@ -6,6 +6,8 @@ import json
 import os
 from pathlib import Path
 
+from ..jsonl import read_lines
+
 EPISODES_FILE = "episodes.jsonl"
 RUN_FILE = "run.json"
 LOG_FILE = "eval.log"
@@ -80,33 +82,3 @@ class ResultsStore:
         if self._file is not None:
             self._file.close()
             self._file = None
-
-
-def read_lines(path: Path, repair: bool = True) -> list[dict]:
-    """Parse a JSONL file. A partial last line (a run killed mid-write) is dropped, and with `repair`
-    cut from the file, so the next append starts on a clean line."""
-    if not path.is_file():
-        return []
-    data = path.read_bytes()
-    complete = data.rfind(b"\n") + 1
-    tail = data[complete:]
-    if tail.strip():
-        try:
-            json.loads(tail)
-            complete = len(data)  # a whole record that only lacks its newline
-        except json.JSONDecodeError:
-            pass
-    if repair and (complete < len(data) or not data[:complete].endswith(b"\n")):
-        with path.open("r+b") as f:
-            f.truncate(complete)
-            if complete and not data[:complete].endswith(b"\n"):
-                f.seek(0, os.SEEK_END)
-                f.write(b"\n")
-    lines = []
-    for number, text in enumerate(data[:complete].decode("utf-8").splitlines(), start=1):
-        if text.strip():
-            try:
-                lines.append(json.loads(text))
-            except json.JSONDecodeError:
-                raise ValueError(f"{path}:{number} is not valid JSON") from None
-    return lines

@@ -16,6 +16,8 @@ same bits. Minutes are measured on this project's 2-core CPU machine (docs/train
 
 from __future__ import annotations
 
+import functools
+import os
 import shutil
 import subprocess
 import sys
@@ -23,6 +25,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TextIO
+
+from ..processes import die_with_parent
 
 DEFAULT_WORK = "/work/data/embedded"
 TASKS = "1,2,3,5,9"  # the libero_object targets that stand in front of the arm (docs/training.md)
@@ -282,9 +286,14 @@ def run_recipe(work: str | Path, stages=EMBEDDED, until: str | None = None, stre
     return True
 
 
+def stage_process(command: list[str], **popen) -> subprocess.Popen:
+    """A stage's process, which dies with the recipe however the recipe dies (its own workers die with it)."""
+    return subprocess.Popen(command, preexec_fn=functools.partial(die_with_parent, os.getpid()), **popen)
+
+
 def run_command(command: list[str], seconds: float | None) -> int | None:
-    """A stage's process; its exit code, or None when stopped after `seconds` (its workers die with it)."""
-    process = subprocess.Popen(command)
+    """A stage's exit code, or None when stopped after `seconds`."""
+    process = stage_process(command)
     try:
         return process.wait(timeout=seconds)
     except subprocess.TimeoutExpired:

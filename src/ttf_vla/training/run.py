@@ -6,6 +6,7 @@ import sys
 import time
 from pathlib import Path
 
+from ..processes import exclusive
 from .oft import OFTTrainer
 from .trainer import TrainConfig, Trainer, finished_run
 
@@ -20,4 +21,5 @@ def train(demos: str | Path | list, out: str | Path, config: TrainConfig, max_mi
         print(f"{out} is already trained to step {done['step']} on these demonstrations", file=stream or sys.stderr)
         return done
     trainer = OFTTrainer if config.arch == "oft" else Trainer
-    return trainer(demos, out, config, stream, allow_sim_drift).train(max_minutes, started)
+    with exclusive(out, "ttf-vla train"):
+        return trainer(demos, out, config, stream, allow_sim_drift).train(max_minutes, started)

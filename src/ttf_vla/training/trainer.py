@@ -28,6 +28,7 @@ from ..models.openvla.processor import ImageProcessor
 from ..models.openvla.tiny import SIZES, build_model, small_config
 from ..models.openvla.tiny_tokenizer import tiny_prompt_tokenizer
 from ..demos.store import parse_task_indices
+from ..jsonl import append_line, read_lines
 from ..reuse import VLACacheConfig
 from .augment import OPENVLA, Photometric, photometric
 from .data import check_demo_simulators, episodes_digest, load_demos, select_episodes
@@ -375,8 +376,7 @@ class Trainer:
                 if saving or out_of_time:
                     line.update(self.validate())
                     self.save()
-                with log.open("a") as f:
-                    f.write(json.dumps(line) + "\n")
+                append_line(log, line)
                 self._progress(line)
                 if out_of_time:
                     print(f"\nstopped at step {self.step} after --max-minutes {max_minutes}; run the same command to resume", file=self.stream)
@@ -416,14 +416,13 @@ class Trainer:
 
 
 def _drop_log_after(log: Path, step: int) -> None:
-    """Drop the lines a killed run logged past its last save: the resume trains those steps again."""
-    if not log.is_file():
-        return
-    lines = log.read_text().splitlines(keepends=True)
-    kept = [line for line in lines if json.loads(line)["step"] <= step]
+    """Drop the lines a killed run logged past its last save (the resume trains those steps again), and a line
+    torn by the kill."""
+    lines = read_lines(log)
+    kept = [line for line in lines if line["step"] <= step]
     if len(kept) < len(lines):
         partial = log.with_name(f"{log.name}.partial")
-        partial.write_text("".join(kept))
+        partial.write_text("".join(json.dumps(line, sort_keys=True) + "\n" for line in kept))
         partial.replace(log)
 
 
