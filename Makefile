@@ -10,8 +10,9 @@ PIP := $(BIN)/python -m pip install --quiet --disable-pip-version-check
 # Where `make embedded-model` keeps its demos, runs and evaluation (rerun the target to resume).
 WORK ?= /work/data/embedded
 
-# Where `make robustness-study` keeps its episodes (rerun the target to resume).
-STUDY ?= runs/robustness-study
+# Where `make robustness-study` keeps its episodes (rerun the target to resume). In git, so that a study
+# longer than a session resumes on another machine (results/README.md).
+STUDY ?= results/robustness-study
 STUDY_EVAL = $(BIN)/ttf-vla eval libero --tasks 2,3,5,9 --trials 10 --workers 2 --out $(STUDY)
 STUDY_SETTINGS = off,libero,pixel-only,attention-only,ttf-kqv
 

@@ -103,6 +103,11 @@ def test_resuming_on_other_weights_under_the_same_path_is_refused(tmp_path, tiny
     store.append({"suite": "a", "task": 0, "init_state": 0, "setting": "off"})
     with pytest.raises(ValueError, match="weights: .* the checkpoint's weights changed since"):
         ResultsStore(tmp_path).check_protocol({**run, "weights": "0123456789abcdef"})
+    moved = ResultsStore(tmp_path)  # the same weights elsewhere (a run directory committed, resumed in a clone)
+    moved.check_protocol({**run, "checkpoint": "/elsewhere/libero-object-small"})
+    assert json.loads((tmp_path / "run.json").read_text())["checkpoint"] == "/elsewhere/libero-object-small"
+    with pytest.raises(ValueError, match="checkpoint: .* weights: "):  # moved and changed
+        ResultsStore(tmp_path).check_protocol({**run, "weights": "0123456789abcdef"})
     before = ResultsStore(tmp_path / "before")  # a folder from before the fingerprint resumes
     before.check_protocol({k: v for k, v in run.items() if k != "weights"})
     before.append({"suite": "a", "task": 0, "init_state": 0, "setting": "off"})

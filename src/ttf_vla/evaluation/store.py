@@ -57,6 +57,8 @@ class ResultsStore:
         if file.is_file():
             previous = json.loads(file.read_text())
             changed = [f for f in PROTOCOL_FIELDS if f in previous and previous[f] != run.get(f)]
+            if previous.get("weights") and previous["weights"] == run.get("weights"):
+                changed = [f for f in changed if f != "checkpoint"]  # the same weights in another place (a clone)
             if changed and self.lines:
                 details = ", ".join(f"{f}: {previous[f]!r} -> {run.get(f)!r}" for f in changed)
                 if changed == ["weights"]:
