@@ -1,5 +1,4 @@
-"""What every worker process shares (evaluation and demo collection pools). No heavy imports here:
-expert-only collection workers never load torch."""
+"""What an evaluation worker's exception becomes in its episode line. No heavy imports here."""
 
 from __future__ import annotations
 
