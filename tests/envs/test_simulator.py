@@ -56,7 +56,6 @@ def test_a_resume_refuses_to_mix_two_stacks(tmp_path):
     store = ResultsStore(tmp_path)
     store.check_protocol({"checkpoint": "c", "simulator": pinned})
     store.append({"suite": "libero_object", "task": 0, "init_state": 0, "setting": "off", "success": True, "simulator": pinned})
-    store.close()
     ResultsStore(tmp_path).check_protocol({"checkpoint": "c", "simulator": pinned})  # the same stack resumes
     with pytest.raises(ValueError, match="another stack .*mujoco 3.3.2.*this run is on mujoco 3.17.0"):
         ResultsStore(tmp_path).check_protocol({"checkpoint": "c", "simulator": other})

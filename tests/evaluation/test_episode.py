@@ -80,7 +80,6 @@ def test_a_truncated_last_line_is_dropped_and_repaired(tmp_path):
     store = ResultsStore(tmp_path)
     assert len(store.lines) == 1
     store.append({"suite": "a", "task": 0, "init_state": 1, "setting": "off"})
-    store.close()
     assert [l["init_state"] for l in read_lines(path)] == [0, 1]
 
 

@@ -170,5 +170,4 @@ def _run_planned(config: EvalConfig, specs: list, simulator: dict, executor) -> 
         (executor or run_local)(pending, source, config.workers, on_result, video_dir=video_dir)
     finally:
         progress.close()
-        store.close()
     return store

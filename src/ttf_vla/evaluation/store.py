@@ -3,10 +3,9 @@
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
-from ..jsonl import read_lines
+from ..jsonl import append_line, read_lines
 
 EPISODES_FILE = "episodes.jsonl"
 RUN_FILE = "run.json"
@@ -28,18 +27,13 @@ class ResultsStore:
         self.dir.mkdir(parents=True, exist_ok=True)
         self.path = self.dir / EPISODES_FILE
         self.lines = read_lines(self.path)
-        self._file = None
 
     def done(self) -> set[tuple]:
         return {episode_key(line) for line in self.lines}
 
     def append(self, line: dict) -> None:
-        if self._file is None:
-            self._file = self.path.open("a", encoding="utf-8")
         traceback = line.pop("traceback", None)
-        self._file.write(json.dumps(line, sort_keys=True) + "\n")
-        self._file.flush()
-        os.fsync(self._file.fileno())
+        append_line(self.path, line)
         self.lines.append(line)
         if traceback:
             self.log(f"episode {episode_key(line)} raised:\n{traceback}")
@@ -79,8 +73,3 @@ class ResultsStore:
                 f"{self.dir} holds episodes simulated on another stack ({found}); this run is on {describe_stack(stack)}. "
                 "One run directory holds one simulator stack, or its paired comparisons would mix simulators: use another --out"
             )
-
-    def close(self) -> None:
-        if self._file is not None:
-            self._file.close()
-            self._file = None
