@@ -16,7 +16,7 @@ STUDY ?= results/robustness-study
 STUDY_EVAL = $(BIN)/ttf-vla eval libero --tasks 2,3,5,9 --trials 10 --workers 2 --out $(STUDY)
 STUDY_SETTINGS = off,libero,pixel-only,attention-only,ttf-kqv
 
-.PHONY: demo test bench embedded-model robustness-study clean
+.PHONY: demo test bench embedded-model robustness-study robustness-study-status clean
 
 demo: $(VENV)/.core
 	$(BIN)/ttf-vla demo
@@ -37,14 +37,20 @@ embedded-model: $(VENV)/.core
 # The robustness study of docs/robustness.md on the embedded model: clean and noise arms (with the noise-aware
 # preset), occluders, scene light, camera shake, two LIBERO-PRO suites, MuJoCo 3.17's renderer drift (reproduced
 # under 3.3.2); 40 paired episodes per cell. About 18 h on 2 CPU cores (failing episodes run all 280 steps);
-# resumable; `ttf-vla report $(STUDY)` at any time.
+# resumable; `ttf-vla report $(STUDY)` at any time, `make robustness-study-status` for how far it is.
+STUDY_ARMS = \
+	"--ttf $(STUDY_SETTINGS),noise-aware --perturb noise:std=0.05,noise:std=0.1" \
+	"--ttf $(STUDY_SETTINGS) --perturb-only --perturb occlude:size=0.3,p=0.1,frames=10,occlude:size=0.4,p=0.2,frames=20" \
+	"--ttf $(STUDY_SETTINGS) --perturb-only --perturb light:scale=0.5,light:scale=1.4" \
+	"--ttf $(STUDY_SETTINGS) --perturb-only --perturb jitter:px=8,jitter:px=12" \
+	"--ttf $(STUDY_SETTINGS) --suite libero_object_lan,libero_object_swap" \
+	"--ttf $(STUDY_SETTINGS) --perturb-only --perturb texture:marked=1"
 robustness-study: $(VENV)/.core
-	$(STUDY_EVAL) --ttf $(STUDY_SETTINGS),noise-aware --perturb noise:std=0.05,noise:std=0.1
-	$(STUDY_EVAL) --ttf $(STUDY_SETTINGS) --perturb-only --perturb occlude:size=0.3,p=0.1,frames=10,occlude:size=0.4,p=0.2,frames=20
-	$(STUDY_EVAL) --ttf $(STUDY_SETTINGS) --perturb-only --perturb light:scale=0.5,light:scale=1.4
-	$(STUDY_EVAL) --ttf $(STUDY_SETTINGS) --perturb-only --perturb jitter:px=8,jitter:px=12
-	$(STUDY_EVAL) --ttf $(STUDY_SETTINGS) --suite libero_object_lan,libero_object_swap
-	$(STUDY_EVAL) --ttf $(STUDY_SETTINGS) --perturb-only --perturb texture:marked=1
+	@for arm in $(STUDY_ARMS); do echo "$(STUDY_EVAL) $$arm"; $(STUDY_EVAL) $$arm || exit 1; done
+
+# How far the study is: each invocation's episodes done per arm, and a rough time left (runs nothing).
+robustness-study-status: $(VENV)/.core
+	@for arm in $(STUDY_ARMS); do $(STUDY_EVAL) $$arm --dry-run || exit 1; done
 
 $(VENV)/.torch:
 	$(PYTHON) -m venv $(VENV)

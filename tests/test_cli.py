@@ -124,7 +124,10 @@ def test_every_command_of_the_robustness_study_parses():
     from ttf_vla.settings import parse_setting_list
 
     root = Path(__file__).resolve().parents[1]
-    dry = subprocess.run(["make", "-n", "-s", "robustness-study"], cwd=root, capture_output=True, text=True, check=True)
+    # The commands as `make robustness-study` (and its -status) loops over them.
+    listing = 'study-commands: ; @for arm in $(STUDY_ARMS); do echo "$(STUDY_EVAL) $$arm"; done'
+    dry = subprocess.run(["make", "-s", "--no-print-directory", f"--eval={listing}", "study-commands"], cwd=root,
+                         capture_output=True, text=True, check=True)
     commands = [shlex.split(line)[1:] for line in dry.stdout.splitlines() if "ttf-vla eval libero" in line]
     assert len(commands) == 6
     arms = []

@@ -91,6 +91,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "light:scale=X, camera:dx=..,dy=..,dz=.., texture:srgb=P,gain=G,marked=M (the scene, at reset; "
                         "texture:marked=1 renders as MuJoCo >= 3.3.3 does). docs/robustness.md, docs/simulator.md")
     libero.add_argument("--perturb-only", action="store_true", help="run the --perturb arms alone, without the unperturbed one")
+    libero.add_argument("--dry-run", action="store_true",
+                        help="check the command and print what it would run: the planned episodes, those --out already holds per arm, "
+                        "and a rough time left (nothing runs, nothing is written)")
     add_placement_args(libero)
     libero.set_defaults(run=_eval_libero)
 
@@ -173,7 +176,7 @@ def _doctor(args) -> int:
 
 
 def _eval_libero(args) -> int:
-    from .evaluation.libero_eval import EvalConfig, evaluate, parse_tasks
+    from .evaluation.libero_eval import EvalConfig, dry_run, evaluate, parse_tasks
 
     checkpoint, tasks = args.checkpoint, parse_tasks(args.tasks)
     if checkpoint is None:
@@ -217,6 +220,9 @@ def _eval_libero(args) -> int:
         executor = RayExecutor(address=args.ray_address, cpus_per_worker=args.cpus_per_worker, gpus_per_worker=args.gpus_per_worker)
     elif args.ray_address or args.gpus_per_worker or args.cpus_per_worker != 1.0:
         raise ValueError("--ray-address, --gpus-per-worker and --cpus-per-worker need --executor ray")
+    if args.dry_run:
+        print(dry_run(config, parallel=args.envs or None))
+        return 0
     store = evaluate(config, executor=executor)
     errors = [line for line in store.lines if line.get("error")]
     _print_report(args.out)

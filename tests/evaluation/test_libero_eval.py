@@ -186,3 +186,43 @@ def test_a_scene_perturbation_changes_the_render_and_does_not_outlive_its_reset(
     # Textures reach the picture (they change before the render context copies them), drawn from the seed.
     assert abs(drawn[0] - clean).mean() > 5 and abs(drawn[0] - drawn[1]).max() == 0 and abs(drawn[0] - drawn[2]).mean() > 5
     assert abs(last - clean).max() == 0
+
+
+def test_a_dry_run_counts_what_the_folder_holds_and_touches_nothing(tiny_checkpoint_dir, tmp_path, capsys):
+    from ttf_vla.envs.simulator import simulator_stack
+    from ttf_vla.evaluation.libero_eval import dry_run
+
+    out = tmp_path / "run"
+    study = config(tiny_checkpoint_dir, out, trials=2, perturb=["noise:std=0.1"])
+    first = dry_run(study)
+    assert first.splitlines()[0].startswith(f"{out}: 0 of 8 planned episodes done, 8 to run")
+    assert "libero_object noise:std=0.1: 0/4" in first and "time left" not in first
+    assert not out.exists()
+
+    out.mkdir()
+    done = [dict(suite="libero_object", task=0, init_state=init, setting=setting, perturb=perturb, success=init == 0,
+                 error=None, episode_s=30.0, simulator=simulator_stack())
+            for init, setting, perturb in [(0, "off", None), (0, "libero", None), (1, "off", "noise:std=0.1")]]
+    elsewhere = {**done[0], "task": 5}  # not in this plan: neither counted nor a reason to refuse
+    torn = '{"suite": "libero_obj'
+    (out / "episodes.jsonl").write_text("".join(json.dumps(line) + "\n" for line in [*done, elsewhere]) + torn)
+    text = dry_run(study)
+    assert text.splitlines()[0] == f"{out}: 3 of 8 planned episodes done, 5 to run (2 successes, 0 errors so far)"
+    assert "libero_object clean: 2/4" in text and "libero_object noise:std=0.1: 1/4" in text
+    assert "time left: about 0:02:30 (h:mm:ss), 1 at once, at the 4 episodes' mean of 30 s" in text
+    assert "about 0:00:30 (h:mm:ss), 5 at once" in dry_run(study, parallel=5)
+    assert (out / "episodes.jsonl").read_text().endswith(torn)  # read-only: the torn line is left for the real run
+    assert not (out / "run.json").exists()
+
+    # It checks as a run checks: a resume with another protocol is refused the same way.
+    evaluate_protocol = {"checkpoint": str(tiny_checkpoint_dir), "seed": 1234}
+    (out / "run.json").write_text(json.dumps(evaluate_protocol))
+    with pytest.raises(ValueError, match="different protocol .*seed: 1234 -> 7"):
+        dry_run(study)
+    assert json.loads((out / "run.json").read_text()) == evaluate_protocol
+
+    code = main(["eval", "libero", "--checkpoint", str(tiny_checkpoint_dir), "--tasks", "0", "--trials", "2",
+                 "--seed", "1234", "--max-steps", "3", "--ttf", "off,libero", "--out", str(out), "--dry-run"])
+    assert code == 0
+    assert capsys.readouterr().out.startswith(f"{out}: 2 of 4 planned episodes done, 2 to run")
+    assert sorted(p.name for p in out.iterdir()) == ["episodes.jsonl", "run.json"]

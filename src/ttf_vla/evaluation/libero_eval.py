@@ -14,7 +14,7 @@ from ..processes import exclusive
 from ..oft_policy import oft_setting
 from ..policy import setting_for
 from .episode import SEED, EpisodeSpec, ModelSource
-from .progress import Progress
+from .progress import Progress, duration
 from .store import ResultsStore, episode_key
 
 SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10")
@@ -135,6 +135,39 @@ def evaluate(config: EvalConfig, executor=None) -> ResultsStore:
         return _run_planned(config, specs, simulator, executor)
 
 
+def dry_run(config: EvalConfig, parallel: int | None = None) -> str:
+    """What `evaluate` would do, checked as it checks (simulator, plan, a resume's protocol), without running or
+    writing anything: the episodes planned, those `out` holds per arm, and a rough time left with `parallel`
+    episodes at once (default: the workers)."""
+    parallel = parallel or config.workers
+    simulator = check_simulator(config.allow_sim_drift)
+    specs = plan(config)
+    store = ResultsStore(config.out, read_only=True)
+    store.check_protocol(protocol(config, simulator))
+    finished = _finished(store, specs)
+    arms: dict[tuple, list[int]] = {}
+    for spec in specs:
+        arms.setdefault((spec.suite, spec.perturb), [0, 0])[1] += 1
+    for line in finished:
+        arms[(line["suite"], line.get("perturb") or "")][0] += 1
+    left = len(specs) - len(finished)
+    text = [f"{config.out}: {len(finished)} of {len(specs)} planned episodes done, {left} to run "
+            f"({sum(bool(l['success']) for l in finished)} successes, {sum(l.get('error') is not None for l in finished)} errors so far)"]
+    text += [f"  {suite} {perturb or 'clean'}: {done}/{total}" for (suite, perturb), (done, total) in arms.items()]
+    ran = [line["episode_s"] for line in store.lines if line.get("episode_s")]
+    if left and ran:
+        seconds = sum(ran) / len(ran) * left / parallel
+        text.append(f"  time left: about {duration(seconds)} (h:mm:ss), {parallel} at once, at the {len(ran)} episodes' mean of "
+                    f"{sum(ran) / len(ran):.0f} s (from this folder; failing episodes run longer)")
+    return "\n".join(text)
+
+
+def _finished(store: ResultsStore, specs: list) -> list[dict]:
+    """The store's episodes that belong to this plan."""
+    planned = {s.key for s in specs}
+    return [line for line in store.lines if episode_key(line) in planned]
+
+
 def _run_planned(config: EvalConfig, specs: list, simulator: dict, executor) -> ResultsStore:
     from .local import run_local
 
@@ -142,8 +175,7 @@ def _run_planned(config: EvalConfig, specs: list, simulator: dict, executor) -> 
     store.check_protocol(protocol(config, simulator))
     done = store.done()
     pending = [s for s in specs if s.key not in done]
-    planned = {s.key for s in specs}
-    finished = [line for line in store.lines if episode_key(line) in planned]
+    finished = _finished(store, specs)
     progress = Progress(
         len(specs),
         done=len(finished),

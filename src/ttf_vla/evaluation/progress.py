@@ -31,7 +31,7 @@ class Progress:
         ran = self.done - self.resumed
         finished = self.done - self.errors
         rate = f"{self.successes}/{finished} ({self.successes / finished:.1%})" if finished else "-"
-        eta = _duration(elapsed / ran * (self.total - self.done)) if ran else "?"
+        eta = duration(elapsed / ran * (self.total - self.done)) if ran else "?"
         per_hour = f"{ran / elapsed * 3600:.0f}/h" if ran and elapsed > 0 else "-"
         errors = f" | ERRORS {self.errors}" if self.errors else ""
         success = f" success {rate}" if self.show_success else ""
@@ -42,6 +42,6 @@ class Progress:
             print(file=self.stream)
 
 
-def _duration(seconds: float) -> str:
+def duration(seconds: float) -> str:
     seconds = int(seconds)
     return f"{seconds // 3600}:{seconds % 3600 // 60:02d}:{seconds % 60:02d}"

@@ -22,16 +22,21 @@ def episode_key(line: dict) -> tuple:
 
 
 class ResultsStore:
-    def __init__(self, out_dir: str | Path):
+    def __init__(self, out_dir: str | Path, read_only: bool = False):
+        """`read_only`: look without touching (no folder made, a torn last line left in place, no run.json written)."""
         self.dir = Path(out_dir)
-        self.dir.mkdir(parents=True, exist_ok=True)
+        self.read_only = read_only
+        if not read_only:
+            self.dir.mkdir(parents=True, exist_ok=True)
         self.path = self.dir / EPISODES_FILE
-        self.lines = read_lines(self.path)
+        self.lines = read_lines(self.path, repair=not read_only)
 
     def done(self) -> set[tuple]:
         return {episode_key(line) for line in self.lines}
 
     def append(self, line: dict) -> None:
+        if self.read_only:
+            raise RuntimeError(f"{self.dir}: this store was opened read-only")
         traceback = line.pop("traceback", None)
         append_line(self.path, line)
         self.lines.append(line)
@@ -60,7 +65,8 @@ class ResultsStore:
                 raise ValueError(
                     f"{self.dir} holds episodes of a run with a different protocol ({details}); use another --out"
                 )
-        file.write_text(json.dumps(run, indent=2, sort_keys=True))
+        if not self.read_only:
+            file.write_text(json.dumps(run, indent=2, sort_keys=True))
 
     def check_simulator(self, stack: dict | None) -> None:
         """Refuse to add episodes of `stack` to episodes of another stack (or of an unrecorded one)."""
