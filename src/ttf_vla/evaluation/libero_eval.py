@@ -145,20 +145,20 @@ def dry_run(config: EvalConfig, parallel: int | None = None) -> str:
     store = ResultsStore(config.out, read_only=True)
     store.check_protocol(protocol(config, simulator))
     finished = _finished(store, specs)
-    arms: dict[tuple, list[int]] = {}
-    for spec in specs:
-        arms.setdefault((spec.suite, spec.perturb), [0, 0])[1] += 1
-    for line in finished:
-        arms[(line["suite"], line.get("perturb") or "")][0] += 1
+    arms: dict[tuple, list[int]] = {}  # (suite, perturb) of the episode key: [done, planned]
+    for key in (s.key for s in specs):
+        arms.setdefault((key[0], key[4]), [0, 0])[1] += 1
+    for key in map(episode_key, finished):
+        arms[(key[0], key[4])][0] += 1
     left = len(specs) - len(finished)
     text = [f"{config.out}: {len(finished)} of {len(specs)} planned episodes done, {left} to run "
             f"({sum(bool(l['success']) for l in finished)} successes, {sum(l.get('error') is not None for l in finished)} errors so far)"]
     text += [f"  {suite} {perturb or 'clean'}: {done}/{total}" for (suite, perturb), (done, total) in arms.items()]
     ran = [line["episode_s"] for line in store.lines if line.get("episode_s")]
     if left and ran:
-        seconds = sum(ran) / len(ran) * left / parallel
-        text.append(f"  time left: about {duration(seconds)} (h:mm:ss), {parallel} at once, at the {len(ran)} episodes' mean of "
-                    f"{sum(ran) / len(ran):.0f} s (from this folder; failing episodes run longer)")
+        mean = sum(ran) / len(ran)
+        text.append(f"  time left: about {duration(mean * left / parallel)} (h:mm:ss), {parallel} at once, at the {len(ran)} "
+                    f"episodes' mean of {mean:.0f} s (from this folder; failing episodes run longer)")
     return "\n".join(text)
 
 
