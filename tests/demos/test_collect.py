@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from ttf_vla.demos import collect as C
-from ttf_vla.demos.store import kept_episodes, read_attempts, read_episode
+from ttf_vla.demos.store import Episode, append_attempt, kept_episodes, read_attempts, read_episode, write_episode
 from ttf_vla.envs.simulator import SimulatorDrift, simulator_stack
 from ttf_vla.models.openvla.checkpoint import CheckpointError
 
@@ -222,3 +222,30 @@ def test_another_mujoco_is_refused_unless_allowed_and_a_folder_keeps_one_stack(t
     (old / C.MANIFEST_FILE).write_text(json.dumps(C.CollectConfig(tasks=(2,)).manifest()))
     C.write_manifest(old, C.CollectConfig(tasks=(2,)), drifted)
     assert "simulator" not in json.loads((old / C.MANIFEST_FILE).read_text())
+
+
+def test_a_dry_run_counts_kept_episodes_per_task_checks_the_folder_and_writes_nothing(tmp_path):
+    from ttf_vla.envs.simulator import check_simulator
+
+    def dry_run(config, root=tmp_path):
+        before = sorted((p.name, p.stat().st_mtime_ns, p.stat().st_size) for p in tmp_path.rglob("*"))
+        try:
+            return C.dry_run(config, root)
+        finally:
+            assert sorted((p.name, p.stat().st_mtime_ns, p.stat().st_size) for p in tmp_path.rglob("*")) == before
+
+    config = C.CollectConfig(tasks=(0, 1), episodes=2)  # attempt cap 4 per task
+    assert dry_run(config, tmp_path / "new").endswith("0 of 4 episodes kept (task 0: 0/2, 1: 0/2); 4 to go")
+    C.write_manifest(tmp_path, config, check_simulator(False))
+    frames = np.zeros((2, 224, 224, 3), np.uint8)
+    for seed in (0, 1, 2):  # a kept episode past the plan's two counts for nothing
+        write_episode(tmp_path, Episode(frames, np.zeros((2, 7), np.float32), "task 0", 0, seed))
+        append_attempt(tmp_path, {"task": 0, "seed": seed, "success": True, "kept": True, "steps": 2, "instruction": "task 0"})
+    append_attempt(tmp_path, {"task": 1, "seed": 9, "success": True, "kept": True, "steps": 2, "instruction": "task 1"})  # file gone
+    assert dry_run(config).endswith("2 of 4 episodes kept (task 0: 2/2, 1: 0/2); 2 to go")
+    for seed in range(10, 14):  # the expert failed task 1 up to its cap
+        append_attempt(tmp_path, {"task": 1, "seed": seed, "success": False, "kept": False, "steps": 2, "instruction": "task 1"})
+    assert dry_run(config).endswith("(task 0: 2/2, 1: 0/2); done (tasks [1] reached their attempt cap)")
+    assert dry_run(C.CollectConfig(tasks=(0, 1, 2), episodes=2)).endswith("2 of 6 episodes kept (task 0: 2/2, 1: 0/2, 2: 0/2); 2 to go (tasks [1] reached their attempt cap)")
+    with pytest.raises(ValueError, match="noise="):  # refused as the real run refuses it
+        dry_run(C.CollectConfig(tasks=(0, 1), episodes=2, noise=0.3))

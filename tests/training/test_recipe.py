@@ -193,3 +193,27 @@ def test_auto_precision_runs_fp32_where_bf16_would_be_emulated(monkeypatch, caps
     assert main(["recipe", "--work", "/w", "--list", "--precision", "bf16"]) == 0  # forced on an emulating CPU
     out, err = capsys.readouterr()
     assert "--precision fp32" not in out and "--precision bf16" in out and "emulated" not in err
+
+
+def test_the_status_says_how_far_each_stage_is_and_names_a_refused_resume(fake_demos, tmp_path, capsys):
+    import io
+
+    from ttf_vla.cli import main
+    from ttf_vla.training.recipe import recipe_status
+
+    assert all("--out" in stage.args for stages, _ in RECIPES.values() for stage in stages)  # the status reads it
+    assert main(["recipe", "--work", str(tmp_path / "empty"), "--status"]) == 0
+    assert capsys.readouterr().out.count("  not started (") == len(EMBEDDED)
+    training = ("train", "--demos", str(fake_demos), "--out", "{work}/run", "--size", "tiny", "--steps", "2", "--batch-size",
+                "2", "--save-every", "2", "--log-every", "1", "--threads", "1", "--val-every-nth-episode", "0")
+    stages = (Stage("run", training, 1, "training"),
+              Stage("rollouts", ("demos", "collect", "--tasks", "0", "--episodes", "1", "--out", "{work}/rollouts"), 1, "rollouts"))
+    assert main(list(stages[0].argv(tmp_path))) == 0
+    stream = io.StringIO()
+    assert recipe_status(tmp_path, stages, stream=stream) is True
+    assert stream.getvalue() == (f"run: training\n  {tmp_path}/run: done, trained to step 2 on these demonstrations\n"
+                                 f"rollouts: rollouts\n  not started ({tmp_path}/rollouts does not exist)\n")
+    other = (Stage("run", (*training, "--lr", "0.01"), 1, "training again"),)
+    stream = io.StringIO()
+    assert recipe_status(tmp_path, other, stream=stream) is False
+    assert "  its resume would be refused: " in stream.getvalue() and "different settings (lr:" in stream.getvalue()

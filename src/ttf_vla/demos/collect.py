@@ -202,14 +202,19 @@ def run_attempt(root: str, config: CollectConfig, task: int, seed: int) -> dict:
 
 
 def write_manifest(root: Path, config: CollectConfig, simulator: dict) -> None:
-    """Start `root`'s manifest, or check that the demos it holds were collected with `config`'s settings
-    (every one but the task list, which a rerun may extend) and on the `simulator` stack it records, and add
-    the config's tasks to it. A folder written before manifests recorded the stack keeps no record."""
+    """Start `root`'s manifest, or check it (`check_manifest`) and add the config's tasks to it."""
     root.mkdir(parents=True, exist_ok=True)
+    (root / MANIFEST_FILE).write_text(json.dumps(check_manifest(root, config, simulator), indent=2))
+
+
+def check_manifest(root: Path, config: CollectConfig, simulator: dict) -> dict:
+    """`root`'s manifest as this run leaves it: new, or the old one with the config's tasks added, once checked
+    that the demos it holds were collected with `config`'s settings (every one but the task list, which a rerun
+    may extend) and on the `simulator` stack it records. A folder written before manifests recorded the stack
+    keeps no record."""
     manifest = root / MANIFEST_FILE
     if not manifest.is_file():
-        manifest.write_text(json.dumps({**config.manifest(), "simulator": simulator}, indent=2))
-        return
+        return {**config.manifest(), "simulator": simulator}
     old, wanted = json.loads(manifest.read_text()), config.manifest()
     if "simulator" in old and old["simulator"] != simulator:
         from ..envs.simulator import describe_stack
@@ -228,8 +233,7 @@ def write_manifest(root: Path, config: CollectConfig, simulator: dict) -> None:
             recorded = parse_perturbation(recorded).label
         if recorded != wanted[field]:
             raise ValueError(f"{root} holds demos with {field}={old.get(field)!r}; this run asks {wanted[field]!r}. Use another --out.")
-    tasks = sorted(set(old.get("tasks", [])) | set(config.tasks))
-    manifest.write_text(json.dumps({**old, "tasks": tasks}, indent=2))
+    return {**old, "tasks": sorted(set(old.get("tasks", [])) | set(config.tasks))}
 
 
 def collect(config: CollectConfig, out: str | Path, stream=None) -> dict[int, dict]:
@@ -252,39 +256,69 @@ def collect(config: CollectConfig, out: str | Path, stream=None) -> dict[int, di
 
 def _collect(config: CollectConfig, root: Path, simulator: dict, stream) -> dict[int, dict]:
     write_manifest(root, config, simulator)
-    done = {(a["task"], a["seed"]): a for a in read_attempts(root)}
-    # A kept attempt whose file is gone (deleted by hand) is run again.
-    done = {k: a for k, a in done.items() if not a["kept"] or episode_file(root, *k).is_file()}
-
-    def pending() -> list[tuple[int, int]]:
-        jobs = []
-        for task in config.tasks:
-            lines = [a for (t, _), a in done.items() if t == task]
-            need = config.episodes - sum(a["kept"] for a in lines)
-            tried = {a["seed"] for a in lines}
-            k = 0
-            while need > 0 and len(tried) < config.attempt_cap:
-                seed = config.seed + task * SEED_STRIDE + k
-                if seed not in tried:
-                    jobs.append((task, seed))
-                    tried.add(seed)
-                    need -= 1
-                k += 1
-        return jobs
-
-    total = len(config.tasks) * config.episodes
-    kept_now = sum(min(config.episodes, sum(a["kept"] for (t, _), a in done.items() if t == task)) for task in config.tasks)
-    successes_now = sum(min(config.episodes, sum(a["kept"] and a["success"] for (t, _), a in done.items() if t == task)) for task in config.tasks)
+    done = finished_attempts(root)
+    kept_now, successes_now = _kept(config, done, "kept"), _kept(config, done, "success")
     # Expert runs keep only successes, so the bar's own rate would read 100%: the expert's rate over
     # all attempts goes in the line instead. Policy rollouts are all kept, so there the bar's rate is right.
-    progress = Progress(total, done=kept_now, successes=successes_now, stream=stream, show_success=bool(config.policy))
+    progress = Progress(len(config.tasks) * config.episodes, done=kept_now, successes=successes_now, stream=stream,
+                        show_success=bool(config.policy))
     threads = max(1, (os.cpu_count() or 1) // config.workers)
-    jobs = pending()
+    jobs = pending_attempts(config, done)
     while jobs:  # each round tops up the tasks whose attempts failed
         _run(jobs, config, str(root), threads, lambda line: _record(root, done, line, progress))
-        jobs = pending()
+        jobs = pending_attempts(config, done)
     progress.close()
     return summarize(root, config.tasks)
+
+
+def finished_attempts(root: Path) -> dict[tuple[int, int], dict]:
+    """`root`'s attempt lines by (task, seed); a kept attempt whose file is gone (deleted by hand) is run again."""
+    done = {(a["task"], a["seed"]): a for a in read_attempts(root)}
+    return {k: a for k, a in done.items() if not a["kept"] or episode_file(root, *k).is_file()}
+
+
+def pending_attempts(config: CollectConfig, done: dict[tuple[int, int], dict]) -> list[tuple[int, int]]:
+    """The (task, seed) attempts still to run: enough to reach `episodes` kept per task, within its attempt cap."""
+    jobs = []
+    for task in config.tasks:
+        lines = [a for (t, _), a in done.items() if t == task]
+        need = config.episodes - sum(a["kept"] for a in lines)
+        tried = {a["seed"] for a in lines}
+        k = 0
+        while need > 0 and len(tried) < config.attempt_cap:
+            seed = config.seed + task * SEED_STRIDE + k
+            if seed not in tried:
+                jobs.append((task, seed))
+                tried.add(seed)
+                need -= 1
+            k += 1
+    return jobs
+
+
+def _kept(config: CollectConfig, done: dict[tuple[int, int], dict], field: str) -> int:
+    """Kept attempts with `field` true, at most `episodes` per task: what counts towards the plan."""
+    return sum(min(config.episodes, sum(a["kept"] and a[field] for (t, _), a in done.items() if t == task))
+               for task in config.tasks)
+
+
+def dry_run(config: CollectConfig, out: str | Path) -> str:
+    """What `collect` would do, checked as it checks (simulator, the folder's settings), without running or
+    writing: the episodes kept per task and the attempts still to run."""
+    from ..envs import libero  # noqa: F401  (MUJOCO_GL's default, part of the stack compared below)
+    from ..envs.simulator import check_simulator
+
+    root = Path(out)
+    check_manifest(root, config, check_simulator(config.allow_sim_drift))
+    done = finished_attempts(root)
+    kept = {task: min(config.episodes, sum(a["kept"] for (t, _), a in done.items() if t == task)) for task in config.tasks}
+    total = len(config.tasks) * config.episodes
+    open_tasks = {task for task, _ in pending_attempts(config, done)}
+    capped = [task for task, n in kept.items() if n < config.episodes and task not in open_tasks]
+    state = f"{sum(config.episodes - kept[t] for t in open_tasks)} to go" if open_tasks else "done"
+    if capped:
+        state += f" (tasks {capped} reached their attempt cap)"
+    per_task = ", ".join(f"{task}: {n}/{config.episodes}" for task, n in kept.items())
+    return f"{out}: {sum(kept.values())} of {total} episodes kept (task {per_task}); {state}"
 
 
 def _record(root: Path, done: dict, line: dict, progress: Progress) -> None:

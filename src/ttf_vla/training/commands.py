@@ -46,6 +46,8 @@ def register(subparsers) -> None:
                          help="collect on a simulator stack that is not the benchmark's (MuJoCo 3.3.2); demos.json records it")
     collect.add_argument("--workers", type=int, default=1, help="processes, each with its own env")
     collect.add_argument("--out", required=True)
+    collect.add_argument("--dry-run", action="store_true",
+                         help="check the simulator and the folder's settings, print the episodes kept per task, run nothing")
     collect.set_defaults(run=_collect)
 
     summary = demo_commands.add_parser("summary", help="the expert's success and the data size of a demos folder")
@@ -86,6 +88,8 @@ def register(subparsers) -> None:
     train.add_argument("--allow-sim-drift", action="store_true",
                        help="train on demos collected on a simulator stack that is not the benchmark's (MuJoCo 3.3.2); "
                             "train.json records every folder's stack")
+    train.add_argument("--dry-run", action="store_true",
+                       help="check a resume's settings and episodes, print whether the run is done, saved at a step or new; train nothing")
     train.set_defaults(run=_train)
 
     from .recipe import DEFAULT_WORK, RECIPES, stage_names
@@ -109,9 +113,12 @@ def register(subparsers) -> None:
                         help="the training stages' precision: auto (the default) keeps the recipe's bf16 on a CPU with "
                              "AVX512-BF16 or AMX and runs fp32 on one without, where bf16 is emulated and over 20x "
                              "slower (the numbers differ a little); bf16 or fp32 force one")
-    recipe.add_argument("--list", action="store_true", help="print the commands and their expected wall time, run nothing")
-    recipe.add_argument("--ship", action="store_true",
-                        help="run nothing; copy the finished model into the package's embedded checkpoint folder")
+    instead = recipe.add_mutually_exclusive_group()
+    instead.add_argument("--list", action="store_true", help="print the commands and their expected wall time, run nothing")
+    instead.add_argument("--status", action="store_true",
+                         help="print how far each stage is in --work (each started stage's command with --dry-run), run nothing")
+    instead.add_argument("--ship", action="store_true",
+                         help="run nothing; copy the finished model into the package's embedded checkpoint folder")
     recipe.set_defaults(run=_recipe)
 
 
@@ -125,6 +132,9 @@ def _collect(args) -> int:
                                  side_approach=args.side_approach, grip_below_top=args.grip_below_top,
                                  max_steps=args.max_steps, seed=args.seed, workers=args.workers, scene=args.scene,
                                  allow_sim_drift=args.allow_sim_drift)
+    if args.dry_run:
+        print(demos.dry_run(config, args.out))
+        return 0
     summary = demos.collect(config, args.out)
     print(demos.summary_table(summary, policy_driven=bool(args.policy)))
     short = [t for t, s in summary.items() if s["kept"] < args.episodes]
@@ -151,11 +161,14 @@ def _summary(args) -> int:
 
 
 def _train(args) -> int:
-    from .run import train
+    from .run import dry_run, train
     from .trainer import TrainConfig
 
     config = TrainConfig(**{f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)})
     folders = [d for d in args.demos.split(",") if d.strip()]
+    if args.dry_run:
+        print(dry_run(folders, args.out, config))
+        return 0
     info = train(folders, args.out, config, max_minutes=args.max_minutes, allow_sim_drift=args.allow_sim_drift)
     print(json.dumps({k: info[k] for k in ("step", "train_seconds", "parameters", "data")}, indent=2))
     return 0
@@ -163,10 +176,10 @@ def _train(args) -> int:
 
 def _recipe(args) -> int:
     from ..defaults import DEFAULT_CHECKPOINT, OFT_CHECKPOINT
-    from .recipe import RECIPES, run_recipe, ship
+    from .recipe import RECIPES, recipe_status, run_recipe, ship
 
     stages, final_run = RECIPES[args.model]
-    if args.ship and not args.list:
+    if args.ship:
         if args.model == "oft":
             print(f"shipped {ship(args.work, OFT_CHECKPOINT, run=final_run)}")
             return 0
@@ -174,6 +187,8 @@ def _recipe(args) -> int:
         print(f"shipped {path}; regenerate the regression frames with .venv/bin/python tests/data/make_heldout_demo_frames.py")
         return 0
     precision = _recipe_precision(args.precision)
+    if args.status:
+        return 0 if recipe_status(args.work, stages, precision) else 1
     if args.list:
         for stage in stages:
             print(f"# {stage.name}: {stage.what} (about {stage.minutes:.0f} min)\n"

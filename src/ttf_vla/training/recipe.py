@@ -286,6 +286,31 @@ def run_recipe(work: str | Path, stages=EMBEDDED, until: str | None = None, stre
     return True
 
 
+def recipe_status(work: str | Path, stages=EMBEDDED, precision: str | None = None, stream: TextIO | None = None) -> bool:
+    """Print how far each stage is in `work`: a stage whose output folder is missing has not started; any other
+    runs its command with `--dry-run`, which checks a resume as the real run would and writes nothing. Returns
+    False when a stage's check refused (its message is printed)."""
+    stream = stream or sys.stdout
+    fine = True
+    for stage in stages:
+        argv = stage.argv(work, precision)
+        out = Path(argv[argv.index("--out") + 1])
+        print(f"{stage.name}: {stage.what}", file=stream, flush=True)
+        if not out.exists():
+            print(f"  not started ({out} does not exist)", file=stream, flush=True)
+            continue
+        result = subprocess.run([sys.executable, "-m", "ttf_vla.cli", *argv, "--dry-run"], capture_output=True, text=True,
+                                preexec_fn=functools.partial(die_with_parent, os.getpid()))
+        if result.returncode != 0:
+            fine = False
+            reason = (result.stderr.strip().splitlines() or [f"exit {result.returncode}"])[-1]
+            print(f"  its resume would be refused: {reason}", file=stream, flush=True)
+            continue
+        for line in result.stdout.strip().splitlines():
+            print(f"  {line}", file=stream, flush=True)
+    return fine
+
+
 def stage_process(command: list[str], **popen) -> subprocess.Popen:
     """A stage's process, which dies with the recipe however the recipe dies (its own workers die with it)."""
     return subprocess.Popen(command, preexec_fn=functools.partial(die_with_parent, os.getpid()), **popen)

@@ -7,8 +7,9 @@ import time
 from pathlib import Path
 
 from ..processes import exclusive
+from .data import episodes_digest, select_episodes
 from .oft import OFTTrainer
-from .trainer import TrainConfig, Trainer, finished_run
+from .trainer import STATE_FILE, TrainConfig, Trainer, check_resumable, finished_run
 
 
 def train(demos: str | Path | list, out: str | Path, config: TrainConfig, max_minutes: float | None = None, stream=None,
@@ -23,3 +24,21 @@ def train(demos: str | Path | list, out: str | Path, config: TrainConfig, max_mi
     trainer = OFTTrainer if config.arch == "oft" else Trainer
     with exclusive(out, "ttf-vla train"):
         return trainer(demos, out, config, stream, allow_sim_drift).train(max_minutes, started)
+
+
+def dry_run(demos: str | Path | list, out: str | Path, config: TrainConfig) -> str:
+    """What `train` would do, checked as a resume checks (settings, episodes), without reading frames or writing:
+    skip a finished run, resume a saved one at its step, or start."""
+    import torch
+
+    done = finished_run(demos, out, config)
+    if done is not None:
+        return f"{out}: done, trained to step {done['step']} on these demonstrations"
+    state_file = Path(out) / STATE_FILE
+    if not state_file.is_file():
+        start = f"from {config.init}" if config.init else "from random weights"
+        return f"{out}: not started; {config.steps} steps to train {start}"
+    state = torch.load(state_file, map_location="cpu", weights_only=False, mmap=True)  # mmap: the step, not the weights
+    roots = [demos] if isinstance(demos, (str, Path)) else list(demos)
+    check_resumable(Path(out), state, config, episodes_digest(p for _, p in select_episodes(roots, config.task_list(), config.folders())))
+    return f"{out}: saved at step {state['step']} of {config.steps}; {config.steps - state['step']} steps to go (rerun to resume)"

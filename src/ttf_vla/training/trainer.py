@@ -272,12 +272,7 @@ class Trainer:
         if not path.is_file():
             return
         state = torch.load(path, map_location="cpu", weights_only=False)
-        changed = _changed_settings(state["config"], self.config)
-        if changed:
-            raise ValueError(f"{self.out} holds a run with different settings ({', '.join(changed)}); "
-                             f"resume with the same settings or use another --out")
-        if state["data_digest"] != self.data.digest:
-            raise ValueError(f"{self.out} was trained on other demonstrations (digest {state['data_digest']}, these are {self.data.digest})")
+        check_resumable(self.out, state, self.config, self.data.digest)
         self.model.load_state_dict(state["model"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.generator.set_state(state["generator"])
@@ -431,6 +426,16 @@ def _changed_settings(old: dict, config: TrainConfig) -> list[str]:
     defaults = {**dataclasses.asdict(TrainConfig()), **BEFORE_FIELD}  # for fields added since the run started
     return [f"{k}: {old.get(k, defaults[k])!r} -> {v!r}" for k, v in sorted(dataclasses.asdict(config).items())
             if k not in RESUMABLE_FIELDS and old.get(k, defaults[k]) != v]
+
+
+def check_resumable(out: Path, state: dict, config: TrainConfig, digest: str) -> None:
+    """Refuse to resume `out`'s saved `state` with other settings or on other episodes (`digest`)."""
+    changed = _changed_settings(state["config"], config)
+    if changed:
+        raise ValueError(f"{out} holds a run with different settings ({', '.join(changed)}); "
+                         f"resume with the same settings or use another --out")
+    if state["data_digest"] != digest:
+        raise ValueError(f"{out} was trained on other demonstrations (digest {state['data_digest']}, these are {digest})")
 
 
 def finished_run(demos: str | Path | list, out: str | Path, config: TrainConfig) -> dict | None:
