@@ -295,10 +295,14 @@ def pending_attempts(config: CollectConfig, done: dict[tuple[int, int], dict]) -
     return jobs
 
 
+def _kept_per_task(config: CollectConfig, done: dict[tuple[int, int], dict], field: str = "kept") -> dict[int, int]:
+    """Per task, its kept attempts with `field` true, at most `episodes`: what counts towards the plan."""
+    return {task: min(config.episodes, sum(a["kept"] and a[field] for (t, _), a in done.items() if t == task))
+            for task in config.tasks}
+
+
 def _kept(config: CollectConfig, done: dict[tuple[int, int], dict], field: str) -> int:
-    """Kept attempts with `field` true, at most `episodes` per task: what counts towards the plan."""
-    return sum(min(config.episodes, sum(a["kept"] and a[field] for (t, _), a in done.items() if t == task))
-               for task in config.tasks)
+    return sum(_kept_per_task(config, done, field).values())
 
 
 def dry_run(config: CollectConfig, out: str | Path) -> str:
@@ -310,7 +314,7 @@ def dry_run(config: CollectConfig, out: str | Path) -> str:
     root = Path(out)
     check_manifest(root, config, check_simulator(config.allow_sim_drift))
     done = finished_attempts(root)
-    kept = {task: min(config.episodes, sum(a["kept"] for (t, _), a in done.items() if t == task)) for task in config.tasks}
+    kept = _kept_per_task(config, done)
     total = len(config.tasks) * config.episodes
     open_tasks = {task for task, _ in pending_attempts(config, done)}
     capped = [task for task, n in kept.items() if n < config.episodes and task not in open_tasks]
