@@ -269,7 +269,7 @@ def run_recipe(work: str | Path, stages=EMBEDDED, until: str | None = None, stre
         print(f"\n== stage {stage.name}: {stage.what} (about {stage.minutes:.0f} min here)\n   ttf-vla {' '.join(argv)}",
               file=stream, flush=True)
         start = time.monotonic()
-        code = run_command([sys.executable, "-m", "ttf_vla.cli", *argv], None if training else left)
+        code = run_command(cli_command(argv), None if training else left)
         if code is None:
             print(f"== out of time (--max-minutes {max_minutes}) in stage {stage.name}, stopped after "
                   f"{(time.monotonic() - start) / 60:.1f} min; rerun the recipe to resume", file=stream, flush=True)
@@ -299,16 +299,21 @@ def recipe_status(work: str | Path, stages=EMBEDDED, precision: str | None = Non
         if not out.exists():
             print(f"  not started ({out} does not exist)", file=stream, flush=True)
             continue
-        result = subprocess.run([sys.executable, "-m", "ttf_vla.cli", *argv, "--dry-run"], capture_output=True, text=True,
-                                preexec_fn=functools.partial(die_with_parent, os.getpid()))
-        if result.returncode != 0:
+        process = stage_process(cli_command(argv, "--dry-run"), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        stdout, stderr = process.communicate()
+        if process.returncode != 0:
             fine = False
-            reason = (result.stderr.strip().splitlines() or [f"exit {result.returncode}"])[-1]
+            reason = (stderr.strip().splitlines() or [f"exit {process.returncode}"])[-1]
             print(f"  its resume would be refused: {reason}", file=stream, flush=True)
             continue
-        for line in result.stdout.strip().splitlines():
+        for line in stdout.strip().splitlines():
             print(f"  {line}", file=stream, flush=True)
     return fine
+
+
+def cli_command(argv: list[str], *extra: str) -> list[str]:
+    """The `ttf-vla` command line of a stage, run by this interpreter."""
+    return [sys.executable, "-m", "ttf_vla.cli", *argv, *extra]
 
 
 def stage_process(command: list[str], **popen) -> subprocess.Popen:
