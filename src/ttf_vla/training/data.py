@@ -140,12 +140,16 @@ def episodes_digest(paths: Iterable[Path]) -> str:
     return digest.hexdigest()[:16]
 
 
+def demo_roots(demos: str | Path | Iterable) -> list:
+    """One demonstration folder or several, as a list."""
+    return [demos] if isinstance(demos, (str, Path)) else list(demos)
+
+
 def read_labels(roots: str | Path | list, tasks: Iterable[int] | None = None,
                 task_folders: dict[int, set[str]] | None = None) -> tuple[list[Path], list[Episode], list[str], str]:
     """The episodes to train on (select_episodes), their labels read without frames (the frames follow, into
     their rows: `frames.stack_frames`), their instructions in order of first appearance, and their digest."""
-    roots = [roots] if isinstance(roots, (str, Path)) else list(roots)
-    paths = [p for _, p in select_episodes(roots, tasks, task_folders)]
+    paths = [p for _, p in select_episodes(demo_roots(roots), tasks, task_folders)]
     episodes = [read_episode(path, frames=False) for path in paths]
     return paths, episodes, list(dict.fromkeys(e.instruction for e in episodes)), episodes_digest(paths)
 

@@ -7,9 +7,8 @@ import time
 from pathlib import Path
 
 from ..processes import exclusive
-from .data import episodes_digest, select_episodes
 from .oft import OFTTrainer
-from .trainer import STATE_FILE, TrainConfig, Trainer, check_resumable, finished_run
+from .trainer import STATE_FILE, TrainConfig, Trainer, check_resumable, finished_run, selected_digest
 
 
 def train(demos: str | Path | list, out: str | Path, config: TrainConfig, max_minutes: float | None = None, stream=None,
@@ -39,6 +38,5 @@ def dry_run(demos: str | Path | list, out: str | Path, config: TrainConfig) -> s
         start = f"from {config.init}" if config.init else "from random weights"
         return f"{out}: not started; {config.steps} steps to train {start}"
     state = torch.load(state_file, map_location="cpu", weights_only=False, mmap=True)  # mmap: the step, not the weights
-    roots = [demos] if isinstance(demos, (str, Path)) else list(demos)
-    check_resumable(Path(out), state, config, episodes_digest(p for _, p in select_episodes(roots, config.task_list(), config.folders())))
+    check_resumable(Path(out), state, config, selected_digest(demos, config))
     return f"{out}: saved at step {state['step']} of {config.steps}; {config.steps - state['step']} steps to go (rerun to resume)"

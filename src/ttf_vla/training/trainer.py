@@ -31,7 +31,7 @@ from ..demos.store import parse_task_indices
 from ..jsonl import append_line, read_lines
 from ..reuse import VLACacheConfig
 from .augment import OPENVLA, Photometric, photometric
-from .data import check_demo_simulators, episodes_digest, load_demos, select_episodes
+from .data import check_demo_simulators, demo_roots, episodes_digest, load_demos, select_episodes
 from .objective import action_logits, batch_sequences, crops, soft_token_loss
 from .widen import widen_state_dict
 
@@ -189,7 +189,7 @@ class Trainer:
         if warning:
             print(warning, file=self.stream, flush=True)
         torch.set_num_threads(config.threads)
-        self.demos = [demos] if isinstance(demos, (str, Path)) else list(demos)
+        self.demos = demo_roots(demos)
         self.simulators, warnings = check_demo_simulators(self.demos, allow_sim_drift)  # before any frame is read
         for line in warnings:
             print(line, file=self.stream, flush=True)
@@ -445,10 +445,13 @@ def finished_run(demos: str | Path | list, out: str | Path, config: TrainConfig)
     if not path.is_file():
         return None
     info = json.loads(path.read_text())
-    roots = [demos] if isinstance(demos, (str, Path)) else list(demos)
     if info["step"] != config.steps or _changed_settings(info["config"], config):
         return None
-    episodes = [p for _, p in select_episodes(roots, config.task_list(), config.folders())]
-    return info if episodes_digest(episodes) == info["data"]["digest"] else None
+    return info if selected_digest(demos, config) == info["data"]["digest"] else None
+
+
+def selected_digest(demos: str | Path | list, config: TrainConfig) -> str:
+    """The digest of the episodes `config` trains on in `demos`, found without reading a frame."""
+    return episodes_digest(p for _, p in select_episodes(demo_roots(demos), config.task_list(), config.folders()))
 
 
