@@ -203,13 +203,15 @@ def test_a_dry_run_counts_what_the_folder_holds_and_touches_nothing(tiny_checkpo
     done = [dict(suite="libero_object", task=0, init_state=init, setting=setting, perturb=perturb, success=init == 0,
                  error=None, episode_s=30.0, simulator=simulator_stack())
             for init, setting, perturb in [(0, "off", None), (0, "libero", None), (1, "off", "noise:std=0.1")]]
-    elsewhere = {**done[0], "task": 5}  # not in this plan: neither counted nor a reason to refuse
+    elsewhere = {**done[0], "task": 5, "episode_s": 90.0}  # not in this plan: neither counted nor a reason to refuse
     torn = '{"suite": "libero_obj'
+    (out / "episodes.jsonl").write_text(json.dumps(elsewhere) + "\n")
+    assert "at the 1 episodes' mean of 90 s (from this folder; " in dry_run(study)  # none of this plan's yet
     (out / "episodes.jsonl").write_text("".join(json.dumps(line) + "\n" for line in [*done, elsewhere]) + torn)
     text = dry_run(study)
     assert text.splitlines()[0] == f"{out}: 3 of 8 planned episodes done, 5 to run (2 successes, 0 errors so far)"
     assert "libero_object clean: 2/4" in text and "libero_object noise:std=0.1: 1/4" in text
-    assert "time left: about 0:02:30 (h:mm:ss), 1 at once, at the 4 episodes' mean of 30 s" in text
+    assert "time left: about 0:02:30 (h:mm:ss), 1 at once, at the 3 episodes' mean of 30 s (this plan's; " in text
     assert "about 0:00:30 (h:mm:ss), 5 at once" in dry_run(study, parallel=5)
     assert (out / "episodes.jsonl").read_text().endswith(torn)  # read-only: the torn line is left for the real run
     assert not (out / "run.json").exists()

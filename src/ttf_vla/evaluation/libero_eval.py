@@ -154,11 +154,14 @@ def dry_run(config: EvalConfig, parallel: int | None = None) -> str:
     text = [f"{config.out}: {len(finished)} of {len(specs)} planned episodes done, {left} to run "
             f"({sum(bool(l['success']) for l in finished)} successes, {sum(l.get('error') is not None for l in finished)} errors so far)"]
     text += [f"  {suite} {perturb or 'clean'}: {done}/{total}" for (suite, perturb), (done, total) in arms.items()]
-    ran = [line["episode_s"] for line in store.lines if line.get("episode_s")]
+    # This plan's own episodes when it has some: an arm whose episodes fail runs all its steps, slower than the folder.
+    ran, source = [line["episode_s"] for line in finished if line.get("episode_s")], "this plan's"
+    if not ran:
+        ran, source = [line["episode_s"] for line in store.lines if line.get("episode_s")], "from this folder"
     if left and ran:
         mean = sum(ran) / len(ran)
         text.append(f"  time left: about {duration(mean * left / parallel)} (h:mm:ss), {parallel} at once, at the {len(ran)} "
-                    f"episodes' mean of {mean:.0f} s (from this folder; failing episodes run longer)")
+                    f"episodes' mean of {mean:.0f} s ({source}; failing episodes run longer)")
     return "\n".join(text)
 
 
