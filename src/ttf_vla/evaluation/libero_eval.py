@@ -155,9 +155,10 @@ def dry_run(config: EvalConfig, parallel: int | None = None) -> str:
             f"({sum(bool(l['success']) for l in finished)} successes, {sum(l.get('error') is not None for l in finished)} errors so far)"]
     text += [f"  {suite} {perturb or 'clean'}: {done}/{total}" for (suite, perturb), (done, total) in arms.items()]
     # This plan's own episodes when it has some: an arm whose episodes fail runs all its steps, slower than the folder.
-    ran, source = [line["episode_s"] for line in finished if line.get("episode_s")], "this plan's"
-    if not ran:
-        ran, source = [line["episode_s"] for line in store.lines if line.get("episode_s")], "from this folder"
+    timed, source = finished, "this plan's"
+    if not any(line.get("episode_s") for line in finished):
+        timed, source = store.lines, "from this folder"
+    ran = [line["episode_s"] for line in timed if line.get("episode_s")]
     if left and ran:
         mean = sum(ran) / len(ran)
         text.append(f"  time left: about {duration(mean * left / parallel)} (h:mm:ss), {parallel} at once, at the {len(ran)} "
