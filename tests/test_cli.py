@@ -136,3 +136,20 @@ def test_every_command_of_the_robustness_study_parses():
         assert {label for label, _ in parse_setting_list(args.ttf)} >= {"off", "libero", "ttf-kqv"}
         arms += [p.label for p in parse_perturbation_list(args.perturb)] if args.perturb else args.suite.split(",")
     assert parse_perturbation("texture:marked=1").label in arms and "libero_object_swap" in arms
+
+
+def test_eval_libero_first_init_shifts_the_initial_states(capsys, tmp_path, tiny_checkpoint_dir):
+    from ttf_vla.envs.simulator import simulator_stack
+
+    out = tmp_path / "run"
+    out.mkdir()
+    # One finished episode on initial state 3: in the plan of states 3-4, not in that of states 0-1.
+    line = dict(suite="libero_object", task=0, init_state=3, setting="off", success=True, error=None, episode_s=10.0,
+                simulator=simulator_stack())
+    (out / "episodes.jsonl").write_text(json.dumps(line) + "\n")
+    argv = ["eval", "libero", "--checkpoint", str(tiny_checkpoint_dir), "--tasks", "0", "--ttf", "off", "--trials", "2",
+            "--out", str(out), "--dry-run"]
+    assert main([*argv, "--first-init", "3"]) == 0
+    assert capsys.readouterr().out.startswith(f"{out}: 1 of 2 planned episodes done")
+    assert main(argv) == 0
+    assert capsys.readouterr().out.startswith(f"{out}: 0 of 2 planned episodes done")

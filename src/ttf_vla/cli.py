@@ -68,6 +68,8 @@ def build_parser() -> argparse.ArgumentParser:
     libero.add_argument("--suite", default="libero_object", help="one or more suites, comma-separated (libero_spatial, libero_object, libero_goal, libero_10, or a LIBERO-PRO variant)")
     libero.add_argument("--ttf", default="off,libero", help="comma-separated settings: off, presets, vla-cache, vla-cache+ttf, ttf-kqv, each with :key=value (default: off,libero)")
     libero.add_argument("--trials", type=int, default=20, help="initial states per task: the first N (paper: 20, OpenVLA: 50)")
+    libero.add_argument("--first-init", type=int, default=0, help="start the trials at this initial state (N .. N + trials - 1), "
+                        "e.g. to replicate a finding on states a run has not seen (default: 0)")
     libero.add_argument("--tasks", default=None, help="task indices: 0-9, 0,3,5, or all (default: all; with the embedded model, the tasks it was trained on: "
         + ",".join(map(str, DEFAULT_TASKS)) + ")")
     libero.add_argument("--workers", type=int, default=1, help="worker processes (local) or Ray actors (ray), each with its own env and model")
@@ -193,6 +195,7 @@ def _eval_libero(args) -> int:
         settings=[args.ttf],
         out=args.out,
         trials=args.trials,
+        first_init=args.first_init,
         tasks=tasks,
         workers=args.workers,
         max_steps=args.max_steps,

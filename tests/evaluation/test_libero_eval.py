@@ -71,7 +71,7 @@ def test_bad_plans_fail_before_any_episode(tiny_checkpoint_dir, tmp_path):
         plan(config(tiny_checkpoint_dir, tmp_path, trials=51))
     with pytest.raises(ValueError, match="fewer than --trials 2 from initial state 49"):
         plan(config(tiny_checkpoint_dir, tmp_path, trials=2, first_init=49))
-    with pytest.raises(ValueError, match="first_init must be >= 0"):
+    with pytest.raises(ValueError, match="--first-init must be >= 0"):
         plan(config(tiny_checkpoint_dir, tmp_path, first_init=-1))
     assert [s.init_state for s in plan(config(tiny_checkpoint_dir, tmp_path, trials=2, first_init=3, settings=["off"]))] == [3, 4]
     with pytest.raises(ValueError, match="does not exist"):

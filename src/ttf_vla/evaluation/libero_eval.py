@@ -68,7 +68,7 @@ def plan(config: EvalConfig) -> list[EpisodeSpec]:
     if config.trials < 1:
         raise ValueError(f"--trials must be >= 1, got {config.trials}")
     if config.first_init < 0:
-        raise ValueError(f"first_init must be >= 0, got {config.first_init}")
+        raise ValueError(f"--first-init must be >= 0, got {config.first_init}")
     perturbations = [p.label for p in parse_perturbation_list(",".join(config.perturb))] if config.perturb else []
     if config.perturb_only and not perturbations:
         raise ValueError("--perturb-only needs --perturb: without perturbations there is no arm left to run")
@@ -119,6 +119,7 @@ def protocol(config: EvalConfig, simulator: dict | None = None) -> dict:
         "suites": config.suites,
         "settings": config.settings,
         "trials": config.trials,
+        "first_init": config.first_init,
         "tasks": config.tasks,
         "workers": config.workers,
         "perturb": config.perturb,
