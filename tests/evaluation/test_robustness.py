@@ -74,3 +74,7 @@ def test_the_report_renders_the_table_and_the_figure_and_a_perturb_only_run_too(
     result = write_report(only)
     text = (only / "summary.md").read_text()
     assert "## Robustness" in text and "## Timing" not in text and result["paths"]["figure"] is None
+    assert "suites: libero_object." in text
+    fusion = text.split("### Fusion rate under each arm")[1]
+    assert "| setting | noise:std=0.02 % | noise:std=0.1 % |" in fusion
+    assert "| `libero` | 4.0 | 0.0 |" in fusion

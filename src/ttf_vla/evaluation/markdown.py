@@ -69,7 +69,7 @@ def format_markdown(summary: dict) -> str:
 
     lines += [
         f"{summary['episodes']} episodes; settings: {', '.join(f'`{s}`' for s in settings)}; "
-        f"suites: {', '.join(suites)}.",
+        f"suites: {', '.join(summary['suites_run'])}.",
         "",
     ]
     if summary["errors"]:

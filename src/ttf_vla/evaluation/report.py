@@ -206,9 +206,10 @@ def summarize(episodes: Sequence[Episode], baseline: str = "off", confidence: fl
         "error_episodes": errors,
         "settings": settings,
         "suites": suites,
+        "suites_run": _ordered(str(e["suite"]) for e in all_episodes),  # the main tables' and the arms'
         "baseline": baseline,
         "baseline_present": baseline_present,
-        "configs": _setting_configs(episodes),
+        "configs": _setting_configs(all_episodes),  # per setting, whatever the arm: a perturb-only run has them too
         "cells": cells,
         "tasks": tasks,
         "per_task": per_task,  # setting -> "suite/task" -> [successes, scored episodes]
