@@ -48,6 +48,20 @@ def test_each_arm_pairs_with_the_baseline_under_the_same_arm(episode):
     assert [cells["libero"][f"libero_object|{p}"]["fusion_rate"] for p in ("", "noise:std=0.02", "noise:std=0.1")] == [0.1, 0.04, 0.0]
 
 
+def test_base_suites_come_before_variants_whichever_ran_first(episode):
+    lines = study(episode)
+    variants_first = [e for e in lines if e["suite"] != "libero_object"] + [e for e in lines if e["suite"] == "libero_object"]
+    arms = summarize(variants_first)["robustness"]["arms"]
+    assert [a["label"] for a in arms] == ["clean", "noise:std=0.02", "noise:std=0.1", "libero_object_swap"]
+
+
+def test_each_cell_counts_its_tasks(episode):
+    lines = study(episode) + [episode("off", task=3, init_state=0, success=True, perturb="noise:std=0.1")]
+    cells = summarize(lines)["robustness"]["cells"]
+    assert cells["off"]["libero_object|noise:std=0.1"]["per_task"] == {"0": [0, 4], "3": [1, 1]}
+    assert cells["libero"]["libero_object|noise:std=0.02"]["per_task"] == {"0": [3, 4]}
+
+
 def test_curves_run_from_the_clean_arm_through_each_strength(episode):
     curves = summarize(study(episode))["robustness"]["curves"]
     assert [(c["suite"], c["kind"]) for c in curves] == [("libero_object", "noise")]
@@ -66,6 +80,10 @@ def test_the_report_renders_the_table_and_the_figure_and_a_perturb_only_run_too(
     assert "## Robustness" in text and "| noise:std=0.02 % |" in text and "### Fusion rate under each arm" in text
     row = next(line for line in text.splitlines() if line.startswith("| `libero` | 100.0 (n=4)"))
     assert "75.0 (n=4) +25.0 [" in row
+    won_lost = text.split("### Pairs won and lost under each arm")[1]
+    assert "| `libero` | +0/-0, p 1.000 | +2/-1, p 1.000 | +1/-0, p 1.000 | +1/-0, p 1.000 |" in won_lost
+    per_task = text.split("### Per task under each arm")[1]
+    assert "| noise:std=0.02 | `libero` | 3/4 |" in per_task and "| libero_object_swap | `off` | 0/3 |" in per_task
     assert result["paths"]["robustness_figure"] and (tmp_path / "robustness.png").stat().st_size > 1000
 
     only = tmp_path / "only"
@@ -73,7 +91,9 @@ def test_the_report_renders_the_table_and_the_figure_and_a_perturb_only_run_too(
     (only / "episodes.jsonl").write_text("".join(json.dumps(line) + "\n" for line in lines if line.get("perturb")))
     result = write_report(only)
     text = (only / "summary.md").read_text()
-    assert "## Robustness" in text and "## Timing" not in text and result["paths"]["figure"] is None
+    assert "## Robustness" in text and result["paths"]["figure"] is None
+    # no clean arm: the times pool the arms' episodes, and say so
+    assert "these times pool every arm's episodes" in text and "| `off` | 150.0 |" in text.split("## Timing")[1]
     assert "suites: libero_object." in text
     fusion = text.split("### Fusion rate under each arm")[1]
     assert "| setting | noise:std=0.02 % | noise:std=0.1 % |" in fusion

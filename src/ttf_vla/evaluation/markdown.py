@@ -101,7 +101,7 @@ def format_markdown(summary: dict) -> str:
         return _pct(cell["success_rate"]) + (f" ({', '.join(extras)})" if extras else "")
 
     if not suites:  # every episode is perturbed or of a LIBERO-PRO variant
-        return "\n".join([*lines, *_robustness_lines(summary, table)])
+        return "\n".join([*lines, *_robustness_lines(summary, table), *_timing_lines(summary, table)])
     multi = len(suites) > 1
     baseline = summary["baseline"]
     compare = summary["baseline_present"] and bool(summary["comparisons"])
@@ -190,7 +190,36 @@ def format_markdown(summary: dict) -> str:
         lines.append("")
 
     lines += _robustness_lines(summary, table)
-    lines += ["## Timing", ""]
+    lines += _timing_lines(summary, table)
+
+    sweep = summary.get("keyframe_sweep")
+    if sweep:
+        labels = {k: names for k, names in sweep["settings"]}
+        sweep_suites = list(sweep["suites"])
+        by_suite = {suite: {row[0]: row for row in rows} for suite, rows in sweep["suites"].items()}
+        header = ["K", "settings"]
+        header += [f"{suite_name(s)} % (n)" if len(sweep_suites) > 1 else "success % (n)" for s in sweep_suites]
+        header += [f"fusion {suite_name(s)} %" if len(sweep_suites) > 1 else "fusion %" for s in sweep_suites]
+        sweep_rows = []
+        for k in sorted(labels):
+            row = [str(k), ", ".join(f"`{name}`" for name in labels[k])]
+            for suite in sweep_suites:
+                entry = by_suite[suite].get(k)
+                row.append("-" if entry is None else f"{_pct(entry[1])} ({entry[3]})")
+            for suite in sweep_suites:
+                entry = by_suite[suite].get(k)
+                row.append("-" if entry is None else _pct(entry[2]))
+            sweep_rows.append(row)
+        lines += ["## Keyframe sweep", ""]
+        lines += table(header, sweep_rows)
+        lines.append("")
+    return "\n".join(lines)
+
+
+def _timing_lines(summary: dict, table) -> list[str]:
+    """Policy and simulator time per setting, its tail latencies, and its ratio to the baseline."""
+    lines = ["## Timing", ""]
+    baseline, settings = summary["baseline"], summary["settings"]
     base_policy = summary["timing"].get(baseline, {}).get("policy_ms_per_step") if summary["baseline_present"] else None
     # OpenVLA-OFT answers a chunk per query: its queries and their cost get columns of their own.
     chunked = any(t.get("mean_queries") not in (None, t.get("mean_steps")) for t in summary["timing"].values())
@@ -225,30 +254,10 @@ def format_markdown(summary: dict) -> str:
         lines.append(f"The episodes ran on {workers} workers at once, sharing the machine: these times include "
                      "that contention, and settings compare only as far as their episodes met the same load. "
                      "For timings that compare, run with `--workers 1` or use `benchmarks/step_time.py`.")
+    if summary.get("timing_scope") == "arms":
+        lines.append("No episode ran unperturbed on a base suite: these times pool every arm's episodes.")
     lines.append("")
-
-    sweep = summary.get("keyframe_sweep")
-    if sweep:
-        labels = {k: names for k, names in sweep["settings"]}
-        sweep_suites = list(sweep["suites"])
-        by_suite = {suite: {row[0]: row for row in rows} for suite, rows in sweep["suites"].items()}
-        header = ["K", "settings"]
-        header += [f"{suite_name(s)} % (n)" if len(sweep_suites) > 1 else "success % (n)" for s in sweep_suites]
-        header += [f"fusion {suite_name(s)} %" if len(sweep_suites) > 1 else "fusion %" for s in sweep_suites]
-        sweep_rows = []
-        for k in sorted(labels):
-            row = [str(k), ", ".join(f"`{name}`" for name in labels[k])]
-            for suite in sweep_suites:
-                entry = by_suite[suite].get(k)
-                row.append("-" if entry is None else f"{_pct(entry[1])} ({entry[3]})")
-            for suite in sweep_suites:
-                entry = by_suite[suite].get(k)
-                row.append("-" if entry is None else _pct(entry[2]))
-            sweep_rows.append(row)
-        lines += ["## Keyframe sweep", ""]
-        lines += table(header, sweep_rows)
-        lines.append("")
-    return "\n".join(lines)
+    return lines
 
 
 def _robustness_lines(summary: dict, table) -> list[str]:
@@ -290,4 +299,28 @@ def _robustness_lines(summary: dict, table) -> list[str]:
         lines += ["### Fusion rate under each arm", ""]
         lines += table(["setting", *(f"{arm['label']} %" for arm in arms)], [[f"`{s}`", *(fusion(s, arm) for arm in arms)] for s in fused])
         lines.append("")
+
+    def pairs(setting: str, arm: dict) -> str:
+        paired = (cells[setting].get(arm["key"]) or {}).get("paired")
+        if not paired or not paired["pairs"]:
+            return "-"
+        return f"+{paired['setting_only']}/-{paired['baseline_only']}, p {_p(paired['p_value'])}"
+
+    compared = [s for s in settings if s != baseline and any(cells[s].get(arm["key"], {}).get("paired") for arm in arms)]
+    if compared:
+        lines += ["### Pairs won and lost under each arm", ""]
+        lines += table(["setting", *(arm["label"] for arm in arms)], [[f"`{s}`", *(pairs(s, arm) for arm in arms)] for s in compared])
+        lines += ["", f"+/-: pairs where only the setting / only `{baseline}` succeeded; p: {TEST_METHOD}.", ""]
+
+    tasks = sorted({task for row in cells.values() for cell in row.values() for task in cell["per_task"]}, key=int)
+    rows = []
+    for arm in arms:
+        for setting in settings:
+            cell = cells[setting].get(arm["key"])
+            if cell is not None:
+                counts = [cell["per_task"].get(task) for task in tasks]
+                rows.append([arm["label"], f"`{setting}`", *("-" if c is None else f"{c[0]}/{c[1]}" for c in counts)])
+    lines += ["### Per task under each arm (successes / scored episodes)", ""]
+    lines += table(["arm", "setting", *(f"task {task}" for task in tasks)], rows)
+    lines.append("")
     return lines

@@ -151,8 +151,10 @@ def summarize(episodes: Sequence[Episode], baseline: str = "off", confidence: fl
             "all_suites": len(rates) == len(suites),
             "fusion_rate": pooled["fusion_rate"],
         }
+        # Times come from the clean base suites; a run without them (--perturb-only) is timed over its arms.
+        pooled_times = pooled if episodes else cell_stats([e for e in all_episodes if e["setting"] == setting], confidence)
         timing[setting] = {
-            key: pooled[key]
+            key: pooled_times[key]
             for key in ("policy_ms_per_step", "policy_step_tail_ms", "env_ms_per_step", "mean_steps", "mean_episode_s",
                         "mean_queries", "policy_ms_per_query")
         }
@@ -215,6 +217,7 @@ def summarize(episodes: Sequence[Episode], baseline: str = "off", confidence: fl
         "per_task": per_task,  # setting -> "suite/task" -> [successes, scored episodes]
         "average": average,
         "timing": timing,
+        "timing_scope": "clean" if episodes else "arms",  # arms: no clean base-suite episode, timed over the arms
         "comparisons": comparisons,
         "keyframe_sweep": _sweep_table(episodes, confidence),
         "robustness": robustness,
