@@ -36,7 +36,8 @@ embedded-model: $(VENV)/.core
 
 # The robustness study of docs/robustness.md on the embedded model: clean and noise arms (with the noise-aware
 # preset), occluders, scene light, camera shake, two LIBERO-PRO suites, MuJoCo 3.17's renderer drift (reproduced
-# under 3.3.2); 40 paired episodes per cell. About 18 h on 2 CPU cores (failing episodes run all 280 steps);
+# under 3.3.2); 40 paired episodes per cell. About 21 h on 2 CPU cores (failing episodes run all 280 steps;
+# the paraphrased-instruction suite fails throughout);
 # resumable; `ttf-vla report $(STUDY)` at any time, `make robustness-study-status` for how far it is.
 STUDY_ARMS = \
 	"--ttf $(STUDY_SETTINGS),noise-aware --perturb noise:std=0.05,noise:std=0.1" \
