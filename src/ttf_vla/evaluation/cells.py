@@ -62,6 +62,17 @@ def cell_stats(episodes: Sequence[Episode], confidence: float) -> dict:
     }
 
 
+def success_counts(episodes: Sequence[Episode], key) -> dict[str, list[int]]:
+    """key(episode) -> [successes, scored episodes], in first-seen order; a group of errors alone is left out."""
+    counts: dict[str, list[int]] = {}
+    for episode in episodes:
+        if not is_error(episode):
+            count = counts.setdefault(key(episode), [0, 0])
+            count[0] += bool(episode["success"])
+            count[1] += 1
+    return counts
+
+
 def paired_stats(setting: Sequence[Episode], baseline: Sequence[Episode], confidence: float) -> dict:
     """Compare a setting with the baseline on pairs (same suite, task, init_state), both without error."""
     base = {(e["suite"], e["task"], e["init_state"]): e for e in baseline if not is_error(e)}

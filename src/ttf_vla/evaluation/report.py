@@ -26,7 +26,7 @@ from typing import Any, Iterable, Optional, Sequence
 
 from ..envs.suites import is_variant
 from ..settings import parse_ttf
-from .cells import cell_stats, is_error, paired_stats
+from .cells import cell_stats, is_error, paired_stats, success_counts
 from .figures import plot_robustness, plot_summary, plot_sweep
 from .markdown import format_markdown, suite_name
 from .robustness import has_arms, summarize_robustness
@@ -160,13 +160,9 @@ def summarize(episodes: Sequence[Episode], baseline: str = "off", confidence: fl
         }
 
     tasks = _ordered(f"{e['suite']}/{e['task']}" for e in episodes)
-    by_task: dict[str, dict[str, list[Episode]]] = {setting: {} for setting in settings}
-    for episode in episodes:
-        by_task[str(episode["setting"])].setdefault(f"{episode['suite']}/{episode['task']}", []).append(episode)
     per_task = {
-        setting: {key: [c["successes"], c["scored"]] for key, group in groups.items()
-                  if (c := cell_stats(group, confidence))["scored"]}
-        for setting, groups in by_task.items()
+        setting: success_counts([e for e in episodes if e["setting"] == setting], key=lambda e: f"{e['suite']}/{e['task']}")
+        for setting in settings
     }
 
     baseline_present = baseline in settings

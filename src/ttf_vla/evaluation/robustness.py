@@ -12,7 +12,7 @@ from typing import Sequence
 
 from ..envs.perturb import KINDS, parse_perturbation
 from ..envs.suites import base_suite, is_variant
-from .cells import Episode, cell_stats, is_error, paired_stats
+from .cells import Episode, cell_stats, paired_stats, success_counts
 
 
 def has_arms(episodes: Sequence[Episode]) -> bool:
@@ -69,24 +69,13 @@ def summarize_robustness(episodes: Sequence[Episode], settings: list[str], basel
                 continue
             cell = cell_stats(group, confidence)
             entry = {name: cell[name] for name in ("n", "scored", "successes", "errors", "success_rate", "success_ci", "fusion_rate")}
-            entry["per_task"] = _per_task(group)
+            entry["per_task"] = success_counts(group, key=lambda e: str(e["task"]))
             if setting != baseline:
                 base = [e for e in by_arm[key] if e["setting"] == baseline]
                 entry["paired"] = paired_stats(group, base, confidence) if base else None
             row[arm["key"]] = entry
         cells[setting] = row
     return {"arms": arms, "cells": cells, "curves": _curves(arms, cells, settings)}
-
-
-def _per_task(group: list[Episode]) -> dict[str, list[int]]:
-    """Task (as a string, in first-seen order) -> [successes, scored episodes]."""
-    counts: dict[str, list[int]] = {}
-    for episode in group:
-        if not is_error(episode):
-            count = counts.setdefault(str(episode["task"]), [0, 0])
-            count[0] += bool(episode["success"])
-            count[1] += 1
-    return counts
 
 
 def _curves(arms: list[dict], cells: dict, settings: list[str]) -> list[dict]:
