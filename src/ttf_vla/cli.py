@@ -106,7 +106,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     doctor = commands.add_parser("doctor", help="is the installed simulator stack the LIBERO benchmark's? (exit 1 if not)")
     doctor.add_argument("--simulate", action="store_true",
-                        help="also render and simulate the reference scenes and compare them with the stored reference (about a minute)")
+                        help="also render and simulate the reference scenes and compare them with the stored reference (one to two minutes)")
     doctor.set_defaults(run=_doctor)
 
     from .serving.commands import register as register_serving
