@@ -49,13 +49,15 @@ class WordedEnv:
 
 
 class WordedFactory:
-    """The harness's env factory, with the instructions (per task index) that `instructions` holds, if any."""
+    """The harness's env factory (`make_env`), with the instructions (per task index) that `instructions`
+    holds, if any."""
 
-    def __init__(self):
+    def __init__(self, make_env=LiberoEnv):
+        self.make_env = make_env
         self.instructions: dict[int, str] | None = None
 
-    def __call__(self, suite: str, task: int, resolution: int, wrist: bool = False):
-        env = LiberoEnv(suite, task, resolution=resolution, wrist=wrist)
+    def __call__(self, suite: str, task: int, resolution: int, **cameras):
+        env = self.make_env(suite, task, resolution=resolution, **cameras)
         return env if self.instructions is None else WordedEnv(env, self.instructions[task])
 
 
