@@ -87,7 +87,8 @@ def main() -> None:
 
     args.out.mkdir(parents=True, exist_ok=True)
     path = args.out / "episodes.jsonl"
-    done = {(e["instruction_source"], e["task"], e["init_state"]): e for e in read_lines(path) if not e["error"]}  # errors rerun
+    done = {(e["instruction_source"], e["task"], e["init_state"]): e  # this setting's episodes; errors run again
+            for e in read_lines(path) if e["setting"] == args.setting and e["suite"] == args.suite and not e["error"]}
     worded = WordedFactory()
     context = None  # loaded at the first episode left to run
     for source_name, instructions in words.items():
