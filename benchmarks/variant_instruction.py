@@ -20,18 +20,19 @@ from pathlib import Path
 from ttf_vla.defaults import DEFAULT_CHECKPOINT
 from ttf_vla.envs.libero import LiberoEnv, max_steps, suite_tasks, unnorm_key_for_suite
 from ttf_vla.envs.suites import base_suite, is_variant
+from ttf_vla.evaluation.cells import paired_stats
 from ttf_vla.evaluation.episode import EpisodeSpec, ModelSource, WorkerContext, run_episode
-from ttf_vla.evaluation.stats import sign_test_p
 from ttf_vla.jsonl import append_line, read_lines
 
 
 def base_wording(suite: str) -> dict[int, str]:
     """Per task index of the variant: the instruction of the base suite's task of the same name."""
     base = {task.name: task.instruction for task in suite_tasks(base_suite(suite))}
-    missing = [task.name for task in suite_tasks(suite) if task.name not in base]
+    variant = suite_tasks(suite)
+    missing = [task.name for task in variant if task.name not in base]
     if missing:
         raise SystemExit(f"{suite} has tasks that {base_suite(suite)} lacks ({', '.join(missing)}): no base wording to use")
-    return {task.index: base[task.name] for task in suite_tasks(suite)}
+    return {task.index: base[task.name] for task in variant}
 
 
 class WordedEnv:
@@ -112,18 +113,17 @@ def main() -> None:
         context.close()
 
     own = {(t, i): e for (s, t, i), e in done.items() if s == "own"} or plain
+    planned = {(task, init) for task in tasks for init in range(args.trials)}
+    base_lines = [e for (s, t, i), e in done.items() if s == "base" and (t, i) in planned]
+    own_lines = [e for key, e in own.items() if key in planned]
     print(f"\n{args.suite}, setting {args.setting}: success with the base wording / with its own, per task")
-    won = lost = 0
     for task in tasks:
-        keys = [(task, i) for i in range(args.trials) if ("base", task, i) in done and (task, i) in own]
-        ok = [k for k in keys if not done[("base", *k)]["error"] and not own[k].get("error")]
-        b = sum(done[("base", *k)]["success"] for k in ok)
-        o = sum(own[k]["success"] for k in ok)
-        won += sum(done[("base", *k)]["success"] and not own[k]["success"] for k in ok)
-        lost += sum(own[k]["success"] and not done[("base", *k)]["success"] for k in ok)
-        print(f"  task {task}: {b}/{len(ok)} against {o}/{len(ok)}  ({wording[task]!r})")
-    print(f"pairs where only the base wording succeeds: {won}, only its own: {lost}; sign test p = {sign_test_p(won, lost):.2g}")
-
+        pairs = paired_stats([e for e in base_lines if e["task"] == task], [e for e in own_lines if e["task"] == task], 0.95)
+        b, o = pairs["both_success"] + pairs["setting_only"], pairs["both_success"] + pairs["baseline_only"]
+        print(f"  task {task}: {b}/{pairs['pairs']} against {o}/{pairs['pairs']}  ({wording[task]!r})")
+    total = paired_stats(base_lines, own_lines, 0.95)
+    print(f"pairs where only the base wording succeeds: {total['setting_only']}, only its own: {total['baseline_only']}; "
+          f"sign test p = {total['p_value'] if total['pairs'] else 1.0:.2g}")
 
 if __name__ == "__main__":
     main()
