@@ -68,6 +68,13 @@ def test_curves_run_from_the_clean_arm_through_each_strength(episode):
     assert curves[0]["series"]["libero"] == [[0.0, 1.0, 0.1], [0.02, 0.75, 0.04], [0.1, 0.25, 0.0]]
 
 
+def test_curves_put_the_clean_arm_in_order_where_its_neutral_strength_lies_between(episode):
+    lines = [episode(s, init_state=0, success=True, **extra) for s in ("off", "libero")
+             for extra in ({}, {"perturb": "light:scale=1.4"}, {"perturb": "light:scale=0.5"})]
+    curves = summarize(lines)["robustness"]["curves"]
+    assert [point[0] for point in curves[0]["series"]["off"]] == [0.5, 1.0, 1.4]
+
+
 def test_a_run_without_arms_has_no_robustness_section(episode, paired_case):
     assert summarize(paired_case())["robustness"] is None
 
@@ -98,3 +105,13 @@ def test_the_report_renders_the_table_and_the_figure_and_a_perturb_only_run_too(
     fusion = text.split("### Fusion rate under each arm")[1]
     assert "| setting | noise:std=0.02 % | noise:std=0.1 % |" in fusion
     assert "| `libero` | 4.0 | 0.0 |" in fusion
+
+
+def test_arms_of_earlier_invocations_come_before_those_the_latest_run_json_names(tmp_path, episode):
+    lines = [episode(s, init_state=0, success=True, **extra) for extra in ({}, {"perturb": "noise:std=0.1"},
+             {"perturb": "jitter:px=8"}, {"perturb": "texture:srgb=0,gain=0,marked=1"}) for s in ("off", "libero")]
+    (tmp_path / "episodes.jsonl").write_text("".join(json.dumps(line) + "\n" for line in lines))
+    (tmp_path / "run.json").write_text(json.dumps({"settings": ["off,libero"], "suites": ["libero_object"],
+                                                   "perturb": ["texture:marked=1"]}))
+    arms = write_report(tmp_path)["robustness"]["arms"]
+    assert [a["kind"] for a in arms] == ["clean", "noise", "jitter", "texture"]

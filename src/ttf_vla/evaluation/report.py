@@ -253,14 +253,21 @@ def _in_plan_order(episodes: list[dict], run: dict | None) -> list[dict]:
         settings = []
     suites = list(run.get("suites") or [])
     try:
-        arms = ["", *(p.label for p in parse_perturbation_list(",".join(run.get("perturb") or [])))] if run.get("perturb") else [""]
+        arms = [p.label for p in parse_perturbation_list(",".join(run["perturb"]))] if run.get("perturb") else []
     except ValueError:
-        arms = [""]
+        arms = []
 
     def rank(names: list, name) -> int:
         return names.index(name) if name in names else len(names)
 
-    return sorted(episodes, key=lambda e: (rank(suites, e["suite"]), rank(arms, e.get("perturb") or ""), rank(settings, e["setting"])))
+    def arm_rank(perturb: str) -> int:
+        # Clean first; run.json records the latest invocation, so arms it does not name came from earlier
+        # invocations in the same folder and go before its own, which keep its order.
+        if not perturb:
+            return 0
+        return 2 + arms.index(perturb) if perturb in arms else 1
+
+    return sorted(episodes, key=lambda e: (rank(suites, e["suite"]), arm_rank(e.get("perturb") or ""), rank(settings, e["setting"])))
 
 
 def write_report(out_dir: str | Path, baseline: str = "off") -> dict:

@@ -85,9 +85,10 @@ def _curves(arms: list[dict], cells: dict, settings: list[str]) -> list[dict]:
     for suite in dict.fromkeys(a["suite"] for a in arms if a["perturb"]):
         clean = next((a for a in arms if a["suite"] == suite and not a["perturb"]), None)
         for kind in dict.fromkeys(a["kind"] for a in arms if a["suite"] == suite and a["perturb"]):
-            points = sorted((a["strength"], a["key"]) for a in arms if a["suite"] == suite and a["kind"] == kind)
+            points = [(a["strength"], a["key"]) for a in arms if a["suite"] == suite and a["kind"] == kind]
             if clean is not None:
-                points.insert(0, (KINDS[kind].neutral, clean["key"]))
+                points.append((KINDS[kind].neutral, clean["key"]))
+            points.sort()  # the neutral strength may lie between others (light: scale 1 between 0.5 and 1.4)
             series = {}
             for setting in settings:
                 series[setting] = [
