@@ -125,5 +125,6 @@ def main() -> None:
     print(f"pairs where only the base wording succeeds: {total['setting_only']}, only its own: {total['baseline_only']}; "
           f"sign test p = {total['p_value'] if total['pairs'] else 1.0:.2g}")
 
+
 if __name__ == "__main__":
     main()
