@@ -1,3 +1,6 @@
+import importlib.util
+from pathlib import Path
+
 import pytest
 import timm  # noqa: F401  (first: importing timm/torchvision after a MuJoCo EGL context is up segfaults)
 import torch
@@ -9,6 +12,20 @@ def _deterministic_torch():
     torch.set_num_threads(1)
     torch.manual_seed(0)
     yield
+
+
+BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
+
+
+@pytest.fixture(scope="session")
+def benchmark_script():
+    """Loads a script of benchmarks/ as a module by its name (they are scripts, not a package)."""
+    def load(name: str):
+        spec = importlib.util.spec_from_file_location(f"benchmark_{name}", BENCHMARKS / f"{name}.py")
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+        return module
+    return load
 
 
 @pytest.fixture(scope="session")

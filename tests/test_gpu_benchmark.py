@@ -1,21 +1,13 @@
 """benchmarks/gpu.py's checks, run on a tiny model on the CPU (the script itself runs on a GPU machine)."""
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 import pytest
 import torch
 
-SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "gpu.py"
-
 
 @pytest.fixture(scope="module")
-def gpu():
-    spec = importlib.util.spec_from_file_location("gpu_benchmark", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+def gpu(benchmark_script):
+    return benchmark_script("gpu")
 
 
 def test_the_gpu_benchmark_checks_hold_on_a_tiny_model(gpu):

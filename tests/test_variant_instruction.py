@@ -1,6 +1,5 @@
 """benchmarks/variant_instruction.py: the policy gets the replaced instruction, and the base wording is the base task's."""
 
-import importlib.util
 import sys
 from pathlib import Path
 
@@ -8,17 +7,13 @@ import pytest
 
 from ttf_vla.evaluation.episode import EpisodeSpec, ModelSource, WorkerContext, run_episode
 
-SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "variant_instruction.py"
 sys.path.insert(0, str(Path(__file__).parent / "evaluation"))  # fake_env
 from fake_env import ScriptedEnv  # noqa: E402
 
 
 @pytest.fixture(scope="module")
-def script():
-    spec = importlib.util.spec_from_file_location("variant_instruction", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+def script(benchmark_script):
+    return benchmark_script("variant_instruction")
 
 
 def test_the_episode_runs_with_the_replaced_instruction_and_nothing_else_changes(script, tiny_checkpoint_dir):
