@@ -52,13 +52,18 @@ robustness-study: $(VENV)/.core
 # How far the study is: each invocation's episodes done per arm, a rough time left, and the totals (runs
 # nothing). A failing invocation prints a marker through the pipe, so that the target still fails.
 robustness-study-status: $(VENV)/.core
-	@for arm in $(STUDY_ARMS); do $(STUDY_EVAL) $$arm --dry-run || { echo "!! failed: $$arm"; break; }; done | awk '\
+	@for arm in $(STUDY_ARMS); do echo "@@ $$arm"; $(STUDY_EVAL) $$arm --dry-run || { echo "!! failed: $$arm"; break; }; done | awk '\
+	  /^@@ / { invocations++; next } \
 	  { print } \
 	  /^!! failed/ { failed = 1 } \
-	  / planned episodes done, / && $$(NF - 13) != "of" { print "cannot read the line above" > "/dev/stderr"; failed = 1 } \
-	  / planned episodes done, / { done += $$(NF - 14); planned += $$(NF - 12); left += $$(NF - 8); pending += ($$(NF - 8) > 0) } \
+	  / planned episodes done, / { \
+	    if ($$(NF - 13) != "of") { print "cannot read the line above" > "/dev/stderr"; failed = 1; next } \
+	    summaries++; done += $$(NF - 14); planned += $$(NF - 12); left += $$(NF - 8); pending += ($$(NF - 8) > 0) } \
 	  /^  time left: about / { split($$4, t, ":"); seconds += t[1] * 3600 + t[2] * 60 + t[3]; timed++ } \
 	  END { if (failed) exit 1; \
+	        if (summaries != invocations) { \
+	          printf "read %d summary lines from %d invocations; has the wording of --dry-run changed?\n", summaries, invocations > "/dev/stderr"; \
+	          exit 1 } \
 	        printf "the whole study: %d of %d planned episodes done, %d to run", done, planned, left; \
 	        if (timed) printf ", about %d:%02d:%02d (h:mm:ss) left", seconds / 3600, seconds % 3600 / 60, seconds % 60; \
 	        if (timed < pending) printf " (%d invocations without an estimate: nothing timed yet)", pending - timed; \
