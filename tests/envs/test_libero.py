@@ -100,6 +100,8 @@ def test_env_reset_step_and_quiet_stdout(capfd):
         frame = env.frame(obs)
         assert frame.shape == (256, 256, 3) and frame.dtype == np.uint8
         assert frame.std() > 5  # a rendered scene, not a blank buffer
+        with pytest.raises(RuntimeError, match="still open in this process"):
+            L.LiberoEnv("libero_object", 1)  # its frames would come out wrong
         obs2, done = env.step(np.zeros(7))
         assert done is False
         assert env.frame(obs2).shape == (256, 256, 3)

@@ -24,6 +24,7 @@ import os
 import re
 import sys
 import warnings
+import weakref
 from dataclasses import dataclass
 from functools import lru_cache
 from typing import TYPE_CHECKING, Any, Iterator, Sequence
@@ -284,6 +285,9 @@ def suite_tasks(suite: str) -> list[TaskInfo]:
 
 WRIST_CAMERA = "robot0_eye_in_hand"
 """LIBERO's wrist camera (OpenVLA-OFT's second image)."""
+# robosuite renders into whichever GL context is current, not its own: with two envs open in one process the
+# first one's frames come out as garbage after its next step, silently. So one open env per process.
+_open_envs: "weakref.WeakSet[LiberoEnv]" = weakref.WeakSet()
 
 
 def proprio(obs: dict[str, Any]) -> np.ndarray:
@@ -310,6 +314,7 @@ class LiberoEnv:
 
     Only ``camera`` is rendered (the policy reads the ``agentview`` image alone), at
     ``resolution`` x ``resolution``; ``wrist=True`` renders the wrist camera too (`wrist_frame`).
+    A process holds one open env at a time (a second one raises; robosuite's renderer cannot tell them apart).
     """
 
     def __init__(self, suite: str, task_index: int, resolution: int = 256, camera: str = "agentview", wrist: bool = False):
@@ -328,6 +333,11 @@ class LiberoEnv:
         self._instruction: str = task_instruction(name, task_index)
         self.bddl_file = _bddl_path(name, task_index)
         self._env: Any = None
+        other = next(iter(_open_envs), None)
+        if other is not None:
+            raise RuntimeError(f"{other!r} is still open in this process; robosuite renders into whichever GL context is "
+                               "current, so a second env's frames would come out wrong. Close the first (or use it as a "
+                               "context manager), or run each env in its own process as `eval libero --envs N` does")
         with _stdout_to_stderr(), warnings.catch_warnings():
             # robosuite 1.4 logs through the deprecated Logger.warn at import time.
             warnings.filterwarnings("ignore", message="The 'warn' method is deprecated", category=DeprecationWarning)
@@ -341,6 +351,7 @@ class LiberoEnv:
             )
             env.seed(0)
         self._env = env
+        _open_envs.add(self)
         self._scene_change: Any = None  # called once, on the model of the next hard reset, before it renders
         simulation = env.env
         initialize_sim = simulation._initialize_sim
@@ -470,6 +481,7 @@ class LiberoEnv:
     # ----------------------------------------------------------------- lifetime
     def close(self) -> None:
         env, self._env = self._env, None
+        _open_envs.discard(self)
         if env is not None:
             with _stdout_to_stderr():
                 env.close()
