@@ -100,8 +100,6 @@ def test_env_reset_step_and_quiet_stdout(capfd):
         frame = env.frame(obs)
         assert frame.shape == (256, 256, 3) and frame.dtype == np.uint8
         assert frame.std() > 5  # a rendered scene, not a blank buffer
-        with pytest.raises(RuntimeError, match="still open in this process"):
-            L.LiberoEnv("libero_object", 1)  # its frames would come out wrong
         obs2, done = env.step(np.zeros(7))
         assert done is False
         assert env.frame(obs2).shape == (256, 256, 3)
@@ -111,6 +109,13 @@ def test_env_reset_step_and_quiet_stdout(capfd):
             env.reset(50)
         with pytest.raises(ValueError):
             env.step(np.zeros(6))
+        with L.LiberoEnv("libero_object", 1) as other:  # its GL context is now current: env would render garbage
+            with pytest.raises(RuntimeError, match="built or reset in this process after this env"):
+                env.step(np.zeros(7))
+            env.reset(0)
+            env.step(np.zeros(7))
+            with pytest.raises(RuntimeError, match="after this env"):
+                other.step(np.zeros(7))
     with pytest.raises(RuntimeError):
         env.step(np.zeros(7))
     assert capfd.readouterr().out == ""

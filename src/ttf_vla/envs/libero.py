@@ -35,6 +35,7 @@ from .suites import MAX_STEPS, base_suite
 
 if TYPE_CHECKING:
     from .perturb import Perturbation
+    from .looks import TextureLook
 
 # --------------------------------------------------------------------------- headless rendering
 # Must happen before robosuite / mujoco / PyOpenGL are imported (they read these at import time).
@@ -285,9 +286,10 @@ def suite_tasks(suite: str) -> list[TaskInfo]:
 
 WRIST_CAMERA = "robot0_eye_in_hand"
 """LIBERO's wrist camera (OpenVLA-OFT's second image)."""
-# robosuite renders into whichever GL context is current, not its own: with two envs open in one process the
-# first one's frames come out as garbage after its next step, silently. So one open env per process.
-_open_envs: "weakref.WeakSet[LiberoEnv]" = weakref.WeakSet()
+# robosuite renders into whichever GL context is current, not its own, and building or resetting an env makes
+# its new context current: with two envs in one process, the other one's frames come out as garbage from then
+# on, silently. So only the env built or reset last may step.
+_rendering: "weakref.ReferenceType[LiberoEnv] | None" = None
 
 
 def proprio(obs: dict[str, Any]) -> np.ndarray:
@@ -314,7 +316,7 @@ class LiberoEnv:
 
     Only ``camera`` is rendered (the policy reads the ``agentview`` image alone), at
     ``resolution`` x ``resolution``; ``wrist=True`` renders the wrist camera too (`wrist_frame`).
-    A process holds one open env at a time (a second one raises; robosuite's renderer cannot tell them apart).
+    In one process only the env built or reset last can step (robosuite renders into the current GL context).
     """
 
     def __init__(self, suite: str, task_index: int, resolution: int = 256, camera: str = "agentview", wrist: bool = False):
@@ -333,11 +335,6 @@ class LiberoEnv:
         self._instruction: str = task_instruction(name, task_index)
         self.bddl_file = _bddl_path(name, task_index)
         self._env: Any = None
-        other = next(iter(_open_envs), None)
-        if other is not None:
-            raise RuntimeError(f"{other!r} is still open in this process; robosuite renders into whichever GL context is "
-                               "current, so a second env's frames would come out wrong. Close the first (or use it as a "
-                               "context manager), or run each env in its own process as `eval libero --envs N` does")
         with _stdout_to_stderr(), warnings.catch_warnings():
             # robosuite 1.4 logs through the deprecated Logger.warn at import time.
             warnings.filterwarnings("ignore", message="The 'warn' method is deprecated", category=DeprecationWarning)
@@ -351,7 +348,7 @@ class LiberoEnv:
             )
             env.seed(0)
         self._env = env
-        _open_envs.add(self)
+        self._claim_renderer()
         self._scene_change: Any = None  # called once, on the model of the next hard reset, before it renders
         simulation = env.env
         initialize_sim = simulation._initialize_sim
@@ -382,16 +379,30 @@ class LiberoEnv:
         self._require_open()
         return self._env
 
+    def _claim_renderer(self) -> None:
+        global _rendering
+        _rendering = weakref.ref(self)
+
+    def _require_renderer(self) -> None:
+        latest = _rendering() if _rendering is not None else None
+        if latest is not self:
+            other = repr(latest) if latest is not None else "another LiberoEnv (since gone)"
+            raise RuntimeError(f"{other} was built or reset in this process after this env; robosuite renders into "
+                               "whichever GL context is current, so this env's frames would come out wrong. Reset this "
+                               "env again before stepping it, or run each env in its own process (`eval libero --envs N`)")
+
     def _require_open(self) -> None:
         if self._env is None:
             raise RuntimeError("LiberoEnv is closed")
 
     # ----------------------------------------------------------------- episode
-    def reset(self, init_state_index: int, scene: Perturbation | None = None, scene_seed: Sequence[int] = ()) -> dict[str, Any]:
+    def reset(self, init_state_index: int, scene: Perturbation | None = None, scene_seed: Sequence[int] = (),
+              look: "TextureLook | None" = None) -> dict[str, Any]:
         """Reset, set initial state ``init_state_index``, run the wait steps; return the observation.
 
         ``scene`` (a light, camera or texture `Perturbation`) changes the freshly loaded scene before it is
-        rendered; a random one (texture) draws from ``scene_seed`` (the episode's `episode_seed`).
+        rendered; a random one (texture) draws from ``scene_seed`` (the episode's `episode_seed`). ``look``
+        (`envs.looks.TextureLook`) renders every frame of the episode a second time, in its look.
         """
         self._require_open()
         n = self.num_init_states
@@ -403,33 +414,41 @@ class LiberoEnv:
                 f"{self.task_index}: valid 0..{n - 1}"
             )
         with _stdout_to_stderr():
-            self._reset_scene(scene, scene_seed)
+            self._reset_scene(scene, scene_seed, look)
             obs = self._env.set_init_state(self._states[int(init_state_index)])
             wait = np.asarray(WAIT_ACTION, dtype=np.float64)
             for _ in range(NUM_WAIT_STEPS):
                 obs, _reward, _done, _info = self._env.step(wait)
         return obs
 
-    def reset_random(self, seed: int, scene: Perturbation | None = None) -> dict[str, Any]:
+    def reset_random(self, seed: int, scene: Perturbation | None = None, look: "TextureLook | None" = None) -> dict[str, Any]:
         """Reset to a fresh placement drawn from the task's own placement sampler, then wait.
 
         Demonstrations are collected from such placements so that the 50 fixed evaluation states
         stay unseen. LIBERO's samplers draw from NumPy's global RNG, so ``seed`` fixes the layout;
-        ``scene`` (as in `reset`) draws from the same seed.
+        ``scene`` (as in `reset`) draws from the same seed; ``look`` as in `reset`.
         """
         self._require_open()
         if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
             raise TypeError(f"seed must be an int, got {type(seed).__name__}")
         with _stdout_to_stderr():
             np.random.seed(int(seed))
-            obs = self._reset_scene(scene, (int(seed),))
+            obs = self._reset_scene(scene, (int(seed),), look)
             wait = np.asarray(WAIT_ACTION, dtype=np.float64)
             for _ in range(NUM_WAIT_STEPS):
                 obs, _reward, _done, _info = self._env.step(wait)
         return obs
 
-    def _reset_scene(self, scene: Perturbation | None, seed: Sequence[int]) -> dict[str, Any]:
-        """The env's reset, with ``scene`` applied to the model it loads (none: LIBERO's scene untouched)."""
+    def _reset_scene(self, scene: Perturbation | None, seed: Sequence[int], look: "TextureLook | None" = None) -> dict[str, Any]:
+        """The env's reset, with ``scene`` applied to the model it loads (none: LIBERO's scene untouched), and
+        ``look`` attached to it (its twin frames start with the settling steps that follow)."""
+        obs = self._reset_model(scene, seed)
+        self._claim_renderer()
+        if look is not None:
+            look.attach(self)
+        return obs
+
+    def _reset_model(self, scene: Perturbation | None, seed: Sequence[int]) -> dict[str, Any]:
         if scene is None:
             return self._env.reset()
         from .perturb import apply_scene, reads_texture_files
@@ -452,6 +471,7 @@ class LiberoEnv:
     def step(self, action7: Sequence[float] | np.ndarray) -> tuple[dict[str, Any], bool]:
         """Apply a 7-D LIBERO action (already post-processed); return ``(obs, done)``, done = success."""
         self._require_open()
+        self._require_renderer()
         action = np.asarray(action7, dtype=np.float64)
         if action.shape != (7,):
             raise ValueError(f"action must have shape (7,), got {action.shape}")
@@ -481,7 +501,6 @@ class LiberoEnv:
     # ----------------------------------------------------------------- lifetime
     def close(self) -> None:
         env, self._env = self._env, None
-        _open_envs.discard(self)
         if env is not None:
             with _stdout_to_stderr():
                 env.close()

@@ -285,13 +285,17 @@ def _change_textures(model: Any, perturbation: Perturbation, rng: np.random.Gene
             continue
         curve = srgb_to_linear(levels) if decode else levels
         tables = np.clip(np.rint(gains[:, None] * curve[None, :] * 255.0), 0, 255).astype(np.uint8)
-        channels = int(model.tex_nchannel[texture])
-        start = int(model.tex_adr[texture])
-        size = int(model.tex_width[texture]) * int(model.tex_height[texture]) * channels
-        pixels = model.tex_data[start : start + size].reshape(-1, channels)
+        channels, where = int(model.tex_nchannel[texture]), texels(model, texture)
+        pixels = model.tex_data[where].reshape(-1, channels)
         for channel in range(min(channels, 3)):  # an alpha channel stays
             pixels[:, channel] = tables[channel][pixels[:, channel]]
-        model.tex_data[start : start + size] = pixels.reshape(-1)
+        model.tex_data[where] = pixels.reshape(-1)
+
+
+def texels(model: Any, texture: int) -> slice:
+    """Where texture `texture`'s bytes lie in `model.tex_data`."""
+    start = int(model.tex_adr[texture])
+    return slice(start, start + int(model.tex_width[texture]) * int(model.tex_height[texture]) * int(model.tex_nchannel[texture]))
 
 
 def reads_texture_files(perturbation: Perturbation) -> bool:
