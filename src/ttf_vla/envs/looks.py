@@ -2,10 +2,11 @@
 textures and in a texture perturbation's (`texture:marked=1`: MuJoCo >= 3.3.3's renderer drift).
 
 A rollout then yields pairs of frames that differ in the textures' look alone. A second env in the process
-cannot give them (robosuite renders into whichever GL context is current, so a `LiberoEnv` refuses to step once
-another was built or reset after it), and rendering after `step` returns would not match either: robosuite
-samples the camera inside the step, at its first physics substep. So the twin is rendered by the camera's own sensor, right after the
-observation's image: the perturbed texels are uploaded for it and the scene's own put back.
+cannot give them (robosuite renders into whichever GL context is current, so a `LiberoEnv` refuses to step
+once another was built or reset after it), and rendering after `step` returns would not match either:
+robosuite samples the camera inside the step, at its first physics substep. So the camera's own sensor
+renders the twin, right after the observation's image: the perturbed texels are uploaded for it and the
+scene's own put back.
 """
 
 from __future__ import annotations
