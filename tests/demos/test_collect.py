@@ -24,6 +24,13 @@ def test_config_is_checked():
     with pytest.raises(ValueError, match="perturbs frames; demonstrations take a scene perturbation"):
         C.CollectConfig(scene="noise:std=0.1")
     assert C.CollectConfig(scene="texture:srgb=0.5").scene == "texture:srgb=0.5,gain=0,marked=0"
+    assert C.CollectConfig(twin_look="texture:marked=1").twin_look == "texture:srgb=0,gain=0,marked=1"
+    with pytest.raises(ValueError, match="a twin look changes textures only"):
+        C.CollectConfig(twin_look="light:scale=0.5")
+    with pytest.raises(ValueError, match="twin_drives is a share"):
+        C.CollectConfig(twin_drives=1.5)
+    with pytest.raises(ValueError, match="needs a policy and a twin_look"):
+        C.CollectConfig(twin_look="texture:marked=1", twin_drives=0.5)
 
 
 @pytest.mark.slow
@@ -194,6 +201,43 @@ def test_a_scene_randomised_collection_changes_each_attempts_scene_and_keeps_its
     assert json.loads((tmp_path / "textured" / "demos.json").read_text())["scene"] == "texture:srgb=0.5,gain=0.2,marked=0"
     with pytest.raises(ValueError, match="scene="):
         C.collect(C.CollectConfig(tasks=(0,), episodes=1, noise=0.0, max_steps=2, policy=str(tiny_checkpoint_dir)), tmp_path / "textured")
+
+
+@pytest.mark.slow
+def test_twin_frames_are_the_same_states_in_the_twin_look_and_a_twin_driven_rollout_sees_them(tmp_path, tiny_checkpoint_dir,
+                                                                                               monkeypatch):
+    from ttf_vla.envs.preprocess import preprocess_libero_frame
+
+    seen = []  # what the driving policy was shown, as stored
+    act = C.Driver.act
+    monkeypatch.setattr(C.Driver, "act", lambda self, frame, *rest: seen.append(preprocess_libero_frame(frame, center_crop=False))
+                        or act(self, frame, *rest))
+
+    def episode(out, **options):
+        seen.clear()
+        config = C.CollectConfig(tasks=(2,), episodes=1, noise=0.0, max_steps=3, policy=str(tiny_checkpoint_dir), **options)
+        C.collect(config, out)
+        return read_episode(kept_episodes(out)[0]), read_attempts(out)[0]
+
+    # The salad dressing shows both of the marked textures; a random tiny policy drives, so its view steers.
+    own, own_line = episode(tmp_path / "own", twin_look="texture:marked=1")
+    np.testing.assert_array_equal(np.stack(seen), own.frames)  # not driven by the twin: its own view
+    plain, _ = episode(tmp_path / "plain")
+    np.testing.assert_array_equal(own.frames, plain.frames)  # the env's own frames are untouched
+    assert own.twin_frames.shape == own.frames.shape and abs(own.twin_frames.astype(float) - own.frames).mean() > 5
+    assert own_line["twin_driven"] is False and "twin_driven" not in read_attempts(tmp_path / "plain")[0]
+    own, _ = episode(tmp_path / "own", twin_look="texture:marked=1")  # a rerun: nothing to do, nothing shown
+    assert not seen
+    driven, driven_line = episode(tmp_path / "driven", twin_look="texture:marked=1", twin_drives=1.0)
+    assert driven_line["twin_driven"] is True
+    np.testing.assert_array_equal(np.stack(seen), driven.twin_frames)  # driven from the twin view
+    marked, _ = episode(tmp_path / "marked", scene="texture:marked=1")
+    np.testing.assert_array_equal(driven.twin_frames, marked.frames)  # which is the marked scene's own rollout
+    np.testing.assert_array_equal(np.stack(seen), marked.frames)
+    assert json.loads((tmp_path / "driven" / "demos.json").read_text())["twin_drives"] == 1.0
+    with pytest.raises(ValueError, match="twin_look="):
+        C.collect(C.CollectConfig(tasks=(2,), episodes=1, noise=0.0, max_steps=3, policy=str(tiny_checkpoint_dir),
+                                  twin_look="texture:marked=1,srgb=0.5"), tmp_path / "own")
 
 
 def test_a_resume_compares_the_recorded_scene_by_meaning_and_refuses_another(tmp_path):

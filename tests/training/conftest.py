@@ -8,12 +8,17 @@ from ttf_vla.demos.store import MANIFEST_FILE, Episode, append_attempt, write_ep
 INSTRUCTIONS = ("pick up the butter and place it in the basket", "pick up the ketchup and place it in the basket")
 
 
-def write_fake_demos(root, episodes_per_task: int = 3, steps: int = 6, seed: int = 0, wrist: bool = False):
+def write_fake_demos(root, episodes_per_task: int = 3, steps: int = 6, seed: int = 0, wrist: bool = False,
+                     twin: bool = False):
     """Random frames and actions in the collector's layout (LIBERO convention: gripper -1 open, +1 close);
-    `wrist`: format 2, with wrist frames and proprio (OpenVLA-OFT's inputs)."""
+    `wrist`: format 2, with wrist frames and proprio (OpenVLA-OFT's inputs); `twin`: twin frames, the same
+    frames darker and redder (a stand-in for a twin look)."""
     rng = np.random.default_rng(seed)
     root.mkdir(parents=True, exist_ok=True)
-    (root / MANIFEST_FILE).write_text(json.dumps({"format": 2 if wrist else 1, "suite": "libero_object"}))
+    manifest = {"format": 2 if wrist else 1, "suite": "libero_object"}
+    if twin:
+        manifest["twin_look"] = "texture:srgb=0,gain=0,marked=1"
+    (root / MANIFEST_FILE).write_text(json.dumps(manifest))
     for task, text in enumerate(INSTRUCTIONS):
         for k in range(episodes_per_task):
             actions = np.zeros((steps, 7), np.float32)
@@ -24,6 +29,8 @@ def write_fake_demos(root, episodes_per_task: int = 3, steps: int = 6, seed: int
             if wrist:
                 extra = dict(wrist_frames=rng.integers(0, 256, (steps, 224, 224, 3), dtype=np.uint8),
                              proprio=rng.uniform(-0.3, 0.3, (steps, 8)).astype(np.float32))
+            if twin:
+                extra["twin_frames"] = (frames * np.array([0.9, 0.6, 0.5])).astype(np.uint8)
             write_episode(root, Episode(frames, actions, text, task, k, **extra))
             append_attempt(root, {"task": task, "seed": k, "success": True, "kept": True, "steps": steps, "instruction": text})
     return root

@@ -7,7 +7,8 @@ import pytest
 
 from ttf_vla.cli import build_parser
 from ttf_vla.defaults import DEFAULT_CHECKPOINT, EMBEDDED_MODELS
-from ttf_vla.training.recipe import EMBEDDED, EMBEDDED_OFT, FINAL_RUN, OFT_BC_RUN, OFT_RUN, RECIPES, Stage, run_recipe, ship, stage_names
+from ttf_vla.training.recipe import (EMBEDDED, EMBEDDED_OFT, FINAL_RUN, OFT_BC_RUN, OFT_RUN, RANDOMISED_RUN, RECIPES, SHIPPED_TASKS,
+                                     Stage, run_recipe, ship, stage_names)
 
 
 @pytest.mark.parametrize("model", sorted(RECIPES))
@@ -69,23 +70,36 @@ def test_the_oft_recipe_trains_oft_on_all_ten_tasks_from_the_shipped_openvla_mod
     assert [e.ttf for e in evals] == ["off,libero", "libero:cameras=primary,libero:topk_scope=joint"]
 
 
-def test_the_final_run_learns_only_randomised_scenes_from_run8_and_is_measured_in_the_drifted_look():
+def test_run9_learns_only_randomised_scenes_from_run8_and_the_final_run_is_measured_in_the_drifted_look():
     from ttf_vla.envs.perturb import parse_perturbation
 
     parser = build_parser()
     names = stage_names(EMBEDDED)
-    drift = EMBEDDED[names.index("run8") + 1:names.index(FINAL_RUN) + 1]
+    drift = EMBEDDED[names.index("run8") + 1:names.index(RANDOMISED_RUN) + 1]
     collections = [parser.parse_args(s.argv("/w")) for s in drift if s.args[:2] == ("demos", "collect")]
     assert {c.scene for c in collections} == {"texture:srgb=0.5,gain=0.15"}
     assert all((c.grip_below_top == 0.025) == (c.tasks == "3") for c in collections)  # the bbq sauce's deeper grip
     (train,) = [parser.parse_args(s.argv("/w")) for s in drift if s.args[0] == "train"]
-    assert train.out == f"/w/{FINAL_RUN}" and train.init == "/w/run8/checkpoint"
+    assert train.out == f"/w/{RANDOMISED_RUN}" and train.init == "/w/run8/checkpoint"
     assert {c.policy for c in collections} == {"", train.init}  # demos, and rollouts of run8
     assert set(train.demos.split(",")) == {c.out for c in collections}
     (drifted,) = [parser.parse_args(s.argv("/w")) for s in EMBEDDED if "--perturb" in s.args]
     assert (drifted.checkpoint, drifted.out, drifted.ttf, drifted.perturb_only) == (f"/w/{FINAL_RUN}/checkpoint", "/w/eval",
                                                                                    "off,libero", True)
     assert parse_perturbation(drifted.perturb).label == parse_perturbation("texture:marked=1").label
+
+
+def test_the_final_run_is_run9_aligned_on_its_own_rollouts_in_both_looks():
+    from ttf_vla.envs.perturb import parse_perturbation
+
+    parser = build_parser()
+    names = stage_names(EMBEDDED)
+    pairs, aligned = (parser.parse_args(s.argv("/w")) for s in EMBEDDED[names.index(RANDOMISED_RUN) + 1:names.index(FINAL_RUN) + 1])
+    assert pairs.policy == aligned.align_to == f"/w/{RANDOMISED_RUN}/checkpoint" and aligned.init == ""  # init: the teacher
+    assert parse_perturbation(pairs.twin_look).label == parse_perturbation("texture:marked=1").label
+    assert pairs.twin_drives == 0.5 and pairs.noise == 0 and pairs.tasks == SHIPPED_TASKS
+    assert aligned.demos == pairs.out and aligned.out == f"/w/{FINAL_RUN}" and aligned.precision == "fp32"
+    assert (aligned.brightness, aligned.contrast, aligned.saturation, aligned.hue) == (0, 0, 0, 0)
 
 
 def test_the_recipe_runs_its_commands_in_order_stops_and_names_a_failing_stage(tmp_path, capsys):
@@ -99,6 +113,12 @@ def test_the_recipe_runs_its_commands_in_order_stops_and_names_a_failing_stage(t
         run_recipe(tmp_path, stages)
     with pytest.raises(ValueError, match="unknown stage 'nope'.*first, broken"):
         run_recipe(tmp_path, stages, until="nope")
+    with pytest.raises(ValueError, match="'first' comes before 'broken'"):
+        run_recipe(tmp_path, stages, start="broken", until="first")
+    (tmp_path / "first" / "config.json").unlink()
+    with pytest.raises(RuntimeError, match="stage broken failed"):
+        run_recipe(tmp_path, stages, start="broken")
+    assert not (tmp_path / "first" / "config.json").exists()  # taken as done: not run again
     assert "== stage first" in capsys.readouterr().err
 
 

@@ -5,7 +5,10 @@ evaluation states). With `noise` > 0 the executed action is the expert's plus Ga
 translation (DART), while the stored action is the expert's clean answer to the state reached, so the
 data shows how to recover from small drifts; `gripper_noise` adds bursts of inverted gripper commands.
 Only successful attempts are kept. With `policy` set, that checkpoint drives instead and the expert
-labels every state it reaches (DAgger); those rollouts are all kept.
+labels every state it reaches (DAgger); those rollouts are all kept. With `twin_look` (a texture
+perturbation), every stored frame is rendered a second time in that look from the same state
+(`envs.looks.TextureLook`), and a share `twin_drives` of the policy's rollouts is driven by that view: the
+pairs a drift alignment (`train --align-to`) learns from, on the states a drifted policy reaches.
 """
 
 from __future__ import annotations
@@ -46,6 +49,8 @@ class CollectConfig:
     workers: int = 1
     scene: str = ""  # a scene perturbation drawn per attempt from its seed (`texture:srgb=0.5`: domain randomisation)
     allow_sim_drift: bool = False  # collect on a simulator stack that is not the benchmark's (the manifest records it)
+    twin_look: str = ""  # a texture perturbation: every stored frame also rendered in it (`twin_frames`)
+    twin_drives: float = 0.0  # with a policy and a twin look: the share of rollouts it drives from the twin view
 
     def __post_init__(self) -> None:
         if self.episodes < 1:
@@ -75,6 +80,18 @@ class CollectConfig:
                 raise ValueError(f"scene {self.scene!r} perturbs frames; demonstrations take a scene perturbation "
                                  "(light:.., camera:.., texture:..), applied at each reset")
             object.__setattr__(self, "scene", perturbation.label)  # canonical, so a resume compares like with like
+        if self.twin_look:
+            from ..envs.perturb import parse_perturbation
+
+            look = parse_perturbation(self.twin_look)
+            if look.kind != "texture":
+                raise ValueError(f"twin_look {self.twin_look!r}: a twin look changes textures only "
+                                 "(texture:srgb=P,gain=G,marked=M; texture:marked=1 is MuJoCo 3.17's look)")
+            object.__setattr__(self, "twin_look", look.label)
+        if not 0 <= self.twin_drives <= 1:
+            raise ValueError(f"twin_drives is a share of the rollouts, in [0, 1], got {self.twin_drives}")
+        if self.twin_drives > 0 and not (self.policy and self.twin_look):
+            raise ValueError("twin_drives lets the policy drive from the twin look's view: it needs a policy and a twin_look")
 
     @property
     def attempt_cap(self) -> int:
@@ -84,6 +101,7 @@ class CollectConfig:
         return {"format": FORMAT, "suite": self.suite, "tasks": list(self.tasks), "noise": self.noise,
                 "gripper_noise": self.gripper_noise, "policy": self.policy, "beta": self.beta, "seed": self.seed,
                 "side_approach": self.side_approach, "grip_below_top": self.grip_below_top, "scene": self.scene,
+                "twin_look": self.twin_look, "twin_drives": self.twin_drives,
                 "frames": "rotated 180, JPEG q95 round trip, Lanczos-3 to 224 (no centre crop); wrist_frames the same",
                 "proprio": "eef position (3), eef orientation as axis-angle (3), finger joints (2)",
                 "actions": "expert's clean 7-D LIBERO action (OSC_POSE deltas; gripper -1 open, +1 close)"}
@@ -157,6 +175,7 @@ def run_attempt(root: str, config: CollectConfig, task: int, seed: int) -> dict:
     """
     suite, policy = config.suite, config.policy
     from ..envs.libero import LiberoEnv, max_steps as suite_steps, proprio
+    from ..envs.looks import TextureLook
     from ..envs.perturb import parse_perturbation
     from ..envs.preprocess import preprocess_libero_frame
     from .expert import Perturbation, ScriptedExpert
@@ -174,30 +193,38 @@ def run_attempt(root: str, config: CollectConfig, task: int, seed: int) -> dict:
     start = time.perf_counter()
     perturbation = Perturbation(np.random.default_rng(seed), config.noise, config.gripper_noise)
     mixing = np.random.default_rng([seed, 1])
-    obs = env.reset_random(seed, scene=parse_perturbation(config.scene) if config.scene else None)
+    look = TextureLook(parse_perturbation(config.twin_look), np.random.default_rng([seed, 3])) if config.twin_look else None
+    twin_driven = driver is not None and np.random.default_rng([seed, 2]).random() < config.twin_drives
+    obs = env.reset_random(seed, scene=parse_perturbation(config.scene) if config.scene else None, look=look)
     expert = ScriptedExpert(env, side_approach=config.side_approach, grip_below_top=config.grip_below_top)
     expert.reset(obs)
     if driver is not None:
         driver.reset()
-    frames, wrist_frames, states, actions, done = [], [], [], [], False
+    frames, wrist_frames, twin_frames, states, actions, done = [], [], [], [], [], False
     for _ in range(budget):
         frame, wrist_frame, state = env.frame(obs), env.wrist_frame(obs), proprio(obs)
         frames.append(preprocess_libero_frame(frame, center_crop=False))
+        twin = look.frame if look is not None else None
+        if twin is not None:
+            twin_frames.append(preprocess_libero_frame(twin, center_crop=False))
         wrist_frames.append(preprocess_libero_frame(wrist_frame, center_crop=False))
         states.append(state)
         action = expert.act(obs)
         actions.append(action)
         if driver is not None and not mixing.random() < config.beta:
-            action = driver.act(frame, wrist_frame, state, env.instruction)
+            action = driver.act(twin if twin_driven else frame, wrist_frame, state, env.instruction)
         obs, done = env.step(perturbation(action))
         if done:
             break
     kept = bool(done) or driver is not None
     line = {"task": task, "seed": seed, "success": bool(done), "steps": len(actions), "kept": kept,
             "instruction": env.instruction, "seconds": round(time.perf_counter() - start, 2)}
+    if look is not None:
+        line["twin_driven"] = twin_driven
     if kept:
         write_episode(root, Episode(np.stack(frames), np.stack(actions).astype(np.float32), env.instruction, task, seed,
-                                    wrist_frames=np.stack(wrist_frames), proprio=np.stack(states)))
+                                    wrist_frames=np.stack(wrist_frames), proprio=np.stack(states),
+                                    twin_frames=np.stack(twin_frames) if look is not None else None))
     return line
 
 

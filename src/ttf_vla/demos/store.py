@@ -5,7 +5,9 @@
     DIR/episodes/*.npz      frames [T, 224, 224, 3] uint8 (the policy's view before the centre crop),
                             actions [T, 7] float32 (LIBERO convention: gripper -1 open, +1 close),
                             and from format 2 on wrist_frames [T, 224, 224, 3] uint8 (the wrist camera, the
-                            same preprocessing) and proprio [T, 8] float32 (eef position, axis-angle, fingers)
+                            same preprocessing) and proprio [T, 8] float32 (eef position, axis-angle, fingers);
+                            with a twin look (`demos collect --twin-look`), twin_frames [T, 224, 224, 3] uint8:
+                            the third-person frames again, from the same states, in that look (`envs.looks`)
 """
 
 from __future__ import annotations
@@ -36,6 +38,7 @@ class Episode:
     seed: int
     wrist_frames: np.ndarray | None = None  # [T, H, W, 3] uint8; None in format-1 folders
     proprio: np.ndarray | None = None  # [T, 8] float32; None in format-1 folders
+    twin_frames: np.ndarray | None = None  # [T, H, W, 3] uint8, the frames in the folder's twin look; None without one
 
 
 def episode_file(root: str | Path, task: int, seed: int) -> Path:
@@ -52,6 +55,8 @@ def write_episode(root: str | Path, episode: Episode) -> Path:
         extra["wrist_frames"] = np.ascontiguousarray(episode.wrist_frames, dtype=np.uint8)
     if episode.proprio is not None:
         extra["proprio"] = np.asarray(episode.proprio, dtype=np.float32)
+    if episode.twin_frames is not None:
+        extra["twin_frames"] = np.ascontiguousarray(episode.twin_frames, dtype=np.uint8)
     np.savez_compressed(
         partial,
         frames=np.ascontiguousarray(episode.frames, dtype=np.uint8),
@@ -65,9 +70,10 @@ def write_episode(root: str | Path, episode: Episode) -> Path:
     return path
 
 
-def read_episode(path: str | Path, wrist: bool = True, frames: bool = True) -> Episode:
-    """One stored episode; `wrist=False` leaves the wrist frames unread (they double the memory), `frames=False`
-    every frame (both are None then: the labels alone, for a first pass over many episodes)."""
+def read_episode(path: str | Path, wrist: bool = True, frames: bool = True, twin: bool = True) -> Episode:
+    """One stored episode; `wrist=False` leaves the wrist frames unread (they double the memory), `twin=False` the
+    twin-look frames, `frames=False` every frame (all are None then: the labels alone, for a first pass over
+    many episodes)."""
     with np.load(path) as data:
         missing = {"frames", "actions", "instruction", "task", "seed"} - set(data.files)
         if missing:
@@ -75,7 +81,8 @@ def read_episode(path: str | Path, wrist: bool = True, frames: bool = True) -> E
         episode = Episode(data["frames"] if frames else None, data["actions"], str(data["instruction"]), int(data["task"]),
                           int(data["seed"]),
                           wrist_frames=data["wrist_frames"] if frames and wrist and "wrist_frames" in data.files else None,
-                          proprio=data["proprio"] if "proprio" in data.files else None)
+                          proprio=data["proprio"] if "proprio" in data.files else None,
+                          twin_frames=data["twin_frames"] if frames and twin and "twin_frames" in data.files else None)
     if episode.frames is None:
         steps = episode.actions.shape[0]
         if episode.actions.ndim != 2 or episode.actions.shape[1] != 7:
@@ -88,9 +95,11 @@ def read_episode(path: str | Path, wrist: bool = True, frames: bool = True) -> E
         raise ValueError(f"{path}: frames must be [T, H, W, 3] uint8, got {episode.frames.shape} {episode.frames.dtype}")
     if episode.actions.shape != (steps, 7):
         raise ValueError(f"{path}: actions must be [T, 7] for {steps} frames, got {episode.actions.shape}")
-    if episode.wrist_frames is not None and (episode.wrist_frames.shape != episode.frames.shape or episode.wrist_frames.dtype != np.uint8):
-        raise ValueError(f"{path}: wrist_frames must be {list(episode.frames.shape)} uint8 like frames, got "
-                         f"{list(episode.wrist_frames.shape)} {episode.wrist_frames.dtype}")
+    for name in ("wrist_frames", "twin_frames"):
+        other = getattr(episode, name)
+        if other is not None and (other.shape != episode.frames.shape or other.dtype != np.uint8):
+            raise ValueError(f"{path}: {name} must be {list(episode.frames.shape)} uint8 like frames, got "
+                             f"{list(other.shape)} {other.dtype}")
     if episode.proprio is not None and episode.proprio.shape != (steps, PROPRIO_DIM):
         raise ValueError(f"{path}: proprio must be [T, {PROPRIO_DIM}] for {steps} frames, got {episode.proprio.shape}")
     return episode

@@ -451,13 +451,8 @@ class LiberoEnv:
     def _reset_model(self, scene: Perturbation | None, seed: Sequence[int]) -> dict[str, Any]:
         if scene is None:
             return self._env.reset()
-        from .perturb import apply_scene, reads_texture_files
-
         rng = np.random.default_rng([*map(int, seed), 7])  # 7: apart from the streams the same seed starts elsewhere
-        simulation = self._env.env
-        reads_files = reads_texture_files(scene)
-        self._scene_change = lambda model: apply_scene(model, scene, self.camera, rng,
-                                                       simulation.model.get_xml() if reads_files else "")
+        self._scene_change = lambda model: self.change_scene(model, scene, rng)
         try:
             obs = self._env.reset()
             missed = self._scene_change is not None  # the hook clears it when it runs
@@ -467,6 +462,13 @@ class LiberoEnv:
             raise RuntimeError(f"{scene.label} needs robosuite's hard reset (a fresh model per reset); this env "
                                "reset without reloading its model")
         return obs
+
+    def change_scene(self, model: Any, scene: Perturbation, rng: np.random.Generator | None) -> None:
+        """`perturb.apply_scene` on the model this env's reset has just loaded, given the model's XML when the
+        perturbation reads the texture files it names."""
+        from .perturb import apply_scene, reads_texture_files
+
+        apply_scene(model, scene, self.camera, rng, self._env.env.model.get_xml() if reads_texture_files(scene) else "")
 
     def step(self, action7: Sequence[float] | np.ndarray) -> tuple[dict[str, Any], bool]:
         """Apply a 7-D LIBERO action (already post-processed); return ``(obs, done)``, done = success."""

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from .perturb import Perturbation, apply_scene, reads_texture_files, texels
+from .perturb import Perturbation, texels
 
 
 class TextureLook:
@@ -47,8 +47,7 @@ class TextureLook:
         robosuite_env = env.raw_env.env
         sim, model = robosuite_env.sim, robosuite_env.sim.model._model
         own = model.tex_data.copy()
-        apply_scene(model, self.perturbation, env.camera, self.rng,
-                    robosuite_env.model.get_xml() if reads_texture_files(self.perturbation) else "")
+        env.change_scene(model, self.perturbation, self.rng)
         perturbed = model.tex_data.copy()
         model.tex_data[:] = own
         self.env, self.model, self._frame = env, model, None

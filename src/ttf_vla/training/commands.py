@@ -41,6 +41,12 @@ def register(subparsers) -> None:
     collect.add_argument("--scene", default="", metavar="PERTURBATION",
                          help="a scene perturbation drawn anew at each attempt's reset, from its seed, e.g. "
                               "texture:srgb=0.5,gain=0.15 (domain randomisation against renderer drift; docs/training.md)")
+    collect.add_argument("--twin-look", default="", metavar="PERTURBATION",
+                         help="render every stored frame a second time, from the same state, in this texture look "
+                              "(texture:marked=1: MuJoCo 3.17's), stored as twin_frames: pairs for `train --align-to`")
+    collect.add_argument("--twin-drives", type=float, default=0.0, metavar="SHARE",
+                         help="with --policy and --twin-look: the share of rollouts the policy drives from the twin "
+                              "look's view, so the pairs cover the states a drifted policy reaches (default 0)")
     collect.add_argument("--seed", type=int, default=0, help="base of the placement seeds")
     collect.add_argument("--allow-sim-drift", action="store_true",
                          help="collect on a simulator stack that is not the benchmark's (MuJoCo 3.3.2); demos.json records it")
@@ -77,11 +83,15 @@ def register(subparsers) -> None:
              "task_weights": "task=weight,...: draw a task's samples this many times as often (e.g. 3=3; others weigh 1)",
              "task_folders": "task=folder+folder,...: take a task's episodes from these --demos folders alone, named by "
                              "their last path component (e.g. 3=demos-bbq: new bbq sauce demos replace the old ones)",
+             "align_to": "a teacher checkpoint (drift alignment, docs/training.md section 5): train the towers and "
+                         "projector, decoder frozen, to give on each twin frame (`demos collect --twin-look`) the patch "
+                         "tokens and action-bin distribution the teacher gives on its clean frame; --init defaults to it; "
+                         "centre crops, so pass --brightness 0 --contrast 0 --saturation 0 --hue 0",
              "precision": "fp32 (default) or bf16: bfloat16 autocast for the forward pass, weights and AdamW stay fp32 "
                           "(1.4x samples/s on a CPU with avx512_bf16)"}
     for field in dataclasses.fields(TrainConfig):
         flag = "--" + field.name.replace("_", "-")
-        kind = checkpoint_arg if field.name == "init" else type(getattr(defaults, field.name))
+        kind = checkpoint_arg if field.name in ("init", "align_to") else type(getattr(defaults, field.name))
         train.add_argument(flag, type=kind, default=getattr(defaults, field.name),
                            help=helps.get(field.name, f"(default {getattr(defaults, field.name)})"))
     train.add_argument("--max-minutes", type=float, default=None, help="save and stop after this long (resume with the same command)")
@@ -106,6 +116,9 @@ def register(subparsers) -> None:
                              "demos and its own, its VLA started from the shipped OpenVLA model)")
     every_stage = list(dict.fromkeys(name for stages, _ in RECIPES.values() for name in stage_names(stages)))
     recipe.add_argument("--until", default=None, choices=every_stage, help="stop after this stage")
+    recipe.add_argument("--from", dest="start", default=None, choices=every_stage, metavar="STAGE",
+                        help="start at this stage, the ones before it taken as done (their outputs must be in --work: "
+                             "e.g. a shipped model copied in as the run it came from)")
     recipe.add_argument("--max-minutes", type=float, default=None,
                         help="stop after this long: training saves its state, other stages stop where they are; rerun "
                              "the same command to resume (exit code 3 when time ran out first)")
@@ -131,7 +144,8 @@ def _collect(args) -> int:
                                  noise=args.noise, gripper_noise=args.gripper_noise, policy=args.policy, beta=args.beta,
                                  side_approach=args.side_approach, grip_below_top=args.grip_below_top,
                                  max_steps=args.max_steps, seed=args.seed, workers=args.workers, scene=args.scene,
-                                 allow_sim_drift=args.allow_sim_drift)
+                                 allow_sim_drift=args.allow_sim_drift, twin_look=args.twin_look,
+                                 twin_drives=args.twin_drives)
     if args.dry_run:
         print(demos.dry_run(config, args.out))
         return 0
@@ -195,7 +209,8 @@ def _recipe(args) -> int:
                   f"ttf-vla {' '.join(stage.argv(args.work, precision))}")
         print(f"# total: about {sum(s.minutes for s in stages) / 60:.1f} h on a 2-core CPU")
         return 0
-    return 0 if run_recipe(args.work, stages, until=args.until, max_minutes=args.max_minutes, precision=precision) else 3
+    return 0 if run_recipe(args.work, stages, until=args.until, max_minutes=args.max_minutes, precision=precision,
+                           start=args.start) else 3
 
 
 def _recipe_precision(requested: str) -> str | None:

@@ -18,7 +18,7 @@ import torch
 
 from ..demos.store import read_episode
 
-CAMERAS = {"frames": "third-person", "wrist_frames": "wrist"}  # Episode attribute: what it shows
+CAMERAS = {"frames": "third-person", "wrist_frames": "wrist", "twin_frames": "twin-look third-person"}  # Episode attribute: what it shows
 
 
 def stack_frames(paths: Sequence[Path], lengths: Sequence[int], cameras: Sequence[str], digest: str,
@@ -42,12 +42,14 @@ def stack_frames(paths: Sequence[Path], lengths: Sequence[int], cameras: Sequenc
     stream = stream or sys.stderr
     stacked, start, row = {}, time.monotonic(), 0
     for i, (path, steps) in enumerate(zip(paths, lengths)):
-        episode = read_episode(path, wrist="wrist_frames" in cameras)
+        episode = read_episode(path, wrist="wrist_frames" in cameras, twin="twin_frames" in cameras)
         for camera in cameras:
             frames = getattr(episode, camera)
             if frames is None:
+                how = ("`ttf-vla demos collect --twin-look`" if camera == "twin_frames"
+                       else "this version of `ttf-vla demos collect` (format 2)")
                 raise ValueError(f"{path} holds no {CAMERAS[camera]} frames, which this training reads: collect it "
-                                 f"again with this version of `ttf-vla demos collect` (format 2)")
+                                 f"again with {how}")
             if frames.shape[0] != steps:
                 raise ValueError(f"{path} holds {frames.shape[0]} {CAMERAS[camera]} frames for {steps} actions")
             if camera not in stacked:

@@ -33,8 +33,17 @@ def batch_sequences(prompts: list[list[int]], action_tokens: torch.Tensor, pad_i
 
 def action_logits(model: OpenVLA, pixel_values: torch.Tensor, rows: torch.Tensor, prompt_lengths: torch.Tensor) -> torch.Tensor:
     """Logits [B, 7, V] of the rows that predict the 7 action tokens (the inference code path, with grad)."""
+    return action_logits_of_patches(model, patch_tokens(model, pixel_values), rows, prompt_lengths)
+
+
+def patch_tokens(model: OpenVLA, pixel_values: torch.Tensor) -> torch.Tensor:
+    """The projected patch tokens [B, N, D] that the decoder reads: both towers' features, through the projector."""
     features = model.vision_backbone(pixel_values)
-    patches = model.projector(torch.cat([features[t] for t in TOWERS], dim=-1))
+    return model.projector(torch.cat([features[t] for t in TOWERS], dim=-1))
+
+
+def action_logits_of_patches(model: OpenVLA, patches: torch.Tensor, rows: torch.Tensor, prompt_lengths: torch.Tensor) -> torch.Tensor:
+    """`action_logits` from the patch tokens on."""
     embeds = model.embed_sequence(rows, patches)
     positions = torch.arange(embeds.shape[1], device=embeds.device)
     hidden = model.language_model(embeds, positions, logits_for=None)

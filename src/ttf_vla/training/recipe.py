@@ -92,7 +92,8 @@ SHIPPED = ("--precision", "bf16", "--tasks", SHIPPED_TASKS)
 # roll out the bbq sauce alone, drawn twice as often in training.
 BBQ_EXPERT = ("--grip-below-top", "0.025")
 BEFORE_BBQ = "{work}/demos,{work}/dagger1,{work}/dagger2,{work}/dagger3"
-FINAL_RUN = "run9"  # the shipped model: run8 fine-tuned in randomised scenes (below)
+RANDOMISED_RUN = "run9"  # run8 fine-tuned in randomised scenes (below)
+FINAL_RUN = "run10"  # the shipped model: run9 aligned to the drift (below)
 
 
 def _demos(tasks: str, minutes: float) -> Stage:
@@ -133,7 +134,7 @@ def _randomised(name: str, tasks: str, options: tuple[str, ...], minutes: tuple[
 def _drift_stages(init: str) -> tuple[Stage, ...]:
     """From `init` (run8): randomised demos and a DAgger round, then run9 fine-tuned on them. A second round
     on the two weakest tasks (run9's own rollouts) made it worse on every task, clean and drifted
-    (docs/training.md section 6), so the model stops at run9."""
+    (docs/training.md section 6), so the randomised scenes stop at run9."""
     folders = ",".join(f"{{work}}/{name}" for name in ("demos-scene", "demos-scene-bbq", "dagger6", "dagger6-bbq"))
     return (
         *_randomised("demos-scene", "2,5,9", ("--noise", "0.1", "--gripper-noise", "0.01", "--seed", "20000"), (15, 6),
@@ -141,10 +142,27 @@ def _drift_stages(init: str) -> tuple[Stage, ...]:
         *_randomised("dagger6", "2,5,9", ("--policy", init, "--beta", "0.3", "--noise", "0.03", "--max-steps", "200",
                                           "--seed", "21000"), (23, 8),
                      "rollouts of run8 in randomised scenes (the expert's action on 30% of the steps), labelled by the expert"),
-        Stage(FINAL_RUN, ("train", "--demos", folders, "--out", f"{{work}}/{FINAL_RUN}", "--init", init, "--steps", "800",
+        Stage(RANDOMISED_RUN, ("train", "--demos", folders, "--out", f"{{work}}/{RANDOMISED_RUN}", "--init", init, "--steps", "800",
                           "--lr", "2e-4", "--warmup", "30", "--save-every", "400", *DRIFT),
               28, "fine-tune run8 on the randomised scenes alone"),
     )
+
+
+# Still run9 lost 41% of its success under the real MuJoCo 3.17. Its own rollouts, every frame rendered twice from
+# the same state (LIBERO's look and 3.17's, half the rollouts driven by the drifted view), teach a copy of it to
+# see in 3.17's look what run9 sees in LIBERO's: its towers and projector trained, its decoder frozen
+# (`train --align-to`, docs/training.md section 5).
+DRIFT_LOOK = "texture:marked=1"
+PAIRS = Stage("pairs", ("demos", "collect", *EXPERT, "--tasks", SHIPPED_TASKS, "--episodes", "10", "--policy",
+                        f"{{work}}/{RANDOMISED_RUN}/checkpoint", "--noise", "0", "--max-steps", "0", "--twin-look", DRIFT_LOOK,
+                        "--twin-drives", "0.5", "--seed", "50000", "--out", "{work}/pairs"),
+              35, f"rollouts of {RANDOMISED_RUN}, every frame also in MuJoCo 3.17's look, about half driven by that view")
+STILL = ("--brightness", "0", "--contrast", "0", "--saturation", "0", "--hue", "0")  # the alignment's centre crops
+ALIGNED = Stage(FINAL_RUN, ("train", "--align-to", f"{{work}}/{RANDOMISED_RUN}/checkpoint", "--demos", "{work}/pairs",
+                            "--out", f"{{work}}/{FINAL_RUN}", "--steps", "1000", "--batch-size", "16", "--lr", "1e-4",
+                            "--warmup", "50", "--weight-decay", "0", "--save-every", "250", "--val-every-nth-episode", "10",
+                            "--precision", "fp32", *STILL),
+                35, f"{RANDOMISED_RUN} aligned to MuJoCo 3.17's look: towers and projector, the decoder frozen")
 
 
 EMBEDDED: tuple[Stage, ...] = (
@@ -173,6 +191,8 @@ EMBEDDED: tuple[Stage, ...] = (
              train=("--task-folders", "3=demos-bbq+dagger4+dagger5", "--task-weights", "3=2", *SHIPPED), steps=600,
              run="run8"),
     *_drift_stages("{work}/run8/checkpoint"),
+    PAIRS,
+    ALIGNED,
     # One folder, three stages: the README's headline pair first, then the ablation pairs and the drifted look.
     Stage("eval", _eval("off,libero"), 60, "the README's closed-loop table: 20 initial states per task, baseline and TTF, paired"),
     Stage("ablation", _eval("pixel-only,attention-only"), 60, "the same episodes with one detector each (the paper's Table 4)"),
@@ -188,8 +208,9 @@ OFT_NEW_TASKS = "0,4,6,7,8"
 OFT_DEMOS = "{work}/demos,{work}/demos-bbq,{work}/demos-oft"
 OFT_BC_RUN = "oft1"  # behaviour cloning alone
 OFT_RUN = "oft2"  # the model that ships: oft1 after a DAgger round on all ten tasks
-# The shipped OpenVLA model is this recipe's run9 (`ttf-vla recipe --ship`); starting from it saves the 7.5 h of
-# rebuilding it. `--init {work}/run9/checkpoint` after `--until run9` starts from a fresh one instead.
+# The shipped OpenVLA model is this recipe's last run (`ttf-vla recipe --ship`); starting from it saves the 8 h of
+# rebuilding it. The OFT model that ships started from run9, which shipped then: `--init {work}/run9/checkpoint`
+# after `--until run9` starts from that point of a fresh rebuild.
 OFT_INIT = "libero-object-small"
 
 
@@ -240,8 +261,9 @@ def stage_names(stages=EMBEDDED) -> list[str]:
 
 
 def run_recipe(work: str | Path, stages=EMBEDDED, until: str | None = None, stream: TextIO | None = None,
-               max_minutes: float | None = None, precision: str | None = None) -> bool:
-    """Run the stages in order (each resumes itself) up to and including `until`.
+               max_minutes: float | None = None, precision: str | None = None, start: str | None = None) -> bool:
+    """Run the stages in order (each resumes itself) from `start` (default: the first) up to and including
+    `until`; the stages before `start` are taken as done (their outputs must be in `work`).
 
     With `max_minutes`, no stage runs past that time from now: a training stage gets the time left as its
     own --max-minutes (it saves at its next log step after it), any other stage is stopped there (each
@@ -250,13 +272,16 @@ def run_recipe(work: str | Path, stages=EMBEDDED, until: str | None = None, stre
     """
     stream = stream or sys.stderr
     names = stage_names(stages)
-    if until is not None and until not in names:
-        raise ValueError(f"unknown stage {until!r}; the recipe's stages: {', '.join(names)}")
+    for name in (until, start):
+        if name is not None and name not in names:
+            raise ValueError(f"unknown stage {name!r}; the recipe's stages: {', '.join(names)}")
+    if start is not None and until is not None and names.index(until) < names.index(start):
+        raise ValueError(f"stage {until!r} comes before {start!r}: nothing to run")
     if max_minutes is not None and max_minutes <= 0:
         raise ValueError(f"max_minutes must be > 0, got {max_minutes}")
     deadline = None if max_minutes is None else time.monotonic() + 60 * max_minutes
     Path(work).mkdir(parents=True, exist_ok=True)
-    for stage in stages:
+    for stage in stages[names.index(start) if start is not None else 0:]:
         argv = stage.argv(work, precision)
         left = None if deadline is None else deadline - time.monotonic()
         if left is not None and left <= 0:

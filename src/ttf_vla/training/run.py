@@ -7,6 +7,7 @@ import time
 from pathlib import Path
 
 from ..processes import exclusive
+from .align import AlignTrainer
 from .oft import OFTTrainer
 from .trainer import STATE_FILE, TrainConfig, Trainer, check_resumable, finished_run, selected_digest
 
@@ -20,7 +21,7 @@ def train(demos: str | Path | list, out: str | Path, config: TrainConfig, max_mi
     if done is not None:
         print(f"{out} is already trained to step {done['step']} on these demonstrations", file=stream or sys.stderr)
         return done
-    trainer = OFTTrainer if config.arch == "oft" else Trainer
+    trainer = OFTTrainer if config.arch == "oft" else AlignTrainer if config.align_to else Trainer
     with exclusive(out, "ttf-vla train"):
         return trainer(demos, out, config, stream, allow_sim_drift).train(max_minutes, started)
 

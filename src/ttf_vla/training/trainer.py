@@ -91,6 +91,7 @@ class TrainConfig:
     tasks: str = ""  # comma-separated task indices to train on; "" = every task in the demos folders
     task_weights: str = ""  # e.g. "3=3": task 3's samples drawn 3 times as often as the others' (weight 1)
     task_folders: str = ""  # e.g. "3=demos-bbq+dagger4": task 3's episodes from those --demos folders alone
+    align_to: str = ""  # a teacher checkpoint: learn its answers on the twin frames (training.align); --init defaults to it
 
     def __post_init__(self) -> None:
         if self.size not in SIZES:
@@ -108,6 +109,14 @@ class TrainConfig:
         self.weights()  # validates
         self.folders()  # validates
         self.photometric  # validates
+        if self.align_to:
+            if self.arch != "openvla":
+                raise ValueError(f"align_to aligns an OpenVLA model's towers to a teacher; arch {self.arch!r} is not one")
+            if self.photometric.enabled:
+                raise ValueError("align_to learns from centre crops without jitter (the teacher answers each frame once): "
+                                 "pass --brightness 0 --contrast 0 --saturation 0 --hue 0 with --align-to")
+            if not self.init:
+                object.__setattr__(self, "init", self.align_to)  # the student starts as the teacher
 
     @property
     def photometric(self) -> Photometric:
@@ -324,16 +333,22 @@ class Trainer:
 
     @torch.no_grad()
     def validate(self, limit: int = 256) -> dict:
+        """The held-out figures (`held_out`) on up to `limit` held-out samples, spread evenly over them."""
         if self.val_index.numel() == 0:
             return {}
         self.model.eval()
-        index = self.val_index[torch.linspace(0, self.val_index.numel() - 1, min(limit, self.val_index.numel())).long()]
+        try:
+            return self.held_out(self.val_index[torch.linspace(0, self.val_index.numel() - 1,
+                                                                min(limit, self.val_index.numel())).long()])
+        finally:
+            self.model.train()
+
+    def held_out(self, index: torch.Tensor) -> dict:
         losses, accs = [], []
         for chunk in index.split(self.config.batch_size):
             loss, acc = self.loss_on(chunk, augment=False)
             losses.append(float(loss) * len(chunk))
             accs.append(float(acc) * len(chunk))
-        self.model.train()
         return {"val_loss": round(sum(losses) / len(index), 4), f"val_{self.METRIC}": round(sum(accs) / len(index), 4)}
 
     # ----------------------------------------------------------------- loop
@@ -392,6 +407,10 @@ class Trainer:
         print(f"[{self.step}/{c.steps}] loss {line['loss']:.3f} | {name} {line[metric]:.3f}{val} | "
               f"{line['samples_per_s']:.1f} samples/s | ETA {int(eta) // 60}m{int(eta) % 60:02d}s", file=self.stream, flush=True)
 
+    def extra_info(self) -> dict:
+        """What train.json records beside the common fields (the objective's own)."""
+        return {}
+
     def write_info(self) -> dict:
         info = {
             "config": dataclasses.asdict(self.config),
@@ -404,6 +423,7 @@ class Trainer:
             "torch": torch.__version__,
             "threads": self.config.threads,
             "cpu_count": os.cpu_count(),
+            **self.extra_info(),
         }
         self.out.mkdir(parents=True, exist_ok=True)
         (self.out / INFO_FILE).write_text(json.dumps(info, indent=2))
