@@ -156,13 +156,13 @@ DRIFT_LOOK = "texture:marked=1"
 PAIRS = Stage("pairs", ("demos", "collect", *EXPERT, "--tasks", SHIPPED_TASKS, "--episodes", "10", "--policy",
                         f"{{work}}/{RANDOMISED_RUN}/checkpoint", "--noise", "0", "--max-steps", "0", "--twin-look", DRIFT_LOOK,
                         "--twin-drives", "0.5", "--seed", "50000", "--out", "{work}/pairs"),
-              35, f"rollouts of {RANDOMISED_RUN}, every frame also in MuJoCo 3.17's look, about half driven by that view")
+              45, f"rollouts of {RANDOMISED_RUN}, every frame also in MuJoCo 3.17's look, about half driven by that view")
 STILL = ("--brightness", "0", "--contrast", "0", "--saturation", "0", "--hue", "0")  # the alignment's centre crops
 ALIGNED = Stage(FINAL_RUN, ("train", "--align-to", f"{{work}}/{RANDOMISED_RUN}/checkpoint", "--demos", "{work}/pairs",
                             "--out", f"{{work}}/{FINAL_RUN}", "--steps", "1000", "--batch-size", "16", "--lr", "1e-4",
                             "--warmup", "50", "--weight-decay", "0", "--save-every", "250", "--val-every-nth-episode", "10",
                             "--precision", "fp32", *STILL),
-                35, f"{RANDOMISED_RUN} aligned to MuJoCo 3.17's look: towers and projector, the decoder frozen")
+                40, f"{RANDOMISED_RUN} aligned to MuJoCo 3.17's look: towers and projector, the decoder frozen")
 
 
 EMBEDDED: tuple[Stage, ...] = (
