@@ -3,13 +3,13 @@ them (centre crop), the expert's action, and the embedded model's tokens for the
 
     .venv/bin/python tests/data/make_heldout_demo_frames.py [--inherit tests/data/heldout_demo_frames.npz]
 
-The demos folders and tasks are the shipped run's (its train.json); episodes are numbered as the trainer
-numbers them, so "held out" means what it meant in training. DAgger folders count for the numbering but
-give no frames: their frames show the policy's own states. `--inherit FILE` keeps the frames of FILE, made
-for the run this one was fine-tuned from (its `--init`), that come from folders this run does not train on,
-their tokens recomputed: held out of its ancestors and never seen by it (run9, fine-tuned on randomised
-scenes alone, keeps run8's; its own held-out salad dressing episode is a DAgger one). Each frame records the
-name of its demos folder.
+The demos folders, tasks and --val-every-nth-episode are the shipped run's (its train.json); episodes are
+numbered as the trainer numbers them, so "held out" means what it meant in training. DAgger folders count for
+the numbering but give no frames: their frames show the policy's own states. `--inherit FILE` keeps the frames
+of FILE, made for the run this one was fine-tuned from (its `--init`), that come from folders this run does not
+train on, their tokens recomputed: held out of its ancestors and never seen by it (run9, fine-tuned on
+randomised scenes alone, keeps run8's; its own held-out salad dressing episode is a DAgger one; run10, aligned
+on its teacher's rollouts alone, keeps run9's). Each frame records the name of its demos folder.
 """
 
 import argparse
@@ -27,8 +27,6 @@ from ttf_vla.policy import OpenVLAPolicy
 from ttf_vla.training import TrainConfig
 from ttf_vla.training.data import select_episodes
 
-EVERY_NTH = 20  # the training run's --val-every-nth-episode
-
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
@@ -37,7 +35,7 @@ def main() -> None:
     torch.set_num_threads(1)
     run = json.loads((default_checkpoint() / "train.json").read_text())
     config = TrainConfig(tasks=run["config"].get("tasks", ""), task_folders=run["config"].get("task_folders", ""))
-    assert run["config"]["val_every_nth_episode"] == EVERY_NTH
+    every_nth = run["config"]["val_every_nth_episode"]
     policy = OpenVLAPolicy(load_checkpoint(default_checkpoint(), dtype=torch.float32), setting="off")
     frames, instructions, experts, tokens, sources = [], [], [], [], []
     if args.inherit:
@@ -54,7 +52,8 @@ def main() -> None:
     expert_only = {Path(root): not json.loads((Path(root) / MANIFEST_FILE).read_text()).get("policy") for root in folders}
     numbered = select_episodes(folders, config.task_list(), config.folders())
     for i, (root, path) in enumerate(numbered):
-        if i % EVERY_NTH != EVERY_NTH - 1 or not expert_only[root]:
+        held_out = every_nth and i % every_nth == every_nth - 1
+        if not held_out or not expert_only[root]:
             continue
         episode = read_episode(path)
         for t in (len(episode.actions) // 4, 3 * len(episode.actions) // 4):

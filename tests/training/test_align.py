@@ -33,6 +33,7 @@ def align_config(teacher, **changes):
 def test_the_student_starts_as_the_teacher_learns_with_its_towers_alone_and_keeps_its_statistics(teacher, pairs, tmp_path):
     trainer = AlignTrainer(pairs, tmp_path / "run", align_config(teacher))
     assert trainer.config.init == teacher
+    assert trainer.rows_per_step() == 4 + 2  # samples_per_s counts the clean half too
     # On the clean frames the student is the teacher: its own answers, exactly (greedy tokens, distributions).
     every = torch.arange(len(trainer.data))
     with torch.no_grad():

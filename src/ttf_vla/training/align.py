@@ -82,8 +82,15 @@ class AlignTrainer(Trainer):
         """Patch-token error plus bin KL, from the twin frames of `index` and the clean frames of its first half;
         the metric is the agreement on the twin frames. Centre crops whatever `augment` says (see the module)."""
         drift = self.distance(index, self.data.twin_frames)
-        clean = self.distance(index[: max(1, len(index) // 2)], self.data.frames)
+        clean = self.distance(index[: self._clean_rows(len(index))], self.data.frames)
         return drift[0] + drift[1] + clean[0] + clean[1], drift[2]
+
+    def rows_per_step(self) -> int:
+        return self.config.batch_size + self._clean_rows(self.config.batch_size)
+
+    @staticmethod
+    def _clean_rows(twin_rows: int) -> int:
+        return max(1, twin_rows // 2)
 
     def distance(self, index: torch.Tensor, frames: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """(patch-token error over the teacher's variance, KL of the bin distributions, greedy agreement) of the

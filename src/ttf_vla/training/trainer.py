@@ -373,7 +373,7 @@ class Trainer:
             torch.nn.utils.clip_grad_norm_(self.model.parameters(), c.grad_clip)
             self.optimizer.step()
             self.step += 1
-            window_samples += c.batch_size
+            window_samples += self.rows_per_step()
             window_loss, window_acc, window_n = window_loss + loss.item(), window_acc + acc.item(), window_n + 1
             saving = self.step % c.save_every == 0 or self.step == c.steps
             if saving or self.step % c.log_every == 0:
@@ -401,11 +401,15 @@ class Trainer:
 
     def _progress(self, line: dict) -> None:
         c = self.config
-        eta = (c.steps - self.step) * c.batch_size / max(line["samples_per_s"], 1e-9)
+        eta = (c.steps - self.step) * self.rows_per_step() / max(line["samples_per_s"], 1e-9)
         metric, name = self.METRIC, self.METRIC.replace("_acc", " acc")
         val = f" | val acc {line[f'val_{metric}']:.3f}" if f"val_{metric}" in line else ""
         print(f"[{self.step}/{c.steps}] loss {line['loss']:.3f} | {name} {line[metric]:.3f}{val} | "
               f"{line['samples_per_s']:.1f} samples/s | ETA {int(eta) // 60}m{int(eta) % 60:02d}s", file=self.stream, flush=True)
+
+    def rows_per_step(self) -> int:
+        """Frames one step learns from (`samples_per_s` counts them)."""
+        return self.config.batch_size
 
     def extra_info(self) -> dict:
         """What train.json records beside the common fields (the objective's own)."""
