@@ -11,7 +11,6 @@ from ttf_vla.defaults import DEFAULT_TASKS, default_checkpoint
 from ttf_vla.envs.preprocess import postprocess_action
 from ttf_vla.models.openvla import inspect_checkpoint, load_checkpoint
 from ttf_vla.policy import OpenVLAPolicy
-from ttf_vla.training import TrainConfig
 
 HELD_OUT = Path(__file__).parent / "data" / "heldout_demo_frames.npz"
 
@@ -32,8 +31,11 @@ def test_the_shipped_checkpoint_is_small_and_complete():
     assert sum(p.stat().st_size for p in shards) < 40 * 1024**2
     info = json.loads((path / "train.json").read_text())
     assert info["step"] == info["config"]["steps"]
-    # What `ttf-vla eval libero` runs by default is what the model was trained on.
-    assert DEFAULT_TASKS == TrainConfig(tasks=info["config"]["tasks"]).task_list()
+    # What `ttf-vla eval libero` runs by default is what the model was trained on (an alignment run names no
+    # tasks: its folder holds only those).
+    from ttf_vla.envs.libero import task_instruction
+
+    assert [task_instruction("libero_object", t) for t in DEFAULT_TASKS] == info["data"]["instructions"]
 
 
 def test_regression_on_held_out_demo_frames(shipped):
@@ -49,8 +51,9 @@ def test_regression_on_held_out_demo_frames(shipped):
         errors.append(np.abs(action[:3] - expert[:3]).mean())
     assert np.array_equal(np.array(tokens), data["tokens"])  # the model, bit for bit, as shipped
     # Two frames per held-out episode, at 1/4 (approach) and 3/4 (carry), of every task it was trained on
-    # (LIBERO's look, held out by run8 and its ancestors, and run9's randomised scenes): as shipped, the
-    # gripper command agrees with the expert's on 21 of 22 (random weights: about half).
+    # (LIBERO's look, held out by run8 and its ancestors, and run9's randomised scenes; run10 trained on its
+    # teacher's rollouts alone): as shipped, the gripper command agrees with the expert's on 21 of 22 (random
+    # weights: about half).
     trained = json.loads((default_checkpoint() / "train.json").read_text())["data"]["instructions"]
     assert {str(i) for i in data["instructions"]} == set(trained)
     # action units (1 = a 5 cm command): 0.04 as shipped, about 0.9 with random weights
