@@ -11,7 +11,8 @@ PIP := $(BIN)/python -m pip install --quiet --disable-pip-version-check
 WORK ?= /work/data/embedded
 
 # Where `make robustness-study` keeps its episodes (rerun the target to resume). In git, so that a study
-# longer than a session resumes on another machine (results/README.md).
+# longer than a session resumes on another machine (results/README.md). The one there is run9's, the model
+# shipped then: a resume with other weights is refused, so `STUDY=results/NEW` studies the model shipped now.
 STUDY ?= results/robustness-study
 STUDY_EVAL = $(BIN)/ttf-vla eval libero --tasks 2,3,5,9 --trials 10 --workers 2 --out $(STUDY)
 STUDY_SETTINGS = off,libero,pixel-only,attention-only,ttf-kqv
@@ -27,8 +28,8 @@ test: $(VENV)/.dev
 bench: $(VENV)/.core
 	$(BIN)/python benchmarks/step_time.py
 
-# Rebuild the embedded model from nothing (docs/training.md: about 7.5 h of collection and training on 2 CPU
-# cores with native bf16, nearly 11 h with its three evaluations; on a CPU that emulates bf16 the training runs in
+# Rebuild the embedded model from nothing (docs/training.md: about 9 h of collection and training on 2 CPU
+# cores with native bf16, about 12 h with its three evaluations; on a CPU that emulates bf16 the training runs in
 # fp32, run1 alone nearer 3 h than 1.5; resumable), then
 # `$(BIN)/ttf-vla recipe --work $(WORK) --ship` puts it into the package.
 embedded-model: $(VENV)/.core

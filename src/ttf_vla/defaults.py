@@ -14,8 +14,9 @@ DEFAULT_NAME = "libero-object-small"
 DEFAULT_CHECKPOINT = Path(__file__).parent / "assets" / DEFAULT_NAME
 DEFAULT_LABEL = (
     f"{DEFAULT_NAME} (the embedded default: a 15M-parameter OpenVLA trained on CPU under MuJoCo 3.3.2 by behaviour "
-    "cloning on scripted demos and DAgger rollouts, on libero_object tasks 2, 3, 5 and 9. At baseline, on the first "
-    "20 initial states: tasks 2 and 9 in 20 of 20 episodes, task 3 in 13, task 5 in 10: see docs/training.md)"
+    "cloning on scripted demos and DAgger rollouts, on libero_object tasks 2, 3, 5 and 9, then aligned to MuJoCo 3.17's "
+    "look. At baseline, on the first 20 initial states: task 9 in 20 of 20 episodes, task 2 in 19, task 5 in 13, "
+    "task 3 in 12: see docs/training.md)"
 )
 # The embedded OpenVLA-OFT model (`ttf-vla recipe --model oft`), not shipped yet: docs/oft.md.
 OFT_NAME = "oft-object-small"

@@ -93,7 +93,7 @@ SHIPPED = ("--precision", "bf16", "--tasks", SHIPPED_TASKS)
 BBQ_EXPERT = ("--grip-below-top", "0.025")
 BEFORE_BBQ = "{work}/demos,{work}/dagger1,{work}/dagger2,{work}/dagger3"
 RANDOMISED_RUN = "run9"  # run8 fine-tuned in randomised scenes (below)
-FINAL_RUN = "run10"  # what `--ship` copies: run9 aligned to the drift (below; the package holds run9 until then)
+FINAL_RUN = "run10"  # what `--ship` copies (the package holds it): run9 aligned to the drift (below)
 
 
 def _demos(tasks: str, minutes: float) -> Stage:
