@@ -1,14 +1,34 @@
-# The two commands of the README. Each creates .venv (Python >= 3.10) and installs what it needs.
-# LIBERO renders headless through MUJOCO_GL=egl, which ttf_vla.envs.libero sets itself.
+# The two commands of the README. Each creates .venv and installs into it the exact versions, with hashes,
+# that CI tested (src/ttf_vla/locks: the demo's set, core + libero, and the tests' set, dev), then this package
+# without build isolation (its build backend is locked too). LIBERO renders headless through MUJOCO_GL=egl,
+# which ttf_vla.envs.libero sets itself. docs/dependencies.md: the lock, `make lock`, `make check-latest`.
 PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
-# Pinned: torch 2.13 breaks torchvision (and so timm) beside it; 2.14.1 + 0.29.1 is known to work.
-TORCH ?= torch==2.14.1 torchvision==0.29.1
 PIP := $(BIN)/python -m pip install --quiet --disable-pip-version-check
+LOCKS := src/ttf_vla/locks
+# The lock is resolved for what CI runs; another interpreter or machine gets a clear refusal, not other wheels.
+LOCK_PLATFORM := CPython 3.11 on x86_64 Linux
+CHECK_PLATFORM := import platform, sys; ok = sys.implementation.name == "cpython" and sys.version_info[:2] == (3, 11) \
+  and sys.platform == "linux" and platform.machine() == "x86_64"; \
+  sys.exit(0 if ok else f"the lock ($(LOCKS)) is for $(LOCK_PLATFORM), what CI tests; {sys.executable} is " \
+  f"{platform.python_implementation()} {platform.python_version()} on {sys.platform} {platform.machine()}. Pass " \
+  "PYTHON=python3.11, or install from pyproject.toml's ranges instead (untested versions): make unlocked")
+
+# `make lock` resolves pyproject.toml's ranges (and the pins of $(LOCKS)/constraints.in) with uv, keeping the
+# versions the lock already has where they still fit; `make lock UPGRADE=1` moves every package to the newest
+# version the ranges allow. The tests' set is resolved within the demo's, so the two never disagree.
+UV_VERSION := 0.13.15
+TOOLS := .venv-tools
+UPGRADE ?= 0
+LOCK_FLAGS = --quiet --generate-hashes --python-version 3.11 --python-platform x86_64-manylinux_2_28 \
+  --custom-compile-command "make lock" -c $(LOCKS)/constraints.in $(if $(filter 1,$(UPGRADE)),--upgrade)
+
+# `make check-latest`: the newest versions the ranges allow, without the lock, in a venv of their own.
+LATEST := .venv-latest
 
 # Where `make embedded-model` keeps its demos, runs and evaluation (rerun the target to resume).
-WORK ?= /work/data/embedded
+WORK ?= work/embedded
 
 # Where `make robustness-study` keeps its episodes (rerun the target to resume). In git, so that a study
 # longer than a session resumes on another machine (results/README.md). The one there is run9's, the model
@@ -17,7 +37,7 @@ STUDY ?= results/robustness-study
 STUDY_EVAL = $(BIN)/ttf-vla eval libero --tasks 2,3,5,9 --trials 10 --workers 2 --out $(STUDY)
 STUDY_SETTINGS = off,libero,pixel-only,attention-only,ttf-kqv
 
-.PHONY: demo test bench embedded-model robustness-study robustness-study-status clean
+.PHONY: demo test bench lock check-latest unlocked embedded-model robustness-study robustness-study-status clean
 
 demo: $(VENV)/.core
 	$(BIN)/ttf-vla demo
@@ -70,18 +90,40 @@ robustness-study-status: $(VENV)/.core
 	        if (timed < pending) printf " (%d invocations without an estimate: nothing timed yet)", pending - timed; \
 	        print "" }'
 
-$(VENV)/.torch:
+$(VENV)/.core: $(LOCKS)/demo.txt pyproject.toml
+	@$(PYTHON) -c '$(CHECK_PLATFORM)'
 	$(PYTHON) -m venv $(VENV)
-	$(PIP) $(TORCH)
+	$(PIP) --require-hashes -r $(LOCKS)/demo.txt
+	$(PIP) --no-deps --no-build-isolation -e .
 	touch $@
 
-$(VENV)/.core: $(VENV)/.torch pyproject.toml
-	$(PIP) -e ".[libero]"
+$(VENV)/.dev: $(VENV)/.core $(LOCKS)/dev.txt
+	$(PIP) --require-hashes -r $(LOCKS)/dev.txt
 	touch $@
 
-$(VENV)/.dev: $(VENV)/.core pyproject.toml
+lock: $(TOOLS)/bin/uv
+	$(TOOLS)/bin/uv pip compile pyproject.toml $(LOCKS)/build.in --extra libero $(LOCK_FLAGS) -o $(LOCKS)/demo.txt
+	$(TOOLS)/bin/uv pip compile pyproject.toml $(LOCKS)/build.in --extra dev $(LOCK_FLAGS) -c $(LOCKS)/demo.txt -o $(LOCKS)/dev.txt
+	@echo "lock written: $(LOCKS)/demo.txt, $(LOCKS)/dev.txt (then: make clean test demo)"
+
+$(TOOLS)/bin/uv:
+	$(PYTHON) -m venv $(TOOLS)
+	$(TOOLS)/bin/python -m pip install --quiet --disable-pip-version-check uv==$(UV_VERSION)
+
+# Newest versions within the ranges, no lock: the fast tests, the demo, then every package that moved.
+check-latest:
+	rm -rf $(LATEST)
+	$(PYTHON) -m venv $(LATEST)
+	$(LATEST)/bin/python -m pip install --quiet --disable-pip-version-check --upgrade -e ".[dev]"
+	$(LATEST)/bin/python -m pytest -q -m "not slow"
+	$(LATEST)/bin/ttf-vla demo --out out/demo-latest
+	$(LATEST)/bin/ttf-vla doctor --all-packages
+
+# The README's path for an interpreter or machine the lock is not for: pyproject.toml's ranges, untested versions.
+unlocked:
+	$(PYTHON) -m venv $(VENV)
 	$(PIP) -e ".[dev]"
-	touch $@
+	touch $(VENV)/.core $(VENV)/.dev
 
 clean:
-	rm -rf $(VENV) out
+	rm -rf $(VENV) $(TOOLS) $(LATEST) out

@@ -1,6 +1,6 @@
 """Which TTF settings suit a model: open-loop replay of held-out demonstration episodes.
 
-    .venv/bin/python benchmarks/ttf_settings.py --demos /work/data/demos-object [--checkpoint DIR] [--json out.json]
+    .venv/bin/python benchmarks/ttf_settings.py --demos work/demos-object [--checkpoint DIR] [--json out.json]
 
 Every setting sees the same frames (the expert's trajectory, through evaluation's centre crop) and
 answers each one; we compare its action with the baseline's and with the expert's. No simulator runs,

@@ -1,6 +1,7 @@
 import json
 
 import numpy as np
+import pytest
 from PIL import Image
 
 from ttf_vla.cli import main
@@ -54,11 +55,28 @@ def test_act_errors_are_clear(capsys, tmp_path, tiny_checkpoint_dir, moving_fram
 
 
 def test_demo_runs_and_keyframes_match(tmp_path):
-    result = run_demo(tmp_path / "demo", num_frames=4)
+    result = run_demo(tmp_path / "demo", num_frames=4, passes=2)
     assert result.picture.is_file()
-    baseline, ttf = result.rows
-    assert ttf["keyframes_equal"] and 0 < ttf["fusion_rate"] < 1
-    assert "| libero |" in format_table(result.rows)
+    baseline, ttf, kqv = result.rows
+    assert [r["setting"] for r in result.rows] == ["off (baseline)", "libero", "ttf-kqv"]
+    assert ttf["keyframes_equal"] and kqv["keyframes_equal"] and 0 < ttf["fusion_rate"] < 1
+    # Counted FLOPs: TTF recomputes every patch (its masks cost a little), ttf-kqv skips the fused tokens' K/V.
+    assert baseline["flops_ratio"] == 1.0 and 1.0 <= ttf["flops_ratio"] < 1.02 and kqv["flops_ratio"] < 0.9
+    table = format_table(result)
+    assert "| libero |" in table and "| ttf-kqv |" in table and "least of 2 interleaved passes" in table
+
+
+def test_demo_refuses_a_setting_that_fuses_nothing(tmp_path):
+    with pytest.raises(ValueError, match="fuses none"):
+        run_demo(tmp_path / "demo", num_frames=2, ttf="off")
+
+
+def test_act_starts_on_the_embedded_model(capsys, tmp_path, moving_frames):
+    np.save(tmp_path / "frames.npy", moving_frames[:2])
+    code = main(["act", "--frames", str(tmp_path / "frames.npy"), "--instruction", DEMO_INSTRUCTION, "--ttf", "off", "--json"])
+    captured = capsys.readouterr()
+    assert code == 0 and captured.err.startswith("model: libero-object-small")
+    assert [json.loads(line)["step"] for line in captured.out.splitlines()] == [0, 1]
 
 
 def test_rolling_refresh_keeps_the_staleness_bound_in_act_json(capsys, tmp_path, tiny_checkpoint_dir, moving_frames):

@@ -82,3 +82,18 @@ def test_the_cli_takes_the_name_wherever_it_takes_a_checkpoint():
     assert parser.parse_args(["eval", "libero", "--out", "o", "--checkpoint", "libero-object-small"]).checkpoint == folder
     assert parser.parse_args(["train", "--demos", "d", "--out", "o", "--init", "libero-object-small"]).init == folder
     assert parser.parse_args(["demos", "collect", "--out", "o", "--policy", "libero-object-small"]).policy == folder
+
+
+def test_a_run_records_its_inputs_by_name_or_relative_to_its_folder(tmp_path):
+    """No record names one machine's folders: an embedded model by its name, the rest relative to the run."""
+    from ttf_vla.defaults import DEFAULT_NAME, recorded_location, recorded_path
+    from ttf_vla.evaluation.libero_eval import EvalConfig, protocol
+
+    run, checkpoint = tmp_path / "runs" / "eval", tmp_path / "models" / "run10" / "checkpoint"
+    assert recorded_path(default_checkpoint(), run) == DEFAULT_NAME
+    assert recorded_path(checkpoint, run) == "../../models/run10/checkpoint"
+    assert recorded_location("../../models/run10/checkpoint", run) == checkpoint.resolve()
+    assert recorded_location(DEFAULT_NAME, run) == default_checkpoint().resolve()
+    assert recorded_location(str(checkpoint), tmp_path / "elsewhere") == checkpoint.resolve()  # older, absolute records
+    recorded = protocol(EvalConfig(checkpoint=str(default_checkpoint()), suites=["libero_object"], settings=["off"], out=str(run)))
+    assert recorded["checkpoint"] == DEFAULT_NAME and len(recorded["weights"]) == 16

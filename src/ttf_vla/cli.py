@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .defaults import DEFAULT_TASKS, checkpoint_arg
+from .defaults import DEFAULT_TASKS, checkpoint_arg, checkpoint_or_default
 from .placement import add_placement_args, resolve_placement
 
 
@@ -30,6 +30,7 @@ def build_parser() -> argparse.ArgumentParser:
     demo = commands.add_parser("demo", help="baseline vs TTF with the embedded model: a moving-object scene, then a real LIBERO episode pair")
     demo.add_argument("--out", default="out/demo", help="folder for the mask picture, the episode lines and the videos")
     demo.add_argument("--frames", type=int, default=12)
+    demo.add_argument("--passes", type=int, default=3, help="interleaved passes over the frames; a step's time is its least (default 3)")
     demo.add_argument("--ttf", default="libero", help="TTF setting to compare against the baseline")
     demo.add_argument("--libero-steps", type=int, default=None, help="cap on the policy steps of the LIBERO episode pair (default: the suite's 280; 0 skips it)")
     demo.set_defaults(run=_demo)
@@ -43,8 +44,9 @@ def build_parser() -> argparse.ArgumentParser:
     tiny.set_defaults(run=_make_tiny)
 
     act = commands.add_parser("act", help="run a frame sequence through the policy, one line per frame")
-    act.add_argument("--checkpoint", required=True, type=checkpoint_arg,
-                     help="OpenVLA or OpenVLA-OFT checkpoint directory, or an embedded model's name (libero-object-small, oft-object-small)")
+    act.add_argument("--checkpoint", default=None, type=checkpoint_arg,
+                     help="OpenVLA or OpenVLA-OFT checkpoint directory, or an embedded model's name (libero-object-small, oft-object-small) "
+                     "(default: libero-object-small)")
     act.add_argument("--frames", required=True, help="a folder of PNG/JPEG frames (sorted by name) or a [T,H,W,3] uint8 .npy")
     act.add_argument("--wrist-frames", default=None, help="OpenVLA-OFT: the wrist camera's frames, as --frames (one per frame)")
     act.add_argument("--proprio", default=None, help="OpenVLA-OFT: a [T, 8] .npy of raw proprio (eef position, axis-angle, finger joints)")
@@ -104,9 +106,13 @@ def build_parser() -> argparse.ArgumentParser:
     report.add_argument("--baseline", default="off", help="the setting the others are compared with")
     report.set_defaults(run=_report)
 
-    doctor = commands.add_parser("doctor", help="is the installed simulator stack the LIBERO benchmark's? (exit 1 if not)")
+    doctor = commands.add_parser("doctor", help="the direct dependencies against the lock CI tested, and is the simulator stack "
+                                 "the LIBERO benchmark's? (exit 1 if not)")
     doctor.add_argument("--simulate", action="store_true",
                         help="also render and simulate the reference scenes and compare them with the stored reference (one to two minutes)")
+    doctor.add_argument("--all-packages", action="store_true",
+                        help="also list every installed package whose version is not the lock's (`make check-latest` prints these)")
+    doctor.add_argument("--strict", action="store_true", help="exit 1 also when a direct dependency's version is not the lock's")
     doctor.set_defaults(run=_doctor)
 
     from .serving.commands import register as register_serving
@@ -124,9 +130,9 @@ def _demo(args) -> int:
     from .demo import format_table, run_demo
 
     print(f"model: {DEFAULT_LABEL}\n")
-    result = run_demo(args.out, num_frames=args.frames, ttf=args.ttf)
+    result = run_demo(args.out, num_frames=args.frames, ttf=args.ttf, passes=args.passes)
     print("Generated moving-object frames (not a LIBERO scene: this part shows the mechanics, not the task):\n")
-    print(format_table(result.rows))
+    print(format_table(result))
     print(f"\nmask picture: {result.picture}  (dimmed = reused, red = pixels changed, blue = attention top-k, magenta = both)")
     if args.libero_steps is not None and args.libero_steps <= 0:
         return 0
@@ -144,8 +150,9 @@ def _demo(args) -> int:
     print(f"\nA real LIBERO closed loop: libero_object task {DEMO_TASK}, initial state {DEMO_INIT}, {budget} policy steps, baseline and {args.ttf}:\n")
     store = run_libero_demo(out, max_steps=args.libero_steps, ttf=args.ttf)
     _print_report(str(out))
-    print("\nThe two episodes ran one after the other in this process, so their policy ms/step compare; each follows "
-          "its own trajectory, and one pair on a shared CPU is a rough figure (benchmarks/step_time.py measures the ratio).")
+    print("\nThe two episodes ran one after the other in this process. GFLOPs/step is counted, so load does not move it; "
+          "policy ms/step is one pass over episodes that each follow their own trajectory, and on a shared CPU it moves "
+          "with whatever else runs: a rough figure (benchmarks/step_time.py measures the ratio).")
     videos = [line["video"] for line in store.lines if line.get("video")]
     print(f"\nepisode videos with the recompute mask: {', '.join(videos)}")
     return 0
@@ -154,11 +161,13 @@ def _demo(args) -> int:
 def _doctor(args) -> int:
     from .envs.simulator import BENCHMARK_STACK, WHY, FIX, simulator_stack, stack_drift
 
+    versions_differ = _doctor_versions(args.all_packages)
     stack = simulator_stack()
+    print(f"{'simulator':31s} {'installed':14s} {'benchmark':14s}")
     for name, expected in BENCHMARK_STACK.items():
         found = stack[name]
-        print(f"{name:22s} {found or 'not installed':12s} {'ok' if found == expected else 'DIFFERS: the benchmark has ' + expected}")
-    print(f"{'MUJOCO_GL':22s} {stack['MUJOCO_GL'] or '(unset)'}")
+        print(f"{name:31s} {found or 'not installed':14s} {expected:14s} {'ok' if found == expected else 'DIFFERS'}")
+    print(f"{'MUJOCO_GL':31s} {stack['MUJOCO_GL'] or '(unset)'}")
     drift = stack_drift(stack)
     if drift:
         print(f"\nThis is not the LIBERO benchmark's simulator stack. {WHY}.\nTo fix it, {FIX}.")
@@ -174,7 +183,36 @@ def _doctor(args) -> int:
         print("The reference scenes differ from the benchmark's." if problems else
               "The reference scenes match the benchmark's: reset frames, the bowl's seating and the open-loop sequence.")
         drift = drift or problems
-    return 1 if drift else 0
+    return 1 if drift or (args.strict and versions_differ) else 0
+
+
+def _doctor_versions(all_packages: bool) -> bool:
+    """Print each direct dependency's installed version beside the lock's; whether any differs."""
+    from .locks import DEMO_LOCK, DEV_LOCK, direct_rows, drifted_packages
+
+    rows = direct_rows()
+    print(f"{'dependency':31s} {'installed':14s} {'lock':14s}")
+    for row in rows:
+        name = row.name if row.extra is None else f"{row.name} [{row.extra}]"
+        if row.installed is None:
+            verdict = "not installed" + (f" (the {row.extra} extra)" if row.extra else ": REQUIRED")
+        else:
+            verdict = "DIFFERS from the lock" if row.differs else "ok"
+        print(f"{name:31s} {row.installed or '-':14s} {row.locked or '(not locked)':14s} {verdict}")
+    missing = [row.name for row in rows if row.installed is None and row.extra is None]
+    differ = [row.name for row in rows if row.differs]
+    if differ or missing:
+        print(f"\n{', '.join(differ + missing)}: not the versions CI tested ({DEV_LOCK.parent}). From a clone, `make demo` "
+              f"and `make test` install those; elsewhere: pip install --require-hashes -r {DEMO_LOCK} (or {DEV_LOCK.name}).")
+    else:
+        print("\nEvery installed direct dependency is at the version CI tested.")
+    if all_packages:
+        drifted = drifted_packages()
+        print(f"\n{len(drifted)} installed package(s) not at the lock's version{':' if drifted else '.'}")
+        for row in drifted:
+            print(f"  {row.name:30s} {row.installed:14s} lock {row.locked or '(not in the lock)'}")
+    print()
+    return bool(differ or missing)
 
 
 def _eval_libero(args) -> int:
@@ -182,10 +220,7 @@ def _eval_libero(args) -> int:
 
     checkpoint, tasks = args.checkpoint, parse_tasks(args.tasks)
     if checkpoint is None:
-        from .defaults import DEFAULT_LABEL, default_checkpoint
-
-        print(f"model: {DEFAULT_LABEL}", file=sys.stderr)
-        checkpoint = str(default_checkpoint())
+        checkpoint = checkpoint_or_default(None)
         if args.tasks is None:
             tasks = list(DEFAULT_TASKS)
     device, dtype = resolve_placement(args.device, args.dtype)
@@ -341,6 +376,7 @@ def _act(args) -> int:
     from .models.oft import is_oft_checkpoint
     from .policy import OpenVLAPolicy
 
+    args.checkpoint = checkpoint_or_default(args.checkpoint)
     oft = is_oft_checkpoint(args.checkpoint)
     settings = parse_setting_list(args.ttf)  # a bad setting fails before the (slow) model load
     if len(settings) != 1:

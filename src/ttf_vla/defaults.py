@@ -8,6 +8,8 @@ rebuild it, `docs/training.md` what it does and does not do yet.
 from __future__ import annotations
 
 import argparse
+import os
+import sys
 from pathlib import Path
 
 DEFAULT_NAME = "libero-object-small"
@@ -56,3 +58,28 @@ def checkpoint_arg(value: str) -> str:
         return str(embedded_checkpoint(value))
     except FileNotFoundError as e:
         raise argparse.ArgumentTypeError(str(e)) from None
+
+
+def checkpoint_or_default(checkpoint: str | None) -> str:
+    """The checkpoint given, or the embedded default, named on stderr (so that --json output stays clean)."""
+    if checkpoint is not None:
+        return checkpoint
+    print(f"model: {DEFAULT_LABEL}", file=sys.stderr)
+    return str(default_checkpoint())
+
+
+def recorded_path(path: str | Path, base: str | Path) -> str:
+    """How a run records one of its inputs: an embedded model by its name, anything else relative to the run's
+    own folder `base`, so that no record names one machine's folders (the weights' fingerprint identifies them)."""
+    resolved = Path(path).resolve()
+    for name, folder in EMBEDDED_MODELS.items():
+        if resolved == folder.resolve():
+            return name
+    return os.path.relpath(resolved, Path(base).resolve())
+
+
+def recorded_location(value: str, base: str | Path) -> Path:
+    """The folder a recorded input names (`recorded_path`'s inverse; an absolute record, as older runs wrote, too)."""
+    if value in EMBEDDED_MODELS:
+        return EMBEDDED_MODELS[value].resolve()
+    return (Path(base) / value).resolve()

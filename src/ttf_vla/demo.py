@@ -43,46 +43,76 @@ def moving_object_frames(num_frames: int = 12, size: int = 224, seed: int = 0) -
 class DemoResult:
     rows: list[dict]
     picture: Path
+    passes: int
+
+
+KQV = "ttf-kqv"  # the speed story: TTF's masks, and the fused tokens' K/V reused instead of recomputed
 
 
 def run_demo(
-    out_dir: str | Path = "out/demo", num_frames: int = 12, ttf: str = "libero", seed: int = 0, checkpoint: str | Path | None = None
+    out_dir: str | Path = "out/demo", num_frames: int = 12, ttf: str = "libero", seed: int = 0, checkpoint: str | Path | None = None,
+    passes: int = 3,
 ) -> DemoResult:
+    """The baseline, `ttf` and ttf-kqv on the same frames, `passes` times over, interleaved frame by frame.
+
+    A step's time is the least of its passes (what the step costs when nothing else holds the cores), and a
+    setting's ms/step the median of those over the frames after the first; its FLOPs are measured, so load
+    cannot move them. Every pass must give the same actions, or the demo stops (nondeterminism is a bug)."""
     from .defaults import default_checkpoint
 
+    if passes < 1:
+        raise ValueError(f"passes must be >= 1, got {passes}")
+    if num_frames < 2:
+        raise ValueError(f"the demo needs at least 2 frames (one keyframe, then fusion), got {num_frames}")
     torch.manual_seed(seed)
     out_dir = Path(out_dir)
     loaded = load_checkpoint(checkpoint or default_checkpoint(), dtype=torch.float32)
     frames = moving_object_frames(num_frames, seed=seed)
 
-    parse_setting(ttf)  # a bad label fails here, before any step
-    baseline = OpenVLAPolicy(loaded, setting=None)
-    fused = OpenVLAPolicy(loaded, setting=ttf, keep_history=True)
-    base_records, ttf_records = [], []
-    # Interleave the two policies frame by frame so machine noise hits both alike.
-    for frame in frames:
-        baseline.act(frame, DEMO_INSTRUCTION, DEMO_UNNORM_KEY)
-        fused.act(frame, DEMO_INSTRUCTION, DEMO_UNNORM_KEY)
-        base_records.append(baseline.last)
-        ttf_records.append(fused.last)
+    setting = parse_setting(ttf)  # a bad label fails here, before any step
+    if setting.ttf is None:
+        raise ValueError(f"the demo compares a setting that fuses tokens with the baseline; {ttf!r} fuses none "
+                         "(accepted: a TTF preset, vla-cache+ttf or ttf-kqv, each with :key=value)")
+    labels = ["off", ttf] + ([KQV] if setting.kind != KQV else [])
+    policies = {label: OpenVLAPolicy(loaded, setting=None if label == "off" else label, keep_history=label == ttf)
+                for label in labels}
+    records: dict[str, list] = {label: [] for label in labels}  # the first pass's records
+    ms: dict[str, list[list[float]]] = {label: [] for label in labels}  # [frame][pass]
+    for run in range(passes):
+        for policy in policies.values():
+            policy.reset()
+        for index, frame in enumerate(frames):
+            # Interleaved, in an order that turns each frame, so that no setting always runs first.
+            order = labels[index % len(labels):] + labels[:index % len(labels)]
+            for label in order:
+                policy = policies[label]
+                policy.act(frame, DEMO_INSTRUCTION, DEMO_UNNORM_KEY)
+                if run == 0:
+                    records[label].append(policy.last)
+                    ms[label].append([policy.last.ms])
+                else:
+                    if policy.last.token_ids != records[label][index].token_ids:
+                        raise RuntimeError(f"{label}: pass {run + 1} gave other actions than pass 1 at frame {index}")
+                    ms[label][index].append(policy.last.ms)
+        if run == 0:
+            picture = save_png(_masks_picture(frames, policies[ttf]), out_dir / "ttf_masks.png")
 
-    base_ms = statistics.median(r.ms for r in base_records[1:])
-    ttf_ms = statistics.median(r.ms for r in ttf_records[1:])
-    same_tokens = sum(a.token_ids == b.token_ids for a, b in zip(base_records, ttf_records))
-    keyframes_equal = all(a.token_ids == b.token_ids for a, b in zip(base_records, ttf_records) if b.is_keyframe)
-    rows = [
-        dict(setting="off (baseline)", fusion_rate=0.0, ms=base_ms, ratio=1.0, same=len(frames), keyframes_equal=True),
-        dict(
-            setting=ttf,
-            fusion_rate=fused.stats.fusion_rate,
-            ms=ttf_ms,
-            ratio=ttf_ms / base_ms,
-            same=same_tokens,
-            keyframes_equal=keyframes_equal,
-        ),
-    ]
-    picture = save_png(_masks_picture(frames, fused), out_dir / "ttf_masks.png")
-    return DemoResult(rows, picture)
+    step_ms = {label: statistics.median(min(per_pass) for per_pass in ms[label][1:]) for label in labels}
+    step_flops = {label: statistics.median(r.flops for r in records[label][1:]) for label in labels}
+    rows = []
+    for label in labels:
+        pairs = list(zip(records["off"], records[label]))
+        rows.append(dict(
+            setting="off (baseline)" if label == "off" else label,
+            fusion_rate=policies[label].stats.fusion_rate,
+            gflops=step_flops[label] / 1e9,
+            flops_ratio=step_flops[label] / step_flops["off"],
+            ms=step_ms[label],
+            ratio=step_ms[label] / step_ms["off"],
+            same=sum(a.token_ids == b.token_ids for a, b in pairs),
+            keyframes_equal=all(a.token_ids == b.token_ids for a, b in pairs if b.is_keyframe),
+        ))
+    return DemoResult(rows, picture, passes)
 
 
 def _masks_picture(frames: np.ndarray, policy: OpenVLAPolicy):
@@ -98,17 +128,26 @@ def _masks_picture(frames: np.ndarray, policy: OpenVLAPolicy):
     return mask_grid(rows, captions)
 
 
-def format_table(rows: list[dict]) -> str:
+def format_table(result: DemoResult) -> str:
+    rows = result.rows
     lines = [
-        "| setting | fusion rate | ms/step (median) | TTF/baseline | same actions as baseline | keyframes = baseline |",
-        "|---|---|---|---|---|---|",
+        "| setting | fusion rate | GFLOPs/step | FLOPs / baseline | ms/step | ms / baseline | same actions as baseline "
+        "| keyframes = baseline |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     total = rows[0]["same"]
     for r in rows:
         lines.append(
-            f"| {r['setting']} | {r['fusion_rate']:.1%} | {r['ms']:.1f} | {r['ratio']:.3f} | {r['same']}/{total} | "
-            f"{'yes' if r['keyframes_equal'] else 'NO'} |"
+            f"| {r['setting']} | {r['fusion_rate']:.1%} | {r['gflops']:.3f} | {r['flops_ratio']:.3f} | {r['ms']:.1f} | "
+            f"{r['ratio']:.3f} | {r['same']}/{total} | {'yes' if r['keyframes_equal'] else 'NO'} |"
         )
+    lines += [
+        "",
+        "FLOPs are counted, matmul by matmul, so load does not move them: TTF recomputes every patch and adds its "
+        "masks (its overhead), ttf-kqv also skips the fused tokens' K/V projections. ms/step is the least of "
+        f"{result.passes} interleaved passes per frame, then the median over the frames after the first; on a busy "
+        "machine it is still the rougher figure (benchmarks/step_time.py measures the ratio).",
+    ]
     return "\n".join(lines)
 
 

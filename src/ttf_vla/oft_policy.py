@@ -78,6 +78,7 @@ class OFTPolicy(SwitchableTTF):
         self.fusion = CameraFusion(self.setting.ttf, cameras, keep_history) if self.setting.ttf is not None else None
         self.profile = False  # True: phase times wait for the GPU at phase boundaries (costs syncs)
         self.step = 0
+        self.episode_flops = 0  # every query's since reset(): load cannot move it, unlike the clock
         self.last: ChunkRecord | None = None
 
     @property
@@ -91,6 +92,7 @@ class OFTPolicy(SwitchableTTF):
     def reset(self) -> None:
         """Start a new episode: the next query is query 0 (a keyframe)."""
         self.step = 0
+        self.episode_flops = 0
         self.last = None
         if self.fusion is not None:
             self.fusion.reset()
@@ -125,6 +127,7 @@ class OFTPolicy(SwitchableTTF):
     def _finish(self, out, prepared: "PreparedQuery", ms: float, meter: flops.Meter, batch: int = 1) -> np.ndarray:
         chunk = unnormalize_chunk(out.actions[0].float().cpu().numpy(), prepared.stats)
         self.last = self._record(out, chunk, ms, meter, batch)
+        self.episode_flops += self.last.flops
         self.step += 1
         return chunk
 

@@ -121,6 +121,7 @@ class OpenVLAPolicy(SwitchableTTF):
         self.profile = False  # True: phase times wait for the GPU at phase boundaries (costs syncs)
         self.actions = ActionTokenizer(self.model.config.n_action_bins, vocab_base=self.model.config.pad_token_id)
         self.step = 0
+        self.episode_flops = 0  # every query's since reset(): load cannot move it, unlike the clock
         self.last: StepRecord | None = None
 
     @property
@@ -134,6 +135,7 @@ class OpenVLAPolicy(SwitchableTTF):
     def reset(self) -> None:
         """Start a new episode: the next query is step 0 (a keyframe)."""
         self.step = 0
+        self.episode_flops = 0
         self.last = None
         if self.fusion is not None:
             self.fusion.reset()
@@ -188,6 +190,7 @@ class OpenVLAPolicy(SwitchableTTF):
             prefill_rows=out.reuse.prefill_rows if out.reuse is not None else prompt_length + n,
             batch=batch,
         )
+        self.episode_flops += self.last.flops
         self.step += 1
         return action
 

@@ -47,7 +47,7 @@ def test_doctor_says_whether_the_stack_is_the_benchmarks(capsys, monkeypatch):
     monkeypatch.setattr(simulator, "_version", lambda name: "3.17.0" if name == "mujoco" else real(name))
     assert main(["doctor"]) == 1
     out = capsys.readouterr().out
-    assert "DIFFERS: the benchmark has 3.3.2" in out and "not the LIBERO benchmark's" in out
+    assert "3.17.0         3.3.2          DIFFERS" in out and "not the LIBERO benchmark's" in out
 
 
 def test_a_resume_refuses_to_mix_two_stacks(tmp_path):

@@ -172,3 +172,19 @@ def test_tail_latency_pools_every_step_and_needs_every_episode_to_have_recorded_
     assert "| `off` | 150.0 | 12.0 / 12.0 / 41.0 / 41.0 |" in format_markdown(summary)
     older = summarize([*episodes, episode("off", init_state=5)])  # a line from before step times were recorded
     assert older["timing"]["off"]["policy_step_tail_ms"] is None
+
+
+def test_timing_shows_counted_flops_per_step_beside_the_clock(episode):
+    """GFLOPs/step = an episode's counted FLOPs over its steps, pooled like the times; older lines have none."""
+    from ttf_vla.evaluation.markdown import format_markdown
+    from ttf_vla.evaluation.report import summarize
+
+    episodes = [episode("off", init_state=0, policy_flops=300 * 10**9), episode("off", init_state=1, policy_flops=100 * 10**9),
+                episode("libero", init_state=0, policy_flops=202 * 10**9), episode("libero", init_state=1, policy_flops=202 * 10**9)]
+    summary = summarize(episodes)
+    assert summary["timing"]["off"]["policy_gflops_per_step"] == pytest.approx(2.0)  # 400 GFLOPs over 2 x 100 steps
+    text = format_markdown(summary)
+    assert "| GFLOPs/step | GFLOPs / `off` |" in text and "| 2.000 | 1.000 |" in text and "| 2.020 | 1.010 |" in text
+    older = summarize([*episodes, episode("off", init_state=2)])
+    assert older["timing"]["off"]["policy_gflops_per_step"] is None and "GFLOPs / `off`" not in format_markdown(older)
+    assert "GFLOPs/step" not in format_markdown(summarize([episode("off", init_state=2)]))

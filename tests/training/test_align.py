@@ -1,8 +1,10 @@
 import json
+from pathlib import Path
 
 import pytest
 import torch
 
+from ttf_vla.models.checkpoints import weights_fingerprint
 from ttf_vla.models.openvla import load_checkpoint
 from ttf_vla.training import TrainConfig, train
 from ttf_vla.training.align import TEACHER_FILE, AlignTrainer
@@ -48,7 +50,14 @@ def test_the_student_starts_as_the_teacher_learns_with_its_towers_alone_and_keep
     moved = {k for k in old if not torch.equal(old[k], new[k])}
     assert moved and all(k.startswith(("vision_backbone.", "projector.")) for k in moved)
     info = json.loads((tmp_path / "run" / INFO_FILE).read_text())
-    assert info["align"]["teacher"] == teacher and info["align"]["twin_looks"] == {str(pairs): "texture:srgb=0,gain=0,marked=1"}
+    # Inputs are named relative to the run's folder (no machine's folders), the weights by their fingerprint.
+    run = tmp_path / "run"
+    assert not Path(info["align"]["teacher"]).is_absolute() and (run / info["align"]["teacher"]).resolve() == Path(teacher).resolve()
+    assert info["config"]["init"] == info["config"]["align_to"] == info["align"]["teacher"]
+    assert info["weights"] == {"init": weights_fingerprint(teacher), "align_to": weights_fingerprint(teacher)}
+    [(folder, look)] = info["align"]["twin_looks"].items()
+    assert (run / folder).resolve() == Path(pairs).resolve() and look == "texture:srgb=0,gain=0,marked=1"
+    assert list(info["data"]["simulators"]) == info["data"]["folders"] == [folder]
     assert not (tmp_path / "run" / TEACHER_FILE).exists()  # a finished run drops its cache
     line = json.loads((tmp_path / "run" / LOG_FILE).read_text().splitlines()[1])
     assert {"drift_agree", "val_drift_agree", "val_clean_agree", "val_drift_kl", "val_clean_error"} <= set(line)

@@ -47,8 +47,8 @@ def test_train_refuses_demos_of_another_simulator_stack_unless_allowed(tmp_path,
     err = capsys.readouterr().err
     assert f"warning: {unrecorded} records no simulator stack" in err and f"{benchmark} records" not in err
     recorded = json.loads((tmp_path / "run" / "train.json").read_text())["data"]["simulators"]
-    assert recorded[str(drifted)]["mujoco"] == "3.17.0" and recorded[str(unrecorded)] is None
-    assert recorded[str(benchmark)]["mujoco"] == BENCHMARK_STACK["mujoco"]
+    assert recorded["../drifted"]["mujoco"] == "3.17.0" and recorded["../unrecorded"] is None  # relative to the run
+    assert recorded["../benchmark"]["mujoco"] == BENCHMARK_STACK["mujoco"]
 
 
 def test_demos_summary_says_which_simulator_stack_collected_them(tmp_path, capsys):

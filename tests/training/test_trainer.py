@@ -103,7 +103,7 @@ def test_several_demo_folders_train_together(tmp_path):
     b = write_fake_demos(tmp_path / "b", episodes_per_task=1, steps=4, seed=1)
     info = train([a, b], tmp_path / "run", CONFIG)
     assert info["data"]["episodes"] == 6 and info["data"]["samples"] == 2 * 2 * 6 + 2 * 4
-    assert info["data"]["folders"] == [str(a), str(b)]
+    assert info["data"]["folders"] == ["../a", "../b"]  # relative to the run's folder
 
 
 def test_a_run_saved_before_a_setting_existed_still_resumes(fake_demos, tmp_path):

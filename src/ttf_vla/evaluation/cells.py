@@ -28,6 +28,8 @@ def cell_stats(episodes: Sequence[Episode], confidence: float) -> dict:
     # Policy queries: one per step, except OpenVLA-OFT's, each a chunk of actions (its lines count them).
     queries = sum(int(e["queries"]) if "queries" in e else int(e.get("steps") or 0) for e in scored)
     policy_ms = sum(float(e.get("policy_ms") or 0.0) for e in scored)
+    counted = all("policy_flops" in e for e in scored)  # lines written before FLOPs were recorded have none
+    policy_flops = sum(int(e["policy_flops"]) for e in scored) if counted else None
     env_ms = sum(float(e.get("env_ms") or 0.0) for e in scored)
     interval = wilson_interval(successes, len(scored), confidence)
     # Tail latency over every policy step of the cell, when every episode recorded its steps (older lines did not).
@@ -56,6 +58,7 @@ def cell_stats(episodes: Sequence[Episode], confidence: float) -> dict:
         "mean_queries": queries / len(scored) if scored else None,
         "policy_ms_per_step": policy_ms / steps if steps else None,
         "policy_ms_per_query": policy_ms / queries if queries else None,
+        "policy_gflops_per_step": policy_flops / steps / 1e9 if steps and policy_flops is not None else None,
         "env_ms_per_step": env_ms / steps if steps else None,
         "policy_step_tail_ms": tail,
         "mean_episode_s": sum(float(e.get("episode_s") or 0.0) for e in scored) / len(scored) if scored else None,

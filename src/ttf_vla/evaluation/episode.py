@@ -194,6 +194,7 @@ def episode_fields(policy: OpenVLAPolicy | OFTPolicy | None, actions, step_ms: l
         reused_slots=stats.reused_slots if stats else 0,
         total_slots=stats.total_slots if stats else 0,
         policy_ms=round(sum(step_ms), 3),
+        policy_flops=policy.episode_flops if policy is not None else 0,
         policy_step_ms=[round(ms, 2) for ms in step_ms],
         env_ms=round(env_ms, 3),
         episode_s=round(episode_s, 3),

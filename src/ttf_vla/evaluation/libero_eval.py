@@ -8,6 +8,7 @@ from pathlib import Path
 from ..envs.perturb import parse_perturbation_list
 from ..envs.simulator import check_simulator, describe_stack
 from ..settings import parse_setting_list
+from ..defaults import recorded_path
 from ..models.checkpoints import inspect_any_checkpoint, norm_stats_of, weights_fingerprint
 from ..models.oft import OFTConfig
 from ..processes import exclusive
@@ -109,7 +110,7 @@ def plan(config: EvalConfig) -> list[EpisodeSpec]:
 def protocol(config: EvalConfig, simulator: dict | None = None) -> dict:
     return {
         "simulator": simulator,
-        "checkpoint": str(Path(config.checkpoint).resolve()),
+        "checkpoint": recorded_path(config.checkpoint, config.out),  # by name or relative; `weights` identifies it
         "weights": weights_fingerprint(config.checkpoint),
         "dtype": config.dtype,
         "max_steps": config.max_steps,

@@ -229,6 +229,14 @@ def _timing_lines(summary: dict, table) -> list[str]:
         timing_header[5:5] = ["mean queries", "policy ms/query"]
     if base_policy:
         timing_header.append(f"policy / `{baseline}`")
+    # Counted, so load cannot move them (lines written before they were recorded have none).
+    gflops = {s: summary["timing"][s].get("policy_gflops_per_step") for s in settings}
+    base_gflops = gflops.get(baseline) if summary["baseline_present"] else None
+    counted = any(value is not None for value in gflops.values())
+    if counted:
+        timing_header.append("GFLOPs/step")
+        if base_gflops:
+            timing_header.append(f"GFLOPs / `{baseline}`")
     timing_rows = []
     for setting in settings:
         t = summary["timing"][setting]
@@ -241,11 +249,18 @@ def _timing_lines(summary: dict, table) -> list[str]:
         if base_policy:
             policy = t["policy_ms_per_step"]
             row.append("-" if policy is None else f"{policy / base_policy:.3f}")
+        if counted:
+            row.append("-" if gflops[setting] is None else f"{gflops[setting]:.3f}")
+            if base_gflops:
+                row.append("-" if gflops[setting] is None else f"{gflops[setting] / base_gflops:.3f}")
         timing_rows.append(row)
     lines += table(timing_header, timing_rows)
     lines += ["", "Per step = summed over the scored episodes, divided by their policy steps. p50 / p90 / p99 / max: "
               "over every policy step of the scored episodes, nearest rank (episodes that did not record their "
               "steps give -)."]
+    if counted:
+        lines.append("GFLOPs/step: the matmuls every query executed, counted, over the same steps; unlike the times, "
+                     "load does not move it.")
     if chunked:
         lines.append("An OpenVLA-OFT query answers a chunk of actions, executed open loop before the next query: its "
                      "steps are actions, and its tail latencies are per query.")

@@ -155,7 +155,7 @@ def summarize(episodes: Sequence[Episode], baseline: str = "off", confidence: fl
         pooled_times = pooled if episodes else cell_stats([e for e in all_episodes if e["setting"] == setting], confidence)
         timing[setting] = {
             key: pooled_times[key]
-            for key in ("policy_ms_per_step", "policy_step_tail_ms", "env_ms_per_step", "mean_steps", "mean_episode_s",
+            for key in ("policy_ms_per_step", "policy_gflops_per_step", "policy_step_tail_ms", "env_ms_per_step", "mean_steps", "mean_episode_s",
                         "mean_queries", "policy_ms_per_query")
         }
 

@@ -56,8 +56,9 @@ class ResultsStore:
         if file.is_file():
             previous = json.loads(file.read_text())
             changed = [f for f in PROTOCOL_FIELDS if f in previous and previous[f] != run.get(f)]
-            if previous.get("weights") and previous["weights"] == run.get("weights"):
-                changed = [f for f in changed if f != "checkpoint"]  # the same weights in another place (a clone)
+            same_weights = previous.get("weights") and previous["weights"] == run.get("weights")  # elsewhere (a clone)
+            if same_weights or ("checkpoint" in changed and self._same_folder(previous["checkpoint"], run.get("checkpoint"))):
+                changed = [f for f in changed if f != "checkpoint"]
             if changed and self.lines:
                 details = ", ".join(f"{f}: {previous[f]!r} -> {run.get(f)!r}" for f in changed)
                 if changed == ["weights"]:
@@ -67,6 +68,13 @@ class ResultsStore:
                 )
         if not self.read_only:
             file.write_text(json.dumps(run, indent=2, sort_keys=True))
+
+    def _same_folder(self, before, now) -> bool:
+        """Whether two records of a checkpoint name one folder (absolute as older runs wrote it, or by name or
+        relative to the run's folder as `defaults.recorded_path` writes it now)."""
+        from ..defaults import recorded_location
+
+        return isinstance(before, str) and isinstance(now, str) and recorded_location(before, self.dir) == recorded_location(now, self.dir)
 
     def check_simulator(self, stack: dict | None) -> None:
         """Refuse to add episodes of `stack` to episodes of another stack (or of an unrecorded one)."""

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
+from ..defaults import recorded_path
 from ..demos.store import read_manifest
 from ..models.openvla.actions import ACTION_DIM
 from ..models.openvla.checkpoint import load_checkpoint
@@ -121,7 +122,8 @@ class AlignTrainer(Trainer):
         return super().finish()
 
     def extra_info(self) -> dict:
-        return {"align": {"teacher": self.config.align_to, "twin_looks": self.data.twin_looks,
+        return {"align": {"teacher": recorded_path(self.config.align_to, self.out),
+                          "twin_looks": {recorded_path(d, self.out): look for d, look in self.data.twin_looks.items()},
                           "trained": "vision_backbone, projector (the decoder frozen)"}}
 
     # ----------------------------------------------------------------- the teacher's answers

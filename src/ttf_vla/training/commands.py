@@ -108,7 +108,7 @@ def register(subparsers) -> None:
         "recipe",
         help="rebuild the embedded model from nothing: demos, training, DAgger rounds, evaluation (resumable)",
         description="Runs every command of the embedded model's recipe in order; rerun it to resume. "
-        "Example: ttf-vla recipe --work /work/data/embedded, then ttf-vla recipe --work /work/data/embedded --ship.",
+        "Example: ttf-vla recipe --work work/embedded, then ttf-vla recipe --work work/embedded --ship.",
     )
     recipe.add_argument("--work", default=DEFAULT_WORK, help=f"folder for the demos, runs and evaluation (default {DEFAULT_WORK})")
     recipe.add_argument("--model", default="openvla", choices=sorted(RECIPES),

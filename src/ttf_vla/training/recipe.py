@@ -5,7 +5,7 @@ command resumes where it stopped (demo collection skips finished attempts, train
 evaluation skips finished episodes), so rerunning the recipe after a kill, or on another day, picks up
 where it was. `{work}` in a command is the work folder; nothing is written outside it until `ship`.
 
-    make embedded-model                       # = ttf-vla recipe --work /work/data/embedded
+    make embedded-model                       # = ttf-vla recipe --work work/embedded
     ttf-vla recipe --work DIR --list          # the commands, with their expected wall time here
     ttf-vla recipe --work DIR --ship          # then copy the result into the package (assets/)
     ttf-vla recipe --model oft --work DIR     # the OpenVLA-OFT model: the same demos, its own, then OFT training
@@ -28,7 +28,7 @@ from typing import TextIO
 
 from ..processes import die_with_parent
 
-DEFAULT_WORK = "/work/data/embedded"
+DEFAULT_WORK = "work/embedded"  # under the folder it runs from (a clone: git ignores /work/)
 TASKS = "1,2,3,5,9"  # the libero_object targets that stand in front of the arm (docs/training.md)
 EXPERT = ["--suite", "libero_object", "--side-approach", "0.06", "--workers", "2"]
 TRAIN = ["--precision", "bf16", "--tasks", TASKS]

@@ -27,6 +27,8 @@ from ..models.openvla.checkpoint import load_checkpoint, save_checkpoint
 from ..models.openvla.processor import ImageProcessor
 from ..models.openvla.tiny import SIZES, build_model, small_config
 from ..models.openvla.tiny_tokenizer import tiny_prompt_tokenizer
+from ..models.checkpoints import weights_fingerprint
+from ..defaults import recorded_location, recorded_path
 from ..demos.store import parse_task_indices
 from ..jsonl import append_line, read_lines
 from ..reuse import VLACacheConfig
@@ -38,6 +40,7 @@ from .widen import widen_state_dict
 STATE_FILE = "train_state.pt"
 LOG_FILE = "train_log.jsonl"
 INFO_FILE = "train.json"
+PATH_FIELDS = ("init", "align_to")  # settings that name a checkpoint folder
 CHECKPOINT_DIR = "checkpoint"
 FRAMES_DIR = "frames"  # the demonstrations' frames, memory-mapped while the run trains (frames.stack_frames)
 SHARD_BYTES = 16 * 1024**2  # git-friendly shard files
@@ -416,13 +419,18 @@ class Trainer:
         return {}
 
     def write_info(self) -> dict:
+        config = dataclasses.asdict(self.config)
+        for name in PATH_FIELDS:  # by name or relative to this run's folder, each with its weights' fingerprint
+            if config[name]:
+                config[name] = recorded_path(config[name], self.out)
         info = {
-            "config": dataclasses.asdict(self.config),
+            "config": config,
+            "weights": {name: weights_fingerprint(getattr(self.config, name)) for name in PATH_FIELDS if getattr(self.config, name)},
             "step": self.step,
             "train_seconds": round(self.elapsed, 1),
-            "data": {"folders": [str(d) for d in self.demos], "episodes": self.data.episodes, "samples": len(self.data), "train_samples": int(self.train_index.numel()),
+            "data": {"folders": [recorded_path(d, self.out) for d in self.demos], "episodes": self.data.episodes, "samples": len(self.data), "train_samples": int(self.train_index.numel()),
                      "val_samples": int(self.val_index.numel()), "instructions": self.data.instructions, "digest": self.data.digest,
-                     "simulators": self.simulators},
+                     "simulators": {recorded_path(d, self.out): stack for d, stack in self.simulators.items()}},
             "parameters": sum(p.numel() for p in self.model.parameters()),
             "torch": torch.__version__,
             "threads": self.config.threads,
@@ -445,16 +453,23 @@ def _drop_log_after(log: Path, step: int) -> None:
         partial.replace(log)
 
 
-def _changed_settings(old: dict, config: TrainConfig) -> list[str]:
-    """'name: old -> new' for each setting a resumed run may not change."""
+def _changed_settings(old: dict, config: TrainConfig, out: Path) -> list[str]:
+    """'name: old -> new' for each setting a resumed run may not change (a checkpoint by the folder it names:
+    train.json records those relative to the run's folder)."""
     defaults = {**dataclasses.asdict(TrainConfig()), **BEFORE_FIELD}  # for fields added since the run started
+
+    def same(key: str, before, now) -> bool:
+        if key in PATH_FIELDS and before and now:
+            return recorded_location(before, out) == Path(now).resolve()
+        return before == now
+
     return [f"{k}: {old.get(k, defaults[k])!r} -> {v!r}" for k, v in sorted(dataclasses.asdict(config).items())
-            if k not in RESUMABLE_FIELDS and old.get(k, defaults[k]) != v]
+            if k not in RESUMABLE_FIELDS and not same(k, old.get(k, defaults[k]), v)]
 
 
 def check_resumable(out: Path, state: dict, config: TrainConfig, digest: str) -> None:
     """Refuse to resume `out`'s saved `state` with other settings or on other episodes (`digest`)."""
-    changed = _changed_settings(state["config"], config)
+    changed = _changed_settings(state["config"], config, Path(out))
     if changed:
         raise ValueError(f"{out} holds a run with different settings ({', '.join(changed)}); "
                          f"resume with the same settings or use another --out")
@@ -469,7 +484,7 @@ def finished_run(demos: str | Path | list, out: str | Path, config: TrainConfig)
     if not path.is_file():
         return None
     info = json.loads(path.read_text())
-    if info["step"] != config.steps or _changed_settings(info["config"], config):
+    if info["step"] != config.steps or _changed_settings(info["config"], config, Path(out)):
         return None
     return info if selected_digest(demos, config) == info["data"]["digest"] else None
 

@@ -161,3 +161,14 @@ def test_parity_with_transformers(tok: PromptTokenizer, saved_dir: Path, loader:
         ours = tok.prompt_ids(instruction)
         assert hf_ids == [BOS_ID] + tok.encode(prompt)
         assert _openvla_hf_ids(hf, prompt) == ours, instruction
+
+
+def test_tokenizers_1_is_refused_by_name(monkeypatch, tok: PromptTokenizer) -> None:
+    """tokenizers 1.0 has no Tokenizer.encode: a clear error naming the supported range, not an AttributeError."""
+    import tokenizers
+
+    from ttf_vla.models.openvla.tokenizer import PromptTokenizer
+
+    monkeypatch.setattr(tokenizers, "__version__", "1.0.0")
+    with pytest.raises(RuntimeError, match=r"tokenizers 1\.0\.0 is installed.*pip install 'tokenizers>=0.19,<1'"):
+        PromptTokenizer(tok.tokenizer)

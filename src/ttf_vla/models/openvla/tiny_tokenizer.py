@@ -14,7 +14,6 @@ import string
 
 from tokenizers import AddedToken, Tokenizer, decoders, normalizers, pre_tokenizers, processors
 from tokenizers.models import BPE
-from tokenizers.trainers import BpeTrainer
 
 from .tokenizer import (
     BASE_VOCAB_SIZE,
@@ -28,6 +27,7 @@ from .tokenizer import (
     SPACE_PIECE,
     UNK_TOKEN,
     PromptTokenizer,
+    require_supported_tokenizers,
 )
 
 _BYTE_OFFSET = 3  # <0x00> .. <0xFF> occupy ids 3 .. 258, as in Llama-2.
@@ -96,6 +96,9 @@ def _train_merges() -> list[tuple[str, str]]:
     span a word boundary; that is what lets the final tokenizer run without a pre-tokenizer
     (as the legacy Llama-2 file does) and still tokenize word by word.
     """
+    require_supported_tokenizers()
+    from tokenizers.trainers import BpeTrainer  # only here: building a tiny tokenizer is training, not start-up
+
     trainer_tok = Tokenizer(BPE(unk_token=UNK_TOKEN))
     trainer_tok.pre_tokenizer = pre_tokenizers.Sequence(
         [

@@ -15,6 +15,7 @@ import json
 from collections.abc import Sequence
 from pathlib import Path
 
+import tokenizers
 from tokenizers import Tokenizer
 
 __all__ = [
@@ -31,6 +32,7 @@ __all__ = [
     "UNK_ID",
     "UNK_TOKEN",
     "PromptTokenizer",
+    "require_supported_tokenizers",
 ]
 
 PROMPT_TEMPLATE = "In: What action should the robot take to {instruction}?\nOut:"
@@ -48,6 +50,17 @@ PAD_ID = BASE_VOCAB_SIZE
 EMPTY_PIECE_ID = 29871
 """Id of the bare ``▁`` piece; OpenVLA appends it to a prompt that does not end with it."""
 _MODEL_MAX_LENGTH = 2048  # tokenizer_config.json's, as Llama-2's
+
+def require_supported_tokenizers() -> None:
+    """Refuse tokenizers 1.x by name: its reworked binding has no ``Tokenizer.encode`` (encoding goes through
+    ``compile()``) and no trainers, and transformers, the reference we test against, caps it below 1 too."""
+    version = str(getattr(tokenizers, "__version__", "0"))
+    if int(version.split(".")[0]) >= 1:
+        raise RuntimeError(
+            f"tokenizers {version} is installed, and ttf-vla supports tokenizers >= 0.19, < 1 (1.0 reworked its "
+            "binding: no Tokenizer.encode). Install a supported one: pip install 'tokenizers>=0.19,<1'"
+        )
+
 
 def _token_name(value: object, default: str) -> str:
     """A special-token name from an HF config value (plain string or AddedToken dict)."""
@@ -69,6 +82,7 @@ class PromptTokenizer:
     """
 
     def __init__(self, tokenizer: Tokenizer, bos_id: int = BOS_ID) -> None:
+        require_supported_tokenizers()
         if not isinstance(tokenizer, Tokenizer):
             raise TypeError(f"expected a tokenizers.Tokenizer, got {type(tokenizer).__name__}")
         if tokenizer.id_to_token(bos_id) is None:
@@ -86,6 +100,7 @@ class PromptTokenizer:
                 f"missing tokenizer file: {tokenizer_file} (an OpenVLA checkpoint directory "
                 "must contain the Hugging Face fast-tokenizer file 'tokenizer.json')"
             )
+        require_supported_tokenizers()
         tokenizer = Tokenizer.from_file(str(tokenizer_file))
         bos_name = BOS_TOKEN
         config_file = directory / "tokenizer_config.json"
