@@ -8,13 +8,12 @@ the next query. `reset()` starts an episode. The model is stateless; the policy 
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass, field
 
 import numpy as np
 import torch
 
-from . import flops
+from . import flops, timing
 from .fusion import CameraFusion, FusionStats, TTFConfig
 from .models.openvla.actions import resolve_unnorm_key
 from .models.openvla.vision import TOWERS
@@ -96,13 +95,15 @@ class OFTPolicy(SwitchableTTF):
             self.fusion.reset()
 
     def act_chunk(self, image, wrist_image, proprio, instruction: str, unnorm_key: str | None = None) -> np.ndarray:
-        start = time.perf_counter()
+        start = timing.clock(self.model.device)
         prepared = self._prepare(image, wrist_image, proprio, instruction, unnorm_key)
         fusion = self.fusion if self._ttf_enabled else None
         meter = flops.Meter(sync=self.profile)
         with restart_on_failure([self]), flops.metering(meter):
             out = self.model.step(prepared.pixel_values, prepared.input_ids, prepared.proprio, fusion, prepared.rgb)
-        return self._finish(out, prepared, (time.perf_counter() - start) * 1000.0, meter)
+        # `off` never waits inside the forward: without the device's clock most of the decoder would be missed.
+        ms = (timing.clock(self.model.device) - start) * 1000.0
+        return self._finish(out, prepared, ms, meter)
 
     def _prepare(self, image, wrist_image, proprio, instruction: str, unnorm_key: str | None) -> "PreparedQuery":
         """Everything before the forward (and every input check): no TTF state changes here."""
@@ -155,7 +156,6 @@ def act_chunk_batch(policies: list[OFTPolicy], images: list, wrist_images: list,
     """One query of each OFT policy (each its own episode stream and TTF state) with their shared model: the
     towers batched, the decoder once per prompt length. The chunks equal those of `act_chunk` per policy within
     float tolerance (tested); each ChunkRecord has the batch's time and its share of the batch's FLOPs."""
-    start = time.perf_counter()
     b = len(policies)
     unnorm_keys = [None] * b if unnorm_keys is None else list(unnorm_keys)
     if not b or not len(images) == len(wrist_images) == len(proprios) == len(instructions) == len(unnorm_keys) == b:
@@ -163,13 +163,14 @@ def act_chunk_batch(policies: list[OFTPolicy], images: list, wrist_images: list,
                          f"got {b} policies, {len(images)}, {len(wrist_images)}, {len(proprios)}, {len(instructions)}, "
                          f"{len(unnorm_keys)}")
     model = shared_model(policies)
+    start = timing.clock(model.device)
     prepared = [p._prepare(*query) for p, query in zip(policies, zip(images, wrist_images, proprios, instructions, unnorm_keys))]
     meter = flops.Meter(sync=any(p.profile for p in policies))
     with restart_on_failure(policies), flops.metering(meter):
         outs = model.step_batch(torch.cat([q.pixel_values for q in prepared]), [q.input_ids[0] for q in prepared],
                                 torch.cat([q.proprio for q in prepared]),
                                 [p.fusion if p._ttf_enabled else None for p in policies], torch.cat([q.rgb for q in prepared]))
-    ms = (time.perf_counter() - start) * 1000.0
+    ms = (timing.clock(model.device) - start) * 1000.0
     return [p._finish(out, q, ms, meter, batch=b) for p, out, q in zip(policies, outs, prepared)]
 
 

@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 import contextlib
-import time
 from dataclasses import dataclass, field
 from typing import Iterator, Protocol
 
 import numpy as np
 import torch
 
-from . import flops
+from . import flops, timing
 from .fusion import FusionStats, TemporalFusion, TTFConfig
 from .models.openvla.actions import ActionTokenizer, resolve_unnorm_key, unnormalize
 from .models.openvla.adapter import pad_prompts
@@ -141,7 +140,7 @@ class OpenVLAPolicy(SwitchableTTF):
             self.reuse.reset()
 
     def act(self, image, instruction: str, unnorm_key: str | None = None) -> np.ndarray:
-        start = time.perf_counter()
+        start = timing.clock(self.model.device)
         stats, prompt, processed = self._prepare(image, instruction, unnorm_key)
         input_ids = torch.tensor([prompt], device=self.model.device)
         fusion = self.fusion if self._ttf_enabled else None
@@ -154,7 +153,8 @@ class OpenVLAPolicy(SwitchableTTF):
                     out = self.model.step(pixel_values, input_ids, fusion=fusion, rgb=processed.rgb)
                 else:
                     out = reuse_step(self.model, pixel_values, input_ids, fusion, processed.rgb, reuse)
-        return self._finish(out, stats, len(prompt), (time.perf_counter() - start) * 1000.0, meter)
+        ms = (timing.clock(self.model.device) - start) * 1000.0  # after the device finished the step
+        return self._finish(out, stats, len(prompt), ms, meter)
 
     def _prepare(self, image, instruction: str, unnorm_key: str | None):
         """What a query needs before the model: the statistics, the prompt ids, the processed image."""
@@ -230,13 +230,13 @@ def act_batch(policies: list[OpenVLAPolicy], images: list, instructions: list[st
     """One query of each policy (each its own episode stream and TTF state) in one batched forward of
     their shared model. The actions equal those of `act` per policy within float tolerance (tested);
     each StepRecord has the batch's time and its share of the batch's FLOPs."""
-    start = time.perf_counter()
     b = len(policies)
     unnorm_keys = [None] * b if unnorm_keys is None else list(unnorm_keys)
     if not b or len(images) != b or len(instructions) != b or len(unnorm_keys) != b:
         raise ValueError(f"act_batch needs one image, instruction and unnorm key per policy: got {b} policies, "
                          f"{len(images)} images, {len(instructions)} instructions, {len(unnorm_keys)} keys")
     model = shared_model(policies)
+    start = timing.clock(model.device)
     alone = [p.setting.label or p.setting.kind for p in policies if not batchable(p)]
     if alone:
         raise ValueError(f"{', '.join(sorted(set(alone)))} keep a decoder cache per stream and do not batch: call act() per policy")
@@ -250,5 +250,5 @@ def act_batch(policies: list[OpenVLAPolicy], images: list, instructions: list[st
         rgb = torch.cat(rgbs) if all(r is not None for r in rgbs) else None
         with flops.metering(meter):
             outs = model.step_batch(pixel_values, input_ids, lengths, fusions, rgb=rgb)
-    ms = (time.perf_counter() - start) * 1000.0
+    ms = (timing.clock(model.device) - start) * 1000.0
     return [p._finish(out, stats, len(prompt), ms, meter, batch=b) for p, out, (stats, prompt, _) in zip(policies, outs, prepared)]
