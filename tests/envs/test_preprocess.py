@@ -250,6 +250,27 @@ def test_preprocess_matches_tensorflow_end_to_end():
     assert _sha(crop) == "a6c4a72f22774b76b8b557b740b1b511dfde4c806bc55d0b3995834099598b59"
 
 
+def test_deploy_preparation_of_an_upright_render_is_the_libero_harness_preprocessing():
+    render = _pattern(256, 256)  # as the simulator renders it: upside down
+    upright = P.rotate_180(render)  # what OFT's LIBERO client sends
+    for crop in (False, True):
+        np.testing.assert_array_equal(P.prepare_deploy_image(upright, center_crop=crop),
+                                      P.preprocess_libero_frame(render, center_crop=crop))
+
+
+def test_deploy_preparation_of_a_224_frame_skips_the_jpeg_and_resize():
+    frame = _pattern(224, 224)
+    np.testing.assert_array_equal(P.prepare_deploy_image(frame, center_crop=False), frame)  # untouched
+    cropped = P.prepare_deploy_image(frame)  # the deploy default crops
+    np.testing.assert_array_equal(cropped, P.center_crop_resize(frame))
+    assert not np.array_equal(cropped, frame)
+    assert P.prepare_deploy_image(_pattern(180, 320)).shape == (224, 224, 3)  # any size: resized, not refused
+    with pytest.raises(ValueError, match="3 channels"):
+        P.prepare_deploy_image(np.zeros((224, 224, 4), dtype=np.uint8))
+    with pytest.raises(TypeError):
+        P.prepare_deploy_image(frame.astype(np.float32))
+
+
 # --------------------------------------------------------------------------- actions
 
 

@@ -152,6 +152,7 @@ def test_serve_command_loads_the_checkpoint_and_serves_it(tiny_checkpoint_dir, m
         "host": "127.0.0.1", "port": 8123, "log_level": "info", "ttf": "real-robot",
         "session_timeout_s": 5.0, "max_body_bytes": 16 * 1024 * 1024, "max_sessions": 64,
         "api_key": None, "max_instruction_chars": 2048, "max_batch": 8, "batch_window_ms": 5.0,
+        "center_crop": None, "unnorm_key": None,
     }  # fmt: skip
 
 
@@ -164,8 +165,12 @@ def test_serve_command_loads_an_oft_checkpoint(tmp_path, monkeypatch):
     calls = []
     monkeypatch.setattr(server, "serve", lambda checkpoint, **options: calls.append((checkpoint, options)))
     assert commands.main(["serve", "--checkpoint", str(tmp_path / "oft")]) == 0
-    (checkpoint, options), = calls
+    assert commands.main(["serve", "--checkpoint", str(tmp_path / "oft"), "--no-center-crop",
+                          "--unnorm-key", "libero_goal_no_noops"]) == 0
+    (checkpoint, options), (_, prepared) = calls
     assert isinstance(checkpoint, OFTCheckpoint) and options["ttf"] == "real-robot"
+    assert (options["center_crop"], options["unnorm_key"]) == (None, None)  # OFT deploy's defaults: crop
+    assert (prepared["center_crop"], prepared["unnorm_key"]) == (False, "libero_goal_no_noops")
 
 
 @pytest.mark.slow

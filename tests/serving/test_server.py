@@ -458,7 +458,17 @@ def oft_server():
         yield url, checkpoint
 
 
+@pytest.fixture(scope="module")
+def renders():
+    """256x256 frames as LIBERO renders them (upside down): the third-person camera's and the wrist's."""
+    from ttf_vla.demo import moving_object_frames
+
+    frames = moving_object_frames(4, size=256)
+    return frames[0], np.roll(frames[3], 40, axis=1)
+
+
 def test_oft_takes_its_deploy_scripts_fields_and_answers_the_chunk(oft_server, moving_frames):
+    from ttf_vla.envs.preprocess import center_crop_resize
     from ttf_vla.oft_policy import OFTPolicy
 
     url, checkpoint = oft_server
@@ -467,16 +477,115 @@ def test_oft_takes_its_deploy_scripts_fields_and_answers_the_chunk(oft_server, m
                "instruction": "pick up the milk", "unnorm_key": KEY, "session": "oft-a"}
     status, body, headers = http(url, "/act", jsonnumpy.dumps(payload).encode())
     assert status == 200, body
-    chunk = jsonnumpy.loads(body)
-    expected = OFTPolicy(checkpoint).act_chunk(moving_frames[0], moving_frames[1], state, "pick up the milk", KEY)
-    assert chunk.shape == (8, 7)
-    np.testing.assert_array_equal(chunk, expected)
+    actions = jsonnumpy.loads(body)
+    # 224x224 frames: no JPEG or resize on the server, only OFT deploy's centre crop.
+    expected = OFTPolicy(checkpoint).act_chunk(center_crop_resize(moving_frames[0]), center_crop_resize(moving_frames[1]),
+                                               state, "pick up the milk", KEY)
+    assert isinstance(actions, list) and len(actions) == 8  # OFT's answer form to OFT's field names
+    assert all(a.shape == (7,) and a.dtype == np.float64 for a in actions)
+    np.testing.assert_array_equal(np.stack(actions), expected)
     assert headers["x-ttf-step"] == "0" and headers["x-ttf-batch"] == "1"
-    # OpenVLA's names, and the proprio as a plain JSON list, give the same chunk on a fresh session.
+    # OpenVLA's names, and the proprio as a plain JSON list: the same chunk, as one [8, 7] array.
     same = act(url, moving_frames[0], "pick up the milk", session="oft-b", wrist_image=moving_frames[1], proprio=state.tolist())
+    assert same.shape == (8, 7)
     np.testing.assert_array_equal(same, expected)
     last = info(url, "oft-a")["last"]
     assert last["step"] == 0 and len(last["chunk"]) == 8
+
+
+def test_an_oft_client_gets_the_chunk_eval_libero_gives(renders):
+    """OFT's own client code path, unchanged: `get_action_from_server` (requests' `json=` and `.json()` under
+    `json_numpy.patch()`: json_numpy's dumps and loads) and run_libero_eval's action queue. Its frames are
+    uncropped: 256x256 renders rotated upright, or resized to 224 on the client as run_libero_eval's
+    `prepare_observation` does. Either way the server must give the chunk of `eval libero`'s preprocessing."""
+    from collections import deque
+
+    from ttf_vla.envs.preprocess import preprocess_libero_frame, rotate_180
+    from ttf_vla.models.oft import random_oft_checkpoint
+    from ttf_vla.oft_policy import OFTPolicy
+
+    json_numpy = pytest.importorskip("json_numpy")
+    checkpoint = random_oft_checkpoint("tiny", seed=0)
+    render, wrist_render = renders
+    state = np.linspace(-0.2, 0.3, 8)
+    instruction = "pick up the milk and place it in the basket"
+    # What `eval libero` feeds the policy for these renders (OFT: both cameras, centre-cropped).
+    evaluated = OFTPolicy(checkpoint).act_chunk(preprocess_libero_frame(render, center_crop=True),
+                                                preprocess_libero_frame(wrist_render, center_crop=True), state, instruction, KEY)
+    uncropped = OFTPolicy(checkpoint).act_chunk(preprocess_libero_frame(render, center_crop=False),
+                                                preprocess_libero_frame(wrist_render, center_crop=False), state, instruction, KEY)
+    assert np.abs(evaluated - uncropped).max() > 1e-3  # the crop moves the chunk: a server without it would show
+
+    sent = {"256x256": (rotate_180(render), rotate_180(wrist_render)),
+            "224x224": (preprocess_libero_frame(render, False), preprocess_libero_frame(wrist_render, False))}
+    app = create_app(checkpoint, "off", unnorm_key=KEY)  # OFT's clients send no key: the server's own, as OFT's
+    with serve_in_thread(app) as url:
+        preprocessing = json.loads(http(url, "/health")[1])["preprocessing"]
+        assert preprocessing["center_crop"] == 0.9 and "Lanczos-3" in preprocessing["steps"][0]
+        for size, (image, wrist_image) in sent.items():
+            observation = {"full_image": image, "wrist_image": wrist_image, "state": state}
+            observation["instruction"] = instruction
+            status, body, _ = http(url, "/act", json_numpy.dumps(observation).encode())
+            assert status == 200, body
+            actions = json_numpy.loads(body)
+            action_queue = deque(maxlen=8)
+            action_queue.extend(actions[:8])
+            executed = [action_queue.popleft().tolist() for _ in range(8)]  # env.step(action.tolist())
+            np.testing.assert_array_equal(np.array(executed), evaluated, err_msg=size)
+            # On the wire, what OFT's deploy.py answers: JSONResponse(list of arrays) under json_numpy.patch().
+            assert json.loads(body) == json.loads(json_numpy.dumps([row for row in evaluated]))
+            # The `encoded` form (a client without json_numpy on its side of the request): a json-numpy string.
+            status, body, _ = http(url, "/act", json.dumps({"encoded": json_numpy.dumps(observation)}).encode())
+            assert status == 200, body
+            np.testing.assert_array_equal(np.stack(json_numpy.loads(json.loads(body))), evaluated, err_msg=size)
+
+    # Frames cropped on the robot (as `eval libero` prepares them) go to a server told not to crop again.
+    with serve_in_thread(create_app(checkpoint, "off", center_crop=False, unnorm_key=KEY)) as url:
+        preprocessing = json.loads(http(url, "/health")[1])["preprocessing"]
+        assert preprocessing["center_crop"] is None and len(preprocessing["steps"]) == 1
+        observation = {"full_image": preprocess_libero_frame(render, True), "instruction": instruction, "state": state,
+                       "wrist_image": preprocess_libero_frame(wrist_render, True)}
+        status, body, _ = http(url, "/act", json_numpy.dumps(observation).encode())
+        assert status == 200, body
+        np.testing.assert_array_equal(np.stack(json_numpy.loads(body)), evaluated)
+
+
+def test_an_openvla_server_crops_nothing(server, tiny_checkpoint, renders, monkeypatch):
+    """OpenVLA's deploy server hands the image to the processor as it came: no JPEG, no resize of its own, no
+    crop. A robot sends the frame prepared as the checkpoint expects, e.g. `eval libero --no-center-crop`'s."""
+    from ttf_vla.envs.preprocess import preprocess_libero_frame, rotate_180
+
+    url, _ = server
+    render = renders[0]
+    seen = []
+    processor = tiny_checkpoint.processor
+    monkeypatch.setattr(tiny_checkpoint, "processor", lambda image: seen.append(image.copy()) or processor(image))
+    assert json.loads(http(url, "/health")[1])["preprocessing"] == {"as": "OpenVLA's deploy.py", "steps": [], "center_crop": None}
+    for i, frame in enumerate((preprocess_libero_frame(render, center_crop=False), rotate_180(render))):
+        session = f"no-crop-{i}"
+        action = act(url, frame, "pick up the ketchup", session=session)
+        np.testing.assert_array_equal(seen[-1], frame)  # the processor got the frame as sent
+        evaluated = OpenVLAPolicy(tiny_checkpoint, setting=TTF).act(frame, "pick up the ketchup", KEY)
+        np.testing.assert_array_equal(action, evaluated)
+    with pytest.raises(ValueError, match="OpenVLA's deploy server crops nothing"):
+        create_app(tiny_checkpoint, TTF, center_crop=True)
+
+
+def test_oft_requests_that_name_no_key_use_the_servers(oft_server, moving_frames):
+    url, checkpoint = oft_server
+    payload = {"full_image": moving_frames[0], "wrist_image": moving_frames[1], "state": [0.0] * 8, "instruction": "go"}
+    status, body, _ = http(url, "/act", jsonnumpy.dumps(payload).encode())  # four keys, none named, no default
+    assert status == 400 and "start the server with --unnorm-key" in json.loads(body)["error"]
+    with pytest.raises(ValueError, match="unknown unnorm_key 'bridge_orig'"):
+        create_app(checkpoint, "off", unnorm_key="bridge_orig")  # refused at start, not at the first request
+    app = create_app(checkpoint, "off", unnorm_key="libero_goal_no_noops")
+    with serve_in_thread(app) as url:
+        assert json.loads(http(url, "/health")[1])["default_unnorm_key"] == "libero_goal_no_noops"
+        default = jsonnumpy.loads(http(url, "/act", jsonnumpy.dumps(payload).encode())[1])
+        named = jsonnumpy.loads(http(url, "/act", jsonnumpy.dumps({**payload, "unnorm_key": "libero_goal_no_noops"}).encode())[1])
+        other = jsonnumpy.loads(http(url, "/act", jsonnumpy.dumps({**payload, "unnorm_key": KEY}).encode())[1])
+    np.testing.assert_array_equal(np.stack(default), np.stack(named))
+    assert not np.array_equal(np.stack(default), np.stack(other))  # the request's own key still wins
 
 
 @pytest.mark.parametrize("change, message", [
@@ -506,6 +615,7 @@ def test_an_openvla_server_refuses_oft_fields(server, moving_frames):
 
 
 def test_oft_sessions_that_ask_together_share_the_towers_and_get_their_own_chunks(moving_frames):
+    from ttf_vla.envs.preprocess import prepare_deploy_image
     from ttf_vla.models.oft import random_oft_checkpoint
     from ttf_vla.oft_policy import OFTPolicy
 
@@ -523,8 +633,9 @@ def test_oft_sessions_that_ask_together_share_the_towers_and_get_their_own_chunk
                 status, body, headers = answers[session]
                 assert status == 200, body
                 sizes.append(int(headers["x-ttf-batch"]))
-                expected = own[session].act_chunk(payload["full_image"], payload["wrist_image"], payload["state"],
+                expected = own[session].act_chunk(prepare_deploy_image(payload["full_image"]),
+                                                  prepare_deploy_image(payload["wrist_image"]), payload["state"],
                                                   payload["instruction"], KEY)
-                np.testing.assert_allclose(jsonnumpy.loads(body), expected, atol=1e-5, rtol=0)
+                np.testing.assert_allclose(np.stack(jsonnumpy.loads(body)), expected, atol=1e-5, rtol=0)
         batching = json.loads(http(url, "/health")[1])["batching"]
     assert max(sizes) > 1 and batching["queries"] == 6 and batching["forwards"] < 6

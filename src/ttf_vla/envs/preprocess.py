@@ -48,6 +48,7 @@ __all__ = [
     "crop_and_resize",
     "center_crop_resize",
     "preprocess_libero_frame",
+    "prepare_deploy_image",
     "postprocess_action",
 ]
 
@@ -397,6 +398,25 @@ def preprocess_libero_frame(agentview_image: np.ndarray, center_crop: bool, size
     img = rotate_180(img)
     img = jpeg_roundtrip(img)
     img = resize_lanczos3(img, size)
+    if center_crop:
+        img = center_crop_resize(img, CROP_SCALE, size)
+    return img
+
+
+def prepare_deploy_image(image: np.ndarray, center_crop: bool = True, size: int = IMAGE_SIZE) -> np.ndarray:
+    """A camera image as a robot sends it -> what OpenVLA-OFT's deploy server hands its image processor.
+
+    OFT's ``prepare_images_for_vla``, per camera: unless the image is already ``size`` x ``size``, the
+    JPEG round trip and Lanczos-3 resize of :func:`preprocess_libero_frame`; then with ``center_crop``
+    (the deploy default) the 0.9-area centre crop. No rotation: the robot sends upright frames (OFT's
+    LIBERO client rotates the render before it sends it). So a rotated 256x256 render gives exactly
+    ``preprocess_libero_frame(render, center_crop)``.
+    """
+    img = _check_uint8(image, "image")
+    if img.shape[2] != 3:
+        raise ValueError(f"image must have 3 channels, got {img.shape[2]}")
+    if img.shape[:2] != (size, size):
+        img = resize_lanczos3(jpeg_roundtrip(img), size)
     if center_crop:
         img = center_crop_resize(img, CROP_SCALE, size)
     return img

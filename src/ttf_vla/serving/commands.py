@@ -50,6 +50,12 @@ def register(subparsers) -> None:
                        help="queries of up to this many sessions run as one forward (default 8; 1 = one forward per query)")
     serve.add_argument("--batch-window-ms", type=float, default=5.0,
                        help="how long the first query of a batch waits for others, in ms (default 5)")
+    serve.add_argument("--unnorm-key", default=None,
+                       help="statistics key of requests that name none (OpenVLA-OFT's clients never send one); "
+                            "default: the checkpoint's only key")
+    serve.add_argument("--no-center-crop", action="store_true",
+                       help="OpenVLA-OFT: skip the server's 0.9-area centre crop (OFT deploy's center_crop=False), "
+                            "for robots that send frames already cropped; OpenVLA checkpoints are never cropped")
     add_placement_args(serve)
     serve.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
     serve.add_argument("--log-level", default="info", choices=["critical", "error", "warning", "info", "debug"])
@@ -129,6 +135,8 @@ def _serve(args) -> int:
         max_instruction_chars=args.max_instruction_chars,
         max_batch=args.max_batch,
         batch_window_ms=args.batch_window_ms,
+        center_crop=False if args.no_center_crop else None,
+        unnorm_key=args.unnorm_key,
     )
     return 0
 

@@ -13,9 +13,12 @@ Endpoints (see docs/serving.md):
                          json-numpy array (or, for the encoded form, as a json-numpy JSON string), like OpenVLA.
                          An OpenVLA-OFT checkpoint also takes "wrist_image" (as "image") and "state" (or
                          "proprio": 8 raw values), and "full_image" for "image", as OFT's deploy script sends
-                         them; it answers the chunk, [8, 7].
+                         them. It answers the chunk as OFT's server does, a list of 8 actions, to a request with
+                         "full_image", and as one [8, 7] array to one with "image". Each camera image first gets
+                         OFT's server-side preprocessing (JPEG round trip and Lanczos-3 resize to 224 unless it
+                         is 224x224, then the 0.9-area centre crop); OpenVLA's, like OpenVLA's server, none.
     POST /reset          {"session"?: str}: the session's next step starts a new episode (a keyframe).
-    GET  /health         model, TTF setting, statistics keys, live sessions.
+    GET  /health         model, TTF setting, image preprocessing, statistics keys, live sessions.
     GET  /sessions       the live session ids.
     GET  /sessions/{id}  step count, episode, last step record and fusion statistics of one session.
 Errors answer 4xx (5xx for a failure inside the model) with {"error": "<what was wrong>", ...}.
@@ -41,6 +44,7 @@ from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from ..client import DEFAULT_SESSION
+from ..envs.preprocess import CROP_SCALE, IMAGE_SIZE, jpeg_decoder, prepare_deploy_image
 from ..fusion import TTFConfig
 from ..models.openvla.actions import resolve_unnorm_key
 from ..models.openvla.checkpoint import Checkpoint
@@ -77,6 +81,7 @@ class ActRequest:
     encoded: bool
     wrist_image: np.ndarray | None = None  # OpenVLA-OFT only, as `proprio`
     proprio: np.ndarray | None = None
+    chunk_as_list: bool = False  # OpenVLA-OFT's answer form: the chunk as a list of its actions
 
 
 @dataclass
@@ -126,6 +131,36 @@ class Session:
             "last": last,
             "stats": self.policy.stats.to_dict(),
         }
+
+
+@dataclass(frozen=True)
+class ImagePreprocessing:
+    """What the server does to each camera image before the checkpoint's image processor: what the family's
+    own deploy server does. OpenVLA's passes the image to the processor (bicubic resize to 224, no crop);
+    OpenVLA-OFT's (`prepare_images_for_vla`) makes the JPEG round trip and Lanczos-3 resize to 224 unless
+    the image is 224x224, then, with `center_crop` (its default), the 0.9-area centre crop."""
+
+    oft: bool
+    center_crop: bool
+
+    @classmethod
+    def for_checkpoint(cls, oft: bool, center_crop: bool | None = None) -> "ImagePreprocessing":
+        if center_crop and not oft:
+            raise ValueError("center_crop is OpenVLA-OFT's server preprocessing; OpenVLA's deploy server crops nothing "
+                             "(send frames prepared as the checkpoint expects them)")
+        return cls(oft, oft if center_crop is None else bool(center_crop))
+
+    def __call__(self, image: np.ndarray) -> np.ndarray:
+        return prepare_deploy_image(image, self.center_crop) if self.oft else image
+
+    def to_dict(self) -> dict:
+        if not self.oft:
+            return {"as": "OpenVLA's deploy.py", "steps": [], "center_crop": None}
+        steps = [f"JPEG round trip + Lanczos-3 resize to {IMAGE_SIZE} unless {IMAGE_SIZE}x{IMAGE_SIZE}"]
+        if self.center_crop:
+            steps.append(f"centre crop of area {CROP_SCALE}, resized to {IMAGE_SIZE}")
+        return {"as": f"OpenVLA-OFT's deploy.py, center_crop={self.center_crop}", "steps": steps,
+                "center_crop": CROP_SCALE if self.center_crop else None, "jpeg_decoder": jpeg_decoder()}
 
 
 class SessionRegistry:
@@ -181,9 +216,16 @@ def create_app(
     max_instruction_chars: int = MAX_INSTRUCTION_CHARS,
     max_batch: int = 8,
     batch_window_ms: float = 5.0,
+    center_crop: bool | None = None,
+    unnorm_key: str | None = None,
 ) -> FastAPI:
     """The FastAPI app serving `checkpoint` (OpenVLA, or OpenVLA-OFT) with TTF setting `ttf` (`off`/None for the
     plain model).
+
+    center_crop: OpenVLA-OFT's server-side centre crop (None: the family's deploy default, on for OFT, off for
+        OpenVLA); False for robots that send frames already cropped. OpenVLA refuses True.
+    unnorm_key: the statistics key of requests that name none (OFT's clients never do: its deploy server takes
+        the key from its own configuration).
 
     api_key: when set, every route but `/health` needs `Authorization: Bearer <api_key>` (else 401).
     max_instruction_chars: instructions longer than this (hence over 4x this in UTF-8 bytes) are refused
@@ -197,6 +239,9 @@ def create_app(
     # Fail now, not at the first request, if the setting is invalid or the model cannot run it.
     setting = policy_for(checkpoint, setting=ttf).setting
     unnorm_keys = sorted(checkpoint.norm_stats)
+    if unnorm_key is not None:
+        unnorm_key = resolve_unnorm_key(checkpoint.norm_stats, unnorm_key)
+    preprocess = ImagePreprocessing.for_checkpoint(oft, center_crop)
     model = checkpoint.model
     max_prompt_tokens = model.max_prompt_tokens
     batcher = Batcher(max_batch, batch_window_ms)
@@ -254,7 +299,8 @@ def create_app(
             payload = _parse_object(payload["encoded"], '"encoded"')
         if "image" in payload and "full_image" in payload:
             raise RequestError(400, 'send the image once: "image" (OpenVLA\'s name) or "full_image" (OpenVLA-OFT\'s)')
-        image = _image(payload, "full_image" if "full_image" in payload else "image")
+        oft_form = "full_image" in payload  # OFT's deploy field names: OFT's answer form too
+        image = _image(payload, "full_image" if oft_form else "image")
         wrist_image = proprio = None
         if oft:
             wrist_image = _image(payload, "wrist_image")
@@ -272,14 +318,20 @@ def create_app(
         prompt_tokens = len(checkpoint.tokenizer.prompt_ids(instruction))
         if prompt_tokens > max_prompt_tokens:
             raise RequestError(400, f'"instruction" is too long: its prompt has {prompt_tokens} tokens, the model takes at most {max_prompt_tokens}')
-        unnorm_key = payload.get("unnorm_key")
-        if unnorm_key is not None and not isinstance(unnorm_key, str):
-            raise RequestError(400, f'"unnorm_key" must be a string, got a JSON {_json_type(unnorm_key)}', unnorm_keys=unnorm_keys)
+        key = payload.get("unnorm_key")
+        if key is not None and not isinstance(key, str):
+            raise RequestError(400, f'"unnorm_key" must be a string, got a JSON {_json_type(key)}', unnorm_keys=unnorm_keys)
         try:
-            unnorm_key = resolve_unnorm_key(checkpoint.norm_stats, unnorm_key)
+            key = resolve_unnorm_key(checkpoint.norm_stats, unnorm_key if key is None else key)
         except ValueError as error:
-            raise RequestError(400, str(error), unnorm_keys=unnorm_keys) from None
-        return ActRequest(_session_id(payload), image, instruction, unnorm_key, encoded, wrist_image, proprio)
+            hint = " (or start the server with --unnorm-key)" if key is None and unnorm_key is None else ""
+            raise RequestError(400, f"{error}{hint}", unnorm_keys=unnorm_keys) from None
+        session = _session_id(payload)
+        # Last, once everything is known to be valid: the JPEG and Lanczos passes are the costly part.
+        image = preprocess(image)
+        if wrist_image is not None:
+            wrist_image = preprocess(wrist_image)
+        return ActRequest(session, image, instruction, key, encoded, wrist_image, proprio, chunk_as_list=oft and oft_form)
 
     @contextlib.asynccontextmanager
     async def using(session: Session):
@@ -311,8 +363,13 @@ def create_app(
                 "X-TTF-Ms": f"{session.policy.last.ms:.3f}",  # the policy's own time (its batch's), without HTTP
                 "X-TTF-Batch": str(batch),
             }
-        # OpenVLA answers the array itself, or for the encoded form the json-numpy string of it.
-        content = jsonnumpy_dumps(action) if act_request.encoded else encode_array(action)
+        # OpenVLA answers the array itself, or for the encoded form the json-numpy string of it. OFT's server
+        # answers the chunk as a list of its actions (`get_vla_action`), each a [7] float64 array, the same two ways.
+        answer = list(action) if act_request.chunk_as_list else action
+        if act_request.encoded:
+            content = jsonnumpy_dumps(answer)
+        else:
+            content = [encode_array(a) for a in answer] if act_request.chunk_as_list else encode_array(answer)
         return JSONResponse(content, headers=headers)
 
     @app.post("/reset")
@@ -330,6 +387,8 @@ def create_app(
             "checkpoint": str(checkpoint.path) if checkpoint.path is not None else None,
             "ttf": setting.to_dict() if setting.kind != "off" else None,  # TTF fields + the reuse kind
             "unnorm_keys": unnorm_keys,
+            "default_unnorm_key": unnorm_key,
+            "preprocessing": preprocess.to_dict(),  # what the server does to each image before the processor
             "sessions": len(registry.sessions),
             "session_timeout_s": session_timeout_s,
             "max_body_bytes": max_body_bytes,
