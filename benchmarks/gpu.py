@@ -1,28 +1,39 @@
-"""OpenVLA-7B on one GPU, random weights: step latency per setting, batched throughput, memory, exactness.
+"""OpenVLA-7B and OpenVLA-OFT-7B on one GPU, random weights: latency per setting, batched throughput, memory,
+exactness; every figure in one JSON file.
 
-    python benchmarks/gpu.py                                   # on a CUDA machine: the full 7B architecture, bf16
-    python benchmarks/gpu.py --size tiny --device cpu --steps 4 --streams 1,2    # the same checks, small, on a CPU
+    python benchmarks/gpu.py --json gpu.json                     # on a CUDA machine: both families, 7B, bf16
+    python benchmarks/gpu.py --family oft --json oft.json        # one family
+    python benchmarks/gpu.py --size tiny --device cpu --steps 3 --streams 1,2 --json /tmp/gpu.json   # the same flow, small
 
-The model is OpenVLA-7B's architecture (DINOv2 ViT-L/14 + SigLIP so400m/14 towers, the fused projector,
-Llama-2 7B with 32 layers) built on the device with random weights, so nothing is downloaded. Frames are the
-recorded LIBERO sequence of `benchmarks/data/` (the acceleration benchmark's). Reported, in one run:
+Each family's 7B architecture is built directly on the device in bf16 with random weights (`build`), so nothing is
+downloaded: OpenVLA-7B (DINOv2 ViT-L/14 + SigLIP so400m/14 towers, the fused projector, Llama-2 7B with 32 layers),
+and OpenVLA-OFT-7B (the same VLA read bidirectionally, two cameras, the proprio projector and the L1 regression
+action head of SPEC 13). Frames are the recorded LIBERO sequence of `benchmarks/data/` (the acceleration
+benchmark's); OFT's wrist camera sees them flipped and shifted further at every step (the hand moves), and a
+slowly moving proprio. Every time is a policy's own step time, read after the device finished (`ttf_vla.timing`).
 
-1. step latency (p50 / p99 over the steps after step 0) of `off`, `libero`, `vla-cache`, `ttf-kqv` and
-   `ttf-kqv:towers=1` at batch 1, settings interleaved frame by frame, and each one's ratio to `off`;
-2. batched throughput (queries/s) of `off` and `libero` with 1, 4 and 8 streams through `act_batch`;
-3. peak GPU memory of the model and of the largest batch;
-4. keyframe exactness: TTF's first step (a keyframe) gives bit-identical logits to the baseline;
-5. capture parity: capturing the attention layer leaves the logits bit-identical, and the SDPA kernels'
-   logits agree with the math (eager) kernel's within bf16 tolerance.
-Written to be done in well under 8 minutes on one H100.
+Per family (`families.<name>` in the JSON):
+- OpenVLA: step latency (p50 / p90 / p99 / max over the steps after step 0) of `off`, `libero`, `vla-cache`,
+  `ttf-kqv`, `ttf-kqv:towers=1` at batch 1, settings interleaved frame by frame, each one's speed ratio to `off`
+  and fusion rate; batched throughput (queries/s) of `off` and `libero` with 1, 4 and 8 streams (`act_batch`);
+  keyframe exactness (TTF's first step gives bit-identical logits to the baseline's) and capture parity.
+- OpenVLA-OFT: chunk latency of `off` and `libero` (both cameras fused) at batch 1, with ms per action (a chunk
+  is 8 actions); batched chunks with 1, 4 and 8 streams (`act_chunk_batch`: the towers batched, the decoder once
+  per prompt length); keyframe exactness (TTF's first chunk equals the baseline's bit for bit).
+- Both: build time, parameter count, model memory and peak memory (`torch.cuda.max_memory_allocated` over the
+  family's whole run, its largest batch included).
+docs/acceleration.md ("On a GPU") says what each figure means. Written to finish in well under 8 minutes on one H100.
 """
 
 from __future__ import annotations
 
 import argparse
+import gc
 import json
+import platform
 import sys
 import time
+import traceback
 from pathlib import Path
 
 import numpy as np
@@ -36,10 +47,17 @@ from ttf_vla.models.openvla.model import OpenVLA
 from ttf_vla.models.openvla.processor import ImageProcessor
 from ttf_vla.models.openvla.tiny import example_norm_stats, small_config
 from ttf_vla.models.openvla.tiny_tokenizer import tiny_prompt_tokenizer
+from ttf_vla.models.oft import OFTCheckpoint, OFTConfig, OpenVLAOFT
+from ttf_vla.models.oft.tiny import example_oft_norm_stats
+from ttf_vla.oft_policy import OFTPolicy, act_chunk_batch
 from ttf_vla.policy import OpenVLAPolicy, act_batch
+from ttf_vla.timing import synchronize
 
 FRAMES = Path(__file__).parent / "data" / "libero_object_t0_frames.npz"
+FAMILIES = ("openvla", "oft")
 SETTINGS = ("off", "libero", "vla-cache", "ttf-kqv", "ttf-kqv:towers=1")
+OFT_SETTINGS = ("off", "libero")  # OFT runs off and the TTF presets (no decoder K/V reuse: docs/oft.md)
+THROUGHPUT_SETTINGS = ("off", "libero")
 INSTRUCTION = "pick up the alphabet soup and place it in the basket"
 KEY = "libero_object_no_noops"
 
@@ -49,49 +67,60 @@ def config_for(size: str) -> OpenVLAConfig:
     return OpenVLAConfig(norm_stats=example_norm_stats()) if size == "7b" else small_config(size)
 
 
-def build(size: str, device: str, dtype: torch.dtype) -> Checkpoint:
-    config = config_for(size)
+def oft_config_for(size: str) -> OFTConfig:
+    """OpenVLA-OFT-7B's: that VLA, two cameras, the proprio projector and the action head (LIBERO constants)."""
+    return OFTConfig(vla=config_for(size).replace(norm_stats=example_oft_norm_stats()))
+
+
+def build(size: str, device: str, dtype: torch.dtype, family: str = "openvla") -> Checkpoint | OFTCheckpoint:
+    """The family's model of `size`, random weights, built directly on `device` in `dtype` (the GPU run's path:
+    a 7B model is 15 GB in bf16, never a 30 GB fp32 copy first)."""
+    if family not in FAMILIES:
+        raise ValueError(f"unknown family {family!r}; accepted: {', '.join(FAMILIES)}")
+    config = config_for(size) if family == "openvla" else oft_config_for(size)
     previous = torch.get_default_dtype()
     torch.manual_seed(0)
-    torch.set_default_dtype(dtype)  # built in its dtype on the device: 15 GB, never a 30 GB fp32 copy
+    torch.set_default_dtype(dtype)
     try:
         with torch.device(device):
-            model = OpenVLA(config).eval().requires_grad_(False)
+            model = (OpenVLA if family == "openvla" else OpenVLAOFT)(config).eval().requires_grad_(False)
     finally:
         torch.set_default_dtype(previous)
-    return Checkpoint(model, ImageProcessor(), tiny_prompt_tokenizer(), config.norm_stats, path=None)
+    if family == "openvla":
+        return Checkpoint(model, ImageProcessor(), tiny_prompt_tokenizer(), config.norm_stats, path=None)
+    return OFTCheckpoint(model, ImageProcessor(), tiny_prompt_tokenizer(), config.vla.norm_stats, path=None)
 
 
-def sync(device: str) -> None:
-    if device.startswith("cuda"):
-        torch.cuda.synchronize()
+def rotated(settings, i: int) -> list:
+    """The settings in turn, starting one further at every frame: machine noise hits them alike."""
+    return list(settings[i % len(settings):]) + list(settings[: i % len(settings)])
+
+
+# ----------------------------------------------------------------------------------------------- OpenVLA
 
 
 def latency(checkpoint: Checkpoint, frames: np.ndarray, settings) -> dict:
     policies = {s: OpenVLAPolicy(checkpoint, s) for s in settings}
     times = {s: [] for s in settings}
     for i, frame in enumerate(frames):
-        order = list(settings[i % len(settings):]) + list(settings[: i % len(settings)])
-        for s in order:
-            policies[s].act(frame, INSTRUCTION, KEY)  # returns numpy: the step has finished on the device
-            if i:  # step 0 is a full step in every setting
+        for s in rotated(settings, i):
+            policies[s].act(frame, INSTRUCTION, KEY)
+            if i:  # step 0 is a full step in every setting (and the kernels' warm-up)
                 times[s].append(policies[s].last.ms)
     base = np.median(times["off"])
-    return {s: {**tail_latency(times[s]), "ratio_to_off": round(base / np.median(times[s]), 3),
+    return {s: {**tail_latency(times[s]), "ratio_to_off": round(float(base / np.median(times[s])), 3),
                 "fusion_rate": round(policies[s].stats.fusion_rate, 3)} for s in settings}
 
 
-def throughput(checkpoint: Checkpoint, frames: np.ndarray, setting: str, streams: int, device: str) -> dict:
+def throughput(checkpoint: Checkpoint, frames: np.ndarray, setting: str, streams: int) -> dict:
     policies = [OpenVLAPolicy(checkpoint, setting) for _ in range(streams)]
     times = []
     for i in range(len(frames)):
         images = [frames[(i + k) % len(frames)] for k in range(streams)]
-        sync(device)
-        start = time.perf_counter()
         act_batch(policies, images, [INSTRUCTION] * streams, [KEY] * streams)
-        times.append(time.perf_counter() - start)
-    step_s = float(np.median(times[1:] or times))
-    return {"setting": setting, "streams": streams, "batch_ms": round(step_s * 1e3, 2), "queries_per_s": round(streams / step_s, 2)}
+        times.append(policies[0].last.ms)  # the batch's time
+    step_ms = float(np.median(times[1:] or times))
+    return {"setting": setting, "streams": streams, "batch_ms": round(step_ms, 2), "queries_per_s": round(streams / step_ms * 1e3, 2)}
 
 
 def exactness(checkpoint: Checkpoint, frame: np.ndarray, device: str) -> dict:
@@ -125,16 +154,142 @@ def exactness(checkpoint: Checkpoint, frame: np.ndarray, device: str) -> dict:
     }
 
 
-def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--size", default="7b", help="7b (OpenVLA-7B's architecture) or a small size: tiny, mid")
+def run_openvla(checkpoint: Checkpoint, frames: np.ndarray, streams: list[int]) -> dict:
+    return {
+        "exactness": exactness(checkpoint, frames[0], str(checkpoint.model.device)),
+        "latency_ms": latency(checkpoint, frames, SETTINGS),
+        "throughput": [throughput(checkpoint, frames, s, n) for s in THROUGHPUT_SETTINGS for n in streams],
+    }
+
+
+# ----------------------------------------------------------------------------------------------- OpenVLA-OFT
+
+
+def wrist_frames(frames: np.ndarray) -> np.ndarray:
+    """The hand's view: the scene flipped and shifted further at every step, so every patch changes."""
+    return np.stack([np.roll(frame[::-1], shift=5 * t, axis=1) for t, frame in enumerate(frames)])
+
+
+def proprio_at(step: int) -> np.ndarray:
+    """Raw 8-d proprio (eef position, axis-angle, finger joints) inside the example statistics' bounds, moving a little."""
+    return np.array([-0.02, 0.0, 1.05, 3.0, -0.1, 0.0, 0.02, -0.02]) + 0.002 * step
+
+
+def oft_query(frames: np.ndarray, wrist: np.ndarray, i: int) -> tuple:
+    return frames[i % len(frames)], wrist[i % len(frames)], proprio_at(i % len(frames)), INSTRUCTION, KEY
+
+
+def oft_latency(checkpoint: OFTCheckpoint, frames: np.ndarray, settings) -> dict:
+    policies = {s: OFTPolicy(checkpoint, s) for s in settings}
+    wrist = wrist_frames(frames)
+    times = {s: [] for s in settings}
+    for i in range(len(frames)):
+        for s in rotated(settings, i):
+            policies[s].act_chunk(*oft_query(frames, wrist, i))
+            if i:
+                times[s].append(policies[s].last.ms)
+    base, chunk = np.median(times["off"]), checkpoint.model.config.chunk
+    out = {}
+    for s in settings:
+        fusion = policies[s].fusion
+        out[s] = {**tail_latency(times[s]), "ms_per_action": round(float(np.median(times[s])) / chunk, 3),
+                  "ratio_to_off": round(float(base / np.median(times[s])), 3),
+                  "fusion_rate": round(policies[s].stats.fusion_rate, 3),
+                  "fusion_rate_per_camera": {} if fusion is None else
+                  {c: round(v.fusion_rate, 3) for c, v in fusion.stats_per_camera.items()}}
+    return out
+
+
+def oft_throughput(checkpoint: OFTCheckpoint, frames: np.ndarray, setting: str, streams: int) -> dict:
+    policies = [OFTPolicy(checkpoint, setting) for _ in range(streams)]
+    wrist = wrist_frames(frames)
+    times = []
+    for i in range(len(frames)):
+        queries = [oft_query(frames, wrist, i + k) for k in range(streams)]
+        act_chunk_batch(policies, *(list(column) for column in zip(*queries)))
+        times.append(policies[0].last.ms)  # the batch's time
+    step_ms = float(np.median(times[1:] or times))
+    chunks_per_s = streams / step_ms * 1e3
+    return {"setting": setting, "streams": streams, "batch_ms": round(step_ms, 2), "chunks_per_s": round(chunks_per_s, 2),
+            "actions_per_s": round(chunks_per_s * checkpoint.model.config.chunk, 1)}
+
+
+def oft_exactness(checkpoint: OFTCheckpoint, frames: np.ndarray) -> dict:
+    wrist = wrist_frames(frames)
+    base, ttf = OFTPolicy(checkpoint, "off"), OFTPolicy(checkpoint, "libero")
+    chunk = base.act_chunk(*oft_query(frames, wrist, 0))
+    fused = ttf.act_chunk(*oft_query(frames, wrist, 0))
+    return {"keyframe_bit_identical": bool(ttf.last.is_keyframe and np.array_equal(chunk, fused)),
+            "chunk_finite": bool(np.isfinite(chunk).all()), "chunk_shape": list(chunk.shape)}
+
+
+def run_oft(checkpoint: OFTCheckpoint, frames: np.ndarray, streams: list[int]) -> dict:
+    return {
+        "exactness": oft_exactness(checkpoint, frames),
+        "latency_ms": oft_latency(checkpoint, frames, OFT_SETTINGS),
+        "throughput": [oft_throughput(checkpoint, frames, s, n) for s in THROUGHPUT_SETTINGS for n in streams],
+    }
+
+
+# ----------------------------------------------------------------------------------------------- the run
+
+
+def run_family(family: str, args, dtype: torch.dtype, frames: np.ndarray, streams: list[int]) -> dict:
+    cuda = args.device.startswith("cuda")
+    began = time.perf_counter()
+    if cuda:
+        torch.cuda.reset_peak_memory_stats(args.device)
+    checkpoint = build(args.size, args.device, dtype, family)
+    synchronize(args.device)
+    section = {"build_s": round(time.perf_counter() - began, 1),
+               "params_B": round(sum(p.numel() for p in checkpoint.model.parameters()) / 1e9, 3)}
+    if cuda:
+        section["model_memory_GB"] = round(torch.cuda.memory_allocated(args.device) / 1e9, 2)
+    section.update((run_openvla if family == "openvla" else run_oft)(checkpoint, frames, streams))
+    if cuda:
+        section["peak_memory_GB"] = round(torch.cuda.max_memory_allocated(args.device) / 1e9, 2)
+    section["total_s"] = round(time.perf_counter() - began, 1)
+    del checkpoint
+    gc.collect()
+    if cuda:
+        torch.cuda.empty_cache()  # the next family starts from an empty device
+    return section
+
+
+def environment(device: str) -> dict:
+    cuda = device.startswith("cuda")
+    return {
+        "device": device,
+        "device_name": torch.cuda.get_device_name(device) if cuda else (platform.processor() or platform.machine()),
+        "torch": torch.__version__,
+        "cuda": torch.version.cuda,  # the CUDA torch was built with
+        "cudnn": torch.backends.cudnn.version() if cuda else None,
+        "python": platform.python_version(),
+    }
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=" ".join(__doc__.split("\n\n")[0].split()), formatter_class=argparse.RawDescriptionHelpFormatter,
+                                     epilog="families: openvla = OpenVLA-7B (step latency of " + ", ".join(SETTINGS) +
+                                            "; act_batch throughput); oft = OpenVLA-OFT-7B (chunk latency of " +
+                                            ", ".join(OFT_SETTINGS) + ", both cameras; act_chunk_batch throughput)")
+    parser.add_argument("--family", default="all", choices=("all", *FAMILIES),
+                        help="which family to measure: openvla (OpenVLA-7B), oft (OpenVLA-OFT-7B), or all (default)")
+    parser.add_argument("--size", default="7b", help="7b (the real architectures) or a small size: tiny, mid")
     parser.add_argument("--device", default="cuda")
     parser.add_argument("--dtype", default="bf16", choices=["bf16", "fp32"])
     parser.add_argument("--steps", type=int, default=13, help="frames per setting (step 0 is left out of the latency)")
-    parser.add_argument("--streams", default="1,4,8")
+    parser.add_argument("--streams", default="1,4,8", help="batch sizes of the throughput runs")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
-    parser.add_argument("--json", type=Path, default=None)
-    args = parser.parse_args()
+    parser.add_argument("--json", type=Path, default=Path("gpu.json"), help="the report (default gpu.json), written after each family")
+    args = parser.parse_args(argv)
+    if args.steps < 2:
+        parser.error("--steps must be at least 2: step 0 is left out of the latency")
+    return args
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
     if args.threads is not None:
         torch.set_num_threads(args.threads)
     if args.device.startswith("cuda") and not torch.cuda.is_available():
@@ -142,25 +297,22 @@ def main() -> int:
         return 2
     dtype = torch.bfloat16 if args.dtype == "bf16" else torch.float32
     frames = np.load(FRAMES)["frames"][: args.steps]
+    streams = [int(n) for n in args.streams.split(",")]
     began = time.perf_counter()
-    checkpoint = build(args.size, args.device, dtype)
-    sync(args.device)
-    report = {"size": args.size, "device": args.device, "dtype": args.dtype, "build_s": round(time.perf_counter() - began, 1),
-              "params_B": round(sum(p.numel() for p in checkpoint.model.parameters()) / 1e9, 3)}
-    if args.device.startswith("cuda"):
-        report["device_name"] = torch.cuda.get_device_name()
-        report["model_memory_GB"] = round(torch.cuda.memory_allocated() / 1e9, 2)
-        torch.cuda.reset_peak_memory_stats()
-    report["exactness"] = exactness(checkpoint, frames[0], args.device)
-    report["latency_ms"] = latency(checkpoint, frames, SETTINGS)
-    report["throughput"] = [throughput(checkpoint, frames, s, int(n), args.device) for s in ("off", "libero") for n in args.streams.split(",")]
-    if args.device.startswith("cuda"):
-        report["peak_memory_GB"] = round(torch.cuda.max_memory_allocated() / 1e9, 2)
-    report["total_s"] = round(time.perf_counter() - began, 1)
-    print(json.dumps(report, indent=2))
-    if args.json is not None:
+    report = {**environment(args.device), "size": args.size, "dtype": args.dtype, "steps": len(frames), "streams": streams,
+              "families": {}}
+    failed = False
+    for family in FAMILIES if args.family == "all" else (args.family,):
+        try:
+            report["families"][family] = run_family(family, args, dtype, frames, streams)
+        except Exception as error:  # keep what the other family measured, and say what failed
+            traceback.print_exc()
+            report["families"][family] = {"error": f"{type(error).__name__}: {error}"}
+            failed = True
+        report["total_s"] = round(time.perf_counter() - began, 1)
         args.json.write_text(json.dumps(report, indent=2))
-    return 0
+    print(json.dumps(report, indent=2))
+    return 1 if failed else 0
 
 
 if __name__ == "__main__":
