@@ -13,7 +13,7 @@ CHECK_PLATFORM := import platform, sys; ok = sys.implementation.name == "cpython
   and sys.platform == "linux" and platform.machine() == "x86_64"; \
   sys.exit(0 if ok else f"the lock ($(LOCKS)) is for $(LOCK_PLATFORM), what CI tests; {sys.executable} is " \
   f"{platform.python_implementation()} {platform.python_version()} on {sys.platform} {platform.machine()}. Pass " \
-  "PYTHON=python3.11, or install from pyproject.toml's ranges instead (untested versions): make unlocked")
+  "PYTHON=python3.11, or install from the ranges of pyproject.toml instead (untested versions): make unlocked")
 
 # `make lock` resolves pyproject.toml's ranges (and the pins of $(LOCKS)/constraints.in) with uv, keeping the
 # versions the lock already has where they still fit; `make lock UPGRADE=1` moves every package to the newest
