@@ -6,9 +6,19 @@ from pathlib import Path
 import pytest
 
 from ttf_vla.cli import build_parser
-from ttf_vla.defaults import DEFAULT_CHECKPOINT, EMBEDDED_MODELS
+from ttf_vla.defaults import DEFAULT_CHECKPOINT, EMBEDDED_MODELS, checkpoint_arg
 from ttf_vla.training.recipe import (EMBEDDED, EMBEDDED_OFT, FINAL_RUN, OFT_BC_RUN, OFT_RUN, RANDOMISED_RUN, RECIPES, SHIPPED_TASKS,
                                      Stage, run_recipe, ship, stage_names)
+
+
+HANDLERS = {"demos": "_collect", "train": "_train", "eval": "_eval_libero"}
+
+
+def _landed(parsed, raw: str) -> bool:
+    """Whether `raw`, as the stage wrote it, is what the parser stored (typed, or an embedded model's folder)."""
+    if isinstance(parsed, (int, float)) and not isinstance(parsed, bool):
+        return parsed == type(parsed)(raw)
+    return str(parsed) in (raw, checkpoint_arg(raw))
 
 
 @pytest.mark.parametrize("model", sorted(RECIPES))
@@ -16,8 +26,13 @@ def test_every_stage_is_a_command_line_the_cli_accepts(model):
     parser = build_parser()
     stages, _ = RECIPES[model]
     for stage in stages:
-        args = parser.parse_args(stage.argv("/w"))
-        assert callable(args.run), stage.name
+        argv = stage.argv("/w")
+        args = parser.parse_args(argv)
+        assert args.command == argv[0] and args.run.__name__ == HANDLERS[argv[0]], stage.name
+        pairs = [(flag, value) for flag, value in zip(argv, argv[1:]) if flag.startswith("--") and not value.startswith("--")]
+        assert pairs, stage.name
+        for flag, value in pairs:  # every value reaches its option unchanged: no option lost or renamed on the way
+            assert _landed(getattr(args, flag[2:].replace("-", "_")), value), f"{stage.name}: {flag} {value}"
     assert len({s.name for s in stages}) == len(stages)
 
 

@@ -45,10 +45,14 @@ def test_round_trip_gives_the_same_chunk(stored, inputs) -> None:
     assert "proprio" in loaded.norm_stats["libero_object_no_noops"]
 
 
-def test_state_dicts_without_the_ddp_prefix_load_too(copy) -> None:
-    file = copy / "proprio_projector--0_checkpoint.pt"
-    torch.save({k.removeprefix("module."): v for k, v in torch.load(file, weights_only=True).items()}, file)
-    load_oft_checkpoint(copy, dtype=torch.float32)
+@torch.no_grad()
+def test_state_dicts_without_the_ddp_prefix_load_too(copy, stored, inputs) -> None:
+    for name in ("proprio_projector--0_checkpoint.pt", "action_head--0_checkpoint.pt"):
+        file = copy / name
+        torch.save({k.removeprefix("module."): v for k, v in torch.load(file, weights_only=True).items()}, file)
+        assert not any(k.startswith("module.") for k in torch.load(file, weights_only=True))
+    stripped, prefixed = load_oft_checkpoint(copy, dtype=torch.float32), load_oft_checkpoint(stored, dtype=torch.float32)
+    torch.testing.assert_close(stripped.model.predict(*inputs), prefixed.model.predict(*inputs), atol=0, rtol=0)
 
 
 def test_the_openvla_loader_refuses_an_oft_directory(stored) -> None:
