@@ -1,7 +1,7 @@
 import pytest
 import torch
 
-from ttf_vla.fusion import TemporalFusion, preset
+from ttf_vla.fusion import DetectorMasks, SourceMasks, StepCues, TemporalFusion, preset
 
 N = 256
 TOWERS = {"dino": 8, "siglip": 12}
@@ -175,3 +175,34 @@ def test_rolling_detectors_still_add_their_patches_and_reset_starts_over():
 def test_refresh_is_validated():
     with pytest.raises(ValueError, match="refresh 'sometimes' is unknown; accepted: keyframe, rolling"):
         preset("libero").replace(refresh="sometimes")
+
+
+class EveryOtherPatch:
+    """A mask source of the test's own: recompute the even patches, whatever the pixels and scores."""
+
+    label = "every other patch"
+    reuse_setting = "a-reuse-setting"
+
+    def needs_attention(self, config):
+        return False
+
+    def masks(self, config, towers, batch, pixels, previous_pixels, scores, topk, cues):
+        self.cues = cues
+        even = (torch.arange(config.num_patches) % 2 == 0).expand(batch, -1)
+        return SourceMasks({t: even for t in towers})
+
+
+def test_a_mask_source_decides_only_the_non_keyframe_masks():
+    source = EveryOtherPatch()
+    fusion = TemporalFusion(preset("libero").replace(refresh="rolling", keyframe=3), source=source)
+    assert fusion.source is source and fusion.reuse_setting == "a-reuse-setting" and not fusion.needs_attention
+    records = run(fusion, 4)
+    assert records[0].is_keyframe and records[0].reused == {"dino": 0, "siglip": 0}
+    for record in records[1:]:  # the source's patches, and the rolling refresh's on top: TemporalFusion's own
+        expected = [i for i in range(N) if i % 2 == 0 or i % 3 == record.step % 3]
+        assert all(torch.nonzero(m[0]).flatten().tolist() == expected for m in record.recompute.values())
+        assert record.pixel_changed is None and record.attention_topk is None
+    cues = StepCues(similarity=torch.rand(1, N))
+    fusion.fuse(tokens(5), still_pixels(), cues)
+    assert source.cues is cues  # handed through as given
+    assert isinstance(TemporalFusion(preset("libero")).source, DetectorMasks)  # TTF's detectors by default

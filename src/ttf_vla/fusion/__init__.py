@@ -1,4 +1,5 @@
-"""Temporal Token Fusion core: configuration, detectors and per-episode state. Imports only torch and itself."""
+"""Temporal Token Fusion core: configuration, detectors, mask sources and per-episode state. Imports only torch
+and itself."""
 
 from .cameras import CameraFusion
 from .config import PRESETS, TTFConfig, preset
@@ -14,6 +15,7 @@ from .detectors import (
     rolling_refresh_mask,
     topk_mask,
 )
+from .sources import DetectorMasks, MaskSource, SourceMasks, StepCues
 from .state import FusionStats, FusionStep, TemporalFusion
 
 __all__ = [
@@ -31,6 +33,10 @@ __all__ = [
     "relevance_scores",
     "rolling_refresh_mask",
     "topk_mask",
+    "DetectorMasks",
+    "MaskSource",
+    "SourceMasks",
+    "StepCues",
     "FusionStats",
     "FusionStep",
     "TemporalFusion",

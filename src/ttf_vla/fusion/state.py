@@ -12,7 +12,8 @@ from typing import Mapping, Sequence
 import torch
 
 from .config import TTFConfig
-from .detectors import combine_masks, fuse_tokens, is_keyframe, pixel_change_mask, rolling_refresh_mask, topk_mask
+from .detectors import fuse_tokens, is_keyframe, rolling_refresh_mask
+from .sources import DetectorMasks, MaskSource, StepCues
 
 
 @dataclass
@@ -82,19 +83,24 @@ class FusionStats:
 class TemporalFusion:
     """TTF for one episode stream over named token groups ("towers").
 
-    Each step: `fuse(tokens, pixels)` with the current frame's tokens; then, once the language model has
-    run, `observe_attention(scores)` with the relevance scores the next step will use. `fuse` is two
-    steps a caller may also take apart: `plan(pixels, towers)` decides which patches are recomputed
-    (from the pixels and the state alone, before any token exists, so a model can skip computing the
-    others), and `apply(tokens, step, pixels)` fuses the tokens by that plan and ends the step.
+    Each step: `fuse(tokens, pixels, cues=None)` with the current frame's tokens; then, once the language
+    model has run, `observe_attention(scores)` with the relevance scores the next step will use. `fuse` is
+    two steps a caller may also take apart: `plan(pixels, towers, cues)` decides which patches are
+    recomputed (from the pixels and the state alone, before any token exists, so a model can skip computing
+    the others), and `apply(tokens, step, pixels)` fuses the tokens by that plan and ends the step.
 
     tokens: {tower: [B, N, D_tower]}. pixels: either {tower: [B, 3, H, W]} (one mask per tower, the
     reference) or a single [B, 3, H, W] tensor (one mask shared by all towers, the paper's equations).
+    cues: what a reuse setting's step measured (`StepCues`), only for a source that states that setting.
+
+    source: where a non-keyframe step's masks come from (`sources.MaskSource`); TTF's detectors by default.
+    Keyframes, the refresh, the state and the statistics are the same whatever the source.
     """
 
-    def __init__(self, config: TTFConfig, keep_history: bool = False):
+    def __init__(self, config: TTFConfig, keep_history: bool = False, source: MaskSource | None = None):
         self.config = config
         self.keep_history = keep_history
+        self.source: MaskSource = DetectorMasks() if source is None else source
         self.reset()
 
     def reset(self) -> None:
@@ -116,37 +122,41 @@ class TemporalFusion:
     @property
     def needs_attention(self) -> bool:
         """Whether the caller must pass attention scores after this step (costs one captured layer)."""
-        return self.config.uses_attention
+        return self.source.needs_attention(self.config)
+
+    @property
+    def reuse_setting(self) -> str | None:
+        """The inference setting whose own step must run this fusion (its mask source says so), or None:
+        plain TTF, which any model step runs."""
+        return self.source.reuse_setting
 
     def fuse(
-        self, tokens: Mapping[str, torch.Tensor], pixels: Mapping[str, torch.Tensor] | torch.Tensor
+        self,
+        tokens: Mapping[str, torch.Tensor],
+        pixels: Mapping[str, torch.Tensor] | torch.Tensor,
+        cues: StepCues | None = None,
     ) -> tuple[dict[str, torch.Tensor], FusionStep]:
-        step = self.plan(pixels, list(tokens))
+        step = self.plan(pixels, list(tokens), cues)
         return self.apply(tokens, step, pixels), step
 
-    def plan(self, pixels: Mapping[str, torch.Tensor] | torch.Tensor, towers: Sequence[str]) -> FusionStep:
+    def plan(
+        self, pixels: Mapping[str, torch.Tensor] | torch.Tensor, towers: Sequence[str], cues: StepCues | None = None
+    ) -> FusionStep:
         """This step's recompute masks ([B, N] bool per tower, True = fresh token), from the current
-        pixels, the previous step's pixels and attention scores. Changes no state."""
+        pixels (and cues), the previous step's pixels and attention scores, by the mask source. Changes no
+        state."""
         batch, device = self._check_pixels(pixels, towers)
+        if cues is not None:
+            if self.reuse_setting is None:
+                raise ValueError(f"cues are what a reuse setting's step measures, for a mask source that follows it; "
+                                 f"this fusion's masks come from {self.source.label}, which reads none")
+            cues.check(batch, self.config.num_patches)
         if self.next_is_keyframe:
             recompute = {t: torch.ones(batch, self.config.num_patches, dtype=torch.bool, device=device) for t in towers}
             return FusionStep(self.step, True, recompute)
-        pixel_changed = attention_topk = None
-        if self.config.uses_pixels:
-            pixel_changed = self._pixel_masks(towers, pixels)
-        if self.config.uses_attention:
-            if self._scores is None:
-                raise RuntimeError(
-                    "TTF needs the previous step's attention scores, but none were observed; the model must "
-                    "capture attention at the configured layer (no silent fallback to full recomputation)"
-                )
-            attention_topk = self._topk if self._topk is not None else topk_mask(self._scores, self.config.topk)
-        recompute = {
-            t: combine_masks(self.config.mode, None if pixel_changed is None else pixel_changed[t], attention_topk)
-            for t in towers
-        }
-        recompute, refreshed = self._refresh(recompute, batch, device)
-        return FusionStep(self.step, False, recompute, pixel_changed, attention_topk, refreshed)
+        masks = self.source.masks(self.config, towers, batch, pixels, self._pixels, self._scores, self._topk, cues)
+        recompute, refreshed = self._refresh(masks.recompute, batch, device)
+        return FusionStep(self.step, False, recompute, masks.pixel_changed, masks.attention_topk, refreshed)
 
     def _refresh(self, recompute: dict[str, torch.Tensor], batch: int, device) -> tuple[dict[str, torch.Tensor], torch.Tensor | None]:
         """A non-keyframe step's masks with the rolling refresh's patches added (unchanged otherwise)."""
@@ -194,13 +204,6 @@ class TemporalFusion:
                              f"got {topk.dtype} {tuple(topk.shape)}")
         self._scores = scores.detach()
         self._topk = topk
-
-    def _pixel_masks(self, towers, pixels) -> dict[str, torch.Tensor]:
-        c = self.config
-        if isinstance(pixels, torch.Tensor):
-            shared = pixel_change_mask(pixels, self._pixels, c.tau, c.patch_size, c.pixel_floor)
-            return {t: shared for t in towers}
-        return {t: pixel_change_mask(pixels[t], self._pixels[t], c.tau, c.patch_size, c.pixel_floor) for t in towers}
 
     def _check_pixels(self, pixels, towers) -> tuple[int, torch.device]:
         if not towers:

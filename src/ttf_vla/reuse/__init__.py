@@ -13,7 +13,7 @@ from .config import (
     VLACacheConfig,
     importance_ttf_config,
 )
-from .fusion import ImportanceFusion
+from .importance import ImportanceFusion, ImportanceMasks
 from .vla_cache import (
     attention_entropy,
     drop_counts,
@@ -34,6 +34,7 @@ __all__ = [
     "VLACacheConfig",
     "importance_ttf_config",
     "ImportanceFusion",
+    "ImportanceMasks",
     "attention_entropy",
     "drop_counts",
     "mask_to_positions",

@@ -9,9 +9,11 @@ from torch.utils.flop_counter import FlopCounterMode
 
 from ttf_vla.demo import DEMO_INSTRUCTION as INSTRUCTION
 from ttf_vla.demo import DEMO_UNNORM_KEY as KEY
+from ttf_vla.fusion import DetectorMasks, TemporalFusion, preset
 from ttf_vla.models.openvla.llama import KVCache, LlamaConfig, LlamaForCausalLM
 from ttf_vla.models.openvla.reuse import prefill_with_drops
 from ttf_vla.policy import OpenVLAPolicy
+from ttf_vla.reuse import ImportanceFusion, ImportanceMasks
 
 SETTINGS = ["vla-cache", "vla-cache+ttf", "ttf-kqv", "ttf-kqv:towers=1"]
 
@@ -259,3 +261,64 @@ def test_vla_cache_can_measure_its_schedule_every_n_steps(tiny_checkpoint, movin
     assert_identical(every[1], sparse[1])  # the same schedule, so the same step
     with pytest.raises(ValueError, match="entropy_every must be an integer >= 1"):
         OpenVLAPolicy(tiny_checkpoint, setting="vla-cache:entropy_every=0")
+
+
+# --- which step runs a TTF state: what its mask source states, not its class ---------------------
+
+
+class UndeclaredImportance(ImportanceMasks):
+    reuse_setting = None  # VLA-Cache's masks, stated as plain TTF
+
+
+class DeclaredDetectors(DetectorMasks):
+    reuse_setting = "vla-cache+ttf"  # TTF's own masks, stated as following VLA-Cache's step
+
+
+def model_inputs(checkpoint, frame):
+    _, prompt, processed = OpenVLAPolicy(checkpoint)._prepare(frame, INSTRUCTION, KEY)
+    return processed.pixel_values, torch.tensor([prompt]), processed.rgb
+
+
+def test_the_plain_step_refuses_a_fusion_by_the_reuse_setting_it_states(tiny_checkpoint, moving_frames):
+    model = tiny_checkpoint.model
+    policy = OpenVLAPolicy(tiny_checkpoint, setting="vla-cache+ttf")
+    ttf, vla_cache = policy.setting.ttf, policy.setting.vla_cache
+    pixel_values, ids, rgb = model_inputs(tiny_checkpoint, moving_frames[0])
+    with pytest.raises(ValueError, match=r"from VLA-Cache's importance scores \(vla-cache\+ttf\); it runs within that "
+                                         r"setting: step with models.openvla.reuse.reuse_step"):
+        model.step(pixel_values, ids, fusion=policy.fusion, rgb=rgb)
+    with pytest.raises(ValueError, match="does not batch: step it alone with models.openvla.reuse.reuse_step"):
+        model.step_batch(pixel_values, ids, torch.tensor([ids.shape[1]]), [policy.fusion], rgb=rgb)
+    assert policy.fusion.step == 0  # refused before any state changed
+    declared = TemporalFusion(preset("libero"), source=DeclaredDetectors())
+    with pytest.raises(ValueError, match=r"from TTF's pixel and attention detectors \(vla-cache\+ttf\)"):
+        model.step(pixel_values, ids, fusion=declared, rgb=rgb)
+
+    # Negative control: the same importance masks, stated as plain TTF, run in the plain step; with the
+    # default target + importance they are TTF's attention-only masks with k = N - round(rate * N).
+    undeclared, reference = TemporalFusion(ttf, source=UndeclaredImportance(vla_cache)), TemporalFusion(ttf)
+    for frame in moving_frames[:3]:
+        pixel_values, ids, rgb = model_inputs(tiny_checkpoint, frame)
+        ours = model.step(pixel_values, ids, fusion=undeclared, rgb=rgb)
+        theirs = model.step(pixel_values, ids, fusion=reference, rgb=rgb)
+        assert torch.equal(ours.token_ids, theirs.token_ids) and torch.equal(ours.first_logits, theirs.first_logits)
+        assert all(torch.equal(ours.fusion.recompute[t], theirs.fusion.recompute[t]) for t in ("dino", "siglip"))
+    assert undeclared.stats.reused_slots == reference.stats.reused_slots > 0
+
+
+def test_the_reuse_step_takes_the_fusion_its_setting_states(tiny_checkpoint, moving_frames):
+    policy = OpenVLAPolicy(tiny_checkpoint, setting="vla-cache+ttf")
+    policy.fusion = TemporalFusion(policy.setting.ttf)
+    with pytest.raises(ValueError, match="'vla-cache\\+ttf' needs a TTF state for vla-cache\\+ttf; this one's masks "
+                                         "come from TTF's pixel and attention detectors"):
+        run(policy, moving_frames[:1])
+    vla_cache = policy.setting.vla_cache
+    policy = OpenVLAPolicy(tiny_checkpoint, setting="ttf-kqv")
+    policy.fusion = ImportanceFusion(policy.setting.ttf, vla_cache)
+    with pytest.raises(ValueError, match="'ttf-kqv' needs a TTF state for plain TTF masks; this one's masks come from "
+                                         "VLA-Cache's importance scores"):
+        run(policy, moving_frames[:1])
+    policy = OpenVLAPolicy(tiny_checkpoint, setting="vla-cache")
+    policy.fusion = ImportanceFusion(OpenVLAPolicy(tiny_checkpoint, setting="vla-cache+ttf").setting.ttf, vla_cache)
+    with pytest.raises(ValueError, match="'vla-cache' fuses no tokens: pass fusion=None"):
+        run(policy, moving_frames[:1])

@@ -15,7 +15,6 @@ from torch import nn
 
 from ... import flops
 from ...fusion import TemporalFusion
-from ...reuse import ImportanceFusion
 from .actions import ACTION_DIM
 from .adapter import ttf_step, ttf_step_batch
 from .config import OpenVLAConfig
@@ -56,6 +55,17 @@ def check_setting_fits(config: OpenVLAConfig, setting: "InferenceSetting") -> No
         raise ValueError(f"VLA-Cache patch_size={v.patch_size} does not tile the {config.image_size}-pixel image")
 
 
+def check_plain_fusion(fusion: TemporalFusion, batched: bool = False) -> None:
+    """A clear error when a TTF state's masks follow a reuse setting's step (it says so: `reuse_setting`), which
+    the plain TTF step does not run: that setting's decoder reuse and the cues its masks read are in `reuse_step`."""
+    setting = fusion.reuse_setting
+    if setting is None:
+        return
+    where = "does not batch: step it alone" if batched else "runs within that setting: step"
+    raise ValueError(f"this TTF state's masks come from {fusion.source.label} ({setting}); it {where} with "
+                     f"models.openvla.reuse.reuse_step")
+
+
 class OpenVLA(nn.Module):
     def __init__(self, config: OpenVLAConfig):
         super().__init__()
@@ -92,9 +102,8 @@ class OpenVLA(nn.Module):
         tokenizer.prompt_ids); `fusion` is the episode's TTF state. The reuse settings (VLA-Cache, ttf-kqv)
         step through `models.openvla.reuse.reuse_step`; TTF's touch points are in `adapter`."""
         pixel_values = self._check_inputs(pixel_values, input_ids)
-        if isinstance(fusion, ImportanceFusion):
-            raise ValueError("TTF on VLA-Cache (ImportanceFusion) runs with VLA-Cache: step with models.openvla.reuse.reuse_step")
         if fusion is not None:
+            check_plain_fusion(fusion)
             self.check_fusion(fusion)
         return ttf_step(self, pixel_values, input_ids, fusion, rgb)
 
@@ -109,9 +118,8 @@ class OpenVLA(nn.Module):
         if len(set(states)) != len(states):
             raise ValueError("one TTF state appears twice in the batch: each stream needs its own")
         for fusion in fusions:
-            if isinstance(fusion, ImportanceFusion):
-                raise ValueError("TTF on VLA-Cache (ImportanceFusion) does not batch: step it alone with models.openvla.reuse.reuse_step")
             if fusion is not None:
+                check_plain_fusion(fusion, batched=True)
                 self.check_fusion(fusion)
         return ttf_step_batch(self, pixel_values, input_ids, lengths, fusions, rgb)
 

@@ -22,8 +22,9 @@ from __future__ import annotations
 import torch
 
 from ... import flops
+from ...fusion import StepCues
 from ...reuse import (
-    ImportanceFusion,
+    VLA_CACHE_TTF,
     InferenceSetting,
     attention_entropy,
     drop_counts,
@@ -121,7 +122,7 @@ def reuse_step(model, pixel_values: torch.Tensor, input_ids: torch.Tensor, fusio
     _check_step(model, input_ids, fusion, state)
     n = model.num_patches
     seq = VISION_START + n + input_ids.shape[1] - 1
-    ttf_pixels = fusion_pixels(fusion.config, pixel_values, rgb) if setting.kv_reuse else None
+    ttf_pixels = fusion_pixels(fusion.config, pixel_values, rgb) if fusion is not None else None
 
     # 1. vision towers (with their own K/V reuse for ttf-kqv:towers=1, by TTF's plan for this step)
     plan = tower_rows = None
@@ -141,14 +142,13 @@ def reuse_step(model, pixel_values: torch.Tensor, input_ids: torch.Tensor, fusio
             static = static_patch_mask(similarity, v.static_threshold, v.static_topk)
             reusable = reusable_mask(static, state.importance, v.evict_topk)
 
-    # 3. token fusion
+    # 3. token fusion (vla-cache+ttf: its masks follow what step 2 measured)
     record = None
-    if isinstance(fusion, ImportanceFusion):
-        features, record = fusion.fuse(features, similarity, reusable)
-    elif plan is not None:
+    if plan is not None:
         features, record = fusion.apply(features, plan, ttf_pixels), plan
     elif fusion is not None:
-        features, record = fusion.fuse(features, ttf_pixels)
+        cues = StepCues(similarity, reusable) if v is not None else None
+        features, record = fusion.fuse(features, ttf_pixels, cues)
 
     # 4. which positions keep the cache's K/V, from which layer on
     drops, schedule = _drops(setting, reusable, record, state)
@@ -199,6 +199,13 @@ def _check_step(model, input_ids: torch.Tensor, fusion, state: ReuseState) -> No
         raise ValueError(f"VLA-Cache and ttf-kqv run one episode stream at a time (batch 1), got batch {input_ids.shape[0]}")
     if setting.ttf is not None and fusion is None:
         raise ValueError(f"setting {setting.kind!r} needs its TTF state (fusion=) at every step")
+    if setting.ttf is None and fusion is not None:
+        raise ValueError(f"setting {setting.kind!r} fuses no tokens: pass fusion=None")
+    if fusion is not None:
+        wanted = VLA_CACHE_TTF if setting.vla_cache is not None else None  # what the fusion's masks must follow
+        if fusion.reuse_setting != wanted:
+            raise ValueError(f"setting {setting.kind!r} needs a TTF state for {wanted or 'plain TTF masks'}; this "
+                             f"one's masks come from {fusion.source.label} (for {fusion.reuse_setting or 'plain TTF'})")
     model.check_setting(setting)
     if setting.vla_cache is not None and state.frame is not None:
         if state.importance is None or state.entropies is None:
