@@ -32,7 +32,7 @@ import torch
 
 from ttf_vla.latency import tail_latency
 from ttf_vla.models.openvla.tiny import random_checkpoint
-from ttf_vla.policy import OpenVLAPolicy
+from ttf_vla.policies import OpenVLAPolicy
 
 FRAMES = Path(__file__).parent / "data" / "libero_object_t0_frames.npz"
 SETTINGS = [

@@ -75,7 +75,10 @@ def act_lines(checkpoint: str, settings: list[str], folder: Path, oft: bool) -> 
 
 def server_answers(checkpoint_dir: str, oft: bool) -> list:
     from ttf_vla.demo import moving_object_frames
-    from ttf_vla.models.checkpoints import load_any_checkpoint
+    try:  # where it lives now; before the policy interface it was in models.checkpoints
+        from ttf_vla.policies import load_any_checkpoint
+    except ImportError:
+        from ttf_vla.models.checkpoints import load_any_checkpoint
     from ttf_vla.serving import jsonnumpy
     from ttf_vla.serving.server import create_app, serve_in_thread
 

@@ -34,7 +34,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
 
     from ttf_vla.demos.collect import Driver
-    from ttf_vla.models.checkpoints import load_any_checkpoint
+    from ttf_vla.policies import load_any_checkpoint
     from ttf_vla.envs.libero import unnorm_key_for_suite  # the model first: timm after MuJoCo's EGL segfaults
 
     checkpoint = load_any_checkpoint(args.checkpoint, dtype=torch.float32)

@@ -49,8 +49,8 @@ from ttf_vla.models.openvla.tiny import example_norm_stats, small_config
 from ttf_vla.models.openvla.tiny_tokenizer import tiny_prompt_tokenizer
 from ttf_vla.models.oft import OFTCheckpoint, OFTConfig, OpenVLAOFT
 from ttf_vla.models.oft.tiny import example_oft_norm_stats
-from ttf_vla.oft_policy import OFTPolicy, act_chunk_batch
-from ttf_vla.policy import OpenVLAPolicy, act_batch
+from ttf_vla.policies import OFTPolicy, act_chunk_batch
+from ttf_vla.policies import OpenVLAPolicy, act_batch
 from ttf_vla.timing import synchronize
 
 FRAMES = Path(__file__).parent / "data" / "libero_object_t0_frames.npz"

@@ -36,7 +36,7 @@ from ttf_vla.fusion import CameraFusion
 from ttf_vla.models.oft import KVReuse, camera_names, load_oft_checkpoint, normalize_proprio, unnormalize_chunk
 from ttf_vla.models.oft.adapter import attention_capture, camera_tokens, fusion_pixels, relevance
 from ttf_vla.models.openvla.actions import resolve_unnorm_key
-from ttf_vla.policy import setting_for
+from ttf_vla.policies import setting_for
 
 
 def three_chunks(model, pixel_values, ids, proprio, fusion: CameraFusion, reuse: KVReuse):

@@ -24,8 +24,8 @@ import torch
 from ttf_vla.demo import DEMO_INSTRUCTION, DEMO_UNNORM_KEY, moving_object_frames
 from ttf_vla.models.openvla.tiny import random_checkpoint
 from ttf_vla.models.oft import random_oft_checkpoint
-from ttf_vla.oft_policy import OFTPolicy
-from ttf_vla.policy import OpenVLAPolicy
+from ttf_vla.policies import OFTPolicy
+from ttf_vla.policies import OpenVLAPolicy
 
 OFT_SETTINGS = ("off", "libero", "libero:topk_scope=joint")
 

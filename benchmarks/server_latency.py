@@ -28,7 +28,7 @@ import torch
 from ttf_vla.client import PolicyClient
 from ttf_vla.demo import DEMO_INSTRUCTION, DEMO_UNNORM_KEY, moving_object_frames
 from ttf_vla.models.openvla import load_checkpoint, make_checkpoint
-from ttf_vla.policy import OpenVLAPolicy
+from ttf_vla.policies import OpenVLAPolicy
 
 
 def start_server(checkpoint_dir: Path, ttf: str, threads: int, extra: tuple[str, ...] = ()) -> tuple[subprocess.Popen, str]:

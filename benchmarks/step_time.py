@@ -20,7 +20,7 @@ import torch
 
 from ttf_vla.demo import DEMO_INSTRUCTION, DEMO_UNNORM_KEY, moving_object_frames
 from ttf_vla.models.openvla.tiny import random_checkpoint
-from ttf_vla.policy import OpenVLAPolicy
+from ttf_vla.policies import OpenVLAPolicy
 
 
 def ttf_spec(checkpoint, spec: str) -> str:

@@ -22,7 +22,7 @@ from ttf_vla.defaults import default_checkpoint
 from ttf_vla.demos.store import kept_episodes, read_episode
 from ttf_vla.envs.preprocess import center_crop_resize, policy_action, postprocess_action
 from ttf_vla.models.openvla import load_checkpoint
-from ttf_vla.policy import OpenVLAPolicy
+from ttf_vla.policies import OpenVLAPolicy
 
 NO_MOTION = 0.01  # action units: |x|, |y|, |z| all below this is "stand still"
 SETTINGS = ["off", "libero", "pixel-only", "attention-only", "libero:layer=0", "libero:layer=2", "libero:k=120",

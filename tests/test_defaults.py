@@ -10,7 +10,7 @@ import torch
 from ttf_vla.defaults import DEFAULT_TASKS, default_checkpoint
 from ttf_vla.envs.preprocess import postprocess_action
 from ttf_vla.models.openvla import inspect_checkpoint, load_checkpoint
-from ttf_vla.policy import OpenVLAPolicy
+from ttf_vla.policies import OpenVLAPolicy
 
 HELD_OUT = Path(__file__).parent / "data" / "heldout_demo_frames.npz"
 

@@ -12,8 +12,8 @@ import torch
 
 from ttf_vla import timing
 from ttf_vla.models.oft import random_oft_checkpoint
-from ttf_vla.oft_policy import OFTPolicy, act_chunk_batch
-from ttf_vla.policy import OpenVLAPolicy, act_batch
+from ttf_vla.policies import OFTPolicy, act_chunk_batch
+from ttf_vla.policies import OpenVLAPolicy, act_batch
 
 KEY = "libero_object_no_noops"
 TICK_S = 0.25  # the fake clock advances this much per reading: every step reports 250 ms
@@ -73,7 +73,7 @@ def test_openvla_act_times_on_the_device(tiny_checkpoint, moving_frames, monkeyp
 
 
 def test_the_reuse_path_times_on_the_device(tiny_checkpoint, moving_frames, monkeypatch, events):
-    import ttf_vla.policy as policy_module
+    import ttf_vla.policies.openvla as policy_module
 
     policy = OpenVLAPolicy(tiny_checkpoint, setting="ttf-kqv")
     spy(monkeypatch, policy_module, "reuse_step", events)

@@ -24,6 +24,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from .policies.registry import FAMILIES
+
     parser = argparse.ArgumentParser(prog="ttf-vla", description="Temporal Token Fusion for VLA policies.")
     commands = parser.add_subparsers(dest="command", required=True)
 
@@ -38,7 +40,7 @@ def build_parser() -> argparse.ArgumentParser:
     tiny = commands.add_parser("make-tiny-checkpoint", help="write a small random OpenVLA (or OpenVLA-OFT) in the real checkpoint layout")
     tiny.add_argument("dir")
     tiny.add_argument("--size", default="tiny", choices=["tiny", "mid"])
-    tiny.add_argument("--arch", default="openvla", choices=["openvla", "oft"],
+    tiny.add_argument("--arch", default="openvla", choices=[family.name for family in FAMILIES],
                       help="oft: OpenVLA-OFT's layout, the VLA plus action_head--0_checkpoint.pt and proprio_projector--0_checkpoint.pt")
     tiny.add_argument("--seed", type=int, default=0)
     tiny.set_defaults(run=_make_tiny)
@@ -195,7 +197,7 @@ def _doctor_versions(all_packages: bool) -> bool:
     for row in rows:
         name = row.name if row.extra is None else f"{row.name} [{row.extra}]"
         if row.installed is None:
-            verdict = "not installed" + (f" (the {row.extra} extra)" if row.extra else ": REQUIRED")
+            verdict = "not installed" + (f" (the {row.extra} extra{'s' if ',' in row.extra else ''})" if row.extra else ": REQUIRED")
         else:
             verdict = "DIFFERS from the lock" if row.differs else "ok"
         print(f"{name:31s} {row.installed or '-':14s} {row.locked or '(not locked)':14s} {verdict}")
@@ -288,42 +290,11 @@ def _print_report(out_dir: str, baseline: str = "off") -> None:
 
 
 def _make_tiny(args) -> int:
-    if args.arch == "oft":
-        from .models.oft import make_oft_checkpoint as make_checkpoint
-    else:
-        from .models.openvla import make_checkpoint
+    from .policies import family_named
 
-    path = make_checkpoint(args.dir, size=args.size, seed=args.seed)
-    print(f"wrote a {args.size} random {'OpenVLA-OFT' if args.arch == 'oft' else 'OpenVLA'} checkpoint to {path}")
-    return 0
-
-
-def _act_oft(args, setting: str, frames: np.ndarray) -> int:
-    """`act` on an OpenVLA-OFT checkpoint: one query per frame (third-person, wrist, proprio), one chunk per line."""
-    from .models.oft import load_oft_checkpoint
-    from .oft_policy import OFTPolicy
-
-    if not args.wrist_frames or not args.proprio:
-        raise ValueError(f"{args.checkpoint} is an OpenVLA-OFT checkpoint: pass --wrist-frames and --proprio beside --frames")
-    wrist = load_frames(args.wrist_frames)
-    proprio = load_proprio(args.proprio)
-    if not len(frames) == len(wrist) == len(proprio):
-        raise ValueError(f"one wrist frame and one proprio row per frame: got {len(frames)} frames, {len(wrist)} wrist frames, "
-                         f"{len(proprio)} proprio rows")
-    device, dtype = resolve_placement(args.device, args.dtype)
-    policy = OFTPolicy(load_oft_checkpoint(args.checkpoint, dtype=dtype, device=device), setting=setting)
-
-    def records():
-        for frame, wrist_frame, state in zip(frames, wrist, proprio):
-            policy.act_chunk(frame, wrist_frame, state, args.instruction, args.unnorm_key)
-            yield policy.last.to_json()
-
-    def line(record: dict) -> str:
-        first = " ".join(f"{a:+.4f}" for a in record["chunk"][0])
-        return (f"query {record['step']:3d}  {record['ms']:7.1f} ms  {record['flops'] / 1e9:7.2f} GFLOPs  "
-                f"{len(record['chunk'])} actions, the first {first}")
-
-    _print_queries(records(), args.json, line, "query", "queries")
+    family = family_named(args.arch)
+    path = family.make_tiny(args.dir, size=args.size, seed=args.seed)
+    print(f"wrote a {args.size} random {family.title} checkpoint to {path}")
     return 0
 
 
@@ -371,39 +342,51 @@ def load_frames(path: str | Path) -> np.ndarray:
 
 
 def _act(args) -> int:
+    """One query per frame through the policy the checkpoint's family runs: a line (or a JSON object) per query."""
+    from .policies import Observation, family_of, policy_for
     from .settings import parse_setting_list
-    from .models.openvla import load_checkpoint
-    from .models.oft import is_oft_checkpoint
-    from .policy import OpenVLAPolicy
 
     args.checkpoint = checkpoint_or_default(args.checkpoint)
-    oft = is_oft_checkpoint(args.checkpoint)
+    family = family_of(args.checkpoint)
     settings = parse_setting_list(args.ttf)  # a bad setting fails before the (slow) model load
     if len(settings) != 1:
         raise ValueError(f"act takes one setting, got {len(settings)}: {[label for label, _ in settings]}")
-    ttf = settings[0][0]
-    frames = load_frames(args.frames)
-    if oft:
-        return _act_oft(args, ttf, frames)
-    if args.wrist_frames or args.proprio:
-        raise ValueError(f"--wrist-frames and --proprio are OpenVLA-OFT inputs; {args.checkpoint} is an OpenVLA checkpoint")
+    cameras, proprio_dim = family.inputs(family.inspect(args.checkpoint))  # checked before the (slow) model load
+    frames = {"primary": load_frames(args.frames)}
+    reads_wrist, reads_proprio = "wrist" in cameras, bool(proprio_dim)
+    if (args.wrist_frames or args.proprio) and not (reads_wrist or reads_proprio):
+        raise ValueError(f"--wrist-frames and --proprio are OpenVLA-OFT inputs; {args.checkpoint} is an {family.title} checkpoint")
+    if (reads_wrist and not args.wrist_frames) or (reads_proprio and not args.proprio):
+        raise ValueError(f"{args.checkpoint} is an {family.title} checkpoint: pass --wrist-frames and --proprio beside --frames")
+    if reads_wrist:
+        frames["wrist"] = load_frames(args.wrist_frames)
+    proprio = load_proprio(args.proprio) if reads_proprio else None
+    counts = {len(f) for f in frames.values()} | ({len(proprio)} if proprio is not None else set())
+    if len(counts) != 1:
+        raise ValueError(f"one wrist frame and one proprio row per frame: got {len(frames['primary'])} frames, "
+                         f"{len(frames.get('wrist', []))} wrist frames, {0 if proprio is None else len(proprio)} proprio rows")
     device, dtype = resolve_placement(args.device, args.dtype)
-    checkpoint = load_checkpoint(args.checkpoint, dtype=dtype, device=device)
-    policy = OpenVLAPolicy(checkpoint, setting=ttf)
+    policy = policy_for(family.load(args.checkpoint, dtype=dtype, device=device), setting=settings[0][0])
 
     def records():
-        for frame in frames:
-            policy.act(frame, args.instruction, args.unnorm_key)
+        for t in range(len(frames["primary"])):
+            images = {camera: frames[camera][t] for camera in policy.cameras}
+            policy.infer(Observation(images, args.instruction, None if proprio is None else proprio[t], args.unnorm_key))
             yield policy.last.to_json()
 
     def line(record: dict) -> str:
+        if "chunk" in record:
+            first = " ".join(f"{a:+.4f}" for a in record["chunk"][0])
+            return (f"query {record['step']:3d}  {record['ms']:7.1f} ms  {record['flops'] / 1e9:7.2f} GFLOPs  "
+                    f"{len(record['chunk'])} actions, the first {first}")
         reused = ", ".join(f"{t} {n}" for t, n in record["reused"].items())
         action = " ".join(f"{a:+.4f}" for a in record["action"])
         return (f"step {record['step']:3d} {'key' if record['keyframe'] else '   '}  reused {reused}  "
                 f"{record['ms']:7.1f} ms  {record['flops'] / 1e9:7.2f} GFLOPs  action {action}")
 
-    _print_queries(records(), args.json, line, "step", "steps")
-    if not args.json and policy.fusion is not None:
+    unit, units = ("step", "steps") if policy.chunk_size == 1 else ("query", "queries")
+    _print_queries(records(), args.json, line, unit, units)
+    if not args.json and policy.fusion is not None and policy.chunk_size == 1:
         print(f"fusion rate {policy.stats.fusion_rate:.1%} over {policy.stats.queries} queries")
     return 0
 

@@ -6,7 +6,7 @@
     client.last                                      # {"session", "episode", "step", "keyframe", "policy_ms", "batch"}
     client.session_info()["stats"]["fusion_rate"]
 
-A `PolicyClient` is a `ttf_vla.policy.Policy` (`act` + `reset`), so the robot control loop takes it or an
+A `PolicyClient` answers `act` and `reset` as an in-process policy does, so the robot control loop takes it or an
 in-process `OpenVLAPolicy` alike. One client is one robot: it is not meant to be shared between threads.
 """
 

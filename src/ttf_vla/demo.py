@@ -14,7 +14,7 @@ import torch
 
 from .settings import parse_setting
 from .models.openvla import load_checkpoint
-from .policy import OpenVLAPolicy
+from .policies import OpenVLAPolicy
 from .visualize import mask_grid, overlay_masks, save_png
 
 DEMO_INSTRUCTION = "pick up the alphabet soup and place it in the basket"

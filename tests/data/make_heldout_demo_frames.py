@@ -23,7 +23,7 @@ from ttf_vla.defaults import default_checkpoint
 from ttf_vla.demos.store import MANIFEST_FILE, read_episode
 from ttf_vla.envs.preprocess import center_crop_resize, policy_action
 from ttf_vla.models.openvla import load_checkpoint
-from ttf_vla.policy import OpenVLAPolicy
+from ttf_vla.policies import OpenVLAPolicy
 from ttf_vla.training import TrainConfig
 from ttf_vla.training.data import select_episodes
 

@@ -157,8 +157,8 @@ def test_an_oft_driver_runs_each_chunk_open_loop_and_an_openvla_one_acts_every_s
 
     from ttf_vla.envs.preprocess import postprocess_action, preprocess_libero_frame
     from ttf_vla.models.oft import random_oft_checkpoint
-    from ttf_vla.oft_policy import OFTPolicy
-    from ttf_vla.policy import OpenVLAPolicy
+    from ttf_vla.policies import OFTPolicy
+    from ttf_vla.policies import OpenVLAPolicy
 
     torch.set_num_threads(1)
     key = "libero_object_no_noops"

@@ -119,7 +119,7 @@ UNPERTURBED_DIGESTS = {"off": "94066a41235d10b0", "libero": "94066a41235d10b0"}
 
 def record_policy_inputs(monkeypatch):
     """Every image a policy receives, keyed by the policy's setting label, in order."""
-    from ttf_vla.policy import OpenVLAPolicy
+    from ttf_vla.policies import OpenVLAPolicy
 
     seen = {}
     act = OpenVLAPolicy.act
@@ -185,7 +185,7 @@ def oft_source(tmp_path_factory):
 
 def test_an_oft_episode_queries_once_per_chunk_and_executes_it_open_loop(oft_source):
     from ttf_vla.envs.preprocess import postprocess_action, preprocess_libero_frame
-    from ttf_vla.oft_policy import OFTPolicy
+    from ttf_vla.policies import OFTPolicy
 
     built = []
 

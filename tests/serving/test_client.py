@@ -86,7 +86,7 @@ def server_url(tiny_checkpoint):
 
 def test_client_act_reset_info_health(server_url, tiny_checkpoint, moving_frames):
     from ttf_vla.client import PolicyClient
-    from ttf_vla.policy import OpenVLAPolicy
+    from ttf_vla.policies import OpenVLAPolicy
 
     client = PolicyClient(server_url, session="client-1")
     assert client.health()["status"] == "ok"

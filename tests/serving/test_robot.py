@@ -136,7 +136,7 @@ def test_libero_robot_processes_frames_and_actions_as_openvla():
 def test_whole_loop_over_http_matches_the_policy_in_process(tiny_checkpoint, moving_frames):
     pytest.importorskip("fastapi")
     from ttf_vla.client import PolicyClient
-    from ttf_vla.policy import OpenVLAPolicy
+    from ttf_vla.policies import OpenVLAPolicy
     from ttf_vla.serving.server import create_app, serve_in_thread
 
     reference = OpenVLAPolicy(tiny_checkpoint, setting="real-robot")

@@ -17,7 +17,7 @@ import pytest
 pytest.importorskip("fastapi")
 pytest.importorskip("uvicorn")
 
-from ttf_vla.policy import OpenVLAPolicy  # noqa: E402
+from ttf_vla.policies import OpenVLAPolicy  # noqa: E402
 from ttf_vla.serving import jsonnumpy  # noqa: E402
 from ttf_vla.serving.server import create_app, serve_in_thread  # noqa: E402
 
@@ -469,7 +469,7 @@ def renders():
 
 def test_oft_takes_its_deploy_scripts_fields_and_answers_the_chunk(oft_server, moving_frames):
     from ttf_vla.envs.preprocess import center_crop_resize
-    from ttf_vla.oft_policy import OFTPolicy
+    from ttf_vla.policies import OFTPolicy
 
     url, checkpoint = oft_server
     state = np.linspace(-0.2, 0.3, 8)
@@ -502,7 +502,7 @@ def test_an_oft_client_gets_the_chunk_eval_libero_gives(renders):
 
     from ttf_vla.envs.preprocess import preprocess_libero_frame, rotate_180
     from ttf_vla.models.oft import random_oft_checkpoint
-    from ttf_vla.oft_policy import OFTPolicy
+    from ttf_vla.policies import OFTPolicy
 
     json_numpy = pytest.importorskip("json_numpy")
     checkpoint = random_oft_checkpoint("tiny", seed=0)
@@ -617,7 +617,7 @@ def test_an_openvla_server_refuses_oft_fields(server, moving_frames):
 def test_oft_sessions_that_ask_together_share_the_towers_and_get_their_own_chunks(moving_frames):
     from ttf_vla.envs.preprocess import prepare_deploy_image
     from ttf_vla.models.oft import random_oft_checkpoint
-    from ttf_vla.oft_policy import OFTPolicy
+    from ttf_vla.policies import OFTPolicy
 
     checkpoint = random_oft_checkpoint("tiny", seed=0)
     texts = {"oft-1": "pick up the milk", "oft-2": "pick up the milk", "oft-3": "put the bowl on the plate"}

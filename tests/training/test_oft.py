@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from ttf_vla.models.oft import is_oft_checkpoint, load_oft_checkpoint
-from ttf_vla.oft_policy import OFTPolicy
+from ttf_vla.policies import OFTPolicy
 from ttf_vla.training import OFTTrainer, TrainConfig, load_oft_demos
 from ttf_vla.models.oft.tiny import build_oft_model, oft_config
 from ttf_vla.models.openvla.tiny_tokenizer import tiny_prompt_tokenizer

@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from ttf_vla.models.openvla import load_checkpoint
-from ttf_vla.policy import OpenVLAPolicy
+from ttf_vla.policies import OpenVLAPolicy
 from ttf_vla.training import TrainConfig, Trainer, train
 from ttf_vla.training.trainer import CHECKPOINT_DIR, LOG_FILE
 

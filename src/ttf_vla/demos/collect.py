@@ -122,16 +122,16 @@ def _init_worker(threads: int) -> None:
 
 
 class Driver:
-    """A checkpoint driving the robot (TTF off) as the evaluation protocol runs it: OpenVLA one action per
-    step from the centre-cropped third-person image; OpenVLA-OFT a chunk per query (both cameras, the
-    proprio), executed open loop. `act` takes the raw camera frames and answers the LIBERO action."""
+    """A checkpoint driving the robot (TTF off) as the evaluation protocol runs it: a query when the last chunk
+    is spent (OpenVLA: every step), from the centre-cropped image of each camera the policy reads (and the
+    proprio where it reads one), the chunk executed open loop. `act` takes the raw camera frames and answers
+    the LIBERO action."""
 
     def __init__(self, checkpoint, unnorm_key: str):
-        from ..oft_policy import OFTPolicy, policy_for
+        from ..policies import policy_for
 
         self.policy = policy_for(checkpoint, setting="off")
         self.unnorm_key = unnorm_key
-        self.chunked = isinstance(self.policy, OFTPolicy)
         self.queue: list[np.ndarray] = []
 
     def reset(self) -> None:
@@ -140,13 +140,13 @@ class Driver:
 
     def act(self, frame: np.ndarray, wrist_frame: np.ndarray, state: np.ndarray, instruction: str) -> np.ndarray:
         from ..envs.preprocess import postprocess_action, preprocess_libero_frame
+        from ..policies import Observation
 
-        image = preprocess_libero_frame(frame, center_crop=True)
-        if not self.chunked:
-            return postprocess_action(self.policy.act(image, instruction, self.unnorm_key))
         if not self.queue:
-            wrist = preprocess_libero_frame(wrist_frame, center_crop=True)
-            self.queue = list(self.policy.act_chunk(image, wrist, state, instruction, self.unnorm_key))
+            frames = {"primary": frame, "wrist": wrist_frame}  # what the collection's env renders
+            images = {camera: preprocess_libero_frame(frames[camera], center_crop=True) for camera in self.policy.cameras}
+            observation = Observation(images, instruction, state if self.policy.proprio_dim else None, self.unnorm_key)
+            self.queue = list(self.policy.infer(observation)[:self.policy.execute])
         return postprocess_action(self.queue.pop(0))
 
 
@@ -156,7 +156,7 @@ def _driver(path: str, suite: str) -> Driver:
         import torch
 
         from ..envs.libero import unnorm_key_for_suite
-        from ..models.checkpoints import load_any_checkpoint
+        from ..policies import load_any_checkpoint
 
         if _worker_threads:
             torch.set_num_threads(_worker_threads)
@@ -274,7 +274,7 @@ def collect(config: CollectConfig, out: str | Path, stream=None) -> dict[int, di
     stream = stream or sys.stderr
     simulator = check_simulator(config.allow_sim_drift)  # a model trained on these frames learns this stack's look
     if config.policy:  # fail here, not in every worker
-        from ..models.checkpoints import inspect_any_checkpoint
+        from ..policies import inspect_any_checkpoint
 
         inspect_any_checkpoint(config.policy)
     with exclusive(out, "ttf-vla demos collect"):

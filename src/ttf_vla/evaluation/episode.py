@@ -19,12 +19,7 @@ import numpy as np
 import torch
 
 from ..envs.simulator import simulator_stack
-from ..models.checkpoints import load_any_checkpoint
-from ..models.openvla import Checkpoint
-from ..models.openvla.vision import TOWERS
-from ..models.oft import OFTCheckpoint
-from ..oft_policy import OFTPolicy, policy_for
-from ..policy import OpenVLAPolicy
+from ..policies import Observation, Policy, load_any_checkpoint, policy_for
 from .simulators import EpisodeCamera, libero_env
 from .workers import first_line
 
@@ -66,7 +61,7 @@ class ModelSource:
     dtype: str = "fp32"
     device: str = "cpu"
 
-    def load(self) -> Checkpoint | OFTCheckpoint:
+    def load(self):
         dtypes = {"fp32": torch.float32, "bf16": torch.bfloat16}
         return load_any_checkpoint(self.checkpoint, dtype=dtypes[self.dtype], device=self.device)
 
@@ -77,22 +72,19 @@ class WorkerContext:
     def __init__(self, source: ModelSource, env_factory: Callable[..., Any] | None = None, video_dir: str | None = None):
         self.source = source
         self.checkpoint = source.load()
-        self.oft = isinstance(self.checkpoint, OFTCheckpoint)  # two cameras, proprio, chunks (OpenVLA-OFT)
         self.env_factory = env_factory or libero_env
         self.video_dir = Path(video_dir) if video_dir else None
         self._env = None
         self._env_key: tuple | None = None
-        self._policies: dict[str, OpenVLAPolicy | OFTPolicy] = {}
-        self._warm_up()
+        self._policies: dict[str, Policy] = {}
+        probe = policy_for(self.checkpoint)
+        self.cameras = probe.cameras  # what the env renders: what the family's policy reads
+        self._warm_up(probe)
 
-    def _warm_up(self) -> None:
+    def _warm_up(self, policy: Policy) -> None:
         """One throw-away query, so the first episode's step times do not include one-off start-up costs."""
-        key = sorted(self.checkpoint.norm_stats)[0]
         black = np.zeros((224, 224, 3), np.uint8)
-        if self.oft:
-            OFTPolicy(self.checkpoint).act_chunk(black, black, np.zeros(self.checkpoint.model.config.proprio_dim), "warm up", key)
-        else:
-            OpenVLAPolicy(self.checkpoint).act(black, "warm up", key)
+        policy.infer(warm_up_observation(policy, sorted(self.checkpoint.norm_stats)[0], black))
 
     def env(self, spec: EpisodeSpec):
         """The task's env, built when the task changes; `last_build_ms` says what building it cost."""
@@ -101,13 +93,13 @@ class WorkerContext:
         if self._env_key != key:
             self.close_env()
             start = time.perf_counter()
-            wrist = {"wrist": True} if self.oft else {}  # OFT's second camera
+            wrist = {"wrist": True} if "wrist" in self.cameras else {}  # a second camera, where the policy reads one
             self._env = self.env_factory(spec.suite, spec.task, resolution=spec.resolution, **wrist)
             self.last_build_ms = (time.perf_counter() - start) * 1000
             self._env_key = key
         return self._env
 
-    def policy(self, setting: str) -> OpenVLAPolicy | OFTPolicy:
+    def policy(self, setting: str) -> Policy:
         if setting not in self._policies:
             self._policies[setting] = policy_for(self.checkpoint, setting=setting, keep_history=self.video_dir is not None)
         return self._policies[setting]
@@ -131,10 +123,10 @@ def run_episode(spec: EpisodeSpec, context: WorkerContext) -> dict:
     result: dict[str, Any] = {**spec.to_dict(), "success": False, "steps": 0, "error": None, "simulator": simulator_stack()}
     env_ms = 0.0
     step_ms: list[float] = []  # each policy step, for tail latency (the report's p50 / p90 / p99 / max)
-    frames: list = []  # for the video: each step's image (OpenVLA), each query's (image, wrist image) (OFT)
+    frames: list = []  # for the video: each query's images, one per camera
     policy = None
     actions = hashlib.sha256()  # every action of the episode, in order: equal digests, equal actions
-    chunk: list[np.ndarray] = []  # OpenVLA-OFT: the rest of the last chunk, executed open loop before the next query
+    chunk: list[np.ndarray] = []  # the rest of the last chunk, executed open loop before the next query
     try:
         _seed_everything(spec.seed)
         camera = EpisodeCamera(asdict(spec))
@@ -147,22 +139,16 @@ def run_episode(spec: EpisodeSpec, context: WorkerContext) -> dict:
         result["reset_ms"] = round((time.perf_counter() - t) * 1000, 3)
         result.update(task_name=getattr(env, "task_name", ""), instruction=env.instruction)
         for step in range(spec.max_steps):
-            image = camera.image(env, obs, step)
-            if isinstance(policy, OFTPolicy):
-                wrist = camera.wrist_image(env, obs, step, query=not chunk)  # every step: the camera's stream
-                if not chunk:
-                    if context.video_dir is not None:
-                        frames.append((image, wrist))
-                    t = time.perf_counter()
-                    chunk = list(policy.act_chunk(image, wrist, env.proprio(obs), env.instruction, spec.unnorm_key))
-                    step_ms.append((time.perf_counter() - t) * 1000)
-                action = chunk.pop(0)
-            else:
+            images = camera.images(env, obs, step, policy.cameras, query=not chunk)  # every step: each camera's stream
+            if not chunk:
                 if context.video_dir is not None:
-                    frames.append(image)
+                    frames.append(images)
+                observation = Observation(images, env.instruction, env.proprio(obs) if policy.proprio_dim else None,
+                                          spec.unnorm_key)
                 t = time.perf_counter()
-                action = policy.act(image, env.instruction, spec.unnorm_key)
+                chunk = list(policy.infer(observation)[:policy.execute])
                 step_ms.append((time.perf_counter() - t) * 1000)
+            action = chunk.pop(0)
             actions.update(np.asarray(action, dtype=np.float64).tobytes())
             t = time.perf_counter()
             obs, done = env.step(postprocess_action(action))
@@ -175,16 +161,15 @@ def run_episode(spec: EpisodeSpec, context: WorkerContext) -> dict:
         result["error"] = first_line(error)
         result["traceback"] = traceback.format_exc()
         context.close_env()  # an env that raised may be broken; build a fresh one next time
-    result.update(episode_fields(policy, actions, step_ms, env_ms, time.perf_counter() - start, result["steps"]))
+    result.update(episode_fields(policy, actions, step_ms, env_ms, time.perf_counter() - start))
     if context.video_dir is not None and frames and result["error"] is None:
         result["video"] = str(_save_video(context.video_dir, spec, frames, policy))
     return result
 
 
-def episode_fields(policy: OpenVLAPolicy | OFTPolicy | None, actions, step_ms: list[float], env_ms: float, episode_s: float,
-                   steps: int) -> dict:
+def episode_fields(policy: Policy | None, actions, step_ms: list[float], env_ms: float, episode_s: float) -> dict:
     """What an episode line says about its policy and its time, whichever executor ran it. `step_ms` has one
-    entry per policy query: per step for OpenVLA, per chunk for OpenVLA-OFT (whose line counts its `queries`)."""
+    entry per policy query: per step where a query answers one step, else per chunk (the line counts `queries`)."""
     stats = policy.stats if policy is not None else None
     fields = dict(
         actions=actions.hexdigest()[:16],
@@ -199,18 +184,23 @@ def episode_fields(policy: OpenVLAPolicy | OFTPolicy | None, actions, step_ms: l
         env_ms=round(env_ms, 3),
         episode_s=round(episode_s, 3),
     )
-    if isinstance(policy, OFTPolicy):
+    if policy is None:
+        return fields
+    if policy.execute > 1:
         fields["queries"] = len(step_ms)
-        if policy.fusion is None:
-            fields["total_slots"] = len(step_ms) * len(TOWERS) * policy.model.config.num_vision_tokens
-        else:  # each camera's own slots: the wrist view moves with the hand, the third-person view mostly does not
-            per_camera = policy.fusion.stats_per_camera
-            fields["reused_slots_per_camera"] = {camera: s.reused_slots for camera, s in per_camera.items()}
-            fields["total_slots_per_camera"] = {camera: s.total_slots for camera, s in per_camera.items()}
-    elif policy is not None and policy.fusion is None:
-        # The baseline reuses nothing; count its slots so fusion rates compare like for like.
-        fields["total_slots"] = steps * 2 * policy.model.num_patches
+    if policy.fusion is None:  # the baseline reuses nothing; count its slots so fusion rates compare like for like
+        fields["total_slots"] = len(step_ms) * policy.slots_per_query
+    elif len(policy.cameras) > 1:  # each camera's own slots: the wrist view moves with the hand, the third-person one mostly not
+        per_camera = policy.fusion.stats_per_camera
+        fields["reused_slots_per_camera"] = {camera: s.reused_slots for camera, s in per_camera.items()}
+        fields["total_slots_per_camera"] = {camera: s.total_slots for camera, s in per_camera.items()}
     return fields
+
+
+def warm_up_observation(policy: Policy, unnorm_key: str, image: np.ndarray) -> Observation:
+    """A throw-away query's observation: `image` for every camera, a zero proprio where one is read."""
+    proprio = np.zeros(policy.proprio_dim) if policy.proprio_dim else None
+    return Observation({camera: image for camera in policy.cameras}, "warm up", proprio, unnorm_key)
 
 
 def _seed_everything(seed: int) -> None:
@@ -227,21 +217,20 @@ def episode_name(spec: EpisodeSpec) -> str:
     return f"{name}_{safe(spec.perturb)}" if spec.perturb else name
 
 
-def _save_video(video_dir: Path, spec: EpisodeSpec, frames: list, policy: OpenVLAPolicy | OFTPolicy) -> Path:
-    """An animated GIF of the policy's view, with TTF's recompute mask drawn over each frame. OpenVLA-OFT: one
-    frame per query, its cameras side by side, each with its own masks."""
+def _save_video(video_dir: Path, spec: EpisodeSpec, frames: list, policy: Policy) -> Path:
+    """An animated GIF of the policy's view, with TTF's recompute mask drawn over each frame: one frame per
+    query, several cameras side by side, each with its own masks."""
     from PIL import Image
 
     history = policy.fusion.history if policy.fusion is not None else []
     shown = []
-    for i, frame in enumerate(frames):
+    for i, images in enumerate(frames):
         step = history[i] if i < len(history) else None
-        if isinstance(frame, tuple):  # one image per camera; `step` holds each camera's FusionStep
-            cameras = list(policy.fusion.cameras) if policy.fusion is not None else [None] * len(frame)
+        if len(images) > 1:  # `step` holds each camera's FusionStep
             frame = np.concatenate([_with_masks(image, None if step is None else step[camera])
-                                    for image, camera in zip(frame, cameras)], axis=1)
+                                    for camera, image in images.items()], axis=1)
         else:
-            frame = _with_masks(frame, step)
+            frame = _with_masks(next(iter(images.values())), step)
         shown.append(Image.fromarray(frame))
     video_dir.mkdir(parents=True, exist_ok=True)
     path = video_dir / f"{episode_name(spec)}.gif"

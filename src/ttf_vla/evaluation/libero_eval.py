@@ -9,11 +9,9 @@ from ..envs.perturb import parse_perturbation_list
 from ..envs.simulator import check_simulator, describe_stack
 from ..settings import parse_setting_list
 from ..defaults import recorded_path
-from ..models.checkpoints import inspect_any_checkpoint, norm_stats_of, weights_fingerprint
-from ..models.oft import OFTConfig
+from ..models.checkpoints import weights_fingerprint
+from ..policies import check_setting, inspect_any_checkpoint, norm_stats_of
 from ..processes import exclusive
-from ..oft_policy import oft_setting
-from ..policy import setting_for
 from .episode import SEED, EpisodeSpec, ModelSource
 from .progress import Progress, duration
 from .store import ResultsStore, episode_key
@@ -77,7 +75,7 @@ def plan(config: EvalConfig) -> list[EpisodeSpec]:
     model_config = inspect_any_checkpoint(config.checkpoint)
     for label in settings:  # a setting that cannot run on this model fails here, not in every episode
         try:
-            oft_setting(label, model_config) if isinstance(model_config, OFTConfig) else setting_for(label, model_config)
+            check_setting(label, model_config)
         except ValueError as error:
             raise ValueError(f"--ttf {label}: {error}") from None
     known = libero.list_suites()

@@ -46,7 +46,7 @@ class EpisodeActor:
         import ray
         import torch
 
-        from ..models.checkpoints import inspect_any_checkpoint
+        from ..policies import inspect_any_checkpoint
 
         try:
             inspect_any_checkpoint(self.source.checkpoint)

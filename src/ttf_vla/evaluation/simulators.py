@@ -18,6 +18,10 @@ from ..processes import die_with_parent
 from .workers import first_line
 
 
+PRIMARY, WRIST = "primary", "wrist"
+CAMERAS = {PRIMARY: "frame", WRIST: "wrist_frame"}  # a policy's camera -> the LIBERO env's frame of it
+
+
 def libero_env(suite: str, task: int, resolution: int, wrist: bool = False):
     from ..envs.libero import LiberoEnv
 
@@ -36,12 +40,12 @@ class EpisodeCamera:
                                                             perturbation.label)
         self.scene = perturbation if perturbation is not None and perturbation.scene else None
         self.scene_seed = seed if self.scene is not None else ()
-        self.perturb_frame = self.perturb_wrist = None
+        self.perturbers: dict[str, FramePerturber] = {}
         if perturbation is not None and not perturbation.scene:
-            self.perturb_frame = FramePerturber(perturbation, seed)
-            # OFT's wrist camera: the same kind of perturbation, drawn independently of the third-person one.
-            self.perturb_wrist = FramePerturber(perturbation, episode_seed(spec["seed"], spec["suite"], spec["task"],
-                                                                           spec["init_state"], perturbation.label + "|wrist"))
+            self.perturbers[PRIMARY] = FramePerturber(perturbation, seed)
+            # A second camera: the same kind of perturbation, drawn independently of the third-person one.
+            self.perturbers[WRIST] = FramePerturber(perturbation, episode_seed(spec["seed"], spec["suite"], spec["task"],
+                                                                               spec["init_state"], perturbation.label + "|wrist"))
 
     def reset(self, env):
         """The first observation, after the wait steps."""
@@ -49,39 +53,37 @@ class EpisodeCamera:
             return env.reset(self.init_state)
         return env.reset(self.init_state, scene=self.scene, scene_seed=self.scene_seed)
 
-    def image(self, env, obs, step: int) -> np.ndarray:
-        frame = env.frame(obs)
-        if self.perturb_frame is not None:  # what the camera delivers, before the protocol's preprocessing
-            frame = self.perturb_frame(frame, step)
-        return preprocess_libero_frame(frame, center_crop=self.center_crop)
-
-    def wrist_image(self, env, obs, step: int, query: bool = True) -> np.ndarray | None:
-        """OpenVLA-OFT's second image: the wrist camera, through the same preprocessing (centre crop too). Call it
-        at every step: the camera delivers a frame at each (its perturbation sees them all, and a stall repeats
-        the last one delivered); only a query's step (`query`) preprocesses it, the others answer None."""
-        frame = env.wrist_frame(obs)
-        if self.perturb_wrist is not None:
-            frame = self.perturb_wrist(frame, step)
-        return preprocess_libero_frame(frame, center_crop=self.center_crop) if query else None
+    def images(self, env, obs, step: int, cameras: tuple[str, ...], query: bool = True) -> dict[str, np.ndarray] | None:
+        """Each camera's image through the protocol's preprocessing (centre crop too). Call it at every step: a
+        camera delivers a frame at each (its perturbation sees them all, and a stall repeats the last one
+        delivered); only a query's step (`query`) preprocesses them, the others answer None."""
+        frames = {}
+        for camera in cameras:
+            if camera not in CAMERAS:
+                raise ValueError(f"LIBERO renders the cameras {', '.join(CAMERAS)}; the policy reads {camera!r}")
+            frame = getattr(env, CAMERAS[camera])(obs)
+            if camera in self.perturbers:  # what the camera delivers, before the protocol's preprocessing
+                frame = self.perturbers[camera](frame, step)
+            frames[camera] = frame
+        if not query:
+            return None
+        return {camera: preprocess_libero_frame(frame, center_crop=self.center_crop) for camera, frame in frames.items()}
 
 
 def _simulator_main(conn: Connection, env_factory: Callable | None) -> None:
     """A simulator process: resets and steps one episode at a time, as told (the episode spec as a dict).
 
-    Messages: ("reset", spec[, chunked]) and ("step", action[, query_next]). A chunked episode (OpenVLA-OFT)
-    gets the wrist camera, and its observation is (image, wrist image, proprio), the last two only where the
-    next policy query reads them (at the reset, and after a step told `query_next`), as the local executor
-    reads them (None otherwise)."""
+    Messages: ("reset", spec, cameras, proprio) and ("step", action, query_next). Its observation is (images,
+    proprio): each of `cameras`' images and, with `proprio`, the robot's, only where the next policy query
+    reads them (at the reset, and after a step told `query_next`), as the local executor reads them (None
+    otherwise)."""
     die_with_parent()
     os.environ.setdefault("LP_NUM_THREADS", "1")  # Mesa's renderer: one thread per process, not per core
     factory = env_factory or libero_env
-    env, key, spec, camera, step, chunked = None, None, None, None, 0, False
+    env, key, spec, camera, step, cameras, proprio = None, None, None, None, 0, (PRIMARY,), False
 
     def observe(obs, query: bool):
-        image = camera.image(env, obs, step)
-        if not chunked:
-            return image
-        return image, camera.wrist_image(env, obs, step, query), env.proprio(obs) if query else None
+        return camera.images(env, obs, step, cameras, query), env.proprio(obs) if query and proprio else None
 
     while True:
         message = conn.recv()
@@ -89,16 +91,15 @@ def _simulator_main(conn: Connection, env_factory: Callable | None) -> None:
             break
         try:
             if message[0] == "reset":
-                spec, info = message[1], {}
-                chunked = len(message) > 2 and bool(message[2])
-                if key != (spec["suite"], spec["task"], spec["resolution"], chunked):
+                (_, spec, cameras, proprio), info = message, {}
+                if key != (spec["suite"], spec["task"], spec["resolution"], cameras):
                     if env is not None:
                         env.close()
                     env, key = None, None
                     start = time.perf_counter()
-                    wrist = {"wrist": True} if chunked else {}  # OFT's second camera
+                    wrist = {"wrist": True} if WRIST in cameras else {}  # a second camera, where the policy reads one
                     env = factory(spec["suite"], spec["task"], resolution=spec["resolution"], **wrist)
-                    key = (spec["suite"], spec["task"], spec["resolution"], chunked)
+                    key = (spec["suite"], spec["task"], spec["resolution"], cameras)
                     info["env_build_ms"] = round((time.perf_counter() - start) * 1000, 3)
                 np.random.seed(spec["seed"])
                 camera = EpisodeCamera(spec)
@@ -108,13 +109,13 @@ def _simulator_main(conn: Connection, env_factory: Callable | None) -> None:
                             task_name=getattr(env, "task_name", ""), instruction=env.instruction)
                 step = 0
                 conn.send(("obs", observe(obs, True), info))
-            else:  # ("step", action[, query_next])
+            else:  # ("step", action, query_next)
                 start = time.perf_counter()
                 obs, done = env.step(postprocess_action(message[1]))
                 env_ms = (time.perf_counter() - start) * 1000
                 step += 1
                 finished = done or step >= spec["max_steps"]
-                query_next = len(message) < 3 or bool(message[2])
+                query_next = bool(message[2])
                 conn.send(("done", done, env_ms) if finished else ("obs", observe(obs, query_next), env_ms))
         except Exception as error:
             conn.send(("error", first_line(error), traceback.format_exc()))

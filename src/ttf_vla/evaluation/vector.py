@@ -3,9 +3,9 @@
 With `--workers N` every worker holds its own copy of the model (15 GB each for the 7B model) and the model
 idles while its simulator steps. Here the simulators run in N processes that hold no model; this process
 holds one, gathers the observations of every episode waiting for an action, and answers them with one
-batched forward (`policy.act_batch`, or `oft_policy.act_chunk_batch` for OpenVLA-OFT; each episode its own
-policy and TTF state). Settings that cannot batch (ttf-kqv, VLA-Cache) answer their episodes one by one. An
-OFT episode is queried when its chunk runs out; the steps in between take the chunk's next action at once.
+batched forward (`policies.infer_batch`; each episode its own policy and TTF state). Settings that cannot
+batch (ttf-kqv, VLA-Cache) answer their episodes one by one. An episode whose policy executes a chunk
+(OpenVLA-OFT) is queried when its chunk runs out; the steps in between take the chunk's next action at once.
 An in-process queue and pipes rather than the HTTP server: no serialisation to JSON, no network stack, and
 the evaluation stays one command.
 
@@ -30,6 +30,7 @@ from typing import Any, Callable, Iterable
 import numpy as np
 
 from ..envs.simulator import simulator_stack
+from ..policies import Observation, infer_batch, policy_for
 from .episode import EpisodeSpec, ModelSource, WorkerContext, _save_video, episode_fields
 from .local import MAX_ATTEMPTS, _died
 from .simulators import Simulator
@@ -47,10 +48,10 @@ class Episode:
     policy: Any
     attempts: int = 0
     result: dict = field(default_factory=dict)
-    image: np.ndarray | None = None  # the observation waiting for an action
-    wrist: np.ndarray | None = None  # OFT: the wrist image and proprio of a step that queries
+    images: dict | None = None  # the observation waiting for an action: each camera's image, at a query
     proprio: np.ndarray | None = None
-    chunk: list = field(default_factory=list)  # OFT: the actions of the last chunk not yet executed
+    waiting: bool = False  # an observation arrived, the episode waits for its action
+    chunk: list = field(default_factory=list)  # the actions of the last chunk not yet executed
     sent: int = 0  # actions sent to the simulator
     instruction: str = ""
     step_ms: list[float] = field(default_factory=list)
@@ -76,9 +77,6 @@ class VectorExecutor:
 
     def __call__(self, specs: Iterable[EpisodeSpec], source: ModelSource, workers: int, on_result: Callable[[dict], None],
                  video_dir: str | None = None, env_factory: Callable | None = None) -> None:
-        from ..models.oft import OFTCheckpoint
-        from ..oft_policy import policy_for
-
         if workers != 1:
             raise ValueError("--envs runs one model in this process: leave --workers at 1")
         self._queue = sorted(specs)
@@ -89,14 +87,16 @@ class VectorExecutor:
         self._running: dict[int, Episode] = {}
         self._policies: dict[tuple[int, str], Any] = {}  # one per simulator and setting, reset per episode
         self._new_policy = lambda setting: policy_for(checkpoint, setting=setting, keep_history=video_dir is not None)
-        self._chunked = isinstance(checkpoint, OFTCheckpoint)  # OpenVLA-OFT: chunks, two cameras, proprio
+        probe = policy_for(checkpoint)  # what the simulators render: what the family's policy reads
+        self._cameras, self._proprio = probe.cameras, bool(probe.proprio_dim)
+        self._chunked = probe.execute > 1  # its episodes query when a chunk runs out, not at every step
         self._simulators = [Simulator(env_factory) for _ in range(min(self.envs, len(self._queue)))]
         try:
             for slot in range(len(self._simulators)):
                 self._next(slot)
             while self._running:
                 self._receive()
-                ready = [slot for slot, e in self._running.items() if e.image is not None]
+                ready = [slot for slot, e in self._running.items() if e.waiting]
                 if ready:
                     self._act(ready)
         finally:
@@ -115,7 +115,7 @@ class VectorExecutor:
     def _start(self, slot: int, episode: Episode) -> None:
         episode.policy.reset()
         self._running[slot] = episode
-        self._simulators[slot].conn.send(("reset", asdict(episode.spec), self._chunked))  # plain data: no torch there
+        self._simulators[slot].conn.send(("reset", asdict(episode.spec), self._cameras, self._proprio))  # plain data: no torch there
 
     def _finish(self, slot: int) -> None:
         episode = self._running.pop(slot)
@@ -124,7 +124,7 @@ class VectorExecutor:
 
     def _receive(self) -> None:
         """Wait for the simulators that owe an observation; record the episodes that ended."""
-        waiting = {self._simulators[slot].conn: slot for slot, e in self._running.items() if e.image is None}
+        waiting = {self._simulators[slot].conn: slot for slot, e in self._running.items() if not e.waiting}
         for conn in wait(list(waiting)) if waiting else []:
             slot = waiting[conn]
             episode = self._running[slot]
@@ -146,14 +146,9 @@ class VectorExecutor:
                     episode.instruction = second["instruction"]
                 else:
                     episode.env_ms += second
-                if self._chunked:
-                    episode.image, episode.wrist, episode.proprio = first
-                    if self._video_dir is not None and not episode.chunk:  # one frame pair per query, as local
-                        episode.frames.append((episode.image, episode.wrist))
-                else:
-                    episode.image = first
-                    if self._video_dir is not None:
-                        episode.frames.append(first)
+                (episode.images, episode.proprio), episode.waiting = first, True
+                if self._video_dir is not None and not episode.chunk:  # one frame per query, as local
+                    episode.frames.append(episode.images)
                 continue
             if kind == "done":
                 episode.result["success"], episode.env_ms = bool(first), episode.env_ms + second
@@ -162,25 +157,23 @@ class VectorExecutor:
             self._finish(slot)
 
     def _act(self, ready: list[int]) -> None:
-        """Answer every waiting episode: batchable policies reading the same attention layer together. An OFT
+        """Answer every waiting episode: batchable policies reading the same attention layer together. An
         episode with actions of its chunk left takes the next one without a query."""
-        from ..policy import batchable
-
         groups: dict[Any, list[int]] = {}
         for slot in list(ready):
             episode = self._running[slot]
             if episode.chunk:
                 self._send(slot, episode, episode.chunk.pop(0))
                 ready.remove(slot)
-        # OFT episodes answer most steps from their chunk at once, so their queries drift apart: a query waits
+        # Chunked episodes answer most steps from their chunk at once, so their queries drift apart: a query waits
         # for the episodes whose next observation also asks one (their chunks spent), then they batch.
-        if self._chunked and any(e.image is None and not e.chunk for e in self._running.values()):
+        if self._chunked and any(not e.waiting and not e.chunk for e in self._running.values()):
             return
         for slot in ready:
             episode = self._running[slot]
             policy, fusion = episode.policy, episode.policy.fusion
             layer = fusion.config.attention_layer if fusion is not None and fusion.needs_attention else None
-            groups.setdefault(("batch", layer) if self._chunked or batchable(policy) else ("alone", slot), []).append(slot)
+            groups.setdefault(("batch", layer) if policy.batchable else ("alone", slot), []).append(slot)
         for key, slots in groups.items():
             episodes = [self._running[slot] for slot in slots]
             answers: list = []
@@ -206,46 +199,37 @@ class VectorExecutor:
                     episode.step_ms.append((time.perf_counter() - start) * 1000)
             for slot, episode, answer in zip(slots, episodes, answers):
                 if isinstance(answer, Exception):  # the policy failed: the episode ends with its error
-                    episode.image = None
+                    episode.waiting = False
                     episode.result.update(error=first_line(answer), traceback="".join(traceback.format_exception(answer)))
                     episode.step_ms.pop()
                     self._finish(slot)  # the simulator takes the next episode's reset
                     continue
-                if self._chunked:
-                    episode.chunk = list(answer)
-                    answer = episode.chunk.pop(0)
-                self._send(slot, episode, answer)
+                episode.chunk = list(answer[:episode.policy.execute])
+                self._send(slot, episode, episode.chunk.pop(0))
+
+    @staticmethod
+    def _observation(episode: Episode) -> Observation:
+        return Observation(episode.images, episode.instruction, episode.proprio, episode.spec.unnorm_key)
 
     def _batch(self, episodes: list[Episode]) -> list:
-        from ..oft_policy import act_chunk_batch
-        from ..policy import act_batch
-
-        policies, images = [e.policy for e in episodes], [e.image for e in episodes]
-        texts, keys = [e.instruction for e in episodes], [e.spec.unnorm_key for e in episodes]
-        if self._chunked:
-            return act_chunk_batch(policies, images, [e.wrist for e in episodes], [e.proprio for e in episodes], texts, keys)
-        return act_batch(policies, images, texts, keys)
+        return infer_batch([e.policy for e in episodes], [self._observation(e) for e in episodes])
 
     def _alone(self, episode: Episode):
-        if self._chunked:
-            return episode.policy.act_chunk(episode.image, episode.wrist, episode.proprio, episode.instruction,
-                                            episode.spec.unnorm_key)
-        return episode.policy.act(episode.image, episode.instruction, episode.spec.unnorm_key)
+        return episode.policy.infer(self._observation(episode))
 
     def _send(self, slot: int, episode: Episode, action) -> None:
-        """One action to the simulator (OFT: saying whether the next observation is a query's)."""
-        episode.image = None
+        """One action to the simulator, saying whether the next observation is a query's."""
+        episode.waiting = False
         episode.digest.update(np.asarray(action, dtype=np.float64).tobytes())
         episode.sent += 1
-        message = ("step", action, not episode.chunk) if self._chunked else ("step", action)
-        self._simulators[slot].conn.send(message)
+        self._simulators[slot].conn.send(("step", action, not episode.chunk))
 
     def _line(self, episode: Episode, pid: int) -> dict:
         steps = episode.sent  # the actions sent to the simulator (OpenVLA: one per query)
         result = {**episode.spec.to_dict(), "success": False, "steps": steps, "error": None, "simulator": simulator_stack()}
         result.update(episode.result)
         result.update(episode_fields(episode.policy, episode.digest, episode.step_ms, episode.env_ms,
-                                     time.perf_counter() - episode.start, steps))
+                                     time.perf_counter() - episode.start))
         result["worker"] = pid
         if self._video_dir is not None and episode.frames and result["error"] is None:
             result["video"] = str(_save_video(Path(self._video_dir), episode.spec, episode.frames, episode.policy))

@@ -46,18 +46,23 @@ def installed_version(name: str) -> str | None:
 
 
 def direct_dependencies() -> list[tuple[str, str | None]]:
-    """(name, extra or None) of every direct dependency the installed ttf-vla declares, in its order."""
+    """(name, extra or None) of every direct dependency the installed ttf-vla declares, in its order; one the
+    core and an extra both name is a core one, one several extras name lists them ("libero, serve")."""
     try:
         requires = metadata.requires(DISTRIBUTION) or []
     except metadata.PackageNotFoundError:
         raise RuntimeError(f"{DISTRIBUTION} is not installed as a distribution (pip install -e . from the repository)") from None
-    found: list[tuple[str, str | None]] = []
+    extras: dict[str, list[str] | None] = {}  # name -> its extras, None for a core dependency
     for requirement in requires:
         name = normalize(_NAME.match(requirement).group(1))
         extra = _EXTRA.search(requirement)
-        if name != DISTRIBUTION and (name, extra and extra.group(1)) not in found:
-            found.append((name, extra.group(1) if extra else None))
-    return found
+        if name == DISTRIBUTION:
+            continue
+        if extra is None:
+            extras[name] = None
+        elif extras.setdefault(name, []) is not None and extra.group(1) not in extras[name]:
+            extras[name].append(extra.group(1))
+    return [(name, None if named is None else ", ".join(named)) for name, named in extras.items()]
 
 
 @dataclass(frozen=True)

@@ -1,12 +1,12 @@
 """One model, many robots: policy queries of different sessions that arrive close together run as one forward.
 
 A single worker thread owns the model. It takes the first waiting query, waits up to `window_ms` for more
-(at most `max_batch` in all), and runs them with `policy.act_batch`; each session's TTF state stays its own.
+(at most `max_batch` in all), and runs them with `policies.infer_batch`; each session's TTF state stays its own.
 The wait is skipped while a single session is active (no other one asked within the last second, or three
 forwards if those are longer), so a lone robot pays no window.
-Queries batch with queries of their own model family (OpenVLA with OpenVLA, OpenVLA-OFT chunks with OFT
-chunks: `oft_policy.act_chunk_batch`). Queries whose setting cannot batch (ttf-kqv, VLA-Cache: one decoder
-cache per stream) run alone, one after another, as they did under the old model lock. Each session has
+Queries batch with queries of policies of their own family and model. Queries whose policy says it cannot
+batch (ttf-kqv, VLA-Cache: one decoder cache per stream) run alone, one after another, as they did under
+the old model lock. Each session has
 at most one query in flight (the server holds the session's lock around it), so a session's queries keep
 their order.
 
@@ -27,8 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from ..oft_policy import OFTPolicy, act_chunk_batch
-from ..policy import OpenVLAPolicy, act_batch, batchable
+from ..policies import Observation, Policy, infer_batch
 
 log = logging.getLogger("ttf_vla.serving")
 
@@ -37,27 +36,17 @@ ACTIVE_S = 1.0  # a session that asked this recently (or within 3 forwards) may 
 
 @dataclass
 class Query:
-    policy: Any  # an OpenVLAPolicy or an OFTPolicy
-    inputs: tuple  # OpenVLA: (image, instruction, unnorm_key); OFT: (image, wrist_image, proprio, instruction, unnorm_key)
+    policy: Any  # any family's policy (policies.base)
+    observation: Observation
     done: Future = field(default_factory=Future)
 
     @property
-    def chunked(self) -> bool:
-        return isinstance(self.policy, OFTPolicy)
-
-    @property
-    def batchable(self) -> bool:
-        return self.chunked or batchable(self.policy)
+    def group(self) -> tuple:
+        """Queries that can share a forward: policies of one family on one loaded model."""
+        return type(self.policy), id(self.policy.model)
 
     def run_alone(self) -> np.ndarray:
-        return self.policy.act_chunk(*self.inputs) if self.chunked else self.policy.act(*self.inputs)
-
-
-def _run_together(queries: list[Query]) -> list[np.ndarray]:
-    """One batched forward of queries of one family."""
-    columns = [list(column) for column in zip(*(q.inputs for q in queries))]
-    run = act_chunk_batch if queries[0].chunked else act_batch
-    return run([q.policy for q in queries], *columns)
+        return self.policy.infer(self.observation)
 
 
 @dataclass
@@ -87,16 +76,9 @@ class Batcher:
         self._thread = threading.Thread(target=self._serve, name="ttf-vla-batcher", daemon=True)
         self._thread.start()
 
-    def act(self, policy: OpenVLAPolicy, image: np.ndarray, instruction: str, unnorm_key: str | None) -> tuple[np.ndarray, int]:
-        """The action of one query (blocks until its batch has run) and the size of that batch."""
-        return self._submit(Query(policy, (image, instruction, unnorm_key)))
-
-    def act_chunk(self, policy: OFTPolicy, image: np.ndarray, wrist_image: np.ndarray, proprio, instruction: str,
-                  unnorm_key: str | None) -> tuple[np.ndarray, int]:
-        """The chunk of one OpenVLA-OFT query and the size of the batch that computed it."""
-        return self._submit(Query(policy, (image, wrist_image, proprio, instruction, unnorm_key)))
-
-    def _submit(self, query: Query) -> tuple[np.ndarray, int]:
+    def infer(self, policy: Policy, observation: Observation) -> tuple[np.ndarray, int]:
+        """The chunk of one query (blocks until its batch has run) and the size of the batch that computed it."""
+        query = Query(policy, observation)
         self._queue.put(query)
         return query.done.result()
 
@@ -116,7 +98,7 @@ class Batcher:
             horizon = max(ACTIVE_S, 3 * self._forward_s)
             others = any(now - seen < horizon for key, seen in self._last_seen.items() if key != id(first.policy))
             deadline = now + (self.window_s if others else 0.0)
-            while len(batch) < self.max_batch and first.batchable:
+            while len(batch) < self.max_batch and first.policy.batchable:
                 try:
                     query = self._queue.get(timeout=max(0.0, deadline - time.monotonic()))
                 except queue.Empty:
@@ -133,14 +115,17 @@ class Batcher:
             self._forward_s = time.monotonic() - began
 
     def _run(self, batch: list[Query]) -> None:
-        alone = [q for q in batch if not q.batchable]
-        for family in (False, True):  # OpenVLA's queries, then OFT's: each batches with its own
-            together = [q for q in batch if q.batchable and q.chunked == family]
+        alone = [q for q in batch if not q.policy.batchable]
+        groups: dict[tuple, list[Query]] = {}
+        for query in batch:
+            if query.policy.batchable:
+                groups.setdefault(query.group, []).append(query)
+        for together in groups.values():
             if len(together) < 2:
                 alone += together
                 continue
             try:
-                answers = _run_together(together)
+                answers = infer_batch([q.policy for q in together], [q.observation for q in together])
             except Exception:
                 log.exception("a batch of %d failed; running its queries alone", len(together))
                 self.stats.fallbacks += 1

@@ -97,7 +97,7 @@ def _serve(args) -> int:
     import torch
 
     from ..settings import parse_setting_list
-    from ..models.checkpoints import load_any_checkpoint
+    from ..policies import load_any_checkpoint
     from .server import serve
 
     settings = parse_setting_list(args.ttf)  # a bad setting fails before the (slow) model load
@@ -177,7 +177,7 @@ def _robot_policies(args) -> list[tuple[str, object, list[str]]]:
         client = PolicyClient(args.url, session=args.session or f"libero-{args.suite}-{args.task}", api_key=args.api_key)
         return [(f"server {args.url}", client, client.health()["unnorm_keys"])]
     from ..models.openvla import load_checkpoint
-    from ..policy import OpenVLAPolicy
+    from ..policies import OpenVLAPolicy
     from ..settings import parse_setting_list
 
     labels = [label for label, _ in parse_setting_list(args.ttf)]

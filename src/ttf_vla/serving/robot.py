@@ -15,16 +15,23 @@ import logging
 import statistics
 import time
 from dataclasses import asdict, dataclass, field
-from typing import TYPE_CHECKING, Callable, Protocol
+from typing import Callable, Protocol
 
 import numpy as np
 
 from ..latency import tail_latency
 
-if TYPE_CHECKING:
-    from ..policy import Policy
-
 log = logging.getLogger("ttf_vla.robot")
+
+
+class ActPolicy(Protocol):
+    """What the control loop drives: one camera image in, one action per control period out; an in-process
+    `OpenVLAPolicy` and the server's `PolicyClient` both are. (A family that reads several cameras or answers
+    chunks is not driven by this loop yet: `policies.base`'s `infer` is the interface it would take.)"""
+
+    def act(self, image: np.ndarray, instruction: str, unnorm_key: str | None = None) -> np.ndarray: ...
+
+    def reset(self) -> None: ...
 
 
 class Robot(Protocol):
@@ -130,7 +137,7 @@ class LoopResult:
 
 def run_control_loop(
     robot: Robot,
-    policy: Policy,
+    policy: ActPolicy,
     hz: float | None = 5.0,
     max_steps: int = 100,
     unnorm_key: str | None = None,

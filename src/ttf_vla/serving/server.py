@@ -48,9 +48,7 @@ from ..envs.preprocess import CROP_SCALE, IMAGE_SIZE, jpeg_decoder, prepare_depl
 from ..fusion import TTFConfig
 from ..models.openvla.actions import resolve_unnorm_key
 from ..models.openvla.checkpoint import Checkpoint
-from ..models.oft import OFTCheckpoint
-from ..oft_policy import OFTPolicy, policy_for
-from ..policy import OpenVLAPolicy
+from ..policies import Observation, Policy, family_for, policy_for
 from .batcher import Batcher
 from .jsonnumpy import JsonNumpyError, encode_array
 from .jsonnumpy import dumps as jsonnumpy_dumps
@@ -75,13 +73,13 @@ class RequestError(Exception):
 @dataclass
 class ActRequest:
     session: str
-    image: np.ndarray
-    instruction: str
-    unnorm_key: str
+    observation: Observation  # each camera's image as the server prepared it, the instruction, the key, the proprio
     encoded: bool
-    wrist_image: np.ndarray | None = None  # OpenVLA-OFT only, as `proprio`
-    proprio: np.ndarray | None = None
     chunk_as_list: bool = False  # OpenVLA-OFT's answer form: the chunk as a list of its actions
+
+    @property
+    def instruction(self) -> str:
+        return self.observation.instruction
 
 
 @dataclass
@@ -89,7 +87,7 @@ class Session:
     """One episode stream: a policy with its own TTF state, and what the server knows about it."""
 
     id: str
-    policy: OpenVLAPolicy | OFTPolicy
+    policy: Policy
     lock: asyncio.Lock = field(default_factory=asyncio.Lock)
     instruction: str | None = None
     episode: int = 0
@@ -103,21 +101,17 @@ class Session:
         self.policy.reset()
 
     def step(self, request: ActRequest, batcher: Batcher) -> tuple[np.ndarray, int]:
-        """The action, and the size of the batch that computed it."""
+        """The chunk, and the size of the batch that computed it."""
         if request.instruction != self.instruction:
             self.start_episode()  # a new instruction is a new episode
             self.instruction = request.instruction
         try:
-            if isinstance(self.policy, OFTPolicy):  # one chunk per query
-                action, batch = batcher.act_chunk(self.policy, request.image, request.wrist_image, request.proprio,
-                                                  request.instruction, request.unnorm_key)
-            else:
-                action, batch = batcher.act(self.policy, request.image, request.instruction, request.unnorm_key)
+            chunk, batch = batcher.infer(self.policy, request.observation)
         except Exception:
             self.policy.reset()  # TTF may have taken half a step: never continue from that
             raise
         self.steps_total += 1
-        return action, batch
+        return chunk, batch
 
     def info(self) -> dict:
         last = None if self.policy.last is None else {**self.policy.last.to_json(), "batch": self.policy.last.batch}
@@ -140,26 +134,28 @@ class ImagePreprocessing:
     OpenVLA-OFT's (`prepare_images_for_vla`) makes the JPEG round trip and Lanczos-3 resize to 224 unless
     the image is 224x224, then, with `center_crop` (its default), the 0.9-area centre crop."""
 
-    oft: bool
+    family: str  # whose deploy server it reproduces
+    prepares: bool  # whether that server prepares each image (OFT's) or hands it on as it came (OpenVLA's)
     center_crop: bool
 
     @classmethod
-    def for_checkpoint(cls, oft: bool, center_crop: bool | None = None) -> "ImagePreprocessing":
-        if center_crop and not oft:
-            raise ValueError("center_crop is OpenVLA-OFT's server preprocessing; OpenVLA's deploy server crops nothing "
+    def for_checkpoint(cls, family, center_crop: bool | None = None) -> "ImagePreprocessing":
+        prepares = family.deploy_prepares_images
+        if center_crop and not prepares:
+            raise ValueError(f"center_crop is OpenVLA-OFT's server preprocessing; {family.title}'s deploy server crops nothing "
                              "(send frames prepared as the checkpoint expects them)")
-        return cls(oft, oft if center_crop is None else bool(center_crop))
+        return cls(family.title, prepares, prepares if center_crop is None else bool(center_crop))
 
     def __call__(self, image: np.ndarray) -> np.ndarray:
-        return prepare_deploy_image(image, self.center_crop) if self.oft else image
+        return prepare_deploy_image(image, self.center_crop) if self.prepares else image
 
     def to_dict(self) -> dict:
-        if not self.oft:
-            return {"as": "OpenVLA's deploy.py", "steps": [], "center_crop": None}
+        if not self.prepares:
+            return {"as": f"{self.family}'s deploy.py", "steps": [], "center_crop": None}
         steps = [f"JPEG round trip + Lanczos-3 resize to {IMAGE_SIZE} unless {IMAGE_SIZE}x{IMAGE_SIZE}"]
         if self.center_crop:
             steps.append(f"centre crop of area {CROP_SCALE}, resized to {IMAGE_SIZE}")
-        return {"as": f"OpenVLA-OFT's deploy.py, center_crop={self.center_crop}", "steps": steps,
+        return {"as": f"{self.family}'s deploy.py, center_crop={self.center_crop}", "steps": steps,
                 "center_crop": CROP_SCALE if self.center_crop else None, "jpeg_decoder": jpeg_decoder()}
 
 
@@ -207,7 +203,7 @@ class SessionRegistry:
 
 
 def create_app(
-    checkpoint: Checkpoint | OFTCheckpoint,
+    checkpoint,  # a loaded checkpoint of any family (policies.registry)
     ttf: TTFConfig | str | None = "real-robot",
     session_timeout_s: float = 600.0,
     max_body_bytes: int = 16 * 1024 * 1024,
@@ -235,13 +231,16 @@ def create_app(
     """
     if api_key is not None and not api_key:
         raise ValueError("api_key must be a non-empty string (or None for no authentication)")
-    oft = isinstance(checkpoint, OFTCheckpoint)
+    family = family_for(checkpoint)
     # Fail now, not at the first request, if the setting is invalid or the model cannot run it.
-    setting = policy_for(checkpoint, setting=ttf).setting
+    probe = policy_for(checkpoint, setting=ttf)
+    setting, cameras, proprio_dim = probe.setting, probe.cameras, probe.proprio_dim
+    # A request names the first camera "image" (OpenVLA's name) or "full_image" (OFT's), the others "<camera>_image".
+    fields = {camera: f"{camera}_image" for camera in cameras[1:]}
     unnorm_keys = sorted(checkpoint.norm_stats)
     if unnorm_key is not None:
         unnorm_key = resolve_unnorm_key(checkpoint.norm_stats, unnorm_key)
-    preprocess = ImagePreprocessing.for_checkpoint(oft, center_crop)
+    preprocess = ImagePreprocessing.for_checkpoint(family, center_crop)
     model = checkpoint.model
     max_prompt_tokens = model.max_prompt_tokens
     batcher = Batcher(max_batch, batch_window_ms)
@@ -300,15 +299,14 @@ def create_app(
         if "image" in payload and "full_image" in payload:
             raise RequestError(400, 'send the image once: "image" (OpenVLA\'s name) or "full_image" (OpenVLA-OFT\'s)')
         oft_form = "full_image" in payload  # OFT's deploy field names: OFT's answer form too
-        image = _image(payload, "full_image" if oft_form else "image")
-        wrist_image = proprio = None
-        if oft:
-            wrist_image = _image(payload, "wrist_image")
-            proprio = _proprio(payload, model.config.proprio_dim)
-        else:
-            extra = sorted({"wrist_image", "state", "proprio"} & set(payload))
-            if extra:
-                raise RequestError(400, f"{', '.join(extra)}: OpenVLA-OFT inputs, and this server runs an OpenVLA checkpoint")
+        images = {cameras[0]: _image(payload, "full_image" if oft_form else "image")}
+        images.update({camera: _image(payload, field) for camera, field in fields.items()})
+        proprio = _proprio(payload, proprio_dim) if proprio_dim else None
+        unread = ({"wrist_image"} - set(fields.values())) | (set() if proprio_dim else {"state", "proprio"})
+        extra = sorted(unread & set(payload))
+        if extra:
+            raise RequestError(400, f"{', '.join(extra)}: OpenVLA-OFT inputs, and this server runs an {family.title} "
+                                    "checkpoint, which does not read them")
         instruction = payload.get("instruction")
         if not isinstance(instruction, str) or not instruction.strip():
             raise RequestError(400, f'"instruction" must be a non-empty string, got {_preview(instruction)}')
@@ -328,10 +326,9 @@ def create_app(
             raise RequestError(400, f"{error}{hint}", unnorm_keys=unnorm_keys) from None
         session = _session_id(payload)
         # Last, once everything is known to be valid: the JPEG and Lanczos passes are the costly part.
-        image = preprocess(image)
-        if wrist_image is not None:
-            wrist_image = preprocess(wrist_image)
-        return ActRequest(session, image, instruction, key, encoded, wrist_image, proprio, chunk_as_list=oft and oft_form)
+        images = {camera: preprocess(image) for camera, image in images.items()}
+        chunked = probe.chunk_size > 1
+        return ActRequest(session, Observation(images, instruction, proprio, key), encoded, chunk_as_list=chunked and oft_form)
 
     @contextlib.asynccontextmanager
     async def using(session: Session):
@@ -351,7 +348,7 @@ def create_app(
         act_request = await run_in_threadpool(parse_act, await read_json(request))
         async with using(registry.get(act_request.session, create=True)) as session:
             try:
-                action, batch = await run_in_threadpool(session.step, act_request, batcher)
+                chunk, batch = await run_in_threadpool(session.step, act_request, batcher)
             except Exception as error:
                 log.exception("policy step of session %s failed", session.id)
                 raise RequestError(500, f"the policy failed: {type(error).__name__}: {error}; the session was reset") from None
@@ -363,8 +360,10 @@ def create_app(
                 "X-TTF-Ms": f"{session.policy.last.ms:.3f}",  # the policy's own time (its batch's), without HTTP
                 "X-TTF-Batch": str(batch),
             }
-        # OpenVLA answers the array itself, or for the encoded form the json-numpy string of it. OFT's server
-        # answers the chunk as a list of its actions (`get_vla_action`), each a [7] float64 array, the same two ways.
+        # OpenVLA answers the array itself, or for the encoded form the json-numpy string of it: its one action,
+        # or a policy's whole chunk. OFT's server answers the chunk as a list of its actions (`get_vla_action`),
+        # each a [7] float64 array, the same two ways.
+        action = chunk[0] if probe.chunk_size == 1 else chunk
         answer = list(action) if act_request.chunk_as_list else action
         if act_request.encoded:
             content = jsonnumpy_dumps(answer)

@@ -138,7 +138,7 @@ def test_inspect_finds_the_same_faults_without_loading(tiny_checkpoint_dir, tmp_
 
 def test_the_checkpoint_attention_layer_round_trips_and_is_checked(tiny_checkpoint, tmp_path):
     from ttf_vla.models.openvla.config import ATTENTION_LAYER_KEY
-    from ttf_vla.policy import OpenVLAPolicy
+    from ttf_vla.policies import OpenVLAPolicy
 
     from ttf_vla.models.openvla import OpenVLAConfig
 

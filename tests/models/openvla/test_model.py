@@ -7,7 +7,7 @@ from ttf_vla.demo import DEMO_UNNORM_KEY as KEY
 from ttf_vla.fusion import preset
 from ttf_vla.models.openvla import OpenVLA, OpenVLAConfig
 from ttf_vla.models.openvla.vision import tower_features
-from ttf_vla.policy import OpenVLAPolicy
+from ttf_vla.policies import OpenVLAPolicy
 
 
 def run(policy, frames):

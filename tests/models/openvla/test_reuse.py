@@ -12,7 +12,7 @@ from ttf_vla.demo import DEMO_UNNORM_KEY as KEY
 from ttf_vla.fusion import DetectorMasks, TemporalFusion, preset
 from ttf_vla.models.openvla.llama import KVCache, LlamaConfig, LlamaForCausalLM
 from ttf_vla.models.openvla.reuse import prefill_with_drops
-from ttf_vla.policy import OpenVLAPolicy
+from ttf_vla.policies import OpenVLAPolicy
 from ttf_vla.reuse import ImportanceFusion, ImportanceMasks
 
 SETTINGS = ["vla-cache", "vla-cache+ttf", "ttf-kqv", "ttf-kqv:towers=1"]

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from ttf_vla.policy import OpenVLAPolicy, act_batch
+from ttf_vla.policies import OpenVLAPolicy, act_batch
 
 INSTRUCTIONS = ("pick up the bbq sauce and place it in the basket", "open the drawer",
                 "put both the alphabet soup and the tomato sauce in the basket and then close the lid")

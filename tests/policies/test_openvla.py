@@ -4,7 +4,7 @@ import dataclasses
 
 import pytest
 
-from ttf_vla.policy import setting_for
+from ttf_vla.policies import setting_for
 
 
 def test_settings_are_checked_against_the_model_config_alone(tiny_checkpoint):
@@ -20,7 +20,7 @@ def test_settings_are_checked_against_the_model_config_alone(tiny_checkpoint):
 
 
 def test_the_setting_is_also_accepted_under_its_earlier_name_ttf(tiny_checkpoint):
-    from ttf_vla.policy import OpenVLAPolicy
+    from ttf_vla.policies import OpenVLAPolicy
 
     assert OpenVLAPolicy(tiny_checkpoint, ttf="libero:K=5").setting == OpenVLAPolicy(tiny_checkpoint, "libero:K=5").setting
     with pytest.raises(TypeError, match="pass the setting once"):

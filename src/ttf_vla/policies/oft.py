@@ -13,15 +13,16 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from . import flops, timing
-from .fusion import CameraFusion, FusionStats, TTFConfig
-from .models.openvla.actions import resolve_unnorm_key
-from .models.openvla.vision import TOWERS
-from .models.oft import OFTCheckpoint, OFTConfig, normalize_proprio, unnormalize_chunk
-from .models.oft.layout import camera_names
-from .policy import OpenVLAPolicy, SwitchableTTF, restart_on_failure, setting_for, shared_model
-from .reuse import InferenceSetting
-from .settings import parse_setting
+from .. import flops, timing
+from ..fusion import CameraFusion, TTFConfig
+from ..models.openvla.actions import resolve_unnorm_key
+from ..models.openvla.vision import TOWERS
+from ..models.oft import OFTCheckpoint, OFTConfig, normalize_proprio, unnormalize_chunk
+from ..models.oft.layout import camera_names
+from ..reuse import InferenceSetting
+from ..settings import parse_setting
+from .base import EpisodePolicy, Observation, check_observation, restart_on_failure, shared_model
+from .openvla import setting_for
 
 
 @dataclass
@@ -38,6 +39,10 @@ class ChunkRecord:
     flops_by_phase: dict[str, int] = field(default_factory=dict)
     phase_ms: dict[str, float] = field(default_factory=dict)
     batch: int = 1  # streams that shared the forward (act_chunk_batch)
+
+    @property
+    def actions(self) -> np.ndarray:
+        return self.chunk
 
     def to_json(self) -> dict:
         return {
@@ -63,7 +68,7 @@ def oft_setting(spec: TTFConfig | InferenceSetting | str | None, config: OFTConf
     return setting if config is None else setting_for(spec, config.vla, camera_names(config.num_images))
 
 
-class OFTPolicy(SwitchableTTF):
+class OFTPolicy(EpisodePolicy):
     """OpenVLA-OFT with optional TTF (a mask per camera), with its reference's inputs: the third-person image,
     the wrist image and the 8-d proprio (eef position, axis-angle, finger joints), raw; the policy normalises
     the proprio with the checkpoint's statistics of `unnorm_key`, as the reference does."""
@@ -73,28 +78,35 @@ class OFTPolicy(SwitchableTTF):
         self.checkpoint = checkpoint
         self.model = checkpoint.model
         self.setting = oft_setting(setting, self.model.config)
-        cameras = camera_names(self.model.config.num_images)
-        self.fusion = CameraFusion(self.setting.ttf, cameras, keep_history) if self.setting.ttf is not None else None
+        config = self.model.config
+        self.cameras = camera_names(config.num_images)
+        self.proprio_dim = config.proprio_dim
+        self.chunk_size = self.execute = config.chunk  # OFT's LIBERO protocol executes the whole chunk, open loop
+        self.slots_per_query = len(TOWERS) * config.num_vision_tokens
+        self.fusion = CameraFusion(self.setting.ttf, self.cameras, keep_history) if self.setting.ttf is not None else None
         self.profile = False  # True: phase times wait for the GPU at phase boundaries (costs syncs)
         self.step = 0
         self.episode_flops = 0  # every query's since reset(): load cannot move it, unlike the clock
         self.last: ChunkRecord | None = None
 
     @property
-    def stats(self) -> FusionStats:
-        return self.fusion.stats if self.fusion is not None else FusionStats()
+    def batchable(self) -> bool:
+        return True  # no decoder cache across queries: every setting OFT runs batches
 
-    @property
-    def chunk_size(self) -> int:
-        return self.model.config.chunk
+    def infer(self, observation: Observation) -> np.ndarray:
+        """[chunk, 7]: the chunk of one query, from the two cameras' images and the raw proprio."""
+        check_observation(self, observation)
+        o = observation
+        return self.act_chunk(*(o.images[c] for c in self.cameras), o.proprio, o.instruction, o.unnorm_key)
 
-    def reset(self) -> None:
-        """Start a new episode: the next query is query 0 (a keyframe)."""
-        self.step = 0
-        self.episode_flops = 0
-        self.last = None
-        if self.fusion is not None:
-            self.fusion.reset()
+    @staticmethod
+    def infer_batch(policies: list["OFTPolicy"], observations: list[Observation]) -> list[np.ndarray]:
+        for policy, observation in zip(policies, observations):
+            check_observation(policy, observation)
+        cameras = policies[0].cameras
+        return act_chunk_batch(policies, *([o.images[c] for o in observations] for c in cameras),
+                               [o.proprio for o in observations], [o.instruction for o in observations],
+                               [o.unnorm_key for o in observations])
 
     def act_chunk(self, image, wrist_image, proprio, instruction: str, unnorm_key: str | None = None) -> np.ndarray:
         start = timing.clock(self.model.device)
@@ -175,10 +187,3 @@ def act_chunk_batch(policies: list[OFTPolicy], images: list, wrist_images: list,
                                 [p.fusion if p._ttf_enabled else None for p in policies], torch.cat([q.rgb for q in prepared]))
     ms = (timing.clock(model.device) - start) * 1000.0
     return [p._finish(out, q, ms, meter, batch=b) for p, out, q in zip(policies, outs, prepared)]
-
-
-def policy_for(checkpoint, setting: TTFConfig | InferenceSetting | str | None = None,
-               keep_history: bool = False) -> OpenVLAPolicy | OFTPolicy:
-    """The policy of either family a loaded checkpoint (`models.checkpoints.load_any_checkpoint`) runs."""
-    policy_type = OFTPolicy if isinstance(checkpoint, OFTCheckpoint) else OpenVLAPolicy
-    return policy_type(checkpoint, setting=setting, keep_history=keep_history)

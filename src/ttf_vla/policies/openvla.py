@@ -1,31 +1,27 @@
-"""A policy is `act(image, instruction, unnorm_key) -> action` plus `reset()`; TTF and reuse state live per policy."""
+"""OpenVLA as a policy: one image and an instruction -> one action (`infer`: a chunk of one); TTF, VLA-Cache
+and ttf-kqv state live per policy. `act(image, instruction, unnorm_key)` is the family's own call."""
 
 from __future__ import annotations
 
-import contextlib
 from dataclasses import dataclass, field
-from typing import Iterator, Protocol
 
 import numpy as np
 import torch
 
-from . import flops, timing
-from .fusion import FusionStats, TemporalFusion, TTFConfig
-from .models.openvla.actions import ActionTokenizer, resolve_unnorm_key, unnormalize
-from .models.openvla.adapter import pad_prompts
-from .models.openvla.checkpoint import Checkpoint
-from .models.openvla.config import OpenVLAConfig
-from .models.openvla.model import check_setting_fits
-from .models.openvla.reuse import ReuseState, reuse_step
-from .models.openvla.vision import TOWERS
-from .reuse import ImportanceFusion, InferenceSetting
-from .settings import parse_setting, with_checkpoint_defaults
+from .. import flops, timing
+from ..fusion import TemporalFusion, TTFConfig
+from ..models.openvla.actions import ActionTokenizer, resolve_unnorm_key, unnormalize
+from ..models.openvla.adapter import pad_prompts
+from ..models.openvla.checkpoint import Checkpoint
+from ..models.openvla.config import OpenVLAConfig
+from ..models.openvla.model import check_setting_fits
+from ..models.openvla.reuse import ReuseState, reuse_step
+from ..models.openvla.vision import TOWERS
+from ..reuse import ImportanceFusion, InferenceSetting
+from ..settings import parse_setting, with_checkpoint_defaults
+from .base import EpisodePolicy, Observation, check_observation, restart_on_failure, shared_model
 
-
-class Policy(Protocol):
-    def act(self, image, instruction: str, unnorm_key: str | None = None) -> np.ndarray: ...
-
-    def reset(self) -> None: ...
+PRIMARY = "primary"
 
 
 @dataclass
@@ -47,6 +43,11 @@ class StepRecord:
     prefill_rows: int = 0  # rows that entered the decoder's first layer
     batch: int = 1  # streams in the forward that answered this query (act_batch); ms is the batch's
 
+    @property
+    def actions(self) -> np.ndarray:
+        """The query's answer as every family's: a chunk, here of one action."""
+        return np.asarray(self.action)[None]
+
     def to_json(self) -> dict:
         return {
             "step": self.step,
@@ -60,7 +61,7 @@ class StepRecord:
 
 
 def setting_for(spec: TTFConfig | InferenceSetting | str | None, config: OpenVLAConfig,
-                cameras: tuple[str, ...] = ("primary",)) -> InferenceSetting:
+                cameras: tuple[str, ...] = (PRIMARY,)) -> InferenceSetting:
     """What `spec` means on a model of `config` that sees `cameras`: a label that leaves out the attention
     layer or VLA-Cache's reuse layers gets the checkpoint's own (models not 32 layers deep state them). A
     clear error if the setting does not fit the model; needs only the config, so evaluations check settings
@@ -74,22 +75,7 @@ def setting_for(spec: TTFConfig | InferenceSetting | str | None, config: OpenVLA
     return setting
 
 
-class SwitchableTTF:
-    """`with policy.ttf_disabled():` runs the plain model for the calls inside, a free A/B in one run (PEFT's
-    `disable_adapter`); the policy's TTF (and reuse) state is left untouched by those calls."""
-
-    _ttf_enabled = True
-
-    @contextlib.contextmanager
-    def ttf_disabled(self) -> Iterator[None]:
-        previous, self._ttf_enabled = self._ttf_enabled, False
-        try:
-            yield
-        finally:
-            self._ttf_enabled = previous
-
-
-class OpenVLAPolicy(SwitchableTTF):
+class OpenVLAPolicy(EpisodePolicy):
     """OpenVLA with optional TTF, VLA-Cache, or both, or ttf-kqv. Several policies can share one loaded
     checkpoint (same weights); each keeps its own episode state.
 
@@ -97,6 +83,11 @@ class OpenVLAPolicy(SwitchableTTF):
         overrides; see `ttf_vla.settings`), a TTFConfig, an InferenceSetting, or None (off). `ttf=` is
         accepted for it too, its name in earlier releases.
     """
+
+    cameras = (PRIMARY,)
+    proprio_dim = 0
+    chunk_size = 1
+    execute = 1  # OpenVLA's LIBERO protocol: a query per step
 
     def __init__(
         self, checkpoint: Checkpoint, setting: TTFConfig | InferenceSetting | str | None = None, keep_history: bool = False,
@@ -128,16 +119,31 @@ class OpenVLAPolicy(SwitchableTTF):
         return None if self.fusion is None else self.fusion.config
 
     @property
-    def stats(self) -> FusionStats:
-        return self.fusion.stats if self.fusion is not None else FusionStats()
+    def slots_per_query(self) -> int:
+        return len(TOWERS) * self.model.num_patches
+
+    @property
+    def batchable(self) -> bool:
+        """Whether `infer_batch` can run this policy's next query with others: the reuse settings (ttf-kqv,
+        VLA-Cache) keep one decoder cache per stream and run alone."""
+        return self.reuse is None or not self._ttf_enabled
+
+    def infer(self, observation: Observation) -> np.ndarray:
+        """[1, 7]: the action of one query, as a chunk of one."""
+        check_observation(self, observation)
+        return self.act(observation.images[PRIMARY], observation.instruction, observation.unnorm_key)[None]
+
+    @staticmethod
+    def infer_batch(policies: list["OpenVLAPolicy"], observations: list[Observation]) -> list[np.ndarray]:
+        for policy, observation in zip(policies, observations):
+            check_observation(policy, observation)
+        actions = act_batch(policies, [o.images[PRIMARY] for o in observations], [o.instruction for o in observations],
+                            [o.unnorm_key for o in observations])
+        return [action[None] for action in actions]
 
     def reset(self) -> None:
-        """Start a new episode: the next query is step 0 (a keyframe)."""
-        self.step = 0
-        self.episode_flops = 0
-        self.last = None
-        if self.fusion is not None:
-            self.fusion.reset()
+        """Start a new episode: the next query is step 0 (a keyframe), with no decoder cache kept."""
+        super().reset()
         if self.reuse is not None:
             self.reuse.reset()
 
@@ -195,39 +201,6 @@ class OpenVLAPolicy(SwitchableTTF):
         return action
 
 
-@contextlib.contextmanager
-def restart_on_failure(policies: list) -> Iterator[None]:
-    """A failure after TTF advanced leaves half a step (fused tokens stored, no attention yet): restart the
-    episode state, so the next query is a keyframe rather than built on a broken one."""
-    steps = [p.fusion.step if p.fusion is not None else None for p in policies]
-    try:
-        yield
-    except Exception:
-        for policy, step in zip(policies, steps):
-            if policy.fusion is not None and policy.fusion.step != step:
-                for state in (policy.fusion, getattr(policy, "reuse", None)):  # OFT policies keep no reuse state
-                    if state is not None:
-                        state.reset()
-        raise
-
-
-def batchable(policy: OpenVLAPolicy) -> bool:
-    """Whether `act_batch` can run this policy's next query with others: the reuse settings (ttf-kqv,
-    VLA-Cache) keep one decoder cache per stream and run alone."""
-    return policy.reuse is None or not policy._ttf_enabled
-
-
-def shared_model(policies: list) -> torch.nn.Module:
-    """The one loaded model that policies batched together share; a clear error when they do not, or when a
-    policy appears twice (its episode would advance twice)."""
-    model = policies[0].model
-    if any(p.model is not model for p in policies):
-        raise ValueError("policies batched together must share one loaded model")
-    if len({id(p) for p in policies}) != len(policies):
-        raise ValueError("a policy appears twice in the batch: its episode would advance twice")
-    return model
-
-
 def act_batch(policies: list[OpenVLAPolicy], images: list, instructions: list[str],
               unnorm_keys: list[str | None] | None = None) -> list[np.ndarray]:
     """One query of each policy (each its own episode stream and TTF state) in one batched forward of
@@ -240,7 +213,7 @@ def act_batch(policies: list[OpenVLAPolicy], images: list, instructions: list[st
                          f"{len(images)} images, {len(instructions)} instructions, {len(unnorm_keys)} keys")
     model = shared_model(policies)
     start = timing.clock(model.device)
-    alone = [p.setting.label or p.setting.kind for p in policies if not batchable(p)]
+    alone = [p.setting.label or p.setting.kind for p in policies if not p.batchable]
     if alone:
         raise ValueError(f"{', '.join(sorted(set(alone)))} keep a decoder cache per stream and do not batch: call act() per policy")
     prepared = [p._prepare(image, text, key) for p, image, text, key in zip(policies, images, instructions, unnorm_keys)]

@@ -8,7 +8,7 @@ import torch
 
 from ttf_vla.models.oft import random_oft_checkpoint
 from ttf_vla.models.oft.tiny import PROPRIO_Q01, PROPRIO_Q99
-from ttf_vla.oft_policy import OFTPolicy
+from ttf_vla.policies import OFTPolicy
 
 torch.set_num_threads(1)
 
@@ -108,14 +108,14 @@ def test_ttf_on_one_camera_recomputes_the_other_every_query(checkpoint) -> None:
 
 
 def test_a_one_camera_model_refuses_a_camera_choice(tiny_checkpoint) -> None:
-    from ttf_vla.policy import OpenVLAPolicy
+    from ttf_vla.policies import OpenVLAPolicy
 
     with pytest.raises(ValueError, match="fuses cameras wrist, but this model sees primary: cameras= chooses among several"):
         OpenVLAPolicy(tiny_checkpoint, setting="libero:cameras=wrist")
 
 
 def test_a_batch_of_streams_gives_each_its_own_chunks(checkpoint) -> None:
-    from ttf_vla.oft_policy import act_chunk_batch
+    from ttf_vla.policies import act_chunk_batch
 
     settings = ("libero", "off", "libero:cameras=primary")
     texts = ("pick up the milk", "pick up the milk", "pick up the alphabet soup and place it in the basket")  # two lengths

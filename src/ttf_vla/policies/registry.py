@@ -1,0 +1,98 @@
+"""Which model family a checkpoint holds, and everything a caller needs of the family, in one table.
+
+A new family is a model folder (`models/<family>/`: its modules, checkpoint loader and inspector), a policy
+module beside these (`policies/<family>.py`, implementing `policies.base`) and one `Family` entry below. No
+caller outside the families and this table tests which family it holds.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+import torch
+
+from ..models.oft import (OFTCheckpoint, OFTConfig, camera_names, inspect_oft_checkpoint, is_oft_checkpoint, load_oft_checkpoint,
+                          make_oft_checkpoint)
+from ..models.openvla import Checkpoint, OpenVLAConfig, inspect_checkpoint, load_checkpoint, make_checkpoint
+from ..reuse import InferenceSetting
+from .oft import OFTPolicy, oft_setting
+from .openvla import OpenVLAPolicy, setting_for
+
+
+@dataclass(frozen=True)
+class Family:
+    name: str  # as `make-tiny-checkpoint --arch` names it
+    title: str
+    holds: Callable[[Path], bool]  # whether a checkpoint directory is this family's
+    inspect: Callable[[Path], Any]  # its config, no weights read
+    load: Callable[..., Any]  # (path, dtype=, device=) -> the loaded checkpoint
+    policy: type  # policy(checkpoint, setting=, keep_history=)
+    config_type: type
+    checkpoint_type: type
+    setting_for: Callable[[Any, Any], InferenceSetting]  # (label or setting, config): what it means there, or a clear error
+    norm_stats: Callable[[Any], dict]  # the action (and proprio) statistics of an inspected config
+    inputs: Callable[[Any], tuple[tuple[str, ...], int]]  # (cameras, proprio_dim) its policy reads, from the config
+    make_tiny: Callable[..., Path]  # (dir, size=, seed=): a small random checkpoint in the real layout
+    # Whether the family's own deploy server prepares each image (OFT's `prepare_images_for_vla`: JPEG round trip,
+    # Lanczos resize, centre crop) or hands it to the processor as it came (OpenVLA's).
+    deploy_prepares_images: bool
+
+
+OFT = Family("oft", "OpenVLA-OFT", is_oft_checkpoint, inspect_oft_checkpoint, load_oft_checkpoint, OFTPolicy, OFTConfig,
+             OFTCheckpoint, oft_setting, lambda config: config.vla.norm_stats,
+             lambda config: (camera_names(config.num_images), config.proprio_dim), make_oft_checkpoint,
+             deploy_prepares_images=True)
+# The layout every other family here builds on, and the last entry: it takes what no other family claims, so
+# that its loader names what is missing from a directory that is no checkpoint at all.
+OPENVLA = Family("openvla", "OpenVLA", lambda path: True, inspect_checkpoint, load_checkpoint, OpenVLAPolicy,
+                 OpenVLAConfig, Checkpoint, setting_for, lambda config: config.norm_stats,
+                 lambda config: (OpenVLAPolicy.cameras, OpenVLAPolicy.proprio_dim), make_checkpoint, deploy_prepares_images=False)
+FAMILIES = (OFT, OPENVLA)
+
+
+def family_named(name: str) -> Family:
+    """A family by its name (`make-tiny-checkpoint --arch`)."""
+    for family in FAMILIES:
+        if family.name == name:
+            return family
+    raise ValueError(f"no model family named {name!r}; the families: {', '.join(f.name for f in FAMILIES)}")
+
+
+def family_of(path: str | Path) -> Family:
+    """The family of a checkpoint directory."""
+    return next(family for family in FAMILIES if family.holds(Path(path)))
+
+
+def family_for(checkpoint_or_config) -> Family:
+    """The family of a loaded checkpoint or an inspected config."""
+    for family in FAMILIES:
+        if isinstance(checkpoint_or_config, (family.checkpoint_type, family.config_type)):
+            return family
+    raise TypeError(f"{type(checkpoint_or_config).__name__} is no checkpoint or config of a known family "
+                    f"({', '.join(f.title for f in FAMILIES)})")
+
+
+def inspect_any_checkpoint(path: str | Path):
+    """The config of any family's checkpoint directory (no weights are kept)."""
+    return family_of(path).inspect(path)
+
+
+def load_any_checkpoint(path: str | Path, dtype: torch.dtype = torch.bfloat16, device: str | torch.device = "cpu"):
+    return family_of(path).load(path, dtype=dtype, device=device)
+
+
+def norm_stats_of(config) -> dict:
+    """The action (and, where the family reads one, proprio) statistics an inspected config carries."""
+    return family_for(config).norm_stats(config)
+
+
+def check_setting(spec, config) -> InferenceSetting:
+    """What a setting means on a model of `config`; a clear error if it cannot run there."""
+    return family_for(config).setting_for(spec, config)
+
+
+def policy_for(checkpoint, setting=None, keep_history: bool = False):
+    """The policy a loaded checkpoint of any family runs."""
+    return family_for(checkpoint).policy(checkpoint, setting=setting, keep_history=keep_history)
