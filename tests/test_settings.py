@@ -1,10 +1,12 @@
 """The `--ttf` label grammar: every setting, its overrides, lists of labels, and the checkpoint's defaults."""
 
+import dataclasses
+
 import pytest
 
 from ttf_vla.fusion import preset
-from ttf_vla.reuse import InferenceSetting, VLACacheConfig
-from ttf_vla.settings import parse_setting, parse_setting_list, parse_ttf, with_checkpoint_defaults
+from ttf_vla.reuse import VLACacheConfig
+from ttf_vla.settings import InferenceSetting, parse_setting, parse_setting_list, parse_ttf, with_checkpoint_defaults
 
 
 def test_parse_specs():
@@ -106,20 +108,57 @@ def test_to_dict_names_the_setting():
     assert parse_setting("ttf-kqv").to_dict()["kv_reuse"] is True
 
 
-def test_a_checkpoint_layer_fills_in_labels_that_leave_it_out():
-    assert with_checkpoint_defaults("libero", 1) == "libero:attention_layer=1"
-    assert with_checkpoint_defaults("libero:K=5", 1) == "libero:K=5,attention_layer=1"
-    assert with_checkpoint_defaults("attention-only", None) == "attention-only"  # the 7B model: presets unchanged
-    for stated in ("libero:layer=2", "libero:attention_layer=2", "vla-cache:layer=0"):
-        assert with_checkpoint_defaults(stated, 1) == stated
-    assert with_checkpoint_defaults("off", 1) == "off"
-    assert parse_setting(with_checkpoint_defaults("ttf-kqv:towers=1", 1)).ttf.attention_layer == 1
-    assert parse_setting(with_checkpoint_defaults("vla-cache+ttf", 1)).vla_cache.attention_layer == 1
+def _label_with_defaults(label: str, layer, reuse_layers=None) -> str:
+    """The reference: the label rewritten with the checkpoint's values appended, as the grammar reads them."""
+    overrides = label.partition(":")[2]
+    named = {k.strip() for k in (item.partition("=")[0] for item in overrides.split(",")) if k.strip()}
+    named = {{"K": "keyframe", "k": "topk", "layer": "attention_layer", "layers": "reuse_layers"}.get(k, k) for k in named}
+    added = [f"attention_layer={layer}"] if label != "off" and layer is not None and "attention_layer" not in named else []
+    if label.partition(":")[0] in ("vla-cache", "vla-cache+ttf") and reuse_layers is not None and "reuse_layers" not in named:
+        added.append("reuse_layers=" + "/".join(map(str, reuse_layers)))
+    return label + ("," if overrides else ":") + ",".join(added) if added else label
 
 
-def test_a_checkpoints_reuse_layers_fill_in_vla_cache_labels_that_leave_them_out():
-    assert with_checkpoint_defaults("vla-cache", 1, (1,)) == "vla-cache:attention_layer=1,reuse_layers=1"
-    assert parse_setting(with_checkpoint_defaults("vla-cache+ttf:rate=0.5", 1, (1, 2))).vla_cache.reuse_layers == (1, 2)
-    assert with_checkpoint_defaults("vla-cache:layers=2", 1, (1,)) == "vla-cache:layers=2,attention_layer=1"  # stated: kept
-    assert with_checkpoint_defaults("libero", 1, (1,)) == "libero:attention_layer=1"  # no VLA-Cache: no reuse layers
-    assert with_checkpoint_defaults("vla-cache", None, None) == "vla-cache"
+LABELS = ["off", "libero", "libero:K=5", "attention-only", "libero:layer=2", "libero:attention_layer=2", "real-robot:k=20",
+          "ttf-kqv", "ttf-kqv:towers=1", "ttf-kqv:layer=3,K=2", "vla-cache", "vla-cache:layer=0", "vla-cache:layers=2",
+          "vla-cache+ttf", "vla-cache+ttf:rate=0.5", "vla-cache+ttf:K=2,refresh=rolling", "vla-cache+ttf:layer=1,layers=1/2"]
+
+
+@pytest.mark.parametrize("label", LABELS)
+@pytest.mark.parametrize("layer, reuse_layers", [(1, (1,)), (2, (0, 2)), (None, None), (1, None)])
+def test_checkpoint_defaults_go_on_the_object_as_on_the_label(label, layer, reuse_layers):
+    """One parse: the defaults applied to the parsed object equal those of the label rewritten and parsed."""
+    applied = with_checkpoint_defaults(parse_setting(label), layer, reuse_layers)
+    assert applied == parse_setting(_label_with_defaults(label, layer, reuse_layers))
+    assert applied.to_dict() == parse_setting(_label_with_defaults(label, layer, reuse_layers)).to_dict()
+    assert applied.label == label  # the label stays the user's
+
+
+def test_a_checkpoint_layer_fills_in_only_what_a_label_leaves_out():
+    assert with_checkpoint_defaults("libero", 1).ttf.attention_layer == 1
+    assert with_checkpoint_defaults("libero:layer=2", 1).ttf.attention_layer == 2  # stated: kept
+    assert with_checkpoint_defaults("vla-cache:layers=2", 1, (1,)).vla_cache.reuse_layers == (2,)
+    assert with_checkpoint_defaults("vla-cache+ttf", 1).ttf.attention_layer == 1  # TTF's follows VLA-Cache's layer
+    assert with_checkpoint_defaults("attention-only", None) == parse_setting("attention-only")  # the 7B model: unchanged
+    built = InferenceSetting(ttf=parse_ttf("libero"))  # built by hand: taken as it is
+    assert with_checkpoint_defaults(built, 1).ttf.attention_layer == 15
+    # The negative control: without what the label named, the defaults would overwrite a stated layer.
+    forgetful = dataclasses.replace(parse_setting("libero:layer=2"), explicit=frozenset())
+    assert with_checkpoint_defaults(forgetful, 1).ttf.attention_layer == 1
+
+
+def test_a_label_is_read_once_at_the_edge(monkeypatch, tmp_path, capsys, tiny_checkpoint_dir, moving_frames):
+    """`act` reads its --ttf label once, and the policy takes the object: the checkpoint's defaults go on it."""
+    import numpy as np
+
+    from ttf_vla import settings
+    from ttf_vla.cli import main
+
+    reads = []
+    real = settings._parse_label
+    monkeypatch.setattr(settings, "_parse_label", lambda label: reads.append(label) or real(label))
+    np.save(tmp_path / "frames.npy", moving_frames[:2])
+    assert main(["act", "--checkpoint", str(tiny_checkpoint_dir), "--frames", str(tmp_path / "frames.npy"), "--instruction",
+                 "pick up the milk", "--unnorm-key", "libero_object_no_noops", "--ttf", "vla-cache+ttf:K=2", "--json"]) == 0
+    capsys.readouterr()
+    assert reads == ["vla-cache+ttf:K=2"]

@@ -366,7 +366,7 @@ def _act(args) -> int:
         raise ValueError(f"one wrist frame and one proprio row per frame: got {len(frames['primary'])} frames, "
                          f"{len(frames.get('wrist', []))} wrist frames, {0 if proprio is None else len(proprio)} proprio rows")
     device, dtype = resolve_placement(args.device, args.dtype)
-    policy = policy_for(family.load(args.checkpoint, dtype=dtype, device=device), setting=settings[0][0])
+    policy = policy_for(family.load(args.checkpoint, dtype=dtype, device=device), setting=settings[0][1])
 
     def records():
         for t in range(len(frames["primary"])):

@@ -74,8 +74,8 @@ def run_demo(
         raise ValueError(f"the demo compares a setting that fuses tokens with the baseline; {ttf!r} fuses none "
                          "(accepted: a TTF preset, vla-cache+ttf or ttf-kqv, each with :key=value)")
     labels = ["off", ttf] + ([KQV] if setting.kind != KQV else [])
-    policies = {label: OpenVLAPolicy(loaded, setting=None if label == "off" else label, keep_history=label == ttf)
-                for label in labels}
+    parsed = {"off": None, ttf: setting, KQV: parse_setting(KQV)}
+    policies = {label: OpenVLAPolicy(loaded, setting=parsed[label], keep_history=label == ttf) for label in labels}
     records: dict[str, list] = {label: [] for label in labels}  # the first pass's records
     ms: dict[str, list[list[float]]] = {label: [] for label in labels}  # [frame][pass]
     for run in range(passes):

@@ -8,19 +8,85 @@
 
 A list (`off,libero,libero:K=5,topk=100`) is split at commas; a bare `key=value` item continues the
 overrides of the label before it. Values are typed like the field they set; booleans take 1/0,
-true/false, yes/no or on/off. The configs themselves (validated dataclasses) live in `ttf_vla.fusion`
-and `ttf_vla.reuse`; this module only reads labels into them.
+true/false, yes/no or on/off. This module owns what a setting is: `InferenceSetting`, the label grammar and
+the checkpoint's defaults, applied to the parsed object. Its parts are validated dataclasses of their own
+(`ttf_vla.fusion`'s TTFConfig and presets, `ttf_vla.reuse`'s VLACacheConfig).
 """
 
 from __future__ import annotations
 
 import dataclasses
+from dataclasses import dataclass, field
 
 from .fusion.config import PRESETS, TTFConfig
 from .labels import split_label_list, split_overrides
-from .reuse.config import SETTING_NAMES, TTF_KQV, VLA_CACHE, VLA_CACHE_TTF, InferenceSetting, VLACacheConfig, importance_ttf_config
+from .reuse.config import SETTING_NAMES, TTF_KQV, VLA_CACHE, VLA_CACHE_TTF, VLACacheConfig, importance_ttf_config
 
 OFF = "off"
+
+
+@dataclass(frozen=True)
+class InferenceSetting:
+    """What one `--ttf` label means.
+
+    ttf: TTF config, or None (no token fusion).
+    vla_cache: VLA-Cache config, or None. With `ttf` as well, TTF's fused patches are chosen from
+        VLA-Cache's importance scores (`vla-cache+ttf`).
+    kv_reuse: ttf-kqv: on non-keyframe steps, the positions whose token TTF fused in both towers are
+        not recomputed in the decoder; their K/V at every layer come from the previous step's cache.
+    reuse_towers: ttf-kqv only: the same inside each vision tower, per tower.
+    label: the label it was parsed from (informational).
+    explicit: the fields its label named itself (`settings.parse_setting` records them), so that a checkpoint's
+        defaults fill in only the others; None for a setting built by hand, which is taken as it is.
+    """
+
+    ttf: TTFConfig | None = None
+    vla_cache: VLACacheConfig | None = None
+    kv_reuse: bool = False
+    reuse_towers: bool = False
+    label: str | None = field(default=None, compare=False)
+    explicit: frozenset[str] | None = field(default=None, compare=False)
+
+    def __post_init__(self) -> None:
+        def fail(message: str) -> None:
+            raise ValueError(f"invalid inference setting: {message}")
+
+        if self.kv_reuse and self.ttf is None:
+            fail("kv_reuse (ttf-kqv) reuses the K/V of the tokens TTF fuses, so it needs a TTF config")
+        if self.kv_reuse and self.vla_cache is not None:
+            fail("kv_reuse (ttf-kqv) and VLA-Cache are separate settings; pick one")
+        if self.reuse_towers and not self.kv_reuse:
+            fail("reuse_towers needs kv_reuse (ttf-kqv)")
+        if self.vla_cache is not None and self.ttf is not None:
+            expected = importance_ttf_config(self.vla_cache, self.ttf.keyframe, self.ttf.refresh)
+            if self.ttf != expected:
+                fail(
+                    "with VLA-Cache, TTF's fusion follows VLA-Cache's importance scores: build the TTF config with "
+                    "importance_ttf_config(vla_cache, keyframe, refresh) (set the fused share with fused_share, not topk)"
+                )
+
+    @property
+    def kind(self) -> str:
+        if self.vla_cache is not None:
+            return VLA_CACHE_TTF if self.ttf is not None else VLA_CACHE
+        if self.kv_reuse:
+            return TTF_KQV
+        return "ttf" if self.ttf is not None else "off"
+
+    @property
+    def reuses_kv(self) -> bool:
+        """Whether the model keeps a decoder cache across steps (VLA-Cache or ttf-kqv)."""
+        return self.vla_cache is not None or self.kv_reuse
+
+    def to_dict(self) -> dict:
+        d = self.ttf.to_dict() if self.ttf is not None else {}
+        d.update(
+            setting=self.kind,
+            vla_cache=self.vla_cache.to_dict() if self.vla_cache is not None else None,
+            kv_reuse=self.kv_reuse,
+            reuse_towers=self.reuse_towers,
+        )
+        return d
 
 # Short names accepted in overrides.
 TTF_ALIASES = {"K": "keyframe", "k": "topk", "layer": "attention_layer", "attention": "attention_source"}
@@ -112,14 +178,25 @@ def parse_ttf(label: str) -> TTFConfig | None:
 
 
 def parse_setting(spec: str | TTFConfig | InferenceSetting | None) -> InferenceSetting:
-    """Any `--ttf` label (or a TTFConfig / InferenceSetting / None) -> InferenceSetting."""
+    """Any `--ttf` label (or a TTFConfig / InferenceSetting / None) -> InferenceSetting. A label is read once
+    here: what it names (`explicit`) travels with the object, for `with_checkpoint_defaults`."""
     if isinstance(spec, InferenceSetting):
         return spec
     if spec is None or isinstance(spec, TTFConfig):
         return InferenceSetting(ttf=spec)
     if not isinstance(spec, str):
         raise TypeError(f"a setting must be a label, a TTFConfig, an InferenceSetting or None, got {type(spec).__name__}")
-    label = spec.strip()
+    setting = _parse_label(spec.strip())
+    return dataclasses.replace(setting, label=spec.strip(), explicit=_named_fields(spec.strip()))
+
+
+def _named_fields(label: str) -> frozenset[str]:
+    """The fields a label's overrides set, by their full names."""
+    overrides = label.partition(":")[2]
+    return frozenset(TTF_ALIASES.get(k, VLA_CACHE_ALIASES.get(k, k)) for k, _ in split_overrides(overrides, label))
+
+
+def _parse_label(label: str) -> InferenceSetting:
     name, _, overrides = label.partition(":")
     name = name.strip()
     if name not in SETTING_NAMES:
@@ -171,24 +248,27 @@ def parse_setting_list(spec: str) -> list[tuple[str, InferenceSetting]]:
     return [(label, parse_setting(label)) for label in labels]
 
 
-def with_checkpoint_defaults(spec, attention_layer: int | None, reuse_layers: tuple[int, ...] | None = None):
-    """`spec` reading attention at decoder `attention_layer` unless it names a layer itself, and for
-    VLA-Cache settings dropping tokens at `reuse_layers` unless it names those.
+def with_checkpoint_defaults(spec, attention_layer: int | None, reuse_layers: tuple[int, ...] | None = None) -> InferenceSetting:
+    """The setting `spec` (a label is parsed, once) reading attention at decoder `attention_layer` unless its
+    label named a layer itself, and for VLA-Cache settings dropping tokens at `reuse_layers` unless it named
+    those; applied to the object, the label left as the user wrote it.
 
     The presets' layer 15 and VLA-Cache's layers 2/6/9/11 are the 7B model's (of 32); a checkpoint of
-    another depth states its own, and labels that leave them out get those. Non-string specs (configs
-    the caller built) and `off` are returned unchanged.
+    another depth states its own, and labels that leave them out get those. Settings built by hand (configs
+    the caller built: no `explicit`) and `off` are returned as they are.
     """
-    if not isinstance(spec, str) or spec.strip() == OFF:
-        return spec
-    label = spec.strip()
-    overrides = label.partition(":")[2]
-    keys = {TTF_ALIASES.get(k, VLA_CACHE_ALIASES.get(k, k)) for k, _ in split_overrides(overrides, label)}
-    added = []
-    if attention_layer is not None and "attention_layer" not in keys:
-        added.append(f"attention_layer={attention_layer}")
-    if reuse_layers is not None and "reuse_layers" not in keys and label.partition(":")[0].strip() in (VLA_CACHE, VLA_CACHE_TTF):
-        added.append("reuse_layers=" + "/".join(map(str, reuse_layers)))
-    if not added:
-        return spec
-    return f"{label}{',' if overrides.strip() else ':'}{','.join(added)}"
+    setting = parse_setting(spec)
+    if setting.explicit is None or setting.kind == OFF:
+        return setting
+    named, ttf, vla = setting.explicit, setting.ttf, setting.vla_cache
+    if vla is not None:
+        changes = {}
+        if attention_layer is not None and "attention_layer" not in named:
+            changes["attention_layer"] = attention_layer
+        if reuse_layers is not None and "reuse_layers" not in named:
+            changes["reuse_layers"] = tuple(reuse_layers)
+        vla = dataclasses.replace(vla, **changes)
+        ttf = importance_ttf_config(vla, ttf.keyframe, ttf.refresh) if ttf is not None else None  # vla-cache+ttf's follows
+    elif attention_layer is not None and "attention_layer" not in named:
+        ttf = ttf.replace(attention_layer=attention_layer)
+    return dataclasses.replace(setting, ttf=ttf, vla_cache=vla)

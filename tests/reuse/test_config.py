@@ -3,7 +3,8 @@
 import pytest
 
 from ttf_vla.fusion import preset
-from ttf_vla.reuse import InferenceSetting, VLACacheConfig, importance_ttf_config
+from ttf_vla.reuse import VLACacheConfig, importance_ttf_config
+from ttf_vla.settings import InferenceSetting
 
 
 def test_vla_cache_defaults_are_the_papers_numbers():

@@ -85,7 +85,7 @@ def server_url(tiny_checkpoint):
 
 
 def test_client_act_reset_info_health(server_url, tiny_checkpoint, moving_frames):
-    from ttf_vla.client import PolicyClient
+    from ttf_vla.serving.client import PolicyClient
     from ttf_vla.policies import OpenVLAPolicy
 
     client = PolicyClient(server_url, session="client-1")
@@ -103,7 +103,7 @@ def test_client_act_reset_info_health(server_url, tiny_checkpoint, moving_frames
 
 
 def test_client_raises_the_server_message(server_url, moving_frames):
-    from ttf_vla.client import PolicyClient, PolicyServerError
+    from ttf_vla.serving.client import PolicyClient, PolicyServerError
 
     client = PolicyClient(server_url, session="client-2")
     with pytest.raises(PolicyServerError, match="unknown unnorm_key 'bridge_orig'") as error:
@@ -117,7 +117,7 @@ def test_client_raises_the_server_message(server_url, moving_frames):
 
 
 def test_client_uses_the_default_session_without_a_name(server_url, moving_frames):
-    from ttf_vla.client import PolicyClient
+    from ttf_vla.serving.client import PolicyClient
 
     client = PolicyClient(server_url)
     client.act(moving_frames[0], "pick up", KEY)
@@ -176,7 +176,7 @@ def test_serve_command_loads_an_oft_checkpoint(tmp_path, monkeypatch):
 @pytest.mark.slow
 def test_serve_command_serves_until_stopped(tiny_checkpoint_dir, moving_frames):
     pytest.importorskip("fastapi")
-    from ttf_vla.client import PolicyClient
+    from ttf_vla.serving.client import PolicyClient
 
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -217,7 +217,7 @@ def test_serve_command_reports_a_bad_ttf_setting(tiny_checkpoint_dir, capsys):
 
 
 def test_urllib_is_not_routed_through_a_proxy(monkeypatch, server_url):
-    from ttf_vla.client import PolicyClient
+    from ttf_vla.serving.client import PolicyClient
 
     monkeypatch.setenv("http_proxy", "http://127.0.0.1:9")  # nothing listens there
     for name in ("no_proxy", "NO_PROXY"):  # which would exempt 127.0.0.1 from the proxy anyway

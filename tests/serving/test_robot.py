@@ -135,7 +135,7 @@ def test_libero_robot_processes_frames_and_actions_as_openvla():
 
 def test_whole_loop_over_http_matches_the_policy_in_process(tiny_checkpoint, moving_frames):
     pytest.importorskip("fastapi")
-    from ttf_vla.client import PolicyClient
+    from ttf_vla.serving.client import PolicyClient
     from ttf_vla.policies import OpenVLAPolicy
     from ttf_vla.serving.server import create_app, serve_in_thread
 
@@ -157,7 +157,7 @@ def test_libero_task_as_the_robot_end_to_end(tiny_checkpoint):
     """camera (LIBERO render) -> HTTP -> policy -> action -> LIBERO step, at 5 Hz."""
     pytest.importorskip("libero")
     pytest.importorskip("fastapi")
-    from ttf_vla.client import PolicyClient
+    from ttf_vla.serving.client import PolicyClient
     from ttf_vla.serving.server import create_app, serve_in_thread
 
     robot = LiberoRobot("libero_object", 0, init_state_index=0)

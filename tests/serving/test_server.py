@@ -290,7 +290,7 @@ def test_framework_errors_use_the_servers_error_format(server):
 
 
 def test_an_api_key_guards_every_route_but_health(tiny_checkpoint, moving_frames, monkeypatch):
-    from ttf_vla.client import PolicyClient, PolicyServerError
+    from ttf_vla.serving.client import PolicyClient, PolicyServerError
 
     app = create_app(tiny_checkpoint, "off", api_key="s3cret")
     with serve_in_thread(app) as url:

@@ -61,7 +61,8 @@ def plan(config: EvalConfig) -> list[EpisodeSpec]:
     """Every (suite, task, init state, setting), checked against the benchmark and the checkpoint first."""
     from ..envs import libero
 
-    settings = [label for label, _ in parse_setting_list(",".join(config.settings))]
+    parsed = parse_setting_list(",".join(config.settings))  # read once; each worker reads its labels once more
+    settings = [label for label, _ in parsed]
     if len(set(settings)) != len(settings):
         raise ValueError(f"--ttf lists a setting twice: {settings}")
     if config.trials < 1:
@@ -73,9 +74,9 @@ def plan(config: EvalConfig) -> list[EpisodeSpec]:
         raise ValueError("--perturb-only needs --perturb: without perturbations there is no arm left to run")
     arms = perturbations if config.perturb_only else ["", *perturbations]
     model_config = inspect_any_checkpoint(config.checkpoint)
-    for label in settings:  # a setting that cannot run on this model fails here, not in every episode
+    for label, setting in parsed:  # a setting that cannot run on this model fails here, not in every episode
         try:
-            check_setting(label, model_config)
+            check_setting(setting, model_config)
         except ValueError as error:
             raise ValueError(f"--ttf {label}: {error}") from None
     known = libero.list_suites()

@@ -19,7 +19,7 @@ from ..models.openvla.actions import resolve_unnorm_key
 from ..models.openvla.vision import TOWERS
 from ..models.oft import OFTCheckpoint, OFTConfig, normalize_proprio, unnormalize_chunk
 from ..models.oft.layout import camera_names
-from ..reuse import InferenceSetting
+from ..settings import InferenceSetting
 from ..settings import parse_setting
 from .base import EpisodePolicy, Observation, check_observation, restart_on_failure, shared_model
 from .openvla import setting_for
@@ -65,7 +65,7 @@ def oft_setting(spec: TTFConfig | InferenceSetting | str | None, config: OFTConf
                          f"and under OFT's bidirectional attention every position's K/V depends on the whole new "
                          f"sequence (docs/oft.md); OFT runs off and the TTF presets")
     # Per camera, TTF is OpenVLA's: the same checkpoint defaults and fit checks, on the VLA's config.
-    return setting if config is None else setting_for(spec, config.vla, camera_names(config.num_images))
+    return setting if config is None else setting_for(setting, config.vla, camera_names(config.num_images))
 
 
 class OFTPolicy(EpisodePolicy):

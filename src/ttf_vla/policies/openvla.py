@@ -17,8 +17,8 @@ from ..models.openvla.config import OpenVLAConfig
 from ..models.openvla.model import check_setting_fits
 from ..models.openvla.reuse import ReuseState, reuse_step
 from ..models.openvla.vision import TOWERS
-from ..reuse import ImportanceFusion, InferenceSetting
-from ..settings import parse_setting, with_checkpoint_defaults
+from ..reuse import ImportanceFusion
+from ..settings import InferenceSetting, with_checkpoint_defaults
 from .base import EpisodePolicy, Observation, check_observation, restart_on_failure, shared_model
 
 PRIMARY = "primary"
@@ -66,7 +66,7 @@ def setting_for(spec: TTFConfig | InferenceSetting | str | None, config: OpenVLA
     layer or VLA-Cache's reuse layers gets the checkpoint's own (models not 32 layers deep state them). A
     clear error if the setting does not fit the model; needs only the config, so evaluations check settings
     up front."""
-    setting = parse_setting(with_checkpoint_defaults(spec, config.ttf_attention_layer, config.vla_cache_reuse_layers))
+    setting = with_checkpoint_defaults(spec, config.ttf_attention_layer, config.vla_cache_reuse_layers)
     check_setting_fits(config, setting)
     fused = setting.ttf.fused_cameras if setting.ttf is not None else None
     if fused is not None and (len(cameras) == 1 or not set(fused) <= set(cameras)):

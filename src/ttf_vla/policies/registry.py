@@ -16,7 +16,7 @@ import torch
 from ..models.oft import (OFTCheckpoint, OFTConfig, camera_names, inspect_oft_checkpoint, is_oft_checkpoint, load_oft_checkpoint,
                           make_oft_checkpoint)
 from ..models.openvla import Checkpoint, OpenVLAConfig, inspect_checkpoint, load_checkpoint, make_checkpoint
-from ..reuse import InferenceSetting
+from ..settings import InferenceSetting
 from .oft import OFTPolicy, oft_setting
 from .openvla import OpenVLAPolicy, setting_for
 

@@ -9,7 +9,6 @@ from .config import (
     TTF_KQV,
     VLA_CACHE,
     VLA_CACHE_TTF,
-    InferenceSetting,
     VLACacheConfig,
     importance_ttf_config,
 )
@@ -30,7 +29,6 @@ __all__ = [
     "TTF_KQV",
     "VLA_CACHE",
     "VLA_CACHE_TTF",
-    "InferenceSetting",
     "VLACacheConfig",
     "importance_ttf_config",
     "ImportanceFusion",

@@ -1,13 +1,10 @@
-"""Inference settings beyond plain TTF: VLA-Cache, TTF on VLA-Cache, and direct K/V reuse (ttf-kqv).
-
-An `InferenceSetting` is what one `--ttf` label means (the labels are read by `ttf_vla.settings`): a TTF
-config (or none), a VLA-Cache config (or none), and whether fused tokens skip the decoder (ttf-kqv).
-"""
+"""The configs of the inference settings beyond plain TTF: VLA-Cache, TTF on VLA-Cache, and direct K/V reuse
+(ttf-kqv). What a whole setting is (`InferenceSetting`) and its label grammar live in `ttf_vla.settings`."""
 
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 from ..fusion.config import PRESETS, TTFConfig, is_int
 
@@ -129,64 +126,3 @@ def importance_ttf_config(vla_cache: VLACacheConfig, keyframe: int = 3, refresh:
         num_patches=vla_cache.num_patches,
         patch_size=vla_cache.patch_size,
     )
-
-
-@dataclass(frozen=True)
-class InferenceSetting:
-    """What one `--ttf` label means.
-
-    ttf: TTF config, or None (no token fusion).
-    vla_cache: VLA-Cache config, or None. With `ttf` as well, TTF's fused patches are chosen from
-        VLA-Cache's importance scores (`vla-cache+ttf`).
-    kv_reuse: ttf-kqv: on non-keyframe steps, the positions whose token TTF fused in both towers are
-        not recomputed in the decoder; their K/V at every layer come from the previous step's cache.
-    reuse_towers: ttf-kqv only: the same inside each vision tower, per tower.
-    label: the label it was parsed from (informational).
-    """
-
-    ttf: TTFConfig | None = None
-    vla_cache: VLACacheConfig | None = None
-    kv_reuse: bool = False
-    reuse_towers: bool = False
-    label: str | None = field(default=None, compare=False)
-
-    def __post_init__(self) -> None:
-        def fail(message: str) -> None:
-            raise ValueError(f"invalid inference setting: {message}")
-
-        if self.kv_reuse and self.ttf is None:
-            fail("kv_reuse (ttf-kqv) reuses the K/V of the tokens TTF fuses, so it needs a TTF config")
-        if self.kv_reuse and self.vla_cache is not None:
-            fail("kv_reuse (ttf-kqv) and VLA-Cache are separate settings; pick one")
-        if self.reuse_towers and not self.kv_reuse:
-            fail("reuse_towers needs kv_reuse (ttf-kqv)")
-        if self.vla_cache is not None and self.ttf is not None:
-            expected = importance_ttf_config(self.vla_cache, self.ttf.keyframe, self.ttf.refresh)
-            if self.ttf != expected:
-                fail(
-                    "with VLA-Cache, TTF's fusion follows VLA-Cache's importance scores: build the TTF config with "
-                    "importance_ttf_config(vla_cache, keyframe, refresh) (set the fused share with fused_share, not topk)"
-                )
-
-    @property
-    def kind(self) -> str:
-        if self.vla_cache is not None:
-            return VLA_CACHE_TTF if self.ttf is not None else VLA_CACHE
-        if self.kv_reuse:
-            return TTF_KQV
-        return "ttf" if self.ttf is not None else "off"
-
-    @property
-    def reuses_kv(self) -> bool:
-        """Whether the model keeps a decoder cache across steps (VLA-Cache or ttf-kqv)."""
-        return self.vla_cache is not None or self.kv_reuse
-
-    def to_dict(self) -> dict:
-        d = self.ttf.to_dict() if self.ttf is not None else {}
-        d.update(
-            setting=self.kind,
-            vla_cache=self.vla_cache.to_dict() if self.vla_cache is not None else None,
-            kv_reuse=self.kv_reuse,
-            reuse_towers=self.reuse_towers,
-        )
-        return d

@@ -12,7 +12,7 @@ import logging
 import os
 import sys
 
-from ..client import API_KEY_ENV
+from .client import API_KEY_ENV
 from ..defaults import checkpoint_arg
 from ..placement import add_placement_args, resolve_placement
 
@@ -172,7 +172,7 @@ def _robot(args) -> int:
 def _robot_policies(args) -> list[tuple[str, object, list[str]]]:
     """(label, policy, unnorm keys): the server's one session, or with --checkpoint one in-process policy per setting."""
     if args.checkpoint is None:
-        from ..client import PolicyClient
+        from .client import PolicyClient
 
         client = PolicyClient(args.url, session=args.session or f"libero-{args.suite}-{args.task}", api_key=args.api_key)
         return [(f"server {args.url}", client, client.health()["unnorm_keys"])]
@@ -180,14 +180,14 @@ def _robot_policies(args) -> list[tuple[str, object, list[str]]]:
     from ..policies import OpenVLAPolicy
     from ..settings import parse_setting_list
 
-    labels = [label for label, _ in parse_setting_list(args.ttf)]
+    settings = parse_setting_list(args.ttf)  # read once: each policy takes its object
     if args.checkpoint == "embedded":
         from ..defaults import default_checkpoint
 
         args.checkpoint = str(default_checkpoint())
     device, dtype = resolve_placement(args.device, args.dtype)
     checkpoint = load_checkpoint(args.checkpoint, dtype=dtype, device=device)
-    return [(label, OpenVLAPolicy(checkpoint, setting=label), sorted(checkpoint.norm_stats)) for label in labels]
+    return [(label, OpenVLAPolicy(checkpoint, setting=setting), sorted(checkpoint.norm_stats)) for label, setting in settings]
 
 
 def _drive(robot, label: str, policy, keys: list[str], episode: int, total: dict, args) -> None:

@@ -43,12 +43,13 @@ from fastapi.responses import JSONResponse
 from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from ..client import DEFAULT_SESSION
+from .client import DEFAULT_SESSION
 from ..envs.preprocess import CROP_SCALE, IMAGE_SIZE, jpeg_decoder, prepare_deploy_image
 from ..fusion import TTFConfig
 from ..models.openvla.actions import resolve_unnorm_key
 from ..models.openvla.checkpoint import Checkpoint
 from ..policies import Observation, Policy, family_for, policy_for
+from ..settings import parse_setting
 from .batcher import Batcher
 from .jsonnumpy import JsonNumpyError, encode_array
 from .jsonnumpy import dumps as jsonnumpy_dumps
@@ -233,6 +234,7 @@ def create_app(
         raise ValueError("api_key must be a non-empty string (or None for no authentication)")
     family = family_for(checkpoint)
     # Fail now, not at the first request, if the setting is invalid or the model cannot run it.
+    ttf = parse_setting(ttf)  # read once, at the start; every session's policy takes the object
     probe = policy_for(checkpoint, setting=ttf)
     setting, cameras, proprio_dim = probe.setting, probe.cameras, probe.proprio_dim
     # A request names the first camera "image" (OpenVLA's name) or "full_image" (OFT's), the others "<camera>_image".

@@ -23,7 +23,7 @@ from .records import StepOutput
 from .vision import FusedVisionBackbone, Projector
 
 if TYPE_CHECKING:
-    from ...reuse import InferenceSetting
+    from ...settings import InferenceSetting
 
 
 def check_ttf_fits(config: OpenVLAConfig, ttf) -> None:

@@ -25,7 +25,6 @@ from ... import flops
 from ...fusion import StepCues
 from ...reuse import (
     VLA_CACHE_TTF,
-    InferenceSetting,
     attention_entropy,
     drop_counts,
     mask_to_positions,
@@ -38,6 +37,7 @@ from .actions import ACTION_DIM
 from .adapter import attention_capture, decoder_rows, fusion_pixels, relevance
 from .llama import AttentionCapture, KVCache, LlamaForCausalLM, attention_plan, attention_probs, decode_greedy
 from .records import VISION_START, ReuseStep, StepOutput
+from ...settings import InferenceSetting
 from .tower_reuse import tower_features_with_reuse
 from .vision import TOWERS, split_towers
 

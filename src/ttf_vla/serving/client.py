@@ -1,4 +1,4 @@
-"""A small client for `ttf-vla serve` (standard library only, no extra needed).
+"""A small client for `ttf-vla serve` (the standard library and numpy: no extra needed).
 
     client = PolicyClient("http://127.0.0.1:8000", session="franka-1")  # api_key=... if the server needs one
     client.reset()                                   # new episode: the next step is a keyframe
@@ -21,7 +21,7 @@ from email.message import Message
 
 import numpy as np
 
-from .serving.jsonnumpy import encode_array, loads
+from .jsonnumpy import encode_array, loads
 
 DEFAULT_SESSION = "default"  # the session of requests that name none, as on the server
 API_KEY_ENV = "TTF_VLA_API_KEY"  # the server's key, when neither `serve --api-key` nor the client names one
