@@ -40,15 +40,22 @@ class Family:
     deploy_prepares_images: bool
 
 
-OFT = Family("oft", "OpenVLA-OFT", is_oft_checkpoint, inspect_oft_checkpoint, load_oft_checkpoint, OFTPolicy, OFTConfig,
-             OFTCheckpoint, oft_setting, lambda config: config.vla.norm_stats,
-             lambda config: (camera_names(config.num_images), config.proprio_dim), make_oft_checkpoint,
-             deploy_prepares_images=True)
+OFT = Family(
+    name="oft", title="OpenVLA-OFT", holds=is_oft_checkpoint, inspect=inspect_oft_checkpoint, load=load_oft_checkpoint,
+    policy=OFTPolicy, config_type=OFTConfig, checkpoint_type=OFTCheckpoint, setting_for=oft_setting,
+    norm_stats=lambda config: config.vla.norm_stats,
+    inputs=lambda config: (camera_names(config.num_images), config.proprio_dim),
+    make_tiny=make_oft_checkpoint, deploy_prepares_images=True,
+)
 # The layout every other family here builds on, and the last entry: it takes what no other family claims, so
 # that its loader names what is missing from a directory that is no checkpoint at all.
-OPENVLA = Family("openvla", "OpenVLA", lambda path: True, inspect_checkpoint, load_checkpoint, OpenVLAPolicy,
-                 OpenVLAConfig, Checkpoint, setting_for, lambda config: config.norm_stats,
-                 lambda config: (OpenVLAPolicy.cameras, OpenVLAPolicy.proprio_dim), make_checkpoint, deploy_prepares_images=False)
+OPENVLA = Family(
+    name="openvla", title="OpenVLA", holds=lambda path: True, inspect=inspect_checkpoint, load=load_checkpoint,
+    policy=OpenVLAPolicy, config_type=OpenVLAConfig, checkpoint_type=Checkpoint, setting_for=setting_for,
+    norm_stats=lambda config: config.norm_stats,
+    inputs=lambda config: (OpenVLAPolicy.cameras, OpenVLAPolicy.proprio_dim),
+    make_tiny=make_checkpoint, deploy_prepares_images=False,
+)
 FAMILIES = (OFT, OPENVLA)
 
 
