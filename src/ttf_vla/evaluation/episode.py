@@ -77,9 +77,8 @@ class WorkerContext:
         self._env = None
         self._env_key: tuple | None = None
         self._policies: dict[str, Policy] = {}
-        probe = policy_for(self.checkpoint)
-        self.cameras = probe.cameras  # what the env renders: what the family's policy reads
-        self._warm_up(probe)
+        self.probe = policy_for(self.checkpoint)  # what the family's policy reads (its cameras: what the env renders)
+        self._warm_up(self.probe)
 
     def _warm_up(self, policy: Policy) -> None:
         """One throw-away query, so the first episode's step times do not include one-off start-up costs."""
@@ -93,7 +92,7 @@ class WorkerContext:
         if self._env_key != key:
             self.close_env()
             start = time.perf_counter()
-            wrist = {"wrist": True} if "wrist" in self.cameras else {}  # a second camera, where the policy reads one
+            wrist = {"wrist": True} if "wrist" in self.probe.cameras else {}  # a second camera, where the policy reads one
             self._env = self.env_factory(spec.suite, spec.task, resolution=spec.resolution, **wrist)
             self.last_build_ms = (time.perf_counter() - start) * 1000
             self._env_key = key

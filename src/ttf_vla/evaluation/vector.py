@@ -82,12 +82,12 @@ class VectorExecutor:
         self._queue = sorted(specs)
         if not self._queue:
             return
-        checkpoint = WorkerContext(source, env_factory=_no_env).checkpoint  # loaded and warmed up once
+        context = WorkerContext(source, env_factory=_no_env)  # loaded and warmed up once
+        checkpoint, probe = context.checkpoint, context.probe  # probe: what the simulators render, what it reads
         self._on_result, self._video_dir = on_result, video_dir
         self._running: dict[int, Episode] = {}
         self._policies: dict[tuple[int, str], Any] = {}  # one per simulator and setting, reset per episode
         self._new_policy = lambda setting: policy_for(checkpoint, setting=setting, keep_history=video_dir is not None)
-        probe = policy_for(checkpoint)  # what the simulators render: what the family's policy reads
         self._cameras, self._proprio = probe.cameras, bool(probe.proprio_dim)
         self._chunked = probe.execute > 1  # its episodes query when a chunk runs out, not at every step
         self._simulators = [Simulator(env_factory) for _ in range(min(self.envs, len(self._queue)))]
