@@ -34,26 +34,26 @@ from ttf_vla.envs.libero import LiberoEnv, max_steps
 from ttf_vla.envs.preprocess import postprocess_action, preprocess_libero_frame
 from ttf_vla.fusion import CameraFusion
 from ttf_vla.models.oft import KVReuse, camera_names, load_oft_checkpoint, normalize_proprio, unnormalize_chunk
-from ttf_vla.models.oft.adapter import attention_capture, camera_tokens, fusion_pixels, relevance
+from ttf_vla.models.oft.adapter import OFTInputs
 from ttf_vla.models.openvla.actions import resolve_unnorm_key
 from ttf_vla.policies import setting_for
 
 
 def three_chunks(model, pixel_values, ids, proprio, fusion: CameraFusion, reuse: KVReuse):
     """(off, ttf, reuse) normalised chunks [chunk, 7] of one query; TTF's state steps once."""
-    names = camera_names(model.config.num_images)
-    features = camera_tokens(model, pixel_values)
-    fused, steps = fusion.fuse(features, fusion_pixels(model, fusion.config, pixel_values, None))
+    adapter, inputs = model.ttf, OFTInputs(pixel_values, list(ids), proprio)
+    features = adapter.vision_tokens(inputs)
+    fused, steps = fusion.fuse(features, adapter.fusion_pixels(fusion.config, inputs, 0))
     length = ids.shape[1]
-    plain = model.embed_sequence(ids, model.vision_embeddings([features[n] for n in names]), proprio)
-    embeds = model.embed_sequence(ids, model.vision_embeddings([fused[n] for n in names]), proprio)
+    plain, _ = adapter.decoder_rows(features, inputs, None)
+    embeds, _ = adapter.decoder_rows(fused, inputs, None)
     off = model.decode_actions(plain, length)
-    capture = attention_capture(model, fusion.config.attention_layer)
+    capture = adapter.attention_capture(fusion.config.attention_layer, inputs)
     ttf = model.decode_actions(embeds, length, capture)
-    c = fusion.config
-    fusion.observe_attention(relevance(model, capture.probs, length, c.attention_source, c.max_text_rows))
-    cache, rows = reuse.plan(model, steps, embeds)
-    reused = model.decode_actions(embeds, length, None, cache, rows)
+    fusion.observe_attention(adapter.relevance(capture.probs, inputs, 0, fusion.config))
+    cache, skipped = reuse.plan(model, steps, embeds.shape[1], embeds.dtype, embeds.device)
+    rows, positions = adapter.decoder_rows(fused, inputs, skipped)
+    reused = model.decode_actions(rows, length, None, cache, None if skipped is None else positions)
     return off[0].float().numpy(), ttf[0].float().numpy(), reused[0].float().numpy(), steps
 
 

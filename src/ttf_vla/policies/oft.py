@@ -109,15 +109,8 @@ class OFTPolicy(EpisodePolicy):
                                [o.unnorm_key for o in observations])
 
     def act_chunk(self, image, wrist_image, proprio, instruction: str, unnorm_key: str | None = None) -> np.ndarray:
-        start = timing.clock(self.model.device)
-        prepared = self._prepare(image, wrist_image, proprio, instruction, unnorm_key)
-        fusion = self.fusion if self._ttf_enabled else None
-        meter = flops.Meter(sync=self.profile)
-        with restart_on_failure([self]), flops.metering(meter):
-            out = self.model.step(prepared.pixel_values, prepared.input_ids, prepared.proprio, fusion, prepared.rgb)
-        # `off` never waits inside the forward: without the device's clock most of the decoder would be missed.
-        ms = (timing.clock(self.model.device) - start) * 1000.0
-        return self._finish(out, prepared, ms, meter)
+        """The chunk of one query: the model's one step path, with a batch of one."""
+        return act_chunk_batch([self], [image], [wrist_image], [proprio], [instruction], [unnorm_key])[0]
 
     def _prepare(self, image, wrist_image, proprio, instruction: str, unnorm_key: str | None) -> "PreparedQuery":
         """Everything before the forward (and every input check): no TTF state changes here."""

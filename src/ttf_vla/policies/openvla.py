@@ -148,19 +148,18 @@ class OpenVLAPolicy(EpisodePolicy):
             self.reuse.reset()
 
     def act(self, image, instruction: str, unnorm_key: str | None = None) -> np.ndarray:
+        """The action of one query: the model's one step path (a batch of one), or the reuse settings' step."""
+        reuse = self.reuse if self._ttf_enabled else None
+        if reuse is None:
+            return act_batch([self], [image], [instruction], [unnorm_key])[0]
         start = timing.clock(self.model.device)
         stats, prompt, processed = self._prepare(image, instruction, unnorm_key)
-        input_ids = torch.tensor([prompt], device=self.model.device)
-        fusion = self.fusion if self._ttf_enabled else None
-        reuse = self.reuse if self._ttf_enabled else None
         meter = flops.Meter(sync=self.profile)
         with restart_on_failure([self]):
             pixel_values = processed.pixel_values.to(self.model.device)
+            input_ids = torch.tensor([prompt], device=self.model.device)
             with flops.metering(meter):
-                if reuse is None:
-                    out = self.model.step(pixel_values, input_ids, fusion=fusion, rgb=processed.rgb)
-                else:
-                    out = reuse_step(self.model, pixel_values, input_ids, fusion, processed.rgb, reuse)
+                out = reuse_step(self.model, pixel_values, input_ids, self.fusion, processed.rgb, reuse)
         ms = (timing.clock(self.model.device) - start) * 1000.0  # after the device finished the step
         return self._finish(out, stats, len(prompt), ms, meter)
 

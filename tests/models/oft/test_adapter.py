@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from ttf_vla.fusion import CameraFusion, preset
-from ttf_vla.models.oft.adapter import camera_tokens, fusion_pixels, prompt_start, relevance
+from ttf_vla.models.oft.adapter import OFTInputs
 
 torch.set_num_threads(1)
 
@@ -46,29 +46,34 @@ def test_reused_tokens_are_the_previous_ones(oft, inputs) -> None:
 
 
 def test_fusion_pixels_are_each_cameras_own(oft, inputs) -> None:
-    pixel_values = inputs[0]
-    per_tower = fusion_pixels(oft.model, preset("libero"), pixel_values, None)
+    pixel_values, ids, proprio = inputs
+    adapter = oft.model.ttf
+
+    def fusion_pixels(config, rgb):
+        return adapter.fusion_pixels(config, OFTInputs(pixel_values, list(ids), proprio, rgb), 0)
+
+    per_tower = fusion_pixels(preset("libero"), None)
     assert torch.equal(per_tower["wrist"]["siglip"], pixel_values[:, 9:12]) and torch.equal(per_tower["primary"]["dino"], pixel_values[:, :3])
     rgb = torch.rand(1, 6, 224, 224)
-    shared = fusion_pixels(oft.model, preset("paper-literal"), pixel_values, rgb)
+    shared = fusion_pixels(preset("paper-literal"), rgb)
     assert torch.equal(shared["wrist"], rgb[:, 3:])
     with pytest.raises(ValueError, match="pass rgb="):
-        fusion_pixels(oft.model, preset("paper-literal"), pixel_values, None)
-    tokens = camera_tokens(oft.model, pixel_values)
+        fusion_pixels(preset("paper-literal"), None)
+    tokens = adapter.vision_tokens(OFTInputs(pixel_values, list(ids), proprio))
     assert set(tokens) == {"primary", "wrist"} and tokens["wrist"]["dino"].shape == (1, 256, 32)
 
 
 def test_relevance_reads_the_prompts_own_rows_and_splits_per_camera(oft) -> None:
-    model = oft.model
-    assert prompt_start(model) == 1 + 512 + 1
+    adapter = oft.model.ttf
+    assert adapter.prompt_start == 1 + 512 + 1
     prompt_length = 12  # BOS + 11 ids: 11 prompt rows, then 56 placeholder rows and </s>
     rows = prompt_length - 1 + 56 + 1
     probs = torch.zeros(1, 2, rows, 1 + 512 + 1 + rows)
     probs[:, :, :11, 1 + 3] = 1.0  # the prompt rows attend to primary patch 3
     probs[:, :, 11:, 1 + 256 + 5] = 1.0  # the placeholder rows (never prompt rows) to wrist patch 5
-    text = relevance(model, probs, prompt_length, "text", max_text_rows=35)
+    text = adapter.scores(probs, prompt_length, "text", max_text_rows=35)
     assert text["primary"][0, 3] == 1.0 and text["primary"].sum() == 1.0 and text["wrist"].sum() == 0
-    action = relevance(model, probs, prompt_length, "action")  # the head's rows: the prompt's last, 55 placeholders
+    action = adapter.scores(probs, prompt_length, "action")  # the head's rows: the prompt's last, 55 placeholders
     assert action["primary"][0, 3] == pytest.approx(1 / 56) and action["wrist"][0, 5] == pytest.approx(55 / 56)
 
 

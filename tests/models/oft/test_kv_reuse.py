@@ -54,5 +54,5 @@ def test_bad_calls_are_refused(oft, inputs) -> None:
         oft.model.step(pixel_values, ids, proprio, state, reuse=KVReuse())
     with pytest.raises(ValueError, match="batch 1"):
         oft.model.step(pixel_values.expand(2, -1, -1, -1), ids.expand(2, -1), proprio.expand(2, -1), fusion(), reuse=KVReuse())
-    with pytest.raises(ValueError, match="rows= reads the other rows' K/V from a cache"):
-        oft.model.decode_actions(torch.zeros(1, 600, 64), ids.shape[1], rows=torch.arange(600))
+    with pytest.raises(ValueError, match="positions= reads the other rows' K/V from a cache"):
+        oft.model.decode_actions(torch.zeros(1, 600, 64), ids.shape[1], positions=torch.arange(600))

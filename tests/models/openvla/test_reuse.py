@@ -285,9 +285,9 @@ def test_the_plain_step_refuses_a_fusion_by_the_reuse_setting_it_states(tiny_che
     ttf, vla_cache = policy.setting.ttf, policy.setting.vla_cache
     pixel_values, ids, rgb = model_inputs(tiny_checkpoint, moving_frames[0])
     with pytest.raises(ValueError, match=r"from VLA-Cache's importance scores \(vla-cache\+ttf\); it runs within that "
-                                         r"setting: step with models.openvla.reuse.reuse_step"):
+                                         r"setting, one stream at a time: step it with models.openvla.reuse.reuse_step"):
         model.step(pixel_values, ids, fusion=policy.fusion, rgb=rgb)
-    with pytest.raises(ValueError, match="does not batch: step it alone with models.openvla.reuse.reuse_step"):
+    with pytest.raises(ValueError, match="one stream at a time: step it with models.openvla.reuse.reuse_step"):
         model.step_batch(pixel_values, ids, torch.tensor([ids.shape[1]]), [policy.fusion], rgb=rgb)
     assert policy.fusion.step == 0  # refused before any state changed
     declared = TemporalFusion(preset("libero"), source=DeclaredDetectors())

@@ -18,15 +18,16 @@ from torch import nn
 
 from ... import flops
 from ...fusion import CameraFusion
+from ..adapter import check_streams, fuse_streams, observe_streams
 from ..openvla.llama import AttentionCapture, KVCache
 from ..openvla.model import OpenVLA, check_ttf_fits
 from ..openvla.records import VISION_START
 from ..openvla.tokenizer import EOS_ID
 from ..openvla.vision import TOWERS
-from .adapter import OFTStepOutput, oft_ttf_step, oft_ttf_step_batch
+from .adapter import OFTAdapter, OFTInputs, OFTStepOutput
 from .config import OFTConfig
 from .heads import L1RegressionActionHead, ProprioProjector
-from .kv_reuse import KVReuse
+from .kv_reuse import KVReuse, reuse_step
 from .layout import camera_names, split_images
 
 
@@ -40,6 +41,7 @@ class OpenVLAOFT(nn.Module):
         self.proprio_projector = ProprioProjector(hidden, config.proprio_dim)
         flops.install_hooks(self.action_head)
         flops.install_hooks(self.proprio_projector)
+        self.ttf = OFTAdapter(self)
 
     def image_features(self, pixel_values: torch.Tensor) -> list[dict[str, torch.Tensor]]:
         """Each camera's {tower: [B, N, D]} patch features; the cameras run through the towers as one batch."""
@@ -71,6 +73,10 @@ class OpenVLAOFT(nn.Module):
         c = self.config
         return c.vla.text.max_position_embeddings - c.num_vision_tokens - c.num_action_positions - 2
 
+    def sequence_length(self, prompt_length: int) -> int:
+        """Rows of the whole sequence for a prompt of `prompt_length` ids (BOS included)."""
+        return VISION_START + self.config.num_vision_tokens + 1 + prompt_length - 1 + self.config.num_action_positions + 1
+
     def action_rows(self, prompt_length: int) -> slice:
         """The rows the head reads: from the prompt's last token (29871) to the second-to-last placeholder."""
         start = VISION_START + self.config.num_vision_tokens + 1 + prompt_length - 2
@@ -88,27 +94,51 @@ class OpenVLAOFT(nn.Module):
              fusion: CameraFusion | None = None, rgb: torch.Tensor | None = None, reuse: KVReuse | None = None
              ) -> OFTStepOutput:
         """`predict` with the episode's TTF state (`CameraFusion` over this model's cameras, or None); `rgb`
-        [B, 3 * cameras, H, W] for a config that compares [0, 1] RGB images; `reuse` the episode's K/V reuse
-        state (`kv_reuse`, an approximation being measured). TTF's touch points: `adapter`."""
+        [B, 3 * cameras, H, W] for a config that compares [0, 1] RGB images. One stream: `step_batch` with a
+        batch of one, or with `reuse` (the episode's K/V reuse state, an approximation being measured) the
+        K/V-reuse path, `kv_reuse.reuse_step`."""
         pixel_values, proprio = self._check_inputs(pixel_values, input_ids, proprio)
-        if fusion is not None:
-            self.check_fusion(fusion)
-        return oft_ttf_step(self, pixel_values, input_ids, proprio, fusion, rgb, reuse)
+        if reuse is not None:
+            if fusion is not None:
+                self.check_fusion(fusion)
+            return reuse_step(self, OFTInputs(pixel_values, list(input_ids), proprio, rgb), fusion, reuse)
+        outs = self.step_batch(pixel_values, list(input_ids), proprio, [fusion] * input_ids.shape[0], rgb)
+        if len(outs) == 1:
+            return outs[0]
+        return OFTStepOutput(torch.cat([o.actions for o in outs]), None)  # streams without TTF (one state each else)
 
     @torch.inference_mode()
     def step_batch(self, pixel_values: torch.Tensor, prompts: list[torch.Tensor], proprio: torch.Tensor,
                    fusions: list[CameraFusion | None], rgb: torch.Tensor | None = None) -> list[OFTStepOutput]:
-        """`step` for B episode streams, each with its own prompt ids [L_i] and TTF state (or None): one
-        OFTStepOutput each, equal to `step` per stream within float tolerance."""
+        """One query of each of B episode streams, each with its own prompt ids [L_i] and TTF state (or None):
+        the towers and the projector run batched, each stream's TTF state fuses its own row, the decoder runs
+        once per prompt length (every row sees every row, so padding would be read), each stream reading its
+        own attention rows. One OFTStepOutput each."""
         if len(prompts) != pixel_values.shape[0] or any(p.dim() != 1 or p.shape[0] < 2 for p in prompts):
             raise ValueError(f"prompts must be one [L>=2] id tensor per image ({pixel_values.shape[0]}), BOS first")
-        pixel_values, proprio = self._check_inputs(pixel_values, prompts[0][None].expand(pixel_values.shape[0], -1), proprio)
-        live = [f for f in fusions if f is not None]
-        if len({id(f) for f in live}) != len(live):
-            raise ValueError("one TTF state appears twice in the batch: each stream needs its own")
-        for fusion in live:
-            self.check_fusion(fusion)
-        return oft_ttf_step_batch(self, pixel_values, prompts, proprio, fusions, rgb)
+        b = pixel_values.shape[0]
+        pixel_values, proprio = self._check_inputs(pixel_values, prompts[0][None].expand(b, -1), proprio)
+        layer = check_streams(fusions, b)
+        for fusion in fusions:
+            if fusion is not None:
+                self.check_fusion(fusion)
+        inputs = OFTInputs(pixel_values, list(prompts), proprio, rgb)
+        tokens, steps = fuse_streams(self.ttf, inputs, self.ttf.vision_tokens(inputs), fusions)
+        actions = [None] * b
+        lengths = [len(p) for p in prompts]
+        for length in sorted(set(lengths)):
+            group = [i for i in range(b) if lengths[i] == length]
+            own = inputs.rows(group)
+            embeds, _ = self.ttf.decoder_rows({c: {t: x[group] for t, x in towers.items()} for c, towers in tokens.items()},
+                                              own, None)
+            watching = [fusions[i] for i in group]
+            capture = self.ttf.attention_capture(layer, own) if layer is not None and any(
+                f is not None and f.needs_attention for f in watching) else None
+            out = self.decode_actions(embeds, length, capture)
+            observe_streams(self.ttf, own, capture, watching)
+            for row, i in enumerate(group):
+                actions[i] = out[row : row + 1]
+        return [OFTStepOutput(actions[i], steps[i]) for i in range(b)]
 
     def check_fusion(self, fusion: CameraFusion) -> None:
         check_ttf_fits(self.config.vla, fusion.config)  # per camera: its 256 patches, the decoder's layers
@@ -117,22 +147,24 @@ class OpenVLAOFT(nn.Module):
                              f"{list(camera_names(self.config.num_images))}")
 
     def decode_actions(self, embeds: torch.Tensor, prompt_length: int, capture: AttentionCapture | None = None,
-                       cache: KVCache | None = None, rows: torch.Tensor | None = None) -> torch.Tensor:
-        """The bidirectional decoder over the whole sequence (`capture`: one layer's probabilities beside it),
-        then the action head. With `cache`, every row's K/V is written there; with `rows` too (sorted
-        positions, the action rows and the last among them), only those rows run and the others' K/V are the
-        cache's, from an earlier query: K/V reuse, an approximation under bidirectional attention."""
+                       cache: KVCache | None = None, positions: torch.Tensor | None = None) -> torch.Tensor:
+        """The bidirectional decoder over the sequence's rows `embeds` (`capture`: one layer's probabilities
+        beside it), then the action head. With `cache`, every row's K/V is written there; with `positions` too
+        (the rows' sorted positions, from the action rows to the end among them: `OFTAdapter.decoder_rows`),
+        only those rows run and the others' K/V are the cache's, from an earlier query: K/V reuse, an
+        approximation under bidirectional attention."""
         action_rows = self.action_rows(prompt_length)
-        if rows is None:
+        if positions is None:
             positions, index = torch.arange(embeds.shape[1], device=embeds.device), action_rows
         else:
             if cache is None:
-                raise ValueError("rows= reads the other rows' K/V from a cache: pass cache=")
-            wanted = torch.arange(action_rows.start, embeds.shape[1], device=embeds.device)
-            positions = rows.to(embeds.device)
-            if not bool(torch.isin(wanted, positions).all()):
-                raise ValueError("rows= must include every row from the action rows to the sequence's end")
-            embeds = embeds[:, positions]
+                raise ValueError("positions= reads the other rows' K/V from a cache: pass cache=")
+            positions = positions.to(embeds.device)
+            end = action_rows.stop + 2  # the last placeholder and </s>
+            wanted = torch.arange(action_rows.start, end, device=embeds.device)
+            if positions.shape[0] != embeds.shape[1] or not bool(torch.isin(wanted, positions).all()):
+                raise ValueError("positions= must give each row's position and include every row from the action "
+                                 "rows to the sequence's end")
             start = int(torch.searchsorted(positions, torch.tensor(action_rows.start, device=embeds.device)))
             index = slice(start, start + self.config.num_action_positions)
         with flops.phase("prefill"):

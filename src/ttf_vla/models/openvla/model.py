@@ -3,7 +3,8 @@
 The model holds no episode state: TTF state (`TemporalFusion`) and reuse state (`ReuseState`: the
 decoder cache and what VLA-Cache / ttf-kqv keep between steps) are passed in per call, so one set of
 weights serves a baseline and any number of TTF streams side by side. Where TTF touches the model is
-`adapter.py`; the reuse settings' step is `reuse.py`; the policy picks one of the two.
+`adapter.py` (`models.adapter`'s contract); the plain step is `OpenVLA.step_batch` (a batch of one is a batch);
+the reuse settings' step is `reuse.py`; the policy picks one of the two.
 """
 
 from __future__ import annotations
@@ -15,11 +16,12 @@ from torch import nn
 
 from ... import flops
 from ...fusion import TemporalFusion
+from ..adapter import check_streams, fuse_streams, observe_streams
 from .actions import ACTION_DIM
-from .adapter import ttf_step, ttf_step_batch
+from .adapter import OpenVLAAdapter, OpenVLAInputs
 from .config import OpenVLAConfig
-from .llama import LlamaForCausalLM
-from .records import StepOutput
+from .llama import LlamaForCausalLM, generate_greedy
+from .records import VISION_START, StepOutput
 from .vision import FusedVisionBackbone, Projector
 
 if TYPE_CHECKING:
@@ -55,15 +57,14 @@ def check_setting_fits(config: OpenVLAConfig, setting: "InferenceSetting") -> No
         raise ValueError(f"VLA-Cache patch_size={v.patch_size} does not tile the {config.image_size}-pixel image")
 
 
-def check_plain_fusion(fusion: TemporalFusion, batched: bool = False) -> None:
+def check_plain_fusion(fusion: TemporalFusion) -> None:
     """A clear error when a TTF state's masks follow a reuse setting's step (it says so: `reuse_setting`), which
     the plain TTF step does not run: that setting's decoder reuse and the cues its masks read are in `reuse_step`."""
     setting = fusion.reuse_setting
     if setting is None:
         return
-    where = "does not batch: step it alone" if batched else "runs within that setting: step"
-    raise ValueError(f"this TTF state's masks come from {fusion.source.label} ({setting}); it {where} with "
-                     f"models.openvla.reuse.reuse_step")
+    raise ValueError(f"this TTF state's masks come from {fusion.source.label} ({setting}); it runs within that "
+                     f"setting, one stream at a time: step it with models.openvla.reuse.reuse_step")
 
 
 class OpenVLA(nn.Module):
@@ -74,6 +75,7 @@ class OpenVLA(nn.Module):
         vision_dim = sum(self.vision_backbone.embed_dims.values())
         self.projector = Projector(vision_dim, config.text.hidden_size)
         self.language_model = LlamaForCausalLM(config.text)
+        self.ttf = OpenVLAAdapter(self)
         # FLOP counting for the modules we do not write ourselves (the decoder counts its own matmuls).
         flops.install_hooks(self.vision_backbone)
         flops.install_hooks(self.projector)
@@ -98,30 +100,39 @@ class OpenVLA(nn.Module):
     @torch.inference_mode()
     def step(self, pixel_values: torch.Tensor, input_ids: torch.Tensor, fusion: TemporalFusion | None = None,
              rgb: torch.Tensor | None = None) -> StepOutput:
-        """One policy query with plain TTF (or none). `input_ids` [B, L] is the prompt with BOS first (see
-        tokenizer.prompt_ids); `fusion` is the episode's TTF state. The reuse settings (VLA-Cache, ttf-kqv)
-        step through `models.openvla.reuse.reuse_step`; TTF's touch points are in `adapter`."""
-        pixel_values = self._check_inputs(pixel_values, input_ids)
-        if fusion is not None:
-            check_plain_fusion(fusion)
-            self.check_fusion(fusion)
-        return ttf_step(self, pixel_values, input_ids, fusion, rgb)
+        """One query of one stream: `step_batch` with a batch of one (several rows: streams without TTF)."""
+        outs = self.step_batch(pixel_values, input_ids, None, [fusion] * pixel_values.shape[0], rgb)
+        if len(outs) == 1:
+            return outs[0]
+        return StepOutput(torch.cat([o.token_ids for o in outs]), torch.cat([o.first_logits for o in outs]), None)
 
     @torch.inference_mode()
-    def step_batch(self, pixel_values: torch.Tensor, input_ids: torch.Tensor, lengths: torch.Tensor,
+    def step_batch(self, pixel_values: torch.Tensor, input_ids: torch.Tensor, lengths: torch.Tensor | None,
                    fusions: list[TemporalFusion | None], rgb: torch.Tensor | None = None) -> list[StepOutput]:
-        """One query of each of B episode streams in one forward (plain TTF or none per stream): input_ids
-        [B, L_max] right-padded, `lengths` [B] the prompts' own lengths (adapter.pad_prompts). The reuse
-        settings keep one decoder cache per stream and do not batch."""
+        """One query of each of B episode streams (plain TTF or none per stream), one StepOutput each: towers,
+        each stream's fusion, projector, decoder, each stream's next relevance. input_ids [B, L] with BOS first
+        (tokenizer.prompt_ids), right-padded when `lengths` [B] gives the prompts' own lengths
+        (adapter.pad_prompts): the padding sits after each row's prompt, so its real rows never attend to it
+        (causal), and its action tokens overwrite it. The reuse settings keep one decoder cache per stream
+        and step through `models.openvla.reuse.reuse_step`."""
         pixel_values = self._check_inputs(pixel_values, input_ids)
-        states = [id(fusion) for fusion in fusions if fusion is not None]
-        if len(set(states)) != len(states):
-            raise ValueError("one TTF state appears twice in the batch: each stream needs its own")
+        b = pixel_values.shape[0]
+        if lengths is not None and tuple(lengths.shape) != (b,):
+            raise ValueError(f"a batch of {b} prompts needs {b} lengths, got {tuple(lengths.shape)}")
+        layer = check_streams(fusions, b)
         for fusion in fusions:
             if fusion is not None:
-                check_plain_fusion(fusion, batched=True)
+                check_plain_fusion(fusion)
                 self.check_fusion(fusion)
-        return ttf_step_batch(self, pixel_values, input_ids, lengths, fusions, rgb)
+        inputs = OpenVLAInputs(pixel_values, input_ids, lengths, rgb)
+        features, records = fuse_streams(self.ttf, inputs, self.ttf.vision_tokens(inputs), fusions)
+        embeds, _ = self.ttf.decoder_rows(features, inputs, None)
+        capture = self.ttf.attention_capture(layer, inputs) if layer is not None else None
+        sequence_lengths = None if lengths is None else lengths.to(embeds.device) + VISION_START + self.num_patches - 1
+        token_ids, first_logits = generate_greedy(self.language_model, embeds, ACTION_DIM, capture=capture,
+                                                  lengths=sequence_lengths)
+        observe_streams(self.ttf, inputs, capture, fusions)
+        return [StepOutput(token_ids[i : i + 1], first_logits[i : i + 1], records[i]) for i in range(b)]
 
     def _check_inputs(self, pixel_values: torch.Tensor, input_ids: torch.Tensor) -> torch.Tensor:
         if input_ids.dim() != 2 or input_ids.shape[1] < 2:

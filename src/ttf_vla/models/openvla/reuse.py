@@ -34,7 +34,7 @@ from ...reuse import (
     static_patch_mask,
 )
 from .actions import ACTION_DIM
-from .adapter import attention_capture, decoder_rows, fusion_pixels, relevance
+from .adapter import OpenVLAInputs, scores_from
 from .llama import AttentionCapture, KVCache, LlamaForCausalLM, attention_plan, attention_probs, decode_greedy
 from .records import VISION_START, ReuseStep, StepOutput
 from ...settings import InferenceSetting
@@ -122,7 +122,8 @@ def reuse_step(model, pixel_values: torch.Tensor, input_ids: torch.Tensor, fusio
     _check_step(model, input_ids, fusion, state)
     n = model.num_patches
     seq = VISION_START + n + input_ids.shape[1] - 1
-    ttf_pixels = fusion_pixels(fusion.config, pixel_values, rgb) if fusion is not None else None
+    inputs = OpenVLAInputs(pixel_values, input_ids, rgb=rgb)
+    ttf_pixels = model.ttf.fusion_pixels(fusion.config, inputs, 0) if fusion is not None else None
 
     # 1. vision towers (with their own K/V reuse for ttf-kqv:towers=1, by TTF's plan for this step)
     plan = tower_rows = None
@@ -154,10 +155,10 @@ def reuse_step(model, pixel_values: torch.Tensor, input_ids: torch.Tensor, fusio
     drops, schedule = _drops(setting, reusable, record, state)
 
     # 5. the rows that enter the decoder; prefill into the episode's cache, decode, crop
-    embeds, positions = decoder_rows(model, features, input_ids, drops.get(0))
+    embeds, positions = model.ttf.decoder_rows(features, inputs, drops.get(0))
     cache = _episode_cache(state, model.language_model, seq, n, embeds.dtype, embeds.device)
     layer, source, rows = _attention_request(setting, fusion)
-    capture = attention_capture(model, layer) if layer is not None else None
+    capture = model.ttf.attention_capture(layer, inputs) if layer is not None else None
     measure_entropy = v is not None and state.steps % v.entropy_every == 0
     probe = ReuseProbe(capture, entropy=measure_entropy)
     later = {layer: p for layer, p in drops.items() if layer > 0}
@@ -173,7 +174,7 @@ def reuse_step(model, pixel_values: torch.Tensor, input_ids: torch.Tensor, fusio
 
     # 6. what the next step compares with
     if capture is not None:
-        scores = relevance(model, capture.probs, source, rows)
+        scores = scores_from(capture.probs, n, source, rows)
         if fusion is not None:
             fusion.observe_attention(scores)  # vla-cache+ttf: VLA-Cache's importance itself
         state.importance = scores if v is not None else None
