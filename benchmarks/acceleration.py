@@ -8,7 +8,7 @@ scripted arm motion, frames through `preprocess_libero_frame(..., center_crop=Tr
 `benchmarks/data/libero_object_t0_frames.npz` so no simulator is needed. Every setting runs on the same
 random-weight model and the same frames, interleaved frame by frame (the order rotates) so machine
 noise hits all alike. Per step we record the wall time, the prefill time, the FLOPs counted by
-`ttf_vla.flops` (measured: every executed matmul), and whether the action equals the baseline's.
+`ttf_vla.measure.flops` (measured: every executed matmul), and whether the action equals the baseline's.
 
 Ratios are baseline / setting (> 1 = faster or fewer FLOPs), from medians over steps, and from means
 (totals) over steps. With K = 3, two steps in three are non-keyframes, so a median over steps is a
@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ttf_vla.latency import tail_latency
+from ttf_vla.measure.latency import tail_latency
 from ttf_vla.models.openvla.tiny import random_checkpoint
 from ttf_vla.policies import OpenVLAPolicy
 

@@ -55,7 +55,7 @@ def cli(argv: list[str]) -> tuple[int, str]:
 
 
 def act_lines(checkpoint: str, settings: list[str], folder: Path, oft: bool) -> dict:
-    from ttf_vla.demo import moving_object_frames
+    from ttf_vla.quickstart import moving_object_frames
 
     frames = moving_object_frames(6)
     np.save(folder / "frames.npy", frames)
@@ -74,7 +74,7 @@ def act_lines(checkpoint: str, settings: list[str], folder: Path, oft: bool) -> 
 
 
 def server_answers(checkpoint_dir: str, oft: bool) -> list:
-    from ttf_vla.demo import moving_object_frames
+    from ttf_vla.quickstart import moving_object_frames
     try:  # where it lives now; before the policy interface it was in models.checkpoints
         from ttf_vla.policies import load_any_checkpoint
     except ImportError:
@@ -115,7 +115,7 @@ def eval_lines(checkpoint: str, folder: Path) -> list:
 
 
 def record() -> dict:
-    from ttf_vla.defaults import default_checkpoint
+    from ttf_vla.models.defaults import default_checkpoint
     from ttf_vla.models.oft import make_oft_checkpoint
     from ttf_vla.models.openvla import make_checkpoint
 

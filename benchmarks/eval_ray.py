@@ -22,7 +22,7 @@ import sys
 import tempfile
 import time
 
-from ttf_vla.defaults import default_checkpoint
+from ttf_vla.models.defaults import default_checkpoint
 from ttf_vla.evaluation.episode import EpisodeSpec, ModelSource
 from ttf_vla.evaluation.libero_eval import EvalConfig, evaluate
 from ttf_vla.evaluation.local import run_local

@@ -18,7 +18,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from ttf_vla.defaults import default_checkpoint
+from ttf_vla.models.defaults import default_checkpoint
 from ttf_vla.evaluation.libero_eval import EvalConfig, evaluate
 from ttf_vla.evaluation.vector import VectorExecutor
 

@@ -17,7 +17,7 @@ import statistics
 import numpy as np
 import torch
 
-from ttf_vla.defaults import checkpoint_arg
+from ttf_vla.models.defaults import checkpoint_arg
 
 
 def main() -> None:
@@ -35,13 +35,14 @@ def main() -> None:
 
     from ttf_vla.demos.collect import Driver
     from ttf_vla.policies import load_any_checkpoint
-    from ttf_vla.envs.libero import unnorm_key_for_suite  # the model first: timm after MuJoCo's EGL segfaults
+    from ttf_vla.envs.tasks import unnorm_key_for_suite  # the model first: timm after MuJoCo's EGL segfaults
 
     checkpoint = load_any_checkpoint(args.checkpoint, dtype=torch.float32)
     driver = Driver(checkpoint, unnorm_key_for_suite(checkpoint.norm_stats, "libero_object"))
 
     from ttf_vla.demos.expert import ScriptedExpert
-    from ttf_vla.envs.libero import LiberoEnv, max_steps, proprio
+    from ttf_vla.envs.libero import LiberoEnv, proprio
+    from ttf_vla.envs.tasks import max_steps
 
     with LiberoEnv("libero_object", args.task, wrist=True) as env:
         obs = env.reset(args.init)

@@ -10,7 +10,7 @@ downloaded: OpenVLA-7B (DINOv2 ViT-L/14 + SigLIP so400m/14 towers, the fused pro
 and OpenVLA-OFT-7B (the same VLA read bidirectionally, two cameras, the proprio projector and the L1 regression
 action head of SPEC 13). Frames are the recorded LIBERO sequence of `benchmarks/data/` (the acceleration
 benchmark's); OFT's wrist camera sees them flipped and shifted further at every step (the hand moves), and a
-slowly moving proprio. Every time is a policy's own step time, read after the device finished (`ttf_vla.timing`).
+slowly moving proprio. Every time is a policy's own step time, read after the device finished (`ttf_vla.measure.timing`).
 
 Per family (`families.<name>` in the JSON):
 - OpenVLA: step latency (p50 / p90 / p99 / max over the steps after step 0) of `off`, `libero`, `vla-cache`,
@@ -39,7 +39,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ttf_vla.latency import tail_latency
+from ttf_vla.measure.latency import tail_latency
 from ttf_vla.models.openvla.checkpoint import Checkpoint
 from ttf_vla.models.openvla.config import OpenVLAConfig
 from ttf_vla.models.openvla.llama import AttentionCapture, generate_greedy
@@ -51,7 +51,7 @@ from ttf_vla.models.oft import OFTCheckpoint, OFTConfig, OpenVLAOFT
 from ttf_vla.models.oft.tiny import example_oft_norm_stats
 from ttf_vla.policies import OFTPolicy, act_chunk_batch
 from ttf_vla.policies import OpenVLAPolicy, act_batch
-from ttf_vla.timing import synchronize
+from ttf_vla.measure.timing import synchronize
 
 FRAMES = Path(__file__).parent / "data" / "libero_object_t0_frames.npz"
 FAMILIES = ("openvla", "oft")

@@ -19,7 +19,7 @@ import sys
 import time
 from pathlib import Path
 
-from ttf_vla.defaults import checkpoint_arg
+from ttf_vla.models.defaults import checkpoint_arg
 from ttf_vla.evaluation.libero_eval import EvalConfig, evaluate, parse_tasks
 
 

@@ -29,8 +29,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ttf_vla.defaults import checkpoint_arg
-from ttf_vla.envs.libero import LiberoEnv, max_steps
+from ttf_vla.models.defaults import checkpoint_arg
+from ttf_vla.envs.libero import LiberoEnv
+from ttf_vla.envs.tasks import max_steps
 from ttf_vla.envs.preprocess import postprocess_action, preprocess_libero_frame
 from ttf_vla.fusion import CameraFusion
 from ttf_vla.models.oft import KVReuse, camera_names, load_oft_checkpoint, normalize_proprio, unnormalize_chunk

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ttf_vla.demo import DEMO_INSTRUCTION, DEMO_UNNORM_KEY, moving_object_frames
+from ttf_vla.quickstart import DEMO_INSTRUCTION, DEMO_UNNORM_KEY, moving_object_frames
 from ttf_vla.models.openvla.tiny import random_checkpoint
 from ttf_vla.models.oft import random_oft_checkpoint
 from ttf_vla.policies import OFTPolicy

@@ -21,7 +21,7 @@ from pathlib import Path
 import torch
 
 from server_latency import load, start_server
-from ttf_vla.latency import tail_latency
+from ttf_vla.measure.latency import tail_latency
 from ttf_vla.models.openvla import make_checkpoint
 from ttf_vla.models.openvla.tiny import small_config
 

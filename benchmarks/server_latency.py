@@ -26,7 +26,7 @@ from pathlib import Path
 import torch
 
 from ttf_vla.serving.client import PolicyClient
-from ttf_vla.demo import DEMO_INSTRUCTION, DEMO_UNNORM_KEY, moving_object_frames
+from ttf_vla.quickstart import DEMO_INSTRUCTION, DEMO_UNNORM_KEY, moving_object_frames
 from ttf_vla.models.openvla import load_checkpoint, make_checkpoint
 from ttf_vla.policies import OpenVLAPolicy
 

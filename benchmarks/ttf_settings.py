@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ttf_vla.defaults import default_checkpoint
+from ttf_vla.models.defaults import default_checkpoint
 from ttf_vla.demos.store import kept_episodes, read_episode
 from ttf_vla.envs.preprocess import center_crop_resize, policy_action, postprocess_action
 from ttf_vla.models.openvla import load_checkpoint

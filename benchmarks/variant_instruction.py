@@ -17,12 +17,13 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from ttf_vla.defaults import DEFAULT_CHECKPOINT
-from ttf_vla.envs.libero import LiberoEnv, max_steps, suite_tasks, unnorm_key_for_suite
+from ttf_vla.models.defaults import DEFAULT_CHECKPOINT
+from ttf_vla.envs.libero import LiberoEnv
+from ttf_vla.envs.tasks import max_steps, suite_tasks, unnorm_key_for_suite
 from ttf_vla.envs.suites import base_suite, is_variant
-from ttf_vla.evaluation.cells import paired_stats
+from ttf_vla.reporting.cells import paired_stats
 from ttf_vla.evaluation.episode import EpisodeSpec, ModelSource, WorkerContext, run_episode
-from ttf_vla.jsonl import append_line, read_lines
+from ttf_vla.runs.jsonl import append_line, read_lines
 
 
 def base_wording(suite: str) -> dict[int, str]:

@@ -45,7 +45,7 @@ def tiny_checkpoint(tiny_checkpoint_dir):
 
 @pytest.fixture(scope="session")
 def moving_frames():
-    from ttf_vla.demo import moving_object_frames
+    from ttf_vla.quickstart import moving_object_frames
 
     return moving_object_frames(num_frames=7)
 

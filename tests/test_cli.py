@@ -5,7 +5,7 @@ import pytest
 from PIL import Image
 
 from ttf_vla.cli import main
-from ttf_vla.demo import DEMO_INSTRUCTION, DEMO_UNNORM_KEY, format_table, run_demo
+from ttf_vla.quickstart import DEMO_INSTRUCTION, DEMO_UNNORM_KEY, format_table, run_demo
 
 FIELDS = {"step", "keyframe", "action", "reused", "recompute", "ms", "flops"}
 

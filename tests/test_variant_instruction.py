@@ -36,7 +36,7 @@ def test_the_episode_runs_with_the_replaced_instruction_and_nothing_else_changes
 
 def test_the_base_wording_is_the_base_suites_task_of_the_same_name(script):
     pytest.importorskip("libero")
-    from ttf_vla.envs.libero import task_instruction
+    from ttf_vla.envs.tasks import task_instruction
 
     wording = script.base_wording("libero_object_lan")
     assert wording[3] == "pick up the bbq sauce and place it in the basket" == task_instruction("libero_object", 3)

@@ -9,8 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .defaults import DEFAULT_TASKS, checkpoint_arg, checkpoint_or_default
-from .placement import add_placement_args, resolve_placement
+from .models.defaults import DEFAULT_TASKS, checkpoint_arg, checkpoint_or_default
+from .models.placement import add_placement_args, resolve_placement
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -121,6 +121,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     register_serving(commands)
 
+    from .demos.commands import register as register_demos
+
+    register_demos(commands)
+
     from .training.commands import register as register_training
 
     register_training(commands)
@@ -128,8 +132,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _demo(args) -> int:
-    from .defaults import DEFAULT_LABEL
-    from .demo import format_table, run_demo
+    from .models.defaults import DEFAULT_LABEL
+    from .quickstart import format_table, run_demo
 
     print(f"model: {DEFAULT_LABEL}\n")
     result = run_demo(args.out, num_frames=args.frames, ttf=args.ttf, passes=args.passes)
@@ -144,8 +148,8 @@ def _demo(args) -> int:
     except ImportError:
         print("\nLIBERO is not installed: skipping the closed-loop part (pip install 'ttf-vla[libero]')", file=sys.stderr)
         return 0
-    from .defaults import DEMO_INIT, DEMO_TASK
-    from .demo import run_libero_demo
+    from .models.defaults import DEMO_INIT, DEMO_TASK
+    from .quickstart import run_libero_demo
 
     out = Path(args.out) / "libero"
     budget = f"up to {args.libero_steps}" if args.libero_steps else "up to 280"
@@ -280,8 +284,8 @@ def _report(args) -> int:
 
 
 def _print_report(out_dir: str, baseline: str = "off") -> None:
-    from .evaluation.markdown import format_markdown
-    from .evaluation.report import write_report
+    from .reporting.markdown import format_markdown
+    from .reporting.report import write_report
 
     report = write_report(out_dir, baseline=baseline)
     print(format_markdown(report))
@@ -300,7 +304,7 @@ def _make_tiny(args) -> int:
 
 def _print_queries(records, as_json: bool, line, unit: str, units: str) -> None:
     """Each query's record as one JSON line (or as `line(record)`), then the policy's tail latency over them."""
-    from .latency import format_tail, tail_latency
+    from .measure.latency import format_tail, tail_latency
 
     ms = []
     for record in records:

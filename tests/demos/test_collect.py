@@ -139,7 +139,7 @@ def test_gripper_noise_is_a_probability():
 def test_expert_progress_reports_success_over_all_attempts(tmp_path):
     import io
 
-    from ttf_vla.evaluation.progress import Progress
+    from ttf_vla.runs.progress import Progress
 
     stream = io.StringIO()
     progress = Progress(4, stream=stream, show_success=False)

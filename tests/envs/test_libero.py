@@ -10,74 +10,75 @@ import pytest
 pytest.importorskip("libero")
 
 from ttf_vla.envs import libero as L  # noqa: E402
+from ttf_vla.envs import tasks as T  # noqa: E402
 
 FOUR = ["libero_spatial", "libero_object", "libero_goal", "libero_10"]
 
 
 def test_suites_include_the_four_and_variants(capfd):
-    suites = L.list_suites()
+    suites = T.list_suites()
     for s in FOUR + ["libero_90", "libero_object_swap"]:
         assert s in suites
     assert capfd.readouterr().out == ""
 
 
 def test_max_steps():
-    assert [L.max_steps(s) for s in FOUR] == [220, 280, 300, 520]
-    assert L.max_steps("libero_90") == 400
-    assert L.max_steps("libero_object_swap") == 280
-    assert L.max_steps("libero_10_with_mug") == 520
-    assert L.max_steps("LIBERO_GOAL_LAN") == 300
+    assert [T.max_steps(s) for s in FOUR] == [220, 280, 300, 520]
+    assert T.max_steps("libero_90") == 400
+    assert T.max_steps("libero_object_swap") == 280
+    assert T.max_steps("libero_10_with_mug") == 520
+    assert T.max_steps("LIBERO_GOAL_LAN") == 300
     with pytest.raises(ValueError, match="libero_spatial"):
-        L.max_steps("libero_100")
+        T.max_steps("libero_100")
     with pytest.raises(ValueError):
-        L.max_steps("metaworld")
+        T.max_steps("metaworld")
 
 
 def test_libero_object_tasks_and_init_states(capfd):
-    tasks = L.suite_tasks("libero_object")
+    tasks = T.suite_tasks("libero_object")
     assert len(tasks) == 10
     assert [t.index for t in tasks] == list(range(10))
     assert all(t.num_init_states == 50 for t in tasks)
     assert tasks[0].instruction == "pick up the alphabet soup and place it in the basket"
     assert tasks[0].bddl_file.endswith(".bddl")
-    states = L.init_states("libero_object", 0)
+    states = T.init_states("libero_object", 0)
     assert states.shape[0] == 50 and states.ndim == 2 and states.dtype == np.float64
     states[0, 0] = 12345.0  # a copy: the cache is not affected
-    assert L.init_states("libero_object", 0)[0, 0] != 12345.0
+    assert T.init_states("libero_object", 0)[0, 0] != 12345.0
     assert capfd.readouterr().out == ""
 
 
 def test_variant_suite_tasks():
-    tasks = L.suite_tasks("libero_object_swap")
+    tasks = T.suite_tasks("libero_object_swap")
     assert len(tasks) == 10 and all(t.num_init_states == 50 for t in tasks)
 
 
 def test_variants_that_reword_the_task_instruct_their_wording():
     # Same file names as the base suite; the paraphrase (`_lan`) or the new task (`_task`) is inside the BDDL.
-    base = L.suite_tasks("libero_object")[3].instruction
+    base = T.suite_tasks("libero_object")[3].instruction
     assert base == "pick up the bbq sauce and place it in the basket"
-    assert L.suite_tasks("libero_object_lan")[3].instruction == "pick up bbq sauce and put it into basket"
-    assert L.suite_tasks("libero_object_task")[3].instruction == "pick the ketchup and place it in the basket"
+    assert T.suite_tasks("libero_object_lan")[3].instruction == "pick up bbq sauce and put it into basket"
+    assert T.suite_tasks("libero_object_task")[3].instruction == "pick the ketchup and place it in the basket"
     # Variants that keep the wording keep OpenVLA's file-name instruction, exactly as the base suite's.
-    assert L.suite_tasks("libero_object_swap")[3].instruction == base
-    assert L.suite_tasks("libero_object_object")[3].instruction == base
-    assert L.task_instruction("libero_spatial_lan", 0) != L.task_instruction("libero_spatial", 0)
+    assert T.suite_tasks("libero_object_swap")[3].instruction == base
+    assert T.suite_tasks("libero_object_object")[3].instruction == base
+    assert T.task_instruction("libero_spatial_lan", 0) != T.task_instruction("libero_spatial", 0)
 
 
 def test_bad_suite_and_indices():
     with pytest.raises(ValueError, match="libero_object"):
-        L.suite_tasks("libero_nonexistent")
+        T.suite_tasks("libero_nonexistent")
     with pytest.raises(IndexError, match="0..9"):
-        L.init_states("libero_object", 10)
+        T.init_states("libero_object", 10)
     with pytest.raises(IndexError, match="0..9"):
         L.LiberoEnv("libero_object", -1)
 
 
 def test_suite_without_init_states_fails_clearly():
     with pytest.raises(FileNotFoundError, match="libero_object_env"):
-        L.suite_tasks("libero_object_env")
+        T.suite_tasks("libero_object_env")
     with pytest.raises(FileNotFoundError, match="libero_object_env"):
-        L.init_states("libero_object_env", 0)
+        T.init_states("libero_object_env", 0)
 
 
 def test_proprio_is_position_axis_angle_and_fingers():

@@ -10,7 +10,7 @@ import pytest
 from ttf_vla.evaluation.episode import EpisodeSpec, ModelSource, WorkerContext, run_episode
 from ttf_vla.evaluation.local import run_local
 from ttf_vla.evaluation.store import ResultsStore
-from ttf_vla.jsonl import read_lines
+from ttf_vla.runs.jsonl import read_lines
 
 from fake_env import ScriptedEnv, TwoCameraEnv, two_camera_env
 

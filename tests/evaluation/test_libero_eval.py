@@ -9,7 +9,7 @@ pytest.importorskip("libero")
 
 from ttf_vla.cli import main  # noqa: E402
 from ttf_vla.envs.libero import LiberoEnv  # noqa: E402
-from ttf_vla.envs.libero import unnorm_key_for_suite  # noqa: E402
+from ttf_vla.envs.tasks import unnorm_key_for_suite  # noqa: E402
 from ttf_vla.evaluation.libero_eval import EvalConfig, evaluate, plan  # noqa: E402
 from ttf_vla.evaluation.local import run_local  # noqa: E402
 

@@ -192,7 +192,7 @@ def test_no_specs_start_nothing(source):
 def test_real_libero_same_lines_and_report_on_both_executors(tiny_checkpoint_dir, tmp_path):
     pytest.importorskip("libero")
     from ttf_vla.evaluation.libero_eval import EvalConfig, evaluate
-    from ttf_vla.evaluation.report import write_report
+    from ttf_vla.reporting.report import write_report
 
     def run(out, workers, executor=None):
         config = EvalConfig(checkpoint=str(tiny_checkpoint_dir), suites=["libero_object"], settings=["off,libero"],

@@ -88,7 +88,7 @@ def test_doctor_lists_every_package_that_moved(capsys, monkeypatch):
 def test_starting_the_cli_imports_no_trainer():
     """`ttf-vla --help` and the embedded model's load must not need tokenizers' trainers (gone in tokenizers 1.0)."""
     code = ("import sys; from ttf_vla.cli import build_parser; build_parser(); "
-            "from ttf_vla.defaults import default_checkpoint; from ttf_vla.models.openvla import load_checkpoint; "
+            "from ttf_vla.models.defaults import default_checkpoint; from ttf_vla.models.openvla import load_checkpoint; "
             "load_checkpoint(default_checkpoint()); print(sorted(m for m in sys.modules if m.startswith('tokenizers.trainers')))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[]"

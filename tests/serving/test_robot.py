@@ -26,8 +26,9 @@ class FrameRobot:
         self.resets += 1
         self.actions = []
 
-    def observe(self) -> np.ndarray:
-        return self.frames[len(self.actions) % len(self.frames)]
+    def observe(self, cameras, proprio):
+        frame = self.frames[len(self.actions) % len(self.frames)]
+        return {camera: frame for camera in cameras}, np.zeros(8) if proprio else None
 
     def apply(self, action) -> bool:
         self.actions.append(np.asarray(action))
@@ -53,13 +54,19 @@ class FakeClock:
 
 
 class SlowPolicy:
-    def __init__(self, clock: FakeClock, costs: list[float]):
-        self.clock, self.costs, self.resets, self.calls = clock, list(costs), 0, []
+    """A policy of the interface whose queries cost `costs` seconds each; its chunks' actions count up."""
 
-    def act(self, image, instruction, unnorm_key=None):
-        self.calls.append((instruction, unnorm_key))
+    cameras, proprio_dim = ("primary",), 0
+
+    def __init__(self, clock: FakeClock, costs: list[float], chunk_size: int = 1, execute: int = 1):
+        self.clock, self.costs, self.resets, self.calls = clock, list(costs), 0, []
+        self.chunk_size, self.execute = chunk_size, execute
+
+    def infer(self, observation):
+        self.calls.append((observation.instruction, observation.unnorm_key))
         self.clock.now += self.costs.pop(0)
-        return np.zeros(7)
+        start = 10 * len(self.calls)
+        return np.arange(start, start + self.chunk_size, dtype=float)[:, None] * np.ones(7)
 
     def reset(self):
         self.resets += 1
@@ -81,6 +88,16 @@ def test_loop_keeps_the_rate_and_logs_overruns(caplog, moving_frames):
     summary = result.summary()
     assert summary["median_act_ms"] == pytest.approx(50.0) and summary["overruns"] == 1
     assert summary["act_tail_ms"]["max"] == pytest.approx(250.0) and summary["act_tail_ms"]["p50"] == pytest.approx(50.0)
+
+
+def test_loop_runs_each_chunks_first_execute_actions_then_asks_again(moving_frames):
+    clock = FakeClock()
+    policy = SlowPolicy(clock, [0.01] * 3, chunk_size=8, execute=3)
+    robot = FrameRobot(moving_frames)
+    result = run_control_loop(robot, policy, hz=None, max_steps=7, unnorm_key=KEY, clock=clock, sleep=clock.sleep)
+    assert [a[0] for a in robot.actions] == [10, 11, 12, 20, 21, 22, 30] and len(policy.calls) == 3
+    assert [t.query for t in result.ticks] == [True, False, False, True, False, False, True]
+    assert result.summary()["queries"] == 3 and result.summary()["act_tail_ms"]["max"] == pytest.approx(10.0)
 
 
 def test_loop_stops_when_the_robot_is_done(moving_frames):
@@ -122,8 +139,12 @@ def test_libero_robot_processes_frames_and_actions_as_openvla():
     robot = LiberoRobot("libero_goal", 0, init_state_index=4, env=env)
     robot.reset()
     assert env.reset_with == 4 and robot.instruction == env.instruction
-    image = robot.observe()
+    images, proprio = robot.observe(("primary",), False)
+    image = images["primary"]
     np.testing.assert_array_equal(image, preprocess_libero_frame(env.image, center_crop=True))
+    assert proprio is None
+    with pytest.raises(ValueError, match="LIBERO renders the cameras primary, wrist; the policy reads left"):
+        robot.observe(("left",), False)
     assert image.shape == (224, 224, 3) and image.dtype == np.uint8
     action = np.array([0.1, -0.2, 0.3, 0.0, 0.0, 0.1, 0.9])  # OpenVLA: gripper 0.9 = open
     assert robot.apply(action) is False
@@ -188,3 +209,27 @@ def test_robot_command_runs_settings_in_process_and_counts_overruns_per_setting(
     assert "  off: 6 of 6 steps overran" in out and "  libero:K=2: 6 of 6 steps overran" in out  # a 1 ms period
     code = commands.main(["robot", "--checkpoint", str(tiny_checkpoint_dir), "--ttf", "libero:K=0", "--unnorm-key", KEY])
     assert code == 2 and "keyframe (K) must be an integer >= 1" in capsys.readouterr().err
+
+
+def test_an_oft_server_drives_the_loop_through_the_interface(moving_frames):
+    """Two cameras, the proprio and 8-action chunks over HTTP, declared by the server: the loop queries every
+    8 ticks and runs the chunks the in-process policy answers."""
+    pytest.importorskip("fastapi")
+    from ttf_vla.models.oft import random_oft_checkpoint
+    from ttf_vla.policies import Observation, OFTPolicy
+    from ttf_vla.serving.client import PolicyClient
+    from ttf_vla.serving.server import create_app, serve_in_thread
+
+    checkpoint = random_oft_checkpoint("tiny", seed=0)
+    reference = OFTPolicy(checkpoint, setting="libero")
+    frames = [moving_frames[0], moving_frames[1]]
+    expected = [reference.infer(Observation({"primary": f, "wrist": f}, FrameRobot.instruction, np.zeros(8), KEY))
+                for f in frames]
+    robot = FrameRobot([frames[0]] * 8 + [frames[1]] * 8)
+    with serve_in_thread(create_app(checkpoint, "libero", center_crop=False)) as url:
+        client = PolicyClient(url, session="oft-loop")
+        assert (client.cameras, client.proprio_dim, client.chunk_size, client.execute) == (("primary", "wrist"), 8, 8, 8)
+        result = run_control_loop(robot, client, hz=None, max_steps=16, unnorm_key=KEY)
+        info = client.session_info()
+    assert result.summary()["queries"] == 2 and info["step"] == 2
+    np.testing.assert_allclose(np.stack(robot.actions), np.concatenate(expected), atol=1e-6, rtol=0)

@@ -354,7 +354,7 @@ def test_a_15_mb_instruction_does_not_delay_another_session(tiny_checkpoint, mov
 
 def test_serve_refuses_an_open_host_without_a_key_and_defaults_to_the_embedded_model(monkeypatch, capsys):
     from ttf_vla.cli import main
-    from ttf_vla.defaults import default_checkpoint
+    from ttf_vla.models.defaults import default_checkpoint
     from ttf_vla.serving import server as server_module
 
     assert main(["serve", "--host", "0.0.0.0"]) == 2
@@ -461,7 +461,7 @@ def oft_server():
 @pytest.fixture(scope="module")
 def renders():
     """256x256 frames as LIBERO renders them (upside down): the third-person camera's and the wrist's."""
-    from ttf_vla.demo import moving_object_frames
+    from ttf_vla.quickstart import moving_object_frames
 
     frames = moving_object_frames(4, size=256)
     return frames[0], np.roll(frames[3], 40, axis=1)

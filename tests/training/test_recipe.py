@@ -6,7 +6,7 @@ from pathlib import Path
 import pytest
 
 from ttf_vla.cli import build_parser
-from ttf_vla.defaults import DEFAULT_CHECKPOINT, EMBEDDED_MODELS, checkpoint_arg
+from ttf_vla.models.defaults import DEFAULT_CHECKPOINT, EMBEDDED_MODELS, checkpoint_arg
 from ttf_vla.training.recipe import (EMBEDDED, EMBEDDED_OFT, FINAL_RUN, OFT_BC_RUN, OFT_RUN, RANDOMISED_RUN, RECIPES, SHIPPED_TASKS,
                                      Stage, run_recipe, ship, stage_names)
 

@@ -24,8 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..processes import die_with_parent, exclusive
-from ..evaluation.progress import Progress
+from ..runs.processes import die_with_parent, exclusive
+from ..runs.progress import Progress
 from .expert import SIDE_GRIP_BELOW_TOP
 from .store import MANIFEST_FILE, FORMAT, Episode, append_attempt, episode_file, read_attempts, write_episode
 
@@ -155,7 +155,7 @@ def _driver(path: str, suite: str) -> Driver:
     if path not in _policy_cache:
         import torch
 
-        from ..envs.libero import unnorm_key_for_suite
+        from ..envs.tasks import unnorm_key_for_suite
         from ..policies import load_any_checkpoint
 
         if _worker_threads:
@@ -174,7 +174,8 @@ def run_attempt(root: str, config: CollectConfig, task: int, seed: int) -> dict:
     executed action carries the `noise` and `gripper_noise` perturbations; the stored one is clean.
     """
     suite, policy = config.suite, config.policy
-    from ..envs.libero import LiberoEnv, max_steps as suite_steps, proprio
+    from ..envs.libero import LiberoEnv, proprio
+    from ..envs.tasks import max_steps as suite_steps
     from ..envs.looks import TextureLook
     from ..envs.perturb import parse_perturbation
     from ..envs.preprocess import preprocess_libero_frame

@@ -20,7 +20,7 @@ from typing import Iterable
 
 import numpy as np
 
-from ..jsonl import append_line, read_lines
+from ..runs.jsonl import append_line, read_lines
 
 MANIFEST_FILE = "demos.json"
 ATTEMPTS_FILE = "attempts.jsonl"

@@ -40,7 +40,7 @@ from xml.etree import ElementTree
 
 import numpy as np
 
-from ..labels import split_label_list, split_overrides
+from ..settings.labels import split_label_list, split_overrides
 
 
 @dataclass(frozen=True)

@@ -239,7 +239,7 @@ def _save_video(video_dir: Path, spec: EpisodeSpec, frames: list, policy: Policy
 
 def _with_masks(frame: np.ndarray, step) -> np.ndarray:
     """`frame` with one FusionStep's masks drawn over it (DINO's; the towers' masks differ only in their units)."""
-    from ..visualize import overlay_masks
+    from .mask_pictures import overlay_masks
 
     if step is None:
         return frame

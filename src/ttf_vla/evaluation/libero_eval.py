@@ -8,12 +8,12 @@ from pathlib import Path
 from ..envs.perturb import parse_perturbation_list
 from ..envs.simulator import check_simulator, describe_stack
 from ..settings import parse_setting_list
-from ..defaults import recorded_path
+from ..models.defaults import recorded_path
 from ..models.checkpoints import weights_fingerprint
 from ..policies import check_setting, inspect_any_checkpoint, norm_stats_of
-from ..processes import exclusive
+from ..runs.processes import exclusive
 from .episode import SEED, EpisodeSpec, ModelSource
-from .progress import Progress, duration
+from ..runs.progress import Progress, duration
 from .store import ResultsStore, episode_key
 
 SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10")
@@ -59,7 +59,7 @@ def parse_tasks(text: str | None) -> list[int] | None:
 
 def plan(config: EvalConfig) -> list[EpisodeSpec]:
     """Every (suite, task, init state, setting), checked against the benchmark and the checkpoint first."""
-    from ..envs import libero
+    from ..envs import tasks as benchmark
 
     parsed = parse_setting_list(",".join(config.settings))  # read once; each worker reads its labels once more
     settings = [label for label, _ in parsed]
@@ -79,15 +79,15 @@ def plan(config: EvalConfig) -> list[EpisodeSpec]:
             check_setting(setting, model_config)
         except ValueError as error:
             raise ValueError(f"--ttf {label}: {error}") from None
-    known = libero.list_suites()
+    known = benchmark.list_suites()
     specs = []
     for suite in config.suites:
         if suite not in known:
             raise ValueError(f"unknown suite {suite!r}; this LIBERO install has: {', '.join(sorted(known))}")
-        unnorm_key = libero.unnorm_key_for_suite(norm_stats_of(model_config), suite)
-        budget = libero.max_steps(suite)
+        unnorm_key = benchmark.unnorm_key_for_suite(norm_stats_of(model_config), suite)
+        budget = benchmark.max_steps(suite)
         steps = min(budget, config.max_steps) if config.max_steps else budget
-        tasks = libero.suite_tasks(suite)
+        tasks = benchmark.suite_tasks(suite)
         chosen = config.tasks if config.tasks is not None else [t.index for t in tasks]
         for task in chosen:
             if not 0 <= task < len(tasks):

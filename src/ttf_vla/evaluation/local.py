@@ -11,7 +11,7 @@ from typing import Callable, Iterable
 
 from ..envs.simulator import simulator_stack
 from .episode import EpisodeSpec, ModelSource, WorkerContext, run_episode
-from ..processes import die_with_parent
+from ..runs.processes import die_with_parent
 
 MAX_ATTEMPTS = 2  # an episode whose worker process dies is run once more, then recorded as an error
 

@@ -14,7 +14,7 @@ import numpy as np
 
 from ..envs.perturb import FramePerturber, episode_seed, parse_perturbation
 from ..envs.preprocess import postprocess_action, preprocess_libero_frame
-from ..processes import die_with_parent
+from ..runs.processes import die_with_parent
 from .workers import first_line
 
 

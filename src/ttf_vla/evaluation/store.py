@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from ..jsonl import append_line, read_lines
+from ..runs.jsonl import append_line, read_lines
 
 EPISODES_FILE = "episodes.jsonl"
 RUN_FILE = "run.json"
@@ -72,7 +72,7 @@ class ResultsStore:
     def _same_folder(self, before, now) -> bool:
         """Whether two records of a checkpoint name one folder (absolute as older runs wrote it, or by name or
         relative to the run's folder as `defaults.recorded_path` writes it now)."""
-        from ..defaults import recorded_location
+        from ..models.defaults import recorded_location
 
         return isinstance(before, str) and isinstance(now, str) and recorded_location(before, self.dir) == recorded_location(now, self.dir)
 

@@ -1,14 +1,14 @@
 """Policies: the one interface every model family implements (`base`), each family's policy, and the registry
 that maps a checkpoint to its family. Evaluation, serving, collection and the CLI talk to these only."""
 
-from .base import (EpisodePolicy, Observation, Policy, SwitchableTTF, check_observation, infer_batch, restart_on_failure,
-                   shared_model)
-from .oft import ChunkRecord, OFTPolicy, act_chunk_batch, oft_setting
-from .openvla import OpenVLAPolicy, StepRecord, act_batch, setting_for
+from .base import (EpisodePolicy, Observation, Policy, QueryRecord, SwitchableTTF, check_observation, infer_batch,
+                   restart_on_failure, shared_model)
+from .oft import OFTPolicy, act_chunk_batch, oft_setting
+from .openvla import OpenVLAPolicy, act_batch, setting_for
 from .registry import (FAMILIES, Family, check_setting, family_for, family_named, family_of, inspect_any_checkpoint, load_any_checkpoint,
                        norm_stats_of, policy_for)
 
-__all__ = ["FAMILIES", "ChunkRecord", "EpisodePolicy", "Family", "OFTPolicy", "Observation", "OpenVLAPolicy", "Policy", "StepRecord",
+__all__ = ["FAMILIES", "EpisodePolicy", "Family", "OFTPolicy", "Observation", "OpenVLAPolicy", "Policy", "QueryRecord",
            "SwitchableTTF", "act_batch", "act_chunk_batch", "check_observation", "check_setting", "family_for", "family_named", "family_of",
            "infer_batch", "inspect_any_checkpoint", "load_any_checkpoint", "norm_stats_of", "oft_setting", "policy_for",
            "restart_on_failure", "setting_for", "shared_model"]

@@ -11,7 +11,7 @@ chunk of one). What differs between families is declared, not tested for by call
     slots_per_query  visual-token slots one query fills (the baseline's count, for fusion rates)
     batchable      whether its next query can join `infer_batch` with others of its model
 
-Every policy keeps `last` (the record of its last query: `step`, `is_keyframe`, `actions`, `reused`,
+Every policy keeps `last` (a `QueryRecord` of its last query: `step`, `is_keyframe`, `actions`, `reused`,
 `recompute`, `ms`, `flops`, `batch`), `stats` (fusion statistics), `episode_flops`, `setting`, and
 `ttf_disabled()` (a per-call switch-off). `infer_batch` answers several policies of one model in one forward.
 """
@@ -19,7 +19,7 @@ Every policy keeps `last` (the record of its last query: `step`, `is_keyframe`, 
 from __future__ import annotations
 
 import contextlib
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Iterator, Mapping, Protocol, Sequence
 
 import numpy as np
@@ -36,6 +36,45 @@ class Observation:
     instruction: str
     proprio: np.ndarray | None = None
     unnorm_key: str | None = None
+
+
+@dataclass
+class QueryRecord:
+    """What one query of one episode stream did, every family's: its answer, TTF's decision per token group
+    (per camera.tower where a family has several cameras), the decoder reuse, the FLOPs and the time."""
+
+    step: int  # the query's index in the episode (not the action's: a query answers `len(actions)` actions)
+    is_keyframe: bool
+    actions: np.ndarray  # [chunk, action_dim] in dataset units
+    reused: dict[str, int]  # per token group: tokens kept from the last query
+    recompute: dict[str, list[int]]  # per token group: the fresh patches
+    ms: float  # the query's time on the device's clock (`batch` > 1: the batch's)
+    flops: int = 0  # measured: every matmul this query executed (its share of a batch's; ttf_vla.measure.flops)
+    flops_by_phase: dict[str, int] = field(default_factory=dict)
+    phase_ms: dict[str, float] = field(default_factory=dict)
+    batch: int = 1  # streams in the forward that answered this query
+    kv_reused: list[int] = field(default_factory=list)  # decoder positions whose K/V came from an earlier query
+    prefill_rows: int = 0  # rows that entered the decoder's first layer
+    token_ids: list[int] | None = None  # the generated action tokens (families that decode tokens)
+    first_logits: torch.Tensor | None = field(default=None, repr=False)  # the logits that chose the first one
+
+    @property
+    def action(self) -> np.ndarray:
+        """The first action of the chunk (the only one for OpenVLA)."""
+        return np.asarray(self.actions)[0]
+
+    def to_json(self) -> dict:
+        answer = ({"action": [float(a) for a in self.action]} if len(self.actions) == 1 else
+                  {"chunk": [[float(a) for a in action] for action in self.actions]})
+        return {
+            "step": self.step,
+            "keyframe": self.is_keyframe,
+            **answer,
+            "reused": dict(self.reused),
+            "recompute": {group: list(patches) for group, patches in self.recompute.items()},
+            "ms": round(self.ms, 3),
+            "flops": self.flops,
+        }
 
 
 class Policy(Protocol):

@@ -8,12 +8,12 @@ the next query. `reset()` starts an episode. The model is stateless; the policy 
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import torch
 
-from .. import flops, timing
+from ..measure import flops, timing
 from ..fusion import CameraFusion, TTFConfig
 from ..models.openvla.actions import resolve_unnorm_key
 from ..models.openvla.vision import TOWERS
@@ -21,39 +21,8 @@ from ..models.oft import OFTCheckpoint, OFTConfig, normalize_proprio, unnormaliz
 from ..models.oft.layout import camera_names
 from ..settings import InferenceSetting
 from ..settings import parse_setting
-from .base import EpisodePolicy, Observation, check_observation, restart_on_failure, shared_model
+from .base import EpisodePolicy, Observation, QueryRecord, check_observation, restart_on_failure, shared_model
 from .openvla import setting_for
-
-
-@dataclass
-class ChunkRecord:
-    """What happened at one OFT query (batch of one)."""
-
-    step: int  # the query's index in the episode (not the action's: a query answers `len(chunk)` actions)
-    chunk: np.ndarray  # [chunk, action_dim] in dataset units
-    ms: float
-    is_keyframe: bool = False
-    reused: dict[str, int] = field(default_factory=dict)  # per camera.tower: tokens kept from the last query
-    recompute: dict[str, list[int]] = field(default_factory=dict)  # per camera.tower: the fresh patches
-    flops: int = 0
-    flops_by_phase: dict[str, int] = field(default_factory=dict)
-    phase_ms: dict[str, float] = field(default_factory=dict)
-    batch: int = 1  # streams that shared the forward (act_chunk_batch)
-
-    @property
-    def actions(self) -> np.ndarray:
-        return self.chunk
-
-    def to_json(self) -> dict:
-        return {
-            "step": self.step,
-            "keyframe": self.is_keyframe,
-            "chunk": [[float(a) for a in action] for action in self.chunk],
-            "reused": dict(self.reused),
-            "recompute": {group: list(patches) for group, patches in self.recompute.items()},
-            "ms": round(self.ms, 3),
-            "flops": self.flops,
-        }
 
 
 def oft_setting(spec: TTFConfig | InferenceSetting | str | None, config: OFTConfig | None = None) -> InferenceSetting:
@@ -87,7 +56,7 @@ class OFTPolicy(EpisodePolicy):
         self.profile = False  # True: phase times wait for the GPU at phase boundaries (costs syncs)
         self.step = 0
         self.episode_flops = 0  # every query's since reset(): load cannot move it, unlike the clock
-        self.last: ChunkRecord | None = None
+        self.last: QueryRecord | None = None
 
     @property
     def batchable(self) -> bool:
@@ -137,7 +106,7 @@ class OFTPolicy(EpisodePolicy):
         self.step += 1
         return chunk
 
-    def _record(self, out, chunk: np.ndarray, ms: float, meter: flops.Meter, batch: int = 1) -> ChunkRecord:
+    def _record(self, out, chunk: np.ndarray, ms: float, meter: flops.Meter, batch: int = 1) -> QueryRecord:
         n = self.model.config.patches_per_image
         groups = [f"{camera}.{tower}" for camera in camera_names(self.model.config.num_images) for tower in TOWERS]
         if out.fusion is not None:
@@ -146,7 +115,7 @@ class OFTPolicy(EpisodePolicy):
             keyframe = all(step.is_keyframe for step in out.fusion.values())  # a camera left unfused always is
         else:
             recompute, keyframe = {group: list(range(n)) for group in groups}, False
-        return ChunkRecord(self.step, chunk, ms, keyframe, {g: n - len(v) for g, v in recompute.items()}, recompute,
+        return QueryRecord(self.step, keyframe, chunk, {g: n - len(v) for g, v in recompute.items()}, recompute, ms,
                            meter.total // batch, {k: v // batch for k, v in meter.flops.items()}, dict(meter.ms), batch)
 
 
@@ -163,7 +132,7 @@ def act_chunk_batch(policies: list[OFTPolicy], images: list, wrist_images: list,
                     unnorm_keys: list[str | None] | None = None) -> list[np.ndarray]:
     """One query of each OFT policy (each its own episode stream and TTF state) with their shared model: the
     towers batched, the decoder once per prompt length. The chunks equal those of `act_chunk` per policy within
-    float tolerance (tested); each ChunkRecord has the batch's time and its share of the batch's FLOPs."""
+    float tolerance (tested); each QueryRecord has the batch's time and its share of the batch's FLOPs."""
     b = len(policies)
     unnorm_keys = [None] * b if unnorm_keys is None else list(unnorm_keys)
     if not b or not len(images) == len(wrist_images) == len(proprios) == len(instructions) == len(unnorm_keys) == b:

@@ -3,12 +3,10 @@ and ttf-kqv state live per policy. `act(image, instruction, unnorm_key)` is the 
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-
 import numpy as np
 import torch
 
-from .. import flops, timing
+from ..measure import flops, timing
 from ..fusion import TemporalFusion, TTFConfig
 from ..models.openvla.actions import ActionTokenizer, resolve_unnorm_key, unnormalize
 from ..models.openvla.adapter import pad_prompts
@@ -19,45 +17,9 @@ from ..models.openvla.reuse import ReuseState, reuse_step
 from ..models.openvla.vision import TOWERS
 from ..reuse import ImportanceFusion
 from ..settings import InferenceSetting, with_checkpoint_defaults
-from .base import EpisodePolicy, Observation, check_observation, restart_on_failure, shared_model
+from .base import EpisodePolicy, Observation, QueryRecord, check_observation, restart_on_failure, shared_model
 
 PRIMARY = "primary"
-
-
-@dataclass
-class StepRecord:
-    """What happened at one policy query (batch of one)."""
-
-    step: int
-    is_keyframe: bool
-    action: np.ndarray
-    token_ids: list[int]
-    reused: dict[str, int]
-    recompute: dict[str, list[int]]
-    ms: float
-    first_logits: torch.Tensor = field(repr=False)
-    flops: int = 0  # measured: the FLOPs of every matmul this query executed (see ttf_vla.flops)
-    flops_by_phase: dict[str, int] = field(default_factory=dict)
-    phase_ms: dict[str, float] = field(default_factory=dict)
-    kv_reused: list[int] = field(default_factory=list)  # positions whose decoder K/V came from the last step
-    prefill_rows: int = 0  # rows that entered the decoder's first layer
-    batch: int = 1  # streams in the forward that answered this query (act_batch); ms is the batch's
-
-    @property
-    def actions(self) -> np.ndarray:
-        """The query's answer as every family's: a chunk, here of one action."""
-        return np.asarray(self.action)[None]
-
-    def to_json(self) -> dict:
-        return {
-            "step": self.step,
-            "keyframe": self.is_keyframe,
-            "action": [float(a) for a in self.action],
-            "reused": dict(self.reused),
-            "recompute": {t: list(v) for t, v in self.recompute.items()},
-            "ms": round(self.ms, 3),
-            "flops": self.flops,
-        }
 
 
 def setting_for(spec: TTFConfig | InferenceSetting | str | None, config: OpenVLAConfig,
@@ -112,7 +74,7 @@ class OpenVLAPolicy(EpisodePolicy):
         self.actions = ActionTokenizer(self.model.config.n_action_bins, vocab_base=self.model.config.pad_token_id)
         self.step = 0
         self.episode_flops = 0  # every query's since reset(): load cannot move it, unlike the clock
-        self.last: StepRecord | None = None
+        self.last: QueryRecord | None = None
 
     @property
     def ttf_config(self) -> TTFConfig | None:
@@ -169,7 +131,7 @@ class OpenVLAPolicy(EpisodePolicy):
         return stats, self.checkpoint.tokenizer.prompt_ids(instruction), self.checkpoint.processor(image)
 
     def _finish(self, out, stats: dict, prompt_length: int, ms: float, meter: flops.Meter, batch: int = 1) -> np.ndarray:
-        """The action of a model step, and its StepRecord (`batch` > 1: the batch's time, its FLOPs shared)."""
+        """The action of a model step, and its QueryRecord (`batch` > 1: the batch's time, its FLOPs shared)."""
         token_ids = out.token_ids[0].tolist()
         action = unnormalize(self.actions.decode(token_ids), stats)
         n = self.model.num_patches
@@ -179,10 +141,10 @@ class OpenVLAPolicy(EpisodePolicy):
         else:
             recompute = {t: list(range(n)) for t in TOWERS}
             keyframe = False
-        self.last = StepRecord(
+        self.last = QueryRecord(
             step=self.step,
             is_keyframe=keyframe,
-            action=action,
+            actions=np.asarray(action)[None],
             token_ids=token_ids,
             reused={t: n - len(v) for t, v in recompute.items()},
             recompute=recompute,
@@ -204,7 +166,7 @@ def act_batch(policies: list[OpenVLAPolicy], images: list, instructions: list[st
               unnorm_keys: list[str | None] | None = None) -> list[np.ndarray]:
     """One query of each policy (each its own episode stream and TTF state) in one batched forward of
     their shared model. The actions equal those of `act` per policy within float tolerance (tested);
-    each StepRecord has the batch's time and its share of the batch's FLOPs."""
+    each QueryRecord has the batch's time and its share of the batch's FLOPs."""
     b = len(policies)
     unnorm_keys = [None] * b if unnorm_keys is None else list(unnorm_keys)
     if not b or len(images) != b or len(instructions) != b or len(unnorm_keys) != b:

@@ -6,8 +6,10 @@
     client.last                                      # {"session", "episode", "step", "keyframe", "policy_ms", "batch"}
     client.session_info()["stats"]["fusion_rate"]
 
-A `PolicyClient` answers `act` and `reset` as an in-process policy does, so the robot control loop takes it or an
-in-process `OpenVLAPolicy` alike. One client is one robot: it is not meant to be shared between threads.
+A `PolicyClient` is a policy (`policies.base`): `infer(Observation)` answers the chunk and `reset()` starts an
+episode, and it declares what the server's policy reads (`cameras`, `proprio_dim`, `chunk_size`, `execute`,
+from /health), so the robot control loop drives it or an in-process policy alike. `act` is OpenVLA's call (one
+image, one action). One client is one robot: it is not meant to be shared between threads.
 """
 
 from __future__ import annotations
@@ -48,6 +50,48 @@ class PolicyClient:
         self.last: dict | None = None
         # No proxies: a robot talks to its policy server directly, whatever http_proxy says.
         self._opener = urllib.request.build_opener(urllib.request.ProxyHandler({}))
+        self._declared: dict | None = None
+
+    @property
+    def declared(self) -> dict:
+        """What the server's policy reads and answers (its /health "policy"), read once."""
+        if self._declared is None:
+            policy = self.health().get("policy")
+            if not isinstance(policy, dict):
+                raise PolicyServerError(200, "the server's /health does not say what its policy reads (an older "
+                                             "ttf-vla serve?): use act() for a one-camera OpenVLA server")
+            self._declared = policy
+        return self._declared
+
+    cameras = property(lambda self: tuple(self.declared["cameras"]))
+    proprio_dim = property(lambda self: int(self.declared["proprio_dim"]))
+    chunk_size = property(lambda self: int(self.declared["chunk_size"]))
+    execute = property(lambda self: int(self.declared["execute"]))
+    batchable = False  # one client, one session: the server batches sessions itself
+
+    def infer(self, observation) -> np.ndarray:
+        """[chunk, action_dim]: the server's answer to one observation (`policies.base.Observation`)."""
+        cameras = self.cameras
+        missing = [c for c in cameras if observation.images.get(c) is None]
+        if missing:
+            raise ValueError(f"the server's policy reads the cameras {', '.join(cameras)}; the observation has no "
+                             f"{', '.join(missing)} image")
+        payload = {"image": encode_array(np.asarray(observation.images[cameras[0]])), "instruction": observation.instruction,
+                   **{f"{c}_image": encode_array(np.asarray(observation.images[c])) for c in cameras[1:]}}
+        if self.proprio_dim:
+            if observation.proprio is None:
+                raise ValueError(f"the server's policy reads a {self.proprio_dim}-d proprio; the observation has none")
+            payload["proprio"] = [float(v) for v in np.asarray(observation.proprio, dtype=np.float64).reshape(-1)]
+        if observation.unnorm_key is not None:
+            payload["unnorm_key"] = observation.unnorm_key
+        body, headers = self._request("POST", "/act", self._with_session(payload))
+        chunk = loads(body)
+        if isinstance(chunk, np.ndarray) and chunk.ndim == 1:
+            chunk = chunk[None]  # OpenVLA answers one action: a chunk of one
+        if not isinstance(chunk, np.ndarray) or chunk.ndim != 2 or chunk.shape[0] != self.chunk_size:
+            raise PolicyServerError(200, f"expected a [{self.chunk_size}, action_dim] chunk, got {chunk!r}")
+        self._remember(headers)
+        return chunk
 
     def act(self, image, instruction: str, unnorm_key: str | None = None) -> np.ndarray:
         payload = {"image": encode_array(np.asarray(image)), "instruction": instruction}
@@ -57,6 +101,10 @@ class PolicyClient:
         action = loads(body)
         if not isinstance(action, np.ndarray) or action.shape != (7,):
             raise PolicyServerError(200, f"expected a 7-d action array, got {action!r}")
+        self._remember(headers)
+        return action
+
+    def _remember(self, headers: Message) -> None:
         self.last = {
             "session": headers.get("X-TTF-Session"),
             "episode": int(headers.get("X-TTF-Episode", -1)),
@@ -65,7 +113,6 @@ class PolicyClient:
             "policy_ms": float(headers.get("X-TTF-Ms", "nan")),
             "batch": int(headers.get("X-TTF-Batch", 1)),  # sessions whose queries shared this forward
         }
-        return action
 
     def reset(self) -> dict:
         """Start a new episode of this client's session."""

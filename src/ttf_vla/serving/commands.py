@@ -13,8 +13,8 @@ import os
 import sys
 
 from .client import API_KEY_ENV
-from ..defaults import checkpoint_arg
-from ..placement import add_placement_args, resolve_placement
+from ..models.defaults import checkpoint_arg
+from ..models.placement import add_placement_args, resolve_placement
 
 
 def is_loopback(host: str) -> bool:
@@ -111,7 +111,7 @@ def _serve(args) -> int:
             f"or re-instruct every robot. Give --api-key (or set ${API_KEY_ENV}), or pass --insecure to accept that"
         )
     if args.checkpoint is None:
-        from ..defaults import DEFAULT_LABEL, default_checkpoint
+        from ..models.defaults import DEFAULT_LABEL, default_checkpoint
 
         print(f"model: {DEFAULT_LABEL}", file=sys.stderr)
         args.checkpoint = str(default_checkpoint())
@@ -142,14 +142,16 @@ def _serve(args) -> int:
 
 
 def _robot(args) -> int:
-    from ..envs.libero import max_steps
+    from ..envs.tasks import max_steps
     from .robot import LiberoRobot
 
     if args.max_steps is None:
         args.max_steps = max_steps(args.suite)
     logging.basicConfig(level=logging.WARNING, stream=sys.stderr, format="%(name)s: %(message)s")
     policies = _robot_policies(args)  # before the env: a bad setting or checkpoint fails first
-    robot = LiberoRobot(args.suite, args.task, init_state_index=args.init_state, center_crop=not args.no_center_crop)
+    wrist = any("wrist" in policy.cameras for _, policy, _ in policies)  # render the wrist camera where one is read
+    robot = LiberoRobot(args.suite, args.task, init_state_index=args.init_state, center_crop=not args.no_center_crop,
+                        wrist=wrist)
     totals = [{"steps": 0, "overruns": 0, "act_ms": []} for _ in policies]  # by position: a label may repeat
     try:
         # Episode by episode, every setting in turn: the settings meet the same machine load, so their
@@ -160,7 +162,7 @@ def _robot(args) -> int:
     finally:
         robot.close()
     if len(totals) > 1 and not args.json:
-        from ..latency import format_tail, tail_latency
+        from ..measure.latency import format_tail, tail_latency
 
         print(f"\nper setting, {args.episodes} episode(s) each at {args.hz:g} Hz (settings in turn per episode, in this process):")
         for (label, _, _), total in zip(policies, totals):
@@ -176,24 +178,23 @@ def _robot_policies(args) -> list[tuple[str, object, list[str]]]:
 
         client = PolicyClient(args.url, session=args.session or f"libero-{args.suite}-{args.task}", api_key=args.api_key)
         return [(f"server {args.url}", client, client.health()["unnorm_keys"])]
-    from ..models.openvla import load_checkpoint
-    from ..policies import OpenVLAPolicy
+    from ..policies import load_any_checkpoint, policy_for
     from ..settings import parse_setting_list
 
     settings = parse_setting_list(args.ttf)  # read once: each policy takes its object
     if args.checkpoint == "embedded":
-        from ..defaults import default_checkpoint
+        from ..models.defaults import default_checkpoint
 
         args.checkpoint = str(default_checkpoint())
     device, dtype = resolve_placement(args.device, args.dtype)
-    checkpoint = load_checkpoint(args.checkpoint, dtype=dtype, device=device)
-    return [(label, OpenVLAPolicy(checkpoint, setting=setting), sorted(checkpoint.norm_stats)) for label, setting in settings]
+    checkpoint = load_any_checkpoint(args.checkpoint, dtype=dtype, device=device)
+    return [(label, policy_for(checkpoint, setting), sorted(checkpoint.norm_stats)) for label, setting in settings]
 
 
 def _drive(robot, label: str, policy, keys: list[str], episode: int, total: dict, args) -> None:
     """One episode of one policy; adds its steps, overruns and policy step times to `total`."""
-    from ..envs.libero import unnorm_key_for_suite
-    from ..latency import format_tail
+    from ..envs.tasks import unnorm_key_for_suite
+    from ..measure.latency import format_tail
     from .robot import run_control_loop
 
     unnorm_key = args.unnorm_key or unnorm_key_for_suite(keys, args.suite)

@@ -1,12 +1,14 @@
 """The robot side: a small `Robot` protocol, a LIBERO task as a robot, and a fixed-rate control loop.
 
     robot = LiberoRobot("libero_object", task_index=0)
-    policy = PolicyClient("http://127.0.0.1:8000", session="libero-0")   # or an in-process OpenVLAPolicy
+    policy = PolicyClient("http://127.0.0.1:8000", session="libero-0")   # or any in-process policy
     result = run_control_loop(robot, policy, hz=5.0, max_steps=280, unnorm_key="libero_object_no_noops")
 
-Each tick reads the camera, asks the policy, sends the action to the robot. A tick whose work takes longer
-than the period is an *overrun*: it is logged (logger ``ttf_vla.robot``) and counted, and the loop starts
-the next tick at once, without trying to catch up the lost time in a burst.
+The loop talks to `policies.base`'s interface only: each tick sends the robot one action; a tick with no action
+left of the last chunk first reads the cameras (and the proprio) the policy declares and asks it for a chunk, of
+which the policy's `execute` first actions run (OpenVLA: a chunk of one per tick; OpenVLA-OFT: 8 ticks per
+query). A tick whose work takes longer than the period is an *overrun*: it is logged (logger ``ttf_vla.robot``)
+and counted, and the loop starts the next tick at once, without trying to catch up the lost time in a burst.
 """
 
 from __future__ import annotations
@@ -19,19 +21,10 @@ from typing import Callable, Protocol
 
 import numpy as np
 
-from ..latency import tail_latency
+from ..measure.latency import tail_latency
+from ..policies.base import Observation, Policy
 
 log = logging.getLogger("ttf_vla.robot")
-
-
-class ActPolicy(Protocol):
-    """What the control loop drives: one camera image in, one action per control period out; an in-process
-    `OpenVLAPolicy` and the server's `PolicyClient` both are. (A family that reads several cameras or answers
-    chunks is not driven by this loop yet: `policies.base`'s `infer` is the interface it would take.)"""
-
-    def act(self, image: np.ndarray, instruction: str, unnorm_key: str | None = None) -> np.ndarray: ...
-
-    def reset(self) -> None: ...
 
 
 class Robot(Protocol):
@@ -40,8 +33,9 @@ class Robot(Protocol):
     def reset(self) -> None:
         """Start an episode (move home, reset the scene)."""
 
-    def observe(self) -> np.ndarray:
-        """The camera image the policy reads: HxWx3 uint8 RGB, already processed as the policy expects."""
+    def observe(self, cameras: tuple[str, ...], proprio: bool) -> tuple[dict[str, np.ndarray], np.ndarray | None]:
+        """Each of `cameras`' image (HxWx3 uint8 RGB, already processed as the policy expects) and, when
+        `proprio`, the robot's proprioceptive state (else None)."""
 
     def apply(self, action: np.ndarray) -> bool:
         """Execute the policy's 7-d action; True when the episode is over (the task is done)."""
@@ -49,8 +43,12 @@ class Robot(Protocol):
     def close(self) -> None: ...
 
 
+FRAMES = {"primary": "frame", "wrist": "wrist_frame"}  # a policy's camera -> the LIBERO env's frame of it
+
+
 class LiberoRobot:
-    """A LIBERO task as the robot: OpenVLA's observation processing and action post-processing around it."""
+    """A LIBERO task as the robot: OpenVLA's observation processing and action post-processing around it (the
+    wrist camera rendered when `wrist`, for policies that read it)."""
 
     def __init__(
         self,
@@ -60,11 +58,12 @@ class LiberoRobot:
         center_crop: bool = True,
         resolution: int = 256,
         env=None,
+        wrist: bool = False,
     ):
         if env is None:
             from ..envs.libero import LiberoEnv
 
-            env = LiberoEnv(suite, task_index, resolution=resolution)
+            env = LiberoEnv(suite, task_index, resolution=resolution, wrist=wrist)
         self.env = env
         self.init_state_index = init_state_index
         self.center_crop = center_crop
@@ -77,12 +76,17 @@ class LiberoRobot:
     def reset(self) -> None:
         self._obs = self.env.reset(self.init_state_index)  # includes the settling wait steps
 
-    def observe(self) -> np.ndarray:
+    def observe(self, cameras: tuple[str, ...] = ("primary",), proprio: bool = False):
         from ..envs.preprocess import preprocess_libero_frame
 
         if self._obs is None:
             raise RuntimeError("LiberoRobot.observe() before reset()")
-        return preprocess_libero_frame(self.env.frame(self._obs), center_crop=self.center_crop)
+        unknown = [c for c in cameras if c not in FRAMES]
+        if unknown:
+            raise ValueError(f"LIBERO renders the cameras {', '.join(FRAMES)}; the policy reads {', '.join(unknown)}")
+        images = {c: preprocess_libero_frame(getattr(self.env, FRAMES[c])(self._obs), center_crop=self.center_crop)
+                  for c in cameras}
+        return images, self.env.proprio(self._obs) if proprio else None
 
     def apply(self, action: np.ndarray) -> bool:
         from ..envs.preprocess import postprocess_action
@@ -96,7 +100,7 @@ class LiberoRobot:
 
 @dataclass
 class Tick:
-    """Timing of one control step, in milliseconds."""
+    """Timing of one control step, in milliseconds (`query`: the policy was asked; else observe and act are 0)."""
 
     step: int
     observe_ms: float
@@ -104,6 +108,7 @@ class Tick:
     apply_ms: float
     total_ms: float
     overrun: bool
+    query: bool = True
 
 
 @dataclass
@@ -116,8 +121,10 @@ class LoopResult:
     ticks: list[Tick] = field(default_factory=list, repr=False)
 
     def summary(self) -> dict:
+        queries = [t for t in self.ticks if t.query]
+
         def median(name: str) -> float | None:
-            values = [getattr(t, name) for t in self.ticks]
+            values = [getattr(t, name) for t in (queries if name in ("observe_ms", "act_ms") else self.ticks)]
             return round(statistics.median(values), 3) if values else None
 
         return {
@@ -127,7 +134,8 @@ class LoopResult:
             "period_ms": self.period_ms,
             "wall_s": round(self.wall_s, 3),
             **{f"median_{name}": median(name) for name in ("observe_ms", "act_ms", "apply_ms", "total_ms")},
-            "act_tail_ms": tail_latency(t.act_ms for t in self.ticks),
+            "queries": len(queries),
+            "act_tail_ms": tail_latency(t.act_ms for t in queries),
             "total_tail_ms": tail_latency(t.total_ms for t in self.ticks),
         }
 
@@ -137,7 +145,7 @@ class LoopResult:
 
 def run_control_loop(
     robot: Robot,
-    policy: ActPolicy,
+    policy: Policy,
     hz: float | None = 5.0,
     max_steps: int = 100,
     unnorm_key: str | None = None,
@@ -146,10 +154,9 @@ def run_control_loop(
     clock: Callable[[], float] = time.perf_counter,
     sleep: Callable[[float], None] = time.sleep,
 ) -> LoopResult:
-    """Run one episode at `hz` ticks per second (None = as fast as possible, no overruns) for at most `max_steps`.
-
-    With `reset`, the robot and the policy start a new episode first (the policy's next step is a keyframe).
-    """
+    """Run one episode at `hz` ticks per second (None = as fast as possible, no overruns) for at most `max_steps`
+    actions. With `reset`, the robot and the policy start a new episode first (the policy's next query is a
+    keyframe)."""
     if hz is not None and not hz > 0:
         raise ValueError(f"hz must be > 0 or None, got {hz!r}")
     period = 1.0 / hz if hz is not None else None
@@ -157,18 +164,25 @@ def run_control_loop(
         robot.reset()
         policy.reset()
     ticks: list[Tick] = []
+    plan: list[np.ndarray] = []
     done = False
     start = next_tick = clock()
     for step in range(max_steps):
         t0 = clock()
-        image = robot.observe()
+        query = not plan
+        if query:
+            images, proprio = robot.observe(tuple(policy.cameras), bool(policy.proprio_dim))
         t1 = clock()
-        action = policy.act(image, robot.instruction, unnorm_key)
+        if query:
+            chunk = np.asarray(policy.infer(Observation(images, robot.instruction, proprio, unnorm_key)))
+            if chunk.ndim != 2 or len(chunk) < 1:
+                raise ValueError(f"the policy answered {chunk.shape}; a chunk is [actions, action_dim]")
+            plan = list(chunk[: max(1, int(policy.execute))])
         t2 = clock()
-        done = robot.apply(action)
+        done = robot.apply(plan.pop(0))
         t3 = clock()
         overrun = period is not None and t3 - t0 > period
-        tick = Tick(step, (t1 - t0) * 1e3, (t2 - t1) * 1e3, (t3 - t2) * 1e3, (t3 - t0) * 1e3, overrun)
+        tick = Tick(step, (t1 - t0) * 1e3, (t2 - t1) * 1e3, (t3 - t2) * 1e3, (t3 - t0) * 1e3, overrun, query)
         ticks.append(tick)
         if overrun:
             log.warning(

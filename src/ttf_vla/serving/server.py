@@ -389,6 +389,9 @@ def create_app(
             "ttf": setting.to_dict() if setting.kind != "off" else None,  # TTF fields + the reuse kind
             "unnorm_keys": unnorm_keys,
             "default_unnorm_key": unnorm_key,
+            # What the policy reads and answers (policies.base): a client that drives it needs no family test.
+            "policy": {"family": family.name, "cameras": list(cameras), "proprio_dim": proprio_dim,
+                       "chunk_size": probe.chunk_size, "execute": probe.execute},
             "preprocessing": preprocess.to_dict(),  # what the server does to each image before the processor
             "sessions": len(registry.sessions),
             "session_timeout_s": session_timeout_s,

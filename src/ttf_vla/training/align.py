@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
-from ..defaults import recorded_path
+from ..models.defaults import recorded_path
 from ..demos.store import read_manifest
 from ..models.openvla.actions import ACTION_DIM
 from ..models.openvla.checkpoint import load_checkpoint

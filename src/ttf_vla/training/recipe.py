@@ -26,7 +26,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TextIO
 
-from ..processes import die_with_parent
+from ..runs.processes import die_with_parent
 
 DEFAULT_WORK = "work/embedded"  # under the folder it runs from (a clone: git ignores /work/)
 TASKS = "1,2,3,5,9"  # the libero_object targets that stand in front of the arm (docs/training.md)

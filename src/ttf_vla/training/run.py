@@ -6,7 +6,7 @@ import sys
 import time
 from pathlib import Path
 
-from ..processes import exclusive
+from ..runs.processes import exclusive
 from .align import AlignTrainer
 from .oft import OFTTrainer
 from .trainer import STATE_FILE, TrainConfig, Trainer, check_resumable, finished_run, selected_digest

@@ -28,9 +28,9 @@ from ..models.openvla.processor import ImageProcessor
 from ..models.openvla.tiny import SIZES, build_model, small_config
 from ..models.openvla.tiny_tokenizer import tiny_prompt_tokenizer
 from ..models.checkpoints import weights_fingerprint
-from ..defaults import recorded_location, recorded_path
+from ..models.defaults import recorded_location, recorded_path
 from ..demos.store import parse_task_indices
-from ..jsonl import append_line, read_lines
+from ..runs.jsonl import append_line, read_lines
 from ..reuse import VLACacheConfig
 from .augment import OPENVLA, Photometric, photometric
 from .data import check_demo_simulators, demo_roots, episodes_digest, load_demos, select_episodes

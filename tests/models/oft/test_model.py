@@ -9,7 +9,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from ttf_vla import flops
+from ttf_vla.measure import flops
 from ttf_vla.models.oft import OpenVLAOFT, build_oft_model, oft_config
 
 torch.set_num_threads(1)

@@ -9,7 +9,7 @@ import torch
 from torch.nn.attention import SDPBackend, sdpa_kernel
 from torch.utils.flop_counter import FlopCounterMode
 
-from ttf_vla import flops
+from ttf_vla.measure import flops
 from ttf_vla.models.openvla.llama import (
     AttentionCapture,
     KVCache,

@@ -2,8 +2,8 @@ import numpy as np
 import pytest
 import torch
 
-from ttf_vla.demo import DEMO_INSTRUCTION as INSTRUCTION
-from ttf_vla.demo import DEMO_UNNORM_KEY as KEY
+from ttf_vla.quickstart import DEMO_INSTRUCTION as INSTRUCTION
+from ttf_vla.quickstart import DEMO_UNNORM_KEY as KEY
 from ttf_vla.fusion import preset
 from ttf_vla.models.openvla import OpenVLA, OpenVLAConfig
 from ttf_vla.models.openvla.vision import tower_features

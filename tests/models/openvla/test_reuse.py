@@ -7,8 +7,8 @@ import torch
 from torch.nn.attention import SDPBackend, sdpa_kernel
 from torch.utils.flop_counter import FlopCounterMode
 
-from ttf_vla.demo import DEMO_INSTRUCTION as INSTRUCTION
-from ttf_vla.demo import DEMO_UNNORM_KEY as KEY
+from ttf_vla.quickstart import DEMO_INSTRUCTION as INSTRUCTION
+from ttf_vla.quickstart import DEMO_UNNORM_KEY as KEY
 from ttf_vla.fusion import DetectorMasks, TemporalFusion, preset
 from ttf_vla.models.openvla.llama import KVCache, LlamaConfig, LlamaForCausalLM
 from ttf_vla.models.openvla.reuse import prefill_with_drops

@@ -16,7 +16,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from ... import flops
+from ...measure import flops
 from ...fusion import CameraFusion
 from ..adapter import check_streams, fuse_streams, observe_streams
 from ..openvla.llama import AttentionCapture, KVCache

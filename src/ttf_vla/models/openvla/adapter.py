@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import torch
 
-from ... import flops
+from ...measure import flops
 from ...fusion import TTFConfig, relevance_scores
 from .llama import AttentionCapture
 from .records import VISION_START

@@ -5,7 +5,7 @@ unchanged. Every row carries its absolute position, and the KV cache stores a po
 at slot ``position``: a forward may therefore recompute any subset of positions against an
 earlier cache (VLA-Cache / token fusion) and still see the K/V of the rows it left out.
 
-Every matmul reports its FLOPs to the active `ttf_vla.flops.Meter` (integer arithmetic on shapes;
+Every matmul reports its FLOPs to the active `ttf_vla.measure.flops.Meter` (integer arithmetic on shapes;
 nothing when no meter is active).
 """
 
@@ -18,7 +18,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ... import flops
+from ...measure import flops
 
 LogitsFor = Literal["all", "last"] | None
 

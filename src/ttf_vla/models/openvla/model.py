@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING
 import torch
 from torch import nn
 
-from ... import flops
+from ...measure import flops
 from ...fusion import TemporalFusion
 from ..adapter import check_streams, fuse_streams, observe_streams
 from .actions import ACTION_DIM

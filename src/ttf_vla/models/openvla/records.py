@@ -29,7 +29,7 @@ class ReuseStep:
 @dataclass
 class StepOutput:
     """What the model returns at one step: its tokens and the two decisions behind them (TTF's FusionStep,
-    the reuse's ReuseStep). The policy turns it into a StepRecord (action, timings, FLOPs, JSON)."""
+    the reuse's ReuseStep). The policy turns it into a QueryRecord (policies.base: actions, timings, FLOPs, JSON)."""
 
     token_ids: torch.Tensor  # [B, 7] generated action tokens
     first_logits: torch.Tensor  # [B, vocab] logits that chose the first action token

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import torch
 
-from ... import flops
+from ...measure import flops
 from ...fusion import StepCues
 from ...reuse import (
     VLA_CACHE_TTF,

@@ -11,7 +11,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from ... import flops
+from ...measure import flops
 
 
 def check_tower(tower) -> None:

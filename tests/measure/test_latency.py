@@ -1,6 +1,6 @@
 import pytest
 
-from ttf_vla.latency import format_tail, tail_latency
+from ttf_vla.measure.latency import format_tail, tail_latency
 
 
 def test_nearest_rank_quantiles_are_steps_that_happened():

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from typing import Any, Sequence
 
-from ..latency import tail_latency
+from ..measure.latency import tail_latency
 from .stats import newcombe_paired_interval, sign_test_p, wilson_interval
 
 Episode = dict[str, Any]

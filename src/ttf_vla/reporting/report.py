@@ -31,8 +31,8 @@ from .figures import plot_robustness, plot_summary, plot_sweep
 from .markdown import format_markdown, suite_name
 from .robustness import has_arms, summarize_robustness
 from .stats import CI_METHOD, TEST_METHOD
-from ..jsonl import read_lines
-from .store import episode_key
+from ..runs.jsonl import read_lines
+from ..evaluation.store import episode_key
 
 Episode = dict[str, Any]
 SweepRow = tuple[int, Optional[float], Optional[float], int]

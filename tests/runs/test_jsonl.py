@@ -2,7 +2,7 @@ import json
 
 import pytest
 
-from ttf_vla.jsonl import append_line, read_lines
+from ttf_vla.runs.jsonl import append_line, read_lines
 
 
 def test_a_torn_last_line_is_cut_so_the_next_append_stands_alone(tmp_path):

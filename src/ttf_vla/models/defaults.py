@@ -13,7 +13,7 @@ import sys
 from pathlib import Path
 
 DEFAULT_NAME = "libero-object-small"
-DEFAULT_CHECKPOINT = Path(__file__).parent / "assets" / DEFAULT_NAME
+DEFAULT_CHECKPOINT = Path(__file__).parents[1] / "assets" / DEFAULT_NAME
 DEFAULT_LABEL = (
     f"{DEFAULT_NAME} (the embedded default: a 15M-parameter OpenVLA trained on CPU under MuJoCo 3.3.2 by behaviour "
     "cloning on scripted demos and DAgger rollouts, on libero_object tasks 2, 3, 5 and 9, then aligned to MuJoCo 3.17's "

@@ -2,7 +2,7 @@ import math
 
 import pytest
 
-from ttf_vla.evaluation.stats import newcombe_paired_interval, sign_test_p, wilson_interval
+from ttf_vla.reporting.stats import newcombe_paired_interval, sign_test_p, wilson_interval
 
 
 def test_statistics_against_known_values():

@@ -2,7 +2,7 @@
 
 import json
 
-from ttf_vla.evaluation.report import summarize, write_report
+from ttf_vla.reporting.report import summarize, write_report
 
 
 def study(episode):

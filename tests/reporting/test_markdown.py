@@ -1,5 +1,5 @@
-from ttf_vla.evaluation.markdown import format_markdown
-from ttf_vla.evaluation.report import summarize
+from ttf_vla.reporting.markdown import format_markdown
+from ttf_vla.reporting.report import summarize
 
 
 def test_markdown_layout_flags_errors_and_uneven_cells(episode, paired_case):

@@ -4,7 +4,7 @@ import torch
 from torch import nn
 from torch.utils.flop_counter import FlopCounterMode
 
-from ttf_vla import flops
+from ttf_vla.measure import flops
 
 
 def test_meter_counts_only_in_its_context_and_by_phase():

@@ -7,12 +7,12 @@ import numpy as np
 import pytest
 import torch
 
-from ttf_vla.defaults import DEFAULT_TASKS, default_checkpoint
+from ttf_vla.models.defaults import DEFAULT_TASKS, default_checkpoint
 from ttf_vla.envs.preprocess import postprocess_action
 from ttf_vla.models.openvla import inspect_checkpoint, load_checkpoint
 from ttf_vla.policies import OpenVLAPolicy
 
-HELD_OUT = Path(__file__).parent / "data" / "heldout_demo_frames.npz"
+HELD_OUT = Path(__file__).parents[1] / "data" / "heldout_demo_frames.npz"
 
 
 @pytest.fixture(scope="module")
@@ -33,7 +33,7 @@ def test_the_shipped_checkpoint_is_small_and_complete():
     assert info["step"] == info["config"]["steps"]
     # What `ttf-vla eval libero` runs by default is what the model was trained on (an alignment run names no
     # tasks: its folder holds only those).
-    from ttf_vla.envs.libero import task_instruction
+    from ttf_vla.envs.tasks import task_instruction
 
     assert [task_instruction("libero_object", t) for t in DEFAULT_TASKS] == info["data"]["instructions"]
 
@@ -63,7 +63,7 @@ def test_regression_on_held_out_demo_frames(shipped):
 def test_an_embedded_model_name_stands_for_its_folder(tmp_path, monkeypatch):
     import argparse
 
-    from ttf_vla.defaults import DEFAULT_NAME, EMBEDDED_MODELS, OFT_NAME, checkpoint_arg
+    from ttf_vla.models.defaults import DEFAULT_NAME, EMBEDDED_MODELS, OFT_NAME, checkpoint_arg
 
     assert checkpoint_arg(DEFAULT_NAME) == str(default_checkpoint())
     assert checkpoint_arg("runs/x/checkpoint") == "runs/x/checkpoint"  # a path stays as given
@@ -86,7 +86,7 @@ def test_the_cli_takes_the_name_wherever_it_takes_a_checkpoint():
 
 def test_a_run_records_its_inputs_by_name_or_relative_to_its_folder(tmp_path):
     """No record names one machine's folders: an embedded model by its name, the rest relative to the run."""
-    from ttf_vla.defaults import DEFAULT_NAME, recorded_location, recorded_path
+    from ttf_vla.models.defaults import DEFAULT_NAME, recorded_location, recorded_path
     from ttf_vla.evaluation.libero_eval import EvalConfig, protocol
 
     run, checkpoint = tmp_path / "runs" / "eval", tmp_path / "models" / "run10" / "checkpoint"

@@ -3,8 +3,8 @@ import sys
 
 import pytest
 
-from ttf_vla.evaluation.markdown import format_markdown
-from ttf_vla.evaluation.report import read_episodes, summarize, write_report
+from ttf_vla.reporting.markdown import format_markdown
+from ttf_vla.reporting.report import read_episodes, summarize, write_report
 
 
 def test_rates_errors_fusion_and_average(episode):
@@ -162,8 +162,8 @@ def test_write_report_needs_the_episode_log(tmp_path):
 
 
 def test_tail_latency_pools_every_step_and_needs_every_episode_to_have_recorded_them(episode):
-    from ttf_vla.evaluation.report import summarize
-    from ttf_vla.evaluation.markdown import format_markdown
+    from ttf_vla.reporting.report import summarize
+    from ttf_vla.reporting.markdown import format_markdown
 
     steps = [[10.0] * 8 + [40.0, 41.0], [12.0] * 10]
     episodes = [episode("off", init_state=i, policy_step_ms=s) for i, s in enumerate(steps)]
@@ -176,8 +176,8 @@ def test_tail_latency_pools_every_step_and_needs_every_episode_to_have_recorded_
 
 def test_timing_shows_counted_flops_per_step_beside_the_clock(episode):
     """GFLOPs/step = an episode's counted FLOPs over its steps, pooled like the times; older lines have none."""
-    from ttf_vla.evaluation.markdown import format_markdown
-    from ttf_vla.evaluation.report import summarize
+    from ttf_vla.reporting.markdown import format_markdown
+    from ttf_vla.reporting.report import summarize
 
     episodes = [episode("off", init_state=0, policy_flops=300 * 10**9), episode("off", init_state=1, policy_flops=100 * 10**9),
                 episode("libero", init_state=0, policy_flops=202 * 10**9), episode("libero", init_state=1, policy_flops=202 * 10**9)]

@@ -18,9 +18,9 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 
-from .fusion.config import PRESETS, TTFConfig
+from ..fusion.config import PRESETS, TTFConfig
 from .labels import split_label_list, split_overrides
-from .reuse.config import SETTING_NAMES, TTF_KQV, VLA_CACHE, VLA_CACHE_TTF, VLACacheConfig, importance_ttf_config
+from ..reuse.config import SETTING_NAMES, TTF_KQV, VLA_CACHE, VLA_CACHE_TTF, VLACacheConfig, importance_ttf_config
 
 OFF = "off"
 

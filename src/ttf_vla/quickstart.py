@@ -15,7 +15,7 @@ import torch
 from .settings import parse_setting
 from .models.openvla import load_checkpoint
 from .policies import OpenVLAPolicy
-from .visualize import mask_grid, overlay_masks, save_png
+from .evaluation.mask_pictures import mask_grid, overlay_masks, save_png
 
 DEMO_INSTRUCTION = "pick up the alphabet soup and place it in the basket"
 DEMO_UNNORM_KEY = "libero_object_no_noops"
@@ -58,7 +58,7 @@ def run_demo(
     A step's time is the least of its passes (what the step costs when nothing else holds the cores), and a
     setting's ms/step the median of those over the frames after the first; its FLOPs are measured, so load
     cannot move them. Every pass must give the same actions, or the demo stops (nondeterminism is a bug)."""
-    from .defaults import default_checkpoint
+    from .models.defaults import default_checkpoint
 
     if passes < 1:
         raise ValueError(f"passes must be >= 1, got {passes}")
@@ -157,7 +157,7 @@ def run_libero_demo(out_dir: str | Path = "out/demo/libero", max_steps: int | No
     baseline and TTF, with mask videos; `max_steps` None runs the suite's whole budget."""
     import shutil
 
-    from .defaults import DEMO_INIT, DEMO_TASK, default_checkpoint
+    from .models.defaults import DEMO_INIT, DEMO_TASK, default_checkpoint
     from .evaluation.libero_eval import EvalConfig, evaluate
 
     out_dir = Path(out_dir)

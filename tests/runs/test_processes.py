@@ -6,14 +6,14 @@ import time
 
 import pytest
 
-from ttf_vla.processes import FolderInUse, exclusive
+from ttf_vla.runs.processes import FolderInUse, exclusive
 
 LINUX = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux's")
 
 # A parent that starts a child, prints its pid and is killed without any cleanup, as when a run is killed.
 MULTIPROCESSING_PARENT = textwrap.dedent("""
     import multiprocessing, os, signal, sys, time
-    from ttf_vla.processes import die_with_parent
+    from ttf_vla.runs.processes import die_with_parent
 
     def child(ready):
         die_with_parent()
@@ -87,7 +87,7 @@ def test_a_second_writer_is_refused_and_the_lock_goes_with_its_holder(tmp_path):
     # A holder killed with SIGKILL leaves its lock file, but not its lock.
     holder = subprocess.Popen([sys.executable, "-c", textwrap.dedent(f"""
         import time
-        from ttf_vla.processes import exclusive
+        from ttf_vla.runs.processes import exclusive
         with exclusive({str(tmp_path / "other")!r}, "ttf-vla demos collect"):
             print("locked", flush=True)
             time.sleep(60)

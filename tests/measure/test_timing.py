@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from ttf_vla import timing
+from ttf_vla.measure import timing
 from ttf_vla.models.oft import random_oft_checkpoint
 from ttf_vla.policies import OFTPolicy, act_chunk_batch
 from ttf_vla.policies import OpenVLAPolicy, act_batch
@@ -67,7 +67,7 @@ def test_clock_reads_after_the_wait(monkeypatch):
 @pytest.mark.parametrize("setting", ["off", "libero"])
 def test_openvla_act_times_on_the_device(tiny_checkpoint, moving_frames, monkeypatch, events, setting):
     policy = OpenVLAPolicy(tiny_checkpoint, setting=setting)
-    spy(monkeypatch, tiny_checkpoint.model, "step", events)
+    spy(monkeypatch, tiny_checkpoint.model, "step_batch", events)
     policy.act(moving_frames[0], "pick up the ketchup", KEY)
     assert_timed_on_the_device(events, policy.last.ms)
 
@@ -98,7 +98,7 @@ def oft_checkpoint():
 def test_oft_act_chunk_times_on_the_device(oft_checkpoint, moving_frames, monkeypatch, events, setting):
     # OFT's `off` forward has no sync of its own: this is the path whose time a GPU would cut short.
     policy = OFTPolicy(oft_checkpoint, setting=setting)
-    spy(monkeypatch, oft_checkpoint.model, "step", events)
+    spy(monkeypatch, oft_checkpoint.model, "step_batch", events)
     policy.act_chunk(moving_frames[0], moving_frames[1], np.zeros(8), "pick up the milk", KEY)
     assert_timed_on_the_device(events, policy.last.ms)
 
@@ -117,7 +117,7 @@ def test_the_servers_step_time_header_is_the_device_timed_one(oft_checkpoint, mo
     from ttf_vla.serving.server import create_app, serve_in_thread
 
     app = create_app(oft_checkpoint, "off")
-    spy(monkeypatch, oft_checkpoint.model, "step", events)
+    spy(monkeypatch, oft_checkpoint.model, "step_batch", events)
     payload = {"image": moving_frames[0], "wrist_image": moving_frames[1], "state": np.zeros(8), "instruction": "go",
                "unnorm_key": KEY}
     with serve_in_thread(app) as url:
