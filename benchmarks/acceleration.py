@@ -32,7 +32,7 @@ import torch
 
 from ttf_vla.measure.latency import tail_latency
 from ttf_vla.models.openvla.tiny import random_checkpoint
-from ttf_vla.policies import OpenVLAPolicy
+from ttf_vla.policies import Observation, OpenVLAPolicy
 
 FRAMES = Path(__file__).parent / "data" / "libero_object_t0_frames.npz"
 SETTINGS = [
@@ -81,7 +81,7 @@ def bench(size: str, frames: np.ndarray, instruction: str, settings: list[str], 
     policies = [OpenVLAPolicy(checkpoint, setting=label) for label in labels]
     for frame in frames[:warmup]:  # one-off start-up costs, then a fresh episode
         for policy in policies:
-            policy.act(frame, instruction, UNNORM_KEY)
+            policy.infer(Observation({"primary": frame}, instruction, unnorm_key=UNNORM_KEY))
     for policy in policies:
         policy.reset()
     steps = {label: [] for label in labels}
@@ -89,7 +89,7 @@ def bench(size: str, frames: np.ndarray, instruction: str, settings: list[str], 
         order = list(range(len(policies)))
         order = order[i % len(order):] + order[: i % len(order)]
         for j in order:
-            policies[j].act(frame, instruction, UNNORM_KEY)
+            policies[j].infer(Observation({"primary": frame}, instruction, unnorm_key=UNNORM_KEY))
         for label, policy in zip(labels, policies):
             r = policy.last
             steps[label].append(

@@ -24,8 +24,7 @@ import torch
 from ttf_vla.quickstart import DEMO_INSTRUCTION, DEMO_UNNORM_KEY, moving_object_frames
 from ttf_vla.models.openvla.tiny import random_checkpoint
 from ttf_vla.models.oft import random_oft_checkpoint
-from ttf_vla.policies import OFTPolicy
-from ttf_vla.policies import OpenVLAPolicy
+from ttf_vla.policies import Observation, OFTPolicy, OpenVLAPolicy
 
 OFT_SETTINGS = ("off", "libero", "libero:topk_scope=joint")
 
@@ -58,9 +57,9 @@ def bench(size: str, queries: int, warmup: int) -> dict:
         for name in names[i % len(names):] + names[: i % len(names)]:
             policy = policies[name]
             if isinstance(policy, OFTPolicy):
-                policy.act_chunk(frames[i], wrist[i], proprio, DEMO_INSTRUCTION, DEMO_UNNORM_KEY)
+                policy.infer(Observation({"primary": frames[i], "wrist": wrist[i]}, DEMO_INSTRUCTION, proprio, DEMO_UNNORM_KEY))
             else:
-                policy.act(frames[i], DEMO_INSTRUCTION, DEMO_UNNORM_KEY)
+                policy.infer(Observation({"primary": frames[i]}, DEMO_INSTRUCTION, unnorm_key=DEMO_UNNORM_KEY))
             if i >= warmup:
                 ms[name].append(policy.last.ms)
     median = {name: statistics.median(values) for name, values in ms.items()}

@@ -28,7 +28,7 @@ import torch
 from ttf_vla.serving.client import PolicyClient
 from ttf_vla.quickstart import DEMO_INSTRUCTION, DEMO_UNNORM_KEY, moving_object_frames
 from ttf_vla.models.openvla import load_checkpoint, make_checkpoint
-from ttf_vla.policies import OpenVLAPolicy
+from ttf_vla.policies import Observation, OpenVLAPolicy
 
 
 def start_server(checkpoint_dir: Path, ttf: str, threads: int, extra: tuple[str, ...] = ()) -> tuple[subprocess.Popen, str]:
@@ -61,7 +61,7 @@ def latency(url: str, checkpoint, ttf: str, steps: int, warmup: int) -> dict:
         for call in calls:
             start = time.perf_counter()
             if call == "local":
-                policy.act(frame, DEMO_INSTRUCTION, DEMO_UNNORM_KEY)
+                policy.infer(Observation({"primary": frame}, DEMO_INSTRUCTION, unnorm_key=DEMO_UNNORM_KEY))
             else:
                 client.act(frame, DEMO_INSTRUCTION, DEMO_UNNORM_KEY)
             ms = (time.perf_counter() - start) * 1e3

@@ -20,7 +20,7 @@ import torch
 
 from ttf_vla.quickstart import DEMO_INSTRUCTION, DEMO_UNNORM_KEY, moving_object_frames
 from ttf_vla.models.openvla.tiny import random_checkpoint
-from ttf_vla.policies import OpenVLAPolicy
+from ttf_vla.policies import Observation, OpenVLAPolicy
 
 
 def ttf_spec(checkpoint, spec: str) -> str:
@@ -38,7 +38,7 @@ def bench(size: str, steps: int, warmup: int, spec: str) -> dict:
     for i, frame in enumerate(frames):
         order = (baseline, fused) if i % 2 == 0 else (fused, baseline)
         for policy in order:
-            policy.act(frame, DEMO_INSTRUCTION, DEMO_UNNORM_KEY)
+            policy.infer(Observation({"primary": frame}, DEMO_INSTRUCTION, unnorm_key=DEMO_UNNORM_KEY))
         if i >= warmup:
             base_ms.append(baseline.last.ms)
             ttf_ms.append(fused.last.ms)

@@ -22,7 +22,7 @@ from ttf_vla.models.defaults import default_checkpoint
 from ttf_vla.demos.store import kept_episodes, read_episode
 from ttf_vla.envs.preprocess import center_crop_resize, policy_action, postprocess_action
 from ttf_vla.models.openvla import load_checkpoint
-from ttf_vla.policies import OpenVLAPolicy
+from ttf_vla.policies import Observation, OpenVLAPolicy
 
 NO_MOTION = 0.01  # action units: |x|, |y|, |z| all below this is "stand still"
 SETTINGS = ["off", "libero", "pixel-only", "attention-only", "libero:layer=0", "libero:layer=2", "libero:k=120",
@@ -38,7 +38,7 @@ def replay(checkpoint, episodes, settings: list[str], unnorm_key: str) -> list[d
         expert = policy_action(episode.actions)
         for t, frame in enumerate(episode.frames):
             image = center_crop_resize(frame)
-            actions = [policy.act(image, episode.instruction, unnorm_key) for policy in policies]
+            actions = [policy.infer(Observation({"primary": image}, episode.instruction, unnorm_key=unnorm_key))[0] for policy in policies]
             tokens = [policy.last.token_ids for policy in policies]
             for s, action, ids in zip(settings, actions, tokens):
                 per[s]["same_tokens"].append(float(ids == tokens[0]))
