@@ -97,8 +97,11 @@ $(VENV)/.core: $(LOCKS)/demo.txt pyproject.toml
 	$(PIP) --no-deps --no-build-isolation -e .
 	touch $@
 
-$(VENV)/.dev: $(VENV)/.core $(LOCKS)/dev.txt
+# Then the tests' references that cannot share the lock's resolution (openpi-client wants numpy < 2): pinned with
+# hashes, without their dependencies, whose run-time ones dev.txt holds (tests/locks checks it).
+$(VENV)/.dev: $(VENV)/.core $(LOCKS)/dev.txt $(LOCKS)/reference.txt
 	$(PIP) --require-hashes -r $(LOCKS)/dev.txt
+	$(PIP) --require-hashes --no-deps -r $(LOCKS)/reference.txt
 	touch $@
 
 lock: $(TOOLS)/bin/uv

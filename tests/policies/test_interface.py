@@ -36,6 +36,7 @@ def test_each_family_declares_what_it_reads_and_answers(tiny_checkpoint, oft):
     assert isinstance(openvla, OpenVLAPolicy) and isinstance(chunked, OFTPolicy)
     assert (openvla.cameras, openvla.proprio_dim, openvla.chunk_size, openvla.execute) == (("primary",), 0, 1, 1)
     assert (chunked.cameras, chunked.proprio_dim, chunked.chunk_size, chunked.execute) == (("primary", "wrist"), 8, 8, 8)
+    assert (openvla.action_dim, chunked.action_dim) == (7, 7)  # what a server tells its clients (openpi's metadata)
     assert openvla.slots_per_query == 2 * 256 and chunked.slots_per_query == 2 * 2 * 256  # two towers (and cameras)
     assert openvla.batchable and chunked.batchable and not policy_for(tiny_checkpoint, setting="ttf-kqv").batchable
 

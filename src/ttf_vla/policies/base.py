@@ -7,6 +7,7 @@ chunk of one). What differs between families is declared, not tested for by call
     cameras        the images `infer` needs, in order ("primary", then e.g. "wrist")
     proprio_dim    the length of the proprio it reads (0: none)
     chunk_size     actions per answer
+    action_dim     the length of each action (what a server tells its clients)
     execute        how many of them a closed loop executes before the next query (LIBERO's protocols)
     slots_per_query  visual-token slots one query fills (the baseline's count, for fusion rates)
     batchable      whether its next query can join `infer_batch` with others of its model
@@ -42,6 +43,7 @@ class Policy(Protocol):
     cameras: tuple[str, ...]
     proprio_dim: int
     chunk_size: int
+    action_dim: int
     execute: int
     slots_per_query: int
 

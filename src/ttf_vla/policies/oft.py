@@ -82,6 +82,7 @@ class OFTPolicy(EpisodePolicy):
         self.cameras = camera_names(config.num_images)
         self.proprio_dim = config.proprio_dim
         self.chunk_size = self.execute = config.chunk  # OFT's LIBERO protocol executes the whole chunk, open loop
+        self.action_dim = config.action_dim
         self.slots_per_query = len(TOWERS) * config.num_vision_tokens
         self.fusion = CameraFusion(self.setting.ttf, self.cameras, keep_history) if self.setting.ttf is not None else None
         self.profile = False  # True: phase times wait for the GPU at phase boundaries (costs syncs)

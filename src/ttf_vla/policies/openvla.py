@@ -10,7 +10,7 @@ import torch
 
 from .. import flops, timing
 from ..fusion import TemporalFusion, TTFConfig
-from ..models.openvla.actions import ActionTokenizer, resolve_unnorm_key, unnormalize
+from ..models.openvla.actions import ACTION_DIM, ActionTokenizer, resolve_unnorm_key, unnormalize
 from ..models.openvla.adapter import pad_prompts
 from ..models.openvla.checkpoint import Checkpoint
 from ..models.openvla.config import OpenVLAConfig
@@ -87,6 +87,7 @@ class OpenVLAPolicy(EpisodePolicy):
     cameras = (PRIMARY,)
     proprio_dim = 0
     chunk_size = 1
+    action_dim = ACTION_DIM
     execute = 1  # OpenVLA's LIBERO protocol: a query per step
 
     def __init__(

@@ -38,7 +38,7 @@ from dataclasses import dataclass, field
 from typing import Iterator
 
 import numpy as np
-from fastapi import FastAPI, Request
+from fastapi import FastAPI, Request, WebSocket
 from fastapi.responses import JSONResponse
 from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException as StarletteHTTPException
@@ -51,24 +51,19 @@ from ..models.openvla.checkpoint import Checkpoint
 from ..policies import Observation, Policy, family_for, policy_for
 from ..settings import parse_setting
 from .batcher import Batcher
+from .errors import RequestError
 from .jsonnumpy import JsonNumpyError, encode_array
 from .jsonnumpy import dumps as jsonnumpy_dumps
 from .jsonnumpy import loads as jsonnumpy_loads
+from .openpi import OpenpiInputs, OpenpiRoute, image_key
 
 log = logging.getLogger("ttf_vla.serving")
 
 SESSION_ID = re.compile(r"[A-Za-z0-9._:@-]{1,128}")
 MAX_INSTRUCTION_CHARS = 2048  # far above any task instruction; the token limit is checked after this
-ROUTES = "POST /act, POST /reset, GET /health, GET /sessions, GET /sessions/{id}"
+ROUTES = "POST /act, POST /reset, GET /health, GET /healthz, GET /sessions, GET /sessions/{id}, websocket /"
+OPEN_ROUTES = ("/health", "/healthz")  # a robot can check the server is up without the key
 IMAGE_HINT = 'an HxWx3 uint8 RGB array in json-numpy form ({"__numpy__": base64, "dtype": "|u1", "shape": [H, W, 3]})'
-
-
-class RequestError(Exception):
-    """A request the server refuses; becomes {"error": message, **extra} with this status."""
-
-    def __init__(self, status: int, message: str, **extra):
-        super().__init__(message)
-        self.status, self.message, self.extra = status, message, extra
 
 
 @dataclass
@@ -94,6 +89,7 @@ class Session:
     episode: int = 0
     steps_total: int = 0
     pending: int = 0  # requests inside or waiting for `lock`
+    connection: bool = False  # an open websocket connection's own session: never swept or evicted while open
     last_used: float = field(default_factory=time.monotonic)
 
     def start_episode(self) -> None:
@@ -170,6 +166,7 @@ class SessionRegistry:
     def __init__(self, make_policy, timeout_s: float, max_sessions: int):
         self.make_policy, self.timeout_s, self.max_sessions = make_policy, timeout_s, max_sessions
         self.sessions: dict[str, Session] = {}
+        self._connections = 0  # websocket connections opened, for their session ids
 
     def get(self, session_id: str, create: bool) -> Session:
         self.sweep()
@@ -178,7 +175,8 @@ class SessionRegistry:
             if not create:
                 raise RequestError(404, f"unknown session {session_id!r} (never used, or dropped after {self.timeout_s:g} s idle)")
             if len(self.sessions) >= self.max_sessions and not self._evict_least_recently_used():
-                raise RequestError(503, f"all {self.max_sessions} sessions have a request in flight; retry shortly")
+                raise RequestError(503, f"all {self.max_sessions} sessions have a request in flight (or an open websocket "
+                                        "connection); retry shortly")
             session = self.sessions[session_id] = Session(session_id, self.make_policy())
             log.info("session %s created", session_id)
         return session
@@ -186,7 +184,7 @@ class SessionRegistry:
     def _evict_least_recently_used(self) -> bool:
         """Make room: drop the idle session (no request in flight) used longest ago. A full table then never
         locks a new robot out; the evicted robot's next request starts a new episode (a keyframe)."""
-        idle = [session for session in self.sessions.values() if not session.pending]
+        idle = [session for session in self.sessions.values() if not session.pending and not session.connection]
         if not idle:
             return False
         oldest = min(idle, key=lambda session: session.last_used)
@@ -198,9 +196,22 @@ class SessionRegistry:
         """Drop sessions idle longer than the timeout (never one with a request in flight)."""
         now = time.monotonic()
         for session_id, session in list(self.sessions.items()):
-            if not session.pending and now - session.last_used > self.timeout_s:
+            if not session.pending and not session.connection and now - session.last_used > self.timeout_s:
                 del self.sessions[session_id]
                 log.info("session %s dropped after %.0f s idle", session_id, now - session.last_used)
+
+    def open_connection(self) -> Session:
+        """A websocket connection's session, under an id no HTTP request can name (`#` is outside SESSION_ID),
+        so no other client can drive or reset it; it lives as long as the connection."""
+        self._connections += 1
+        session = self.get(f"ws#{self._connections}", create=True)
+        session.connection = True
+        return session
+
+    def close_connection(self, session: Session) -> None:
+        if self.sessions.get(session.id) is session:
+            del self.sessions[session.id]
+            log.info("session %s closed with its connection", session.id)
 
 
 def create_app(
@@ -251,6 +262,7 @@ def create_app(
     app = FastAPI(title="ttf-vla policy server", description=__doc__)
     app.state.registry = registry
     app.state.batcher = batcher
+    app.state.max_message_bytes = max_body_bytes  # a websocket message's limit too (serve_in_thread, serve)
 
     @app.exception_handler(RequestError)
     async def _refused(request: Request, error: RequestError) -> JSONResponse:
@@ -265,7 +277,7 @@ def create_app(
 
     @app.middleware("http")
     async def _authenticate(request: Request, call_next):
-        if api_key is not None and request.url.path != "/health":
+        if api_key is not None and request.url.path not in OPEN_ROUTES:
             scheme, _, given = request.headers.get("authorization", "").partition(" ")
             if scheme.lower() != "bearer" or not hmac.compare_digest(given.strip().encode(), api_key.encode()):
                 return JSONResponse({"error": "missing or wrong API key: send the header Authorization: Bearer <key>"},
@@ -292,6 +304,29 @@ def create_app(
             raise RequestError(413, f"request body of {got} bytes exceeds the limit of {max_body_bytes} bytes")
         return bytes(body) or b"{}"
 
+    def check_instruction(instruction, name: str) -> str:
+        """The instruction (HTTP's "instruction", openpi's "prompt"), or a 400 naming the field."""
+        if not isinstance(instruction, str) or not instruction.strip():
+            raise RequestError(400, f'"{name}" must be a non-empty string, got {_preview(instruction)}')
+        # Checked before tokenising, so its cost is bounded; at most 4 UTF-8 bytes per character, this bounds the bytes too.
+        if len(instruction) > max_instruction_chars:
+            raise RequestError(400, f'"{name}" is too long: {len(instruction)} characters, at most {max_instruction_chars}')
+        prompt_tokens = len(checkpoint.tokenizer.prompt_ids(instruction))
+        if prompt_tokens > max_prompt_tokens:
+            raise RequestError(400, f'"{name}" is too long: its prompt has {prompt_tokens} tokens, the model takes at most {max_prompt_tokens}')
+        return instruction
+
+    def resolve_key(key, wire: str) -> str:
+        """The statistics key a request names, else the server's, else the checkpoint's only one. `wire`: how the
+        request came ("a JSON", "a msgpack"), to name what it sent."""
+        if key is not None and not isinstance(key, str):
+            raise RequestError(400, f'"unnorm_key" must be a string, got {wire} {_json_type(key)}', unnorm_keys=unnorm_keys)
+        try:
+            return resolve_unnorm_key(checkpoint.norm_stats, unnorm_key if key is None else key)
+        except ValueError as error:
+            hint = " (or start the server with --unnorm-key)" if key is None and unnorm_key is None else ""
+            raise RequestError(400, f"{error}{hint}", unnorm_keys=unnorm_keys) from None
+
     def parse_act(payload: dict) -> ActRequest:
         encoded = "encoded" in payload
         if encoded:
@@ -309,23 +344,8 @@ def create_app(
         if extra:
             raise RequestError(400, f"{', '.join(extra)}: OpenVLA-OFT inputs, and this server runs an {family.title} "
                                     "checkpoint, which does not read them")
-        instruction = payload.get("instruction")
-        if not isinstance(instruction, str) or not instruction.strip():
-            raise RequestError(400, f'"instruction" must be a non-empty string, got {_preview(instruction)}')
-        # Checked before tokenising, so its cost is bounded; at most 4 UTF-8 bytes per character, this bounds the bytes too.
-        if len(instruction) > max_instruction_chars:
-            raise RequestError(400, f'"instruction" is too long: {len(instruction)} characters, at most {max_instruction_chars}')
-        prompt_tokens = len(checkpoint.tokenizer.prompt_ids(instruction))
-        if prompt_tokens > max_prompt_tokens:
-            raise RequestError(400, f'"instruction" is too long: its prompt has {prompt_tokens} tokens, the model takes at most {max_prompt_tokens}')
-        key = payload.get("unnorm_key")
-        if key is not None and not isinstance(key, str):
-            raise RequestError(400, f'"unnorm_key" must be a string, got a JSON {_json_type(key)}', unnorm_keys=unnorm_keys)
-        try:
-            key = resolve_unnorm_key(checkpoint.norm_stats, unnorm_key if key is None else key)
-        except ValueError as error:
-            hint = " (or start the server with --unnorm-key)" if key is None and unnorm_key is None else ""
-            raise RequestError(400, f"{error}{hint}", unnorm_keys=unnorm_keys) from None
+        instruction = check_instruction(payload.get("instruction"), "instruction")
+        key = resolve_key(payload.get("unnorm_key"), "a JSON")
         session = _session_id(payload)
         # Last, once everything is known to be valid: the JPEG and Lanczos passes are the costly part.
         images = {camera: preprocess(image) for camera, image in images.items()}
@@ -408,6 +428,27 @@ def create_app(
         async with using(registry.get(session_id, create=False)) as session:
             return session.info()
 
+    @app.get("/healthz")
+    async def healthz() -> dict:
+        return {"status": "ok"}  # openpi's server's probe; /health says more
+
+    # openpi's websocket protocol (openpi.py), on this port: what a client may need to know comes first.
+    openpi_inputs = OpenpiInputs(family.title, cameras, proprio_dim, check_instruction, resolve_key, preprocess)
+    metadata = {
+        "server": "ttf-vla", "family": family.title, "cameras": list(cameras),
+        "observation_keys": openpi_inputs.keys, "image_keys": {camera: image_key(camera, i == 0) for i, camera in enumerate(cameras)},
+        "proprio_dim": proprio_dim, "action_dim": probe.action_dim, "chunk_size": probe.chunk_size, "execute": probe.execute,
+        "ttf": setting.to_dict() if setting.kind != "off" else None, "unnorm_keys": unnorm_keys,
+        "default_unnorm_key": unnorm_key, "preprocessing": preprocess.to_dict(), "max_message_bytes": max_body_bytes,
+    }
+    openpi_route = OpenpiRoute(openpi_inputs, registry, using,
+                               lambda session, observation: session.step(ActRequest(session.id, observation, False), batcher),
+                               metadata, api_key, max_body_bytes)
+
+    @app.websocket("/")
+    async def openpi_socket(websocket: WebSocket) -> None:
+        await openpi_route(websocket)
+
     return app
 
 
@@ -480,7 +521,7 @@ def serve_in_thread(app: FastAPI, host: str = "127.0.0.1", port: int = 0, timeou
     sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
     sock.bind((host, port))
-    server = uvicorn.Server(uvicorn.Config(app, log_level="warning", lifespan="off"))
+    server = uvicorn.Server(uvicorn.Config(app, log_level="warning", lifespan="off", ws_max_size=_ws_max_size(app)))
     thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, name="ttf-vla-server", daemon=True)
     thread.start()
     try:
@@ -500,4 +541,11 @@ def serve(checkpoint: Checkpoint, host: str = "127.0.0.1", port: int = 8000, log
     """Serve until interrupted (what `ttf-vla serve` runs)."""
     import uvicorn
 
-    uvicorn.run(create_app(checkpoint, **app_options), host=host, port=port, log_level=log_level)
+    app = create_app(checkpoint, **app_options)
+    uvicorn.run(app, host=host, port=port, log_level=log_level, ws_max_size=_ws_max_size(app))
+
+
+def _ws_max_size(app: FastAPI) -> int:
+    """uvicorn's own websocket limit: twice the server's, so that a message up to there gets the server's clear
+    error (a text frame), and one beyond is cut off by the protocol (close 1009) before it is buffered."""
+    return 2 * app.state.max_message_bytes
