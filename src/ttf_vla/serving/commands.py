@@ -32,7 +32,8 @@ def register(subparsers) -> None:
         "serve",
         help="episode-aware policy server, compatible with OpenVLA's deploy API (needs the 'serve' extra)",
         description="Example: ttf-vla serve --checkpoint DIR --ttf real-robot --host 127.0.0.1 --port 8000. "
-        "POST /act, POST /reset, GET /health, GET /sessions/{id}; see docs/serving.md.",
+        "POST /act, POST /reset, GET /health, GET /sessions/{id}, and openpi's websocket protocol at ws://HOST:PORT/; "
+        "see docs/serving.md.",
     )
     serve.add_argument("--checkpoint", default=None, type=checkpoint_arg,
                        help="OpenVLA or OpenVLA-OFT checkpoint directory, or an embedded model's name (libero-object-small, oft-object-small) (default: libero-object-small)")
@@ -40,11 +41,12 @@ def register(subparsers) -> None:
     serve.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1; 0.0.0.0 exposes it to the network)")
     serve.add_argument("--port", type=int, default=8000)
     serve.add_argument("--session-timeout", type=float, default=600.0, help="drop sessions idle this many seconds (default 600)")
-    serve.add_argument("--max-body-mb", type=float, default=16.0, help="largest accepted request body in MiB (default 16: a full-HD frame)")
+    serve.add_argument("--max-body-mb", type=float, default=16.0, help="largest accepted request body or websocket message in MiB (default 16: a full-HD frame)")
     serve.add_argument("--max-sessions", type=int, default=64, help="live sessions; when full, the least recently used idle one is evicted")
     serve.add_argument("--max-instruction-chars", type=int, default=2048, help="longer instructions are refused before tokenising")
     serve.add_argument("--api-key", default=None,
-                       help=f"require 'Authorization: Bearer KEY' on every route but /health (default: ${API_KEY_ENV} if set)")
+                       help=f"require 'Authorization: Bearer KEY' on every route but /health and /healthz, and on the websocket "
+                            f"openpi's 'Authorization: Api-Key KEY' (or Bearer) (default: ${API_KEY_ENV} if set)")
     serve.add_argument("--insecure", action="store_true", help="allow a non-loopback --host without an API key")
     serve.add_argument("--max-batch", type=int, default=8,
                        help="queries of up to this many sessions run as one forward (default 8; 1 = one forward per query)")
@@ -91,7 +93,9 @@ def register(subparsers) -> None:
 def _serve(args) -> int:
     try:
         import fastapi  # noqa: F401
+        import msgpack  # noqa: F401
         import uvicorn  # noqa: F401
+        import websockets  # noqa: F401  (uvicorn's websocket protocol: without it the websocket route is unreachable)
     except ImportError as error:
         raise RuntimeError(f"the serve command needs the 'serve' extra ({error}): pip install 'ttf-vla[serve]'") from None
     import torch
@@ -121,7 +125,8 @@ def _serve(args) -> int:
     checkpoint = load_any_checkpoint(args.checkpoint, dtype=dtype, device=device)
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
     auth = "API key required" if api_key else "no API key"
-    print(f"serving {args.checkpoint} with TTF {args.ttf} on http://{args.host}:{args.port} ({auth})", file=sys.stderr)
+    print(f"serving {args.checkpoint} with TTF {args.ttf} on http://{args.host}:{args.port} and openpi's websocket "
+          f"ws://{args.host}:{args.port}/ ({auth})", file=sys.stderr)
     serve(
         checkpoint,
         host=args.host,

@@ -120,4 +120,4 @@ def unpackb(data: bytes, max_bytes: int | None = None) -> Any:
     except msgpack.ExtraData:
         raise MsgpackNumpyError("trailing bytes after the message's one msgpack value") from None
     except (ValueError, TypeError, RecursionError) as error:  # truncated, malformed, bad UTF-8, a non-string key, too deep
-        raise MsgpackNumpyError(f"not valid msgpack: {error or 'a byte that starts no msgpack value'}") from None
+        raise MsgpackNumpyError(f"not valid msgpack: {str(error) or 'a byte that starts no msgpack value'}") from None
