@@ -43,6 +43,22 @@ def test_the_demo_lock_is_the_dev_lock_where_they_meet_and_pins_every_core_depen
     assert hashed.count("==") == len(demo) and hashed.count("--hash=sha256:") >= len(demo)  # every pin has its hashes
 
 
+def test_the_test_only_references_are_hashed_outside_the_resolution_and_their_imports_are_locked():
+    """openpi-client wants numpy < 2: pinned with hashes in reference.txt, installed with --no-deps by the dev step;
+    what it imports at run time (websockets, msgpack, numpy, typing_extensions) must then come from dev.txt."""
+    reference, dev = locks.read_lock(locks.REFERENCE_LOCK), locks.read_lock(locks.DEV_LOCK)
+    assert reference == {"openpi-client": "0.1.2"}
+    text = locks.REFERENCE_LOCK.read_text()
+    assert text.count("--hash=sha256:") >= 2 * len(reference)  # its wheel and its sdist
+    assert not set(reference) & set(dev)  # outside the resolution, or it would hold a second version of something
+    for name in ("websockets", "msgpack", "numpy", "typing-extensions"):
+        assert name in dev, f"openpi-client imports {name}, which the tests' lock lacks"
+    assert int(dev["websockets"].split(".")[0]) >= 11  # its `websockets.sync.client`
+    makefile = (PYPROJECT.parent / "Makefile").read_text()
+    assert "--require-hashes --no-deps -r $(LOCKS)/reference.txt" in makefile
+    assert "openpi-client" not in locks.read_lock(locks.DEMO_LOCK)
+
+
 def test_read_lock_refuses_a_missing_or_empty_file(tmp_path):
     with pytest.raises(FileNotFoundError, match="no lock file"):
         locks.read_lock(tmp_path / "none.txt")
@@ -76,10 +92,12 @@ def test_doctor_lists_every_package_that_moved(capsys, monkeypatch):
             self.metadata, self.version = {"Name": name}, version
 
     lock = locks.read_lock()
+    reference = locks.read_lock(locks.REFERENCE_LOCK)
     monkeypatch.setattr(locks.metadata, "distributions",
-                        lambda: [Dist("numpy", "9.9.9"), Dist("Pillow", lock["pillow"]), Dist("brand_new", "1.0"), Dist("pip", "26")])
+                        lambda: [Dist("numpy", "9.9.9"), Dist("Pillow", lock["pillow"]), Dist("brand_new", "1.0"), Dist("pip", "26"),
+                                 Dist("openpi-client", reference["openpi-client"])])
     assert [(r.name, r.installed, r.locked) for r in locks.drifted_packages()] == [
-        ("brand-new", "1.0", None), ("numpy", "9.9.9", lock["numpy"])]
+        ("brand-new", "1.0", None), ("numpy", "9.9.9", lock["numpy"])]  # the tests' reference at its pin is no drift
     main(["doctor", "--all-packages"])
     out = capsys.readouterr().out
     assert "2 installed package(s) not at the lock's version:" in out and "(not in the lock)" in out

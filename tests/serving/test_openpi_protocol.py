@@ -292,3 +292,20 @@ def test_an_openvla_checkpoint_over_the_websocket(tiny_checkpoint, moving_frames
         client = client_policy.WebsocketClientPolicy("127.0.0.1", port_of(url))
         with pytest.raises(RuntimeError, match="statistics for several datasets; pass unnorm_key"):
             client.infer({"observation/image": moving_frames[0], "prompt": "pick"})
+
+
+def test_connections_hold_their_sessions_until_they_close_or_fall_silent(oft_checkpoint):
+    app = create_app(oft_checkpoint, "off", unnorm_key=KEY, max_sessions=1, session_timeout_s=1.0)
+    with serve_in_thread(app) as url:
+        started = time.monotonic()  # before the server's wait for a first message begins
+        ws, session = connect(url)
+        # The table is full and an open connection is never evicted: the next one is refused before it opens.
+        with pytest.raises(websockets.exceptions.InvalidStatus) as refused:
+            connect(url)
+        assert refused.value.response.status_code == 503 and b"open websocket connection" in refused.value.response.body
+        assert "no message for 1 s (the server's session timeout)" in ws.recv(timeout=10)
+        assert closed_with(ws) == 1000 and 1.0 <= time.monotonic() - started < 10
+        assert get(url, "/sessions")[1]["sessions"] == []
+        ws, session = connect(url)  # room again
+        assert session in get(url, "/sessions")[1]["sessions"]
+        ws.close()

@@ -3,6 +3,8 @@
 `demo.txt` is the README's first command's set (core + libero), `dev.txt` the tests' (every extra); both are
 written by `make lock` from pyproject.toml's ranges and `constraints.in`, with hashes, for CPython 3.11 on
 x86_64 Linux. The tests' set is resolved within the demo's, so a package has one version in both.
+`reference.txt` pins, with hashes, the tests' references that cannot share that resolution (openpi-client wants
+numpy < 2), installed without their dependencies beside the tests' set.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ from pathlib import Path
 LOCKS = Path(__file__).parent
 DEMO_LOCK = LOCKS / "demo.txt"
 DEV_LOCK = LOCKS / "dev.txt"
+REFERENCE_LOCK = LOCKS / "reference.txt"
 DISTRIBUTION = "ttf-vla"
 
 _PIN = re.compile(r"^([A-Za-z0-9][A-Za-z0-9._-]*)==([^\s;\\]+)")
@@ -84,8 +87,11 @@ def direct_rows(lock: str | Path = DEV_LOCK) -> list[VersionRow]:
 
 
 def drifted_packages(lock: str | Path = DEV_LOCK) -> list[VersionRow]:
-    """Every installed distribution whose version is not the lock's, new ones (not in the lock) included."""
+    """Every installed distribution whose version is not the lock's, new ones (not in the lock) included. The
+    tests' references (reference.txt) count as locked beside the tests' set."""
     pins = read_lock(lock)
+    if Path(lock) == DEV_LOCK and REFERENCE_LOCK.is_file():
+        pins = {**read_lock(REFERENCE_LOCK), **pins}
     rows = {}
     for dist in metadata.distributions():
         name = normalize(dist.metadata["Name"] or "")

@@ -14,6 +14,7 @@ completely before its session is touched.
 
 from __future__ import annotations
 
+import asyncio
 import hmac
 import logging
 import time
@@ -36,9 +37,10 @@ PROMPT, STATE, UNNORM_KEY, CTRL = "prompt", "observation/state", "unnorm_key", "
 IMAGE_HINT = "an HxWx3 uint8 RGB array (msgpack-numpy, as openpi_client packs a numpy array)"
 ACKS = {"episode_start": "episode_start", "episode_end": "episode_end"}  # any other control is answered "ignored"
 # RFC 6455 close codes: why the server closed after its text frame.
-CLOSE_UNSUPPORTED, CLOSE_REFUSED, CLOSE_TOO_BIG, CLOSE_FAILED = 1003, 1008, 1009, 1011
-CLOSE_REASONS = {CLOSE_UNSUPPORTED: "text frame: send binary msgpack-numpy", CLOSE_REFUSED: "refused: see the text frame",
-                 CLOSE_TOO_BIG: "message too big: see the text frame", CLOSE_FAILED: "policy failed: see the text frame"}
+CLOSE_IDLE, CLOSE_UNSUPPORTED, CLOSE_REFUSED, CLOSE_TOO_BIG, CLOSE_FAILED = 1000, 1003, 1008, 1009, 1011
+CLOSE_REASONS = {CLOSE_IDLE: "idle past the session timeout", CLOSE_UNSUPPORTED: "text frame: send binary msgpack-numpy",
+                 CLOSE_REFUSED: "refused: see the text frame", CLOSE_TOO_BIG: "message too big: see the text frame",
+                 CLOSE_FAILED: "policy failed: see the text frame"}
 
 
 def image_key(camera: str, first: bool) -> str:
@@ -144,9 +146,10 @@ class OpenpiRoute:
     """The websocket endpoint at `/`: one session per connection, one answer per observation message."""
 
     def __init__(self, inputs: OpenpiInputs, registry, using, step, metadata: dict, api_key: str | None,
-                 max_message_bytes: int):
+                 max_message_bytes: int, idle_timeout_s: float):
         self.inputs, self.registry, self.using, self.step = inputs, registry, using, step
         self.metadata, self.api_key, self.max_message_bytes = metadata, api_key, max_message_bytes
+        self.idle_timeout_s = idle_timeout_s
 
     async def __call__(self, websocket: WebSocket) -> None:
         # Before accepting, before any model work: a browser page (it always sends Origin; robots' clients do
@@ -173,7 +176,12 @@ class OpenpiRoute:
     async def _serve(self, websocket: WebSocket, session) -> None:
         previous_ms = None  # the last answer's whole turn (receive to sent), as openpi's server reports it
         while True:
-            message = await websocket.receive()
+            try:
+                # An open connection holds a session that is never evicted: one left silent must not hold it forever.
+                message = await asyncio.wait_for(websocket.receive(), timeout=self.idle_timeout_s)
+            except asyncio.TimeoutError:
+                return await _fail(websocket, CLOSE_IDLE, f"no message for {self.idle_timeout_s:g} s (the server's session "
+                                   "timeout): the connection closes, and its session with it; reconnect for a new episode")
             if message["type"] == "websocket.disconnect":
                 return
             began = time.monotonic()

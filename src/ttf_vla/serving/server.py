@@ -443,7 +443,7 @@ def create_app(
     }
     openpi_route = OpenpiRoute(openpi_inputs, registry, using,
                                lambda session, observation: session.step(ActRequest(session.id, observation, False), batcher),
-                               metadata, api_key, max_body_bytes)
+                               metadata, api_key, max_body_bytes, session_timeout_s)
 
     @app.websocket("/")
     async def openpi_socket(websocket: WebSocket) -> None:
