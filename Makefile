@@ -118,6 +118,7 @@ check-latest:
 	rm -rf $(LATEST)
 	$(PYTHON) -m venv $(LATEST)
 	$(LATEST)/bin/python -m pip install --quiet --disable-pip-version-check --upgrade -e ".[dev]"
+	$(LATEST)/bin/python -m pip install --quiet --disable-pip-version-check --require-hashes --no-deps -r $(LOCKS)/reference.txt
 	$(LATEST)/bin/python -m pytest -q -m "not slow"
 	$(LATEST)/bin/ttf-vla demo --out out/demo-latest
 	$(LATEST)/bin/ttf-vla doctor --all-packages
@@ -126,6 +127,7 @@ check-latest:
 unlocked:
 	$(PYTHON) -m venv $(VENV)
 	$(PIP) -e ".[dev]"
+	$(PIP) --require-hashes --no-deps -r $(LOCKS)/reference.txt
 	touch $(VENV)/.core $(VENV)/.dev
 
 clean:
