@@ -21,7 +21,11 @@ Endpoints (see docs/serving.md):
     GET  /health         model, TTF setting, image preprocessing, statistics keys, live sessions.
     GET  /sessions       the live session ids.
     GET  /sessions/{id}  step count, episode, last step record and fusion statistics of one session.
-Errors answer 4xx (5xx for a failure inside the model) with {"error": "<what was wrong>", ...}.
+    GET  /healthz        200, no key needed (openpi's server's probe).
+    websocket /          openpi's websocket protocol (openpi.py): one session per connection, msgpack-numpy
+                         observations with openpi's LIBERO keys, {"actions": [chunk, action_dim], ...} answers.
+Errors answer 4xx (5xx for a failure inside the model) with {"error": "<what was wrong>", ...}; on the websocket,
+a text frame with the message, then the connection closes.
 """
 
 from __future__ import annotations
@@ -235,7 +239,9 @@ def create_app(
     unnorm_key: the statistics key of requests that name none (OFT's clients never do: its deploy server takes
         the key from its own configuration).
 
-    api_key: when set, every route but `/health` needs `Authorization: Bearer <api_key>` (else 401).
+    api_key: when set, every route but `/health` and `/healthz` needs `Authorization: Bearer <api_key>` (else
+        401), and the websocket's handshake openpi's `Authorization: Api-Key <api_key>` (or the Bearer form).
+    max_body_bytes: the largest request body, and the largest websocket message.
     max_instruction_chars: instructions longer than this (hence over 4x this in UTF-8 bytes) are refused
         before they are tokenised.
     max_batch, batch_window_ms: queries of up to `max_batch` sessions that arrive within `batch_window_ms` of
