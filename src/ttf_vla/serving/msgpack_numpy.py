@@ -75,7 +75,8 @@ def _decode_array(obj: dict) -> np.ndarray:
         raise MsgpackNumpyError(f'an array\'s "shape" must be a list of at most {MAX_DIMS} non-negative integers, got {shape!r}')
     expected = math.prod(shape) * dtype.itemsize
     if len(data) != expected:
-        raise MsgpackNumpyError(f'an array\'s "data" holds {len(data)} bytes, but shape {shape} of dtype {dtype.str} needs {expected}')
+        raise MsgpackNumpyError(f'an array\'s "data" holds {len(data)} bytes, but shape {shape} of dtype {dtype.str} '
+                                f'needs {expected}')
     return np.frombuffer(data, dtype=dtype).reshape(shape).copy()  # a writable array of its own
 
 

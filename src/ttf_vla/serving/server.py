@@ -441,8 +441,8 @@ def create_app(
     # openpi's websocket protocol (openpi.py), on this port: what a client may need to know comes first.
     openpi_inputs = OpenpiInputs(family.title, cameras, proprio_dim, check_instruction, resolve_key, preprocess)
     metadata = {
-        "server": "ttf-vla", "family": family.title, "cameras": list(cameras),
-        "observation_keys": openpi_inputs.keys, "image_keys": {camera: image_key(camera, i == 0) for i, camera in enumerate(cameras)},
+        "server": "ttf-vla", "family": family.title, "cameras": list(cameras), "observation_keys": openpi_inputs.keys,
+        "image_keys": {camera: image_key(camera, i == 0) for i, camera in enumerate(cameras)},
         "proprio_dim": proprio_dim, "action_dim": probe.action_dim, "chunk_size": probe.chunk_size, "execute": probe.execute,
         "ttf": setting.to_dict() if setting.kind != "off" else None, "unnorm_keys": unnorm_keys,
         "default_unnorm_key": unnorm_key, "preprocessing": preprocess.to_dict(), "max_message_bytes": max_body_bytes,
