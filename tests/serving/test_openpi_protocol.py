@@ -309,3 +309,53 @@ def test_connections_hold_their_sessions_until_they_close_or_fall_silent(oft_che
         ws, session = connect(url)  # room again
         assert session in get(url, "/sessions")[1]["sessions"]
         ws.close()
+
+
+def test_a_connection_batches_with_http_robots_and_keeps_its_own_chunks(oft_checkpoint):
+    """The websocket goes through the HTTP route's batcher: asking together, a connection and an HTTP session
+    share one forward, each with its own TTF state (OFT: within 1e-5 in fp32, as between HTTP sessions)."""
+    import threading
+
+    from ttf_vla.serving import jsonnumpy
+
+    app = create_app(oft_checkpoint, "libero", unnorm_key=KEY, batch_window_ms=300.0, max_batch=4)
+    own = {"ws": OFTPolicy(oft_checkpoint, setting="libero"), "http": OFTPolicy(oft_checkpoint, setting="libero")}
+    envs, sizes = {"ws": FakeLibero(4), "http": FakeLibero(5)}, []
+    with serve_in_thread(app) as url:
+        client = client_policy.WebsocketClientPolicy("127.0.0.1", port_of(url))
+        for _ in range(2):
+            elements, results = {}, {}
+            for name, env in envs.items():
+                env.step([0.0] * 7)
+                image, wrist, state = env.observe()
+                elements[name] = {"observation/image": image, "observation/wrist_image": wrist, "observation/state": state,
+                                  "prompt": PROMPT}
+            barrier = threading.Barrier(2)
+
+            def over_ws():
+                barrier.wait()
+                answer = client.infer(elements["ws"])
+                results["ws"] = (answer["actions"], answer["ttf"]["batch"])
+
+            def over_http():
+                element = elements["http"]
+                body = jsonnumpy.dumps({"full_image": element["observation/image"], "session": "http-robot",
+                                        "wrist_image": element["observation/wrist_image"], "instruction": PROMPT,
+                                        "state": element["observation/state"]}).encode()
+                request = urllib.request.Request(url + "/act", data=body, headers={"Content-Type": "application/json"})
+                barrier.wait()
+                with _OPENER.open(request, timeout=30) as response:
+                    results["http"] = (np.stack(jsonnumpy.loads(response.read())), int(response.headers["X-TTF-Batch"]))
+
+            threads = [threading.Thread(target=over_ws), threading.Thread(target=over_http)]
+            for thread in threads:
+                thread.start()
+            for thread in threads:
+                thread.join(60)
+            assert set(results) == {"ws", "http"}  # each answered
+            for name, (actions, batch) in results.items():
+                np.testing.assert_allclose(actions, oft_reference(own[name], elements[name]), atol=1e-5, rtol=0)
+                sizes.append(batch)
+        client._ws.close()
+        batching = get(url, "/health")[1]["batching"]
+    assert max(sizes) == 2 and batching["queries"] == 4 and batching["forwards"] < 4
