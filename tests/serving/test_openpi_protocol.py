@@ -320,10 +320,11 @@ def test_a_connection_batches_with_http_robots_and_keeps_its_own_chunks(oft_chec
 
     app = create_app(oft_checkpoint, "libero", unnorm_key=KEY, batch_window_ms=300.0, max_batch=4)
     own = {"ws": OFTPolicy(oft_checkpoint, setting="libero"), "http": OFTPolicy(oft_checkpoint, setting="libero")}
-    envs, sizes = {"ws": FakeLibero(4), "http": FakeLibero(5)}, []
+    envs, rounds = {"ws": FakeLibero(4), "http": FakeLibero(5)}, []
     with serve_in_thread(app) as url:
         client = client_policy.WebsocketClientPolicy("127.0.0.1", port_of(url))
-        for _ in range(2):
+        # Back to back (the references after): the batcher waits for others only while they asked within a second.
+        for _ in range(3):
             elements, results = {}, {}
             for name, env in envs.items():
                 env.step([0.0] * 7)
@@ -353,9 +354,11 @@ def test_a_connection_batches_with_http_robots_and_keeps_its_own_chunks(oft_chec
             for thread in threads:
                 thread.join(60)
             assert set(results) == {"ws", "http"}  # each answered
-            for name, (actions, batch) in results.items():
-                np.testing.assert_allclose(actions, oft_reference(own[name], elements[name]), atol=1e-5, rtol=0)
-                sizes.append(batch)
+            rounds.append((elements, results))
         client._ws.close()
         batching = get(url, "/health")[1]["batching"]
-    assert max(sizes) == 2 and batching["queries"] == 4 and batching["forwards"] < 4
+    for elements, results in rounds:
+        for name, (actions, _) in results.items():
+            np.testing.assert_allclose(actions, oft_reference(own[name], elements[name]), atol=1e-5, rtol=0)
+    assert max(batch for _, results in rounds for _, batch in results.values()) == 2
+    assert batching["queries"] == 6 and batching["forwards"] < 6
