@@ -94,6 +94,15 @@ def session_info(url: str, session: str) -> dict:
     return body
 
 
+def gone(url: str, session: str, headers: dict | None = None) -> bool:
+    """Whether the session left the table (the server drops it right after the connection's close)."""
+    for _ in range(100):
+        if session not in get(url, "/sessions", headers)[1]["sessions"]:
+            return True
+        time.sleep(0.05)
+    return False
+
+
 def port_of(url: str) -> int:
     return int(url.rsplit(":", 1)[1])
 
@@ -153,11 +162,7 @@ def test_openpi_client_runs_a_libero_loop_and_gets_the_policys_own_chunks(oft_ws
     assert client.infer({"__ctrl__": "pause"}) == {"__ack__": "ignored"}
 
     client._ws.close()  # 0.1.2 has no close(); an episode (or a run) ends with its connection
-    for _ in range(100):
-        if session not in get(url, "/sessions")[1]["sessions"]:
-            break
-        time.sleep(0.05)
-    assert session not in get(url, "/sessions")[1]["sessions"]
+    assert gone(url, session)
     assert get(url, "/healthz") == (200, {"status": "ok"})
 
 
@@ -244,7 +249,7 @@ def test_a_bad_observation_gets_a_text_frame_saying_why_then_the_connection_clos
         client.infer(element)
     assert error in str(refused.value)
     assert closed_with(client._ws) == 1008
-    assert session not in get(oft_ws, "/sessions")[1]["sessions"]  # its session went with it
+    assert gone(oft_ws, session)  # its session went with it
 
 
 def test_malformed_frames_get_a_text_error_and_a_close_code(oft_ws):
@@ -305,7 +310,7 @@ def test_connections_hold_their_sessions_until_they_close_or_fall_silent(oft_che
         assert refused.value.response.status_code == 503 and b"open websocket connection" in refused.value.response.body
         assert "no message for 1 s (the server's session timeout)" in ws.recv(timeout=10)
         assert closed_with(ws) == 1000 and 1.0 <= time.monotonic() - started < 10
-        assert get(url, "/sessions")[1]["sessions"] == []
+        assert gone(url, session)
         ws, session = connect(url)  # room again
         assert session in get(url, "/sessions")[1]["sessions"]
         ws.close()
@@ -362,3 +367,20 @@ def test_a_connection_batches_with_http_robots_and_keeps_its_own_chunks(oft_chec
             np.testing.assert_allclose(actions, oft_reference(own[name], elements[name]), atol=1e-5, rtol=0)
     assert max(batch for _, results in rounds for _, batch in results.values()) == 2
     assert batching["queries"] == 6 and batching["forwards"] < 6
+
+
+def test_a_failing_model_gets_a_text_frame_and_a_1011_close(oft_checkpoint):
+    app = create_app(oft_checkpoint, "off", unnorm_key=KEY)
+    with serve_in_thread(app) as url:
+        client = client_policy.WebsocketClientPolicy("127.0.0.1", port_of(url))
+        session = client.get_server_metadata()["session"]
+
+        def broken(observation):
+            raise RuntimeError("boom")
+
+        app.state.registry.sessions[session].policy.infer = broken  # what the batcher runs for a lone query
+        with pytest.raises(RuntimeError) as failed:
+            client.infer(good_element())
+        assert "the policy failed: RuntimeError: boom; the connection closes, and its session with it" in str(failed.value)
+        assert closed_with(client._ws) == 1011
+        assert gone(url, session)
