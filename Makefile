@@ -97,8 +97,11 @@ $(VENV)/.core: $(LOCKS)/demo.txt pyproject.toml
 	$(PIP) --no-deps --no-build-isolation -e .
 	touch $@
 
-$(VENV)/.dev: $(VENV)/.core $(LOCKS)/dev.txt
+# Then the tests' references that cannot share the lock's resolution (openpi-client wants numpy < 2): pinned with
+# hashes, without their dependencies, whose run-time ones dev.txt holds (tests/locks checks it).
+$(VENV)/.dev: $(VENV)/.core $(LOCKS)/dev.txt $(LOCKS)/reference.txt
 	$(PIP) --require-hashes -r $(LOCKS)/dev.txt
+	$(PIP) --require-hashes --no-deps -r $(LOCKS)/reference.txt
 	touch $@
 
 lock: $(TOOLS)/bin/uv
@@ -115,6 +118,7 @@ check-latest:
 	rm -rf $(LATEST)
 	$(PYTHON) -m venv $(LATEST)
 	$(LATEST)/bin/python -m pip install --quiet --disable-pip-version-check --upgrade -e ".[dev]"
+	$(LATEST)/bin/python -m pip install --quiet --disable-pip-version-check --require-hashes --no-deps -r $(LOCKS)/reference.txt
 	$(LATEST)/bin/python -m pytest -q -m "not slow"
 	$(LATEST)/bin/ttf-vla demo --out out/demo-latest
 	$(LATEST)/bin/ttf-vla doctor --all-packages
@@ -123,6 +127,7 @@ check-latest:
 unlocked:
 	$(PYTHON) -m venv $(VENV)
 	$(PIP) -e ".[dev]"
+	$(PIP) --require-hashes --no-deps -r $(LOCKS)/reference.txt
 	touch $(VENV)/.core $(VENV)/.dev
 
 clean:
