@@ -1,0 +1,342 @@
+"""pi0 checkpoint directories in LeRobot's saved layout, unchanged, read without LeRobot or transformers.
+
+    config.json                          PI0Config's fields, "type": "pi0" (`config.Pi0Config.from_dict`)
+    model.safetensors                    PI0Policy's state dict: keys `model.paligemma_with_expert...`, `model.state_proj...`
+    policy_preprocessor.json             the input pipeline; its `normalizer_processor` step names its state file,
+    policy_preprocessor_step_5_normalizer_processor.safetensors     `observation.state.mean` / `.std` (and the rest)
+    policy_postprocessor.json            the output pipeline; its `unnormalizer_processor` step's state file,
+    policy_postprocessor_step_0_unnormalizer_processor.safetensors  `action.mean` / `.std`
+    tokenizer.json                       not LeRobot's: it loads PaliGemma's tokenizer by name from the Hub; put that
+                                         file here (or pass tokenizer=) for an offline load
+
+openpi's converted PyTorch checkpoints (`PI0Pytorch` saved alone) have the same names without the leading
+``model.``; both load. SigLIP runs as timm's ViT: `VISION_RULES` (the one mapping table) renames HF's SigLIP
+tensors, fuses q/k/v into timm's qkv and reshapes the position embedding.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Mapping
+
+import numpy as np
+import torch
+from safetensors import safe_open
+from safetensors.torch import save_file
+from tokenizers import Tokenizer
+
+from ..openvla.checkpoint import CheckpointError
+from .config import ACTION_KEY, NORM_MODES, STATE_KEY, TYPE, Pi0Config
+from .model import SUFFIX_MODULES, Pi0
+from .tokenizer import REAL_TOKENIZER, TOKENIZER_FILE, Pi0Tokenizer
+
+CONFIG_FILE = "config.json"
+WEIGHTS_FILE = "model.safetensors"
+PREPROCESSOR_FILE = "policy_preprocessor.json"
+POSTPROCESSOR_FILE = "policy_postprocessor.json"
+NORMALIZER_STEP, UNNORMALIZER_STEP = "normalizer_processor", "unnormalizer_processor"
+LEROBOT_PREFIX = "model."  # PI0Policy.model; openpi's PI0Pytorch saves without it
+TOKENIZER_NOTE = ("LeRobot's processor loads PaliGemma's tokenizer ({real}) by name from the Hugging Face Hub; put "
+                  "that repository's tokenizer.json in {path}, or pass tokenizer=PATH (a tokenizer.json)")
+EPS = 1e-8  # LeRobot's normaliser: (x - mean) / (std + eps); out: x * std + mean
+
+# Module prefix -> checkpoint prefix (names below the prefix are equal).
+RENAMES = (
+    ("language.", "paligemma_with_expert.paligemma.model.language_model."),
+    ("expert.", "paligemma_with_expert.gemma_expert.model."),
+    ("projector.", "paligemma_with_expert.paligemma.model.multi_modal_projector.linear."),
+    *((f"{name}.", f"{name}.") for name in SUFFIX_MODULES),
+)
+VISION_MODULE, VISION_CHECKPOINT = "vision.", "paligemma_with_expert.paligemma.model.vision_tower.vision_model."
+# timm's SigLIP name -> HF's (below the prefixes); qkv and pos_embed are handled beside (shapes change).
+VISION_RULES = (
+    (r"patch_embed\.proj\.(weight|bias)", r"embeddings.patch_embedding.\1"),
+    (r"pos_embed", r"embeddings.position_embedding.weight"),
+    (r"blocks\.(\d+)\.norm1\.(weight|bias)", r"encoder.layers.\1.layer_norm1.\2"),
+    (r"blocks\.(\d+)\.norm2\.(weight|bias)", r"encoder.layers.\1.layer_norm2.\2"),
+    (r"blocks\.(\d+)\.attn\.proj\.(weight|bias)", r"encoder.layers.\1.self_attn.out_proj.\2"),
+    (r"blocks\.(\d+)\.mlp\.(fc1|fc2)\.(weight|bias)", r"encoder.layers.\1.mlp.\2.\3"),
+    (r"norm\.(weight|bias)", r"post_layernorm.\1"),
+)
+QKV = re.compile(r"blocks\.(\d+)\.attn\.qkv\.(weight|bias)")
+# In the checkpoint, read by nobody at inference: the two lm_heads (PaliGemma's is tied to embed_tokens).
+UNUSED = ("paligemma_with_expert.paligemma.lm_head.weight", "paligemma_with_expert.gemma_expert.lm_head.weight")
+TIED_EMBEDDING = ("paligemma_with_expert.paligemma.model.language_model.embed_tokens.weight", UNUSED[0])
+
+
+@dataclass
+class Pi0Checkpoint:
+    """Everything a pi0 policy needs from a checkpoint directory."""
+
+    model: Pi0
+    tokenizer: Pi0Tokenizer
+    stats: dict  # {"observation.state": {"mean", "std"}, "action": {...}}: float64 numpy arrays
+    path: Path | None  # None for an in-memory model
+    eps: float = EPS
+
+
+# ---------------------------------------------------------------------------------------------- the name table
+
+
+def to_checkpoint(state: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """Module state dict -> the checkpoint's tensors (without LeRobot's `model.` prefix)."""
+    out = {}
+    for name, tensor in state.items():
+        if name.startswith(VISION_MODULE):
+            out.update(_vision_to_checkpoint(name[len(VISION_MODULE):], tensor))
+            continue
+        for module, checkpoint in RENAMES:
+            if name.startswith(module):
+                out[checkpoint + name[len(module):]] = tensor
+                break
+        else:
+            raise KeyError(f"no checkpoint name for module tensor {name}")
+    return out
+
+
+def _vision_to_checkpoint(name: str, tensor: torch.Tensor) -> dict[str, torch.Tensor]:
+    match = QKV.fullmatch(name)
+    if match:
+        layer, kind = match.groups()
+        return {f"{VISION_CHECKPOINT}encoder.layers.{layer}.self_attn.{p}_proj.{kind}": part
+                for p, part in zip("qkv", tensor.chunk(3, dim=0))}
+    for pattern, replacement in VISION_RULES:
+        if re.fullmatch(pattern, name):
+            if name == "pos_embed":
+                tensor = tensor[0]  # timm [1, N, D]; HF's embedding table [N, D]
+            return {VISION_CHECKPOINT + re.sub(pattern, replacement, name): tensor}
+    raise KeyError(f"no checkpoint name for SigLIP tensor {name}")
+
+
+def from_checkpoint(read: Callable[[str], torch.Tensor], module_names: list[str]) -> dict[str, torch.Tensor]:
+    """The module state dict, reading each checkpoint tensor by name (`read`, prefix already resolved)."""
+    meta = {name: None for name in module_names}
+    state = {}
+    for name in meta:
+        if name.startswith(VISION_MODULE):
+            inner = name[len(VISION_MODULE):]
+            match = QKV.fullmatch(inner)
+            if match:
+                layer, kind = match.groups()
+                state[name] = torch.cat([read(f"{VISION_CHECKPOINT}encoder.layers.{layer}.self_attn.{p}_proj.{kind}")
+                                         for p in "qkv"])
+                continue
+            (key, _), = _vision_to_checkpoint(inner, torch.empty(1, 1)).items()
+            tensor = read(key)
+            state[name] = tensor[None] if inner == "pos_embed" else tensor
+            continue
+        (key, _), = to_checkpoint({name: torch.empty(0)}).items()
+        state[name] = read(key)
+    return state
+
+
+# ---------------------------------------------------------------------------------------------- reading
+
+
+def is_pi0_checkpoint(path: str | Path) -> bool:
+    """A directory whose config.json says `"type": "pi0"` (LeRobot's PI0Config)."""
+    file = Path(path) / CONFIG_FILE
+    if not file.is_file():
+        return False
+    try:
+        return json.loads(file.read_text()).get("type") == TYPE
+    except (ValueError, AttributeError):
+        return False
+
+
+def read_config(path: Path) -> Pi0Config:
+    if not path.is_dir():
+        raise CheckpointError(f"pi0 checkpoint directory {path} does not exist")
+    file = path / CONFIG_FILE
+    if not file.is_file():
+        raise CheckpointError(f"pi0 checkpoint {path} has no {CONFIG_FILE}")
+    try:
+        raw = json.loads(file.read_text())
+    except ValueError as error:
+        raise CheckpointError(f"{file} is not JSON: {error}") from error
+    return Pi0Config.from_dict(raw)
+
+
+def inspect_pi0_checkpoint(path: str | Path) -> Pi0Config:
+    """Check a pi0 directory completely (config, every tensor's name and shape against a model built on the meta
+    device, the statistics) without keeping any weights; returns its config."""
+    path = Path(path)
+    config = read_config(path)
+    with torch.device("meta"):
+        model = Pi0(config)
+    _check_tensors(path, model)
+    read_stats(path, config)
+    return config
+
+
+def load_pi0_checkpoint(path: str | Path, dtype: torch.dtype = torch.bfloat16, device: str | torch.device = "cpu",
+                        tokenizer: str | Path | None = None) -> Pi0Checkpoint:
+    """The model (in `dtype`, but the suffix's projections in fp32, as LeRobot keeps them), the prompt tokenizer
+    (`tokenizer`: a tokenizer.json; default the directory's) and the statistics of a pi0 directory."""
+    path = Path(path)
+    config = read_config(path)
+    with torch.device("meta"):
+        model = Pi0(config)
+    prefix = _check_tensors(path, model)
+    stats = read_stats(path, config)
+    prompt = load_tokenizer(path, config, tokenizer)
+    with safe_open(str(path / WEIGHTS_FILE), framework="pt") as f:
+        names = set(f.keys())
+
+        def read(key: str) -> torch.Tensor:
+            if key == TIED_EMBEDDING[0] and prefix + key not in names:
+                key = TIED_EMBEDDING[1]  # saved once under the lm_head's name: the same tied tensor
+            return f.get_tensor(prefix + key)
+
+        state = from_checkpoint(read, list(model.state_dict()))
+    state = {k: v.to(device=device, dtype=torch.float32 if k.split(".")[0] in SUFFIX_MODULES else dtype)
+             for k, v in state.items()}
+    model.load_state_dict(state, strict=True, assign=True)
+    model.eval().requires_grad_(False)
+    return Pi0Checkpoint(model, prompt, stats, path, _normalizer_eps(path))
+
+
+def load_tokenizer(path: Path, config: Pi0Config, tokenizer: str | Path | None = None) -> Pi0Tokenizer:
+    file = Path(tokenizer) if tokenizer is not None else path / TOKENIZER_FILE
+    if not file.is_file():
+        where = f"the tokenizer {file} does not exist" if tokenizer is not None else f"{path} has no {TOKENIZER_FILE}"
+        raise CheckpointError(f"pi0 checkpoint: {where}. {TOKENIZER_NOTE.format(real=REAL_TOKENIZER, path=path)}")
+    try:
+        prompt = Pi0Tokenizer.from_file(file, config.tokenizer_max_length)
+    except Exception as error:  # not a tokenizer.json, or not PaliGemma's ids
+        raise CheckpointError(f"cannot read {file} as PaliGemma's tokenizer: {error}") from error
+    if prompt.vocab_size > config.vocab_size:
+        raise CheckpointError(f"the tokenizer {file} has {prompt.vocab_size} ids, the model's embedding {config.vocab_size}")
+    return prompt
+
+
+def _check_tensors(path: Path, model: Pi0) -> str:
+    """Every tensor the model needs is in model.safetensors with its shape; nothing unknown is there. Returns
+    the name prefix (LeRobot's `model.` or openpi's none)."""
+    file = path / WEIGHTS_FILE
+    if not file.is_file():
+        raise CheckpointError(f"pi0 checkpoint {path} has no {WEIGHTS_FILE}")
+    try:
+        with safe_open(str(file), framework="pt") as f:
+            shapes = {k: tuple(f.get_slice(k).get_shape()) for k in f.keys()}
+    except Exception as error:
+        raise CheckpointError(f"cannot read {file} as safetensors: {error}") from error
+    prefixed = [k.startswith(LEROBOT_PREFIX) for k in shapes]
+    if any(prefixed) and not all(prefixed):
+        raise CheckpointError(f"{file} mixes names with and without LeRobot's {LEROBOT_PREFIX!r} prefix")
+    prefix = LEROBOT_PREFIX if prefixed and all(prefixed) else ""
+    found = {k[len(prefix):]: s for k, s in shapes.items()}
+    expected = {k: tuple(v.shape) for k, v in to_checkpoint(model.state_dict()).items()}
+    if TIED_EMBEDDING[0] not in found and TIED_EMBEDDING[1] in found:
+        found[TIED_EMBEDDING[0]] = found[TIED_EMBEDDING[1]]
+    missing = sorted(set(expected) - set(found))
+    if missing:
+        raise CheckpointError(f"{file} lacks {len(missing)} tensor(s) pi0 needs, e.g. {prefix}{missing[0]} "
+                              f"(expected shape {expected[missing[0]]})")
+    unexpected = sorted(set(found) - set(expected) - set(UNUSED))
+    if unexpected:
+        raise CheckpointError(f"{file} has {len(unexpected)} tensor(s) pi0 does not know, e.g. {prefix}{unexpected[0]} "
+                              f"{found[unexpected[0]]}: a different architecture or config")
+    for key, shape in expected.items():
+        if found[key] != shape:
+            raise CheckpointError(f"tensor {prefix}{key} has shape {found[key]} in {file.name}; this config "
+                                  f"({CONFIG_FILE}) expects {shape}")
+    return prefix
+
+
+def _pipeline_state(path: Path, pipeline: str, step: str) -> tuple[Path, dict]:
+    """The state file (and config) of the `step` of a LeRobot processor pipeline saved in `path`."""
+    file = path / pipeline
+    if not file.is_file():
+        raise CheckpointError(f"pi0 checkpoint {path} has no {pipeline} (LeRobot's processor, which holds the "
+                              f"normalisation statistics)")
+    try:
+        steps = json.loads(file.read_text())["steps"]
+        entry = next(s for s in steps if s.get("registry_name") == step)
+    except (ValueError, KeyError, TypeError, StopIteration):
+        raise CheckpointError(f"{file} has no {step!r} step (LeRobot's processor pipeline of a pi0 policy)") from None
+    if "state_file" not in entry:
+        raise CheckpointError(f"the {step!r} step of {file} names no state_file: its statistics were not saved")
+    state = path / entry["state_file"]
+    if not state.is_file():
+        raise CheckpointError(f"pi0 checkpoint {path} lacks the statistics file {entry['state_file']} that {pipeline} names")
+    return state, entry.get("config") or {}
+
+
+def _normalizer_eps(path: Path) -> float:
+    eps = _pipeline_state(path, PREPROCESSOR_FILE, NORMALIZER_STEP)[1].get("eps", EPS)
+    if not isinstance(eps, (int, float)) or isinstance(eps, bool) or eps < 0:
+        raise CheckpointError(f"{path / PREPROCESSOR_FILE}: the normaliser's eps must be a number >= 0, got {eps!r}")
+    return float(eps)
+
+
+def read_stats(path: Path, config: Pi0Config) -> dict:
+    """{"observation.state": {"mean", "std"}, "action": {...}}: the state's from the normaliser, the action's from
+    the unnormaliser (float64 arrays of the dataset's dims)."""
+    stats = {}
+    for pipeline, step, key, dim in ((PREPROCESSOR_FILE, NORMALIZER_STEP, STATE_KEY, config.state_dim),
+                                     (POSTPROCESSOR_FILE, UNNORMALIZER_STEP, ACTION_KEY, config.action_dim)):
+        file, _ = _pipeline_state(path, pipeline, step)
+        try:
+            with safe_open(str(file), framework="pt") as f:
+                tensors = {k: f.get_tensor(k) for k in f.keys() if k in (f"{key}.mean", f"{key}.std")}
+        except Exception as error:
+            raise CheckpointError(f"cannot read {file} as safetensors: {error}") from error
+        entry = {}
+        for stat in ("mean", "std"):
+            tensor = tensors.get(f"{key}.{stat}")
+            if tensor is None:
+                raise CheckpointError(f"{file.name} has no {key}.{stat}: pi0 normalises {key} with MEAN_STD")
+            if tuple(tensor.shape) != (dim,):
+                raise CheckpointError(f"{key}.{stat} in {file.name} has shape {tuple(tensor.shape)}, the config's {key} "
+                                      f"has {dim} values")
+            values = tensor.double().numpy()
+            if not np.all(np.isfinite(values)):
+                raise CheckpointError(f"{key}.{stat} in {file.name} is not finite")
+            entry[stat] = values
+        stats[key] = entry
+    return stats
+
+
+# ---------------------------------------------------------------------------------------------- writing
+
+
+def save_pi0_checkpoint(model: Pi0, path: str | Path, tokenizer: Tokenizer, stats: Mapping[str, Mapping]) -> Path:
+    """LeRobot's layout (PI0Policy's names under `model.`, its processor files with the statistics), plus
+    tokenizer.json. `stats`: {"observation.state": {"mean", "std"}, "action": {...}}."""
+    path = Path(path)
+    path.mkdir(parents=True, exist_ok=True)
+    config = model.config
+    (path / CONFIG_FILE).write_text(json.dumps(config.to_dict(), indent=2))
+    tensors = {LEROBOT_PREFIX + k: v.detach().float().contiguous().cpu() for k, v in to_checkpoint(model.state_dict()).items()}
+    save_file(tensors, str(path / WEIGHTS_FILE))
+    features = {STATE_KEY: {"type": "STATE", "shape": [config.state_dim]},
+                ACTION_KEY: {"type": "ACTION", "shape": [config.action_dim]}}
+    flat = {f"{k}.{s}": torch.tensor(np.asarray(v[s], dtype=np.float32)) for k, v in stats.items() for s in ("mean", "std")}
+    norm = {"eps": EPS, "features": features, "norm_map": dict(NORM_MODES)}
+    pre_state, post_state = f"policy_preprocessor_step_5_{NORMALIZER_STEP}.safetensors", \
+        f"policy_postprocessor_step_0_{UNNORMALIZER_STEP}.safetensors"
+    save_file(flat, str(path / pre_state))
+    save_file({k: v for k, v in flat.items() if k.startswith(ACTION_KEY + ".")}, str(path / post_state))
+    pre = {"name": "policy_preprocessor", "steps": [
+        {"registry_name": "rename_observations_processor", "config": {"rename_map": {}}},
+        {"registry_name": "to_batch_processor", "config": {}},
+        {"registry_name": "pi0_new_line_processor", "config": {}},
+        {"registry_name": "tokenizer_processor", "config": {
+            "max_length": config.tokenizer_max_length, "task_key": "task", "padding_side": "right",
+            "padding": "max_length", "truncation": True, "tokenizer_name": REAL_TOKENIZER}},
+        {"registry_name": "device_processor", "config": {"device": "cpu", "float_dtype": None}},
+        {"registry_name": NORMALIZER_STEP, "config": norm, "state_file": pre_state},
+    ]}
+    post = {"name": "policy_postprocessor", "steps": [
+        {"registry_name": UNNORMALIZER_STEP, "config": {**norm, "features": {ACTION_KEY: features[ACTION_KEY]}},
+         "state_file": post_state},
+        {"registry_name": "device_processor", "config": {"device": "cpu", "float_dtype": None}},
+    ]}
+    (path / PREPROCESSOR_FILE).write_text(json.dumps(pre, indent=2))
+    (path / POSTPROCESSOR_FILE).write_text(json.dumps(post, indent=2))
+    tokenizer.save(str(path / TOKENIZER_FILE))
+    return path

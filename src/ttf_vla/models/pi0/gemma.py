@@ -1,0 +1,190 @@
+"""Gemma decoders in plain PyTorch, and pi0's joint layer over two of them (PaliGemma's and the action expert's).
+
+Module and parameter names mirror Hugging Face's `GemmaModel` (``layers.i.self_attn.q_proj``, ``input_layernorm``,
+``mlp.gate_proj``, ``norm``), so the checkpoint's names map by prefix. Gemma differs from our Llama in: RMSNorm
+scales by (1 + w), the MLP gate is tanh-approximated GELU, and (here) multi-query attention, 8 heads over 1 K/V head.
+
+pi0 runs the two decoders layer by layer together: each expert applies its own norms, projections and MLP to its
+own tokens, and one attention runs over the concatenation of both experts' tokens (SPEC 15). Masks are boolean
+[B, Q, K] (True = attend), made additive with a large finite negative (openpi's value), so a row with nothing to
+attend to (a padded position) stays finite instead of turning to NaN. Positions are per batch row ([B, S]):
+cumsum(pad mask) - 1, so they differ between rows with different padding.
+
+Every nn.Linear is counted by the model's FLOP hooks (`flops.install_hooks`); attention, which runs here, reports
+itself.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from ... import flops
+from ..openvla.llama import rotate_half
+from .config import GemmaSize
+
+MASK_VALUE = -2.3819763e38  # openpi's; finite, so fully masked rows stay finite
+
+
+class GemmaRMSNorm(nn.Module):
+    def __init__(self, dim: int, eps: float) -> None:
+        super().__init__()
+        self.weight = nn.Parameter(torch.zeros(dim))  # Gemma stores w and scales by 1 + w
+        self.eps = eps
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        h = x.float()
+        h = h * torch.rsqrt(h.pow(2).mean(-1, keepdim=True) + self.eps)
+        return (h * (1.0 + self.weight.float())).to(x.dtype)
+
+
+class GemmaMLP(nn.Module):
+    def __init__(self, size: GemmaSize) -> None:
+        super().__init__()
+        self.gate_proj = nn.Linear(size.width, size.mlp_dim, bias=False)
+        self.up_proj = nn.Linear(size.width, size.mlp_dim, bias=False)
+        self.down_proj = nn.Linear(size.mlp_dim, size.width, bias=False)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.down_proj(F.gelu(self.gate_proj(x), approximate="tanh") * self.up_proj(x))
+
+
+class GemmaAttention(nn.Module):
+    """The projections only: the attention itself spans both experts (`joint_layer`)."""
+
+    def __init__(self, size: GemmaSize) -> None:
+        super().__init__()
+        self.q_proj = nn.Linear(size.width, size.num_heads * size.head_dim, bias=False)
+        self.k_proj = nn.Linear(size.width, size.num_kv_heads * size.head_dim, bias=False)
+        self.v_proj = nn.Linear(size.width, size.num_kv_heads * size.head_dim, bias=False)
+        self.o_proj = nn.Linear(size.num_heads * size.head_dim, size.width, bias=False)
+
+
+class GemmaLayer(nn.Module):
+    def __init__(self, size: GemmaSize, eps: float) -> None:
+        super().__init__()
+        self.input_layernorm = GemmaRMSNorm(size.width, eps)
+        self.self_attn = GemmaAttention(size)
+        self.post_attention_layernorm = GemmaRMSNorm(size.width, eps)
+        self.mlp = GemmaMLP(size)
+
+
+class GemmaStack(nn.Module):
+    """One expert: its layers and final norm (and, for PaliGemma's, the token embedding)."""
+
+    def __init__(self, size: GemmaSize, eps: float, vocab_size: int | None = None) -> None:
+        super().__init__()
+        self.size = size
+        if vocab_size is not None:
+            self.embed_tokens = nn.Embedding(vocab_size, size.width)
+        self.layers = nn.ModuleList(GemmaLayer(size, eps) for _ in range(size.depth))
+        self.norm = GemmaRMSNorm(size.width, eps)
+
+
+class PrefixCache:
+    """Each layer's K/V of the prefix ([B, kv_heads, P, head_dim]), written once per query, read by every
+    denoising step."""
+
+    def __init__(self) -> None:
+        self.k: list[torch.Tensor] = []
+        self.v: list[torch.Tensor] = []
+
+
+@dataclass
+class PrefixCapture:
+    """Request fp32 softmax probabilities [B, heads, R, K] of one layer for the query rows `rows` (indices into the
+    sequence the layer runs: the prompt's positions of the prefix). A side computation: outputs come from SDPA."""
+
+    layer: int
+    rows: slice
+    probs: torch.Tensor | None = field(default=None, repr=False)
+
+    def observe(self, layer_idx: int, q: torch.Tensor, k: torch.Tensor, additive_mask: torch.Tensor, scale: float) -> None:
+        if layer_idx != self.layer:
+            return
+        q = q[:, :, self.rows]
+        b, h, r, d = q.shape
+        flops.add(flops.attention_flops(b, h, r, k.shape[2], d) // 2, phase="probe")  # Q K^T only
+        scores = torch.matmul(q.float(), k.float().transpose(-1, -2)) * scale + additive_mask[:, :, self.rows].float()
+        self.probs = scores.softmax(dim=-1)
+
+
+def rope_tables(positions: torch.Tensor, head_dim: int, theta: float, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
+    """cos, sin [B, 1, S, head_dim] for positions [B, S], computed in fp32 as HF does, then cast."""
+    exponent = torch.arange(0, head_dim, 2, device=positions.device).float() / head_dim
+    freqs = positions.float()[..., None] * (1.0 / theta ** exponent)
+    emb = torch.cat((freqs, freqs), dim=-1)[:, None]
+    return emb.cos().to(dtype), emb.sin().to(dtype)
+
+
+def attention_mask_2d(pad: torch.Tensor, ar: torch.Tensor) -> torch.Tensor:
+    """big_vision's rule (SPEC 15): a token sees every valid token whose cumulative `ar` is <= its own.
+    pad [B, S] bool, ar [B, S] int -> [B, S, S] bool."""
+    cumsum = torch.cumsum(ar, dim=1)
+    return (cumsum[:, None, :] <= cumsum[:, :, None]) & pad[:, None, :] & pad[:, :, None]
+
+
+def joint_layers(stacks: Sequence[GemmaStack], hiddens: Sequence[torch.Tensor | None], positions: torch.Tensor,
+                 mask: torch.Tensor, rope_theta: float, cache: PrefixCache | None = None, write_cache: bool = False,
+                 capture: PrefixCapture | None = None) -> list[torch.Tensor | None]:
+    """Run every layer of the experts whose `hiddens` are given (None: that expert has no tokens in this pass) and
+    return each one's final normed hidden states. The rows are the given experts' tokens in order; `positions`
+    [B, S] and `mask` [B, S, K] bool are theirs, K = the cached prefix (when reading `cache`) + S.
+
+    write_cache: store each layer's K/V of these rows in `cache` (the prefix pass); otherwise, with a cache, the
+    rows attend to the cached K/V before their own (the suffix pass)."""
+    present = [(i, h) for i, h in enumerate(hiddens) if h is not None]
+    if not present:
+        raise ValueError("joint_layers needs the tokens of at least one expert")
+    size = stacks[present[0][0]].size
+    b, s = positions.shape
+    dtype = present[0][1].dtype
+    cos, sin = rope_tables(positions, size.head_dim, rope_theta, dtype)
+    additive = torch.where(mask, 0.0, MASK_VALUE).to(dtype)[:, None]  # [B, 1, S, K]
+    reading = cache is not None and not write_cache
+    if reading and len(cache.k) != size.depth:
+        raise ValueError(f"the prefix cache holds {len(cache.k)} layers, the decoder has {size.depth}: run the prefix first")
+    if write_cache and cache is not None:
+        cache.k, cache.v = [], []
+    heads, kv_heads, head_dim = size.num_heads, size.num_kv_heads, size.head_dim
+    scale = head_dim ** -0.5
+    states = [h for _, h in present]
+    lengths = [h.shape[1] for h in states]
+    for layer_idx in range(size.depth):
+        layers = [stacks[i].layers[layer_idx] for i, _ in present]
+        normed = [layer.input_layernorm(h) for layer, h in zip(layers, states)]
+        q = torch.cat([layer.self_attn.q_proj(x).view(b, -1, heads, head_dim) for layer, x in zip(layers, normed)], 1)
+        k = torch.cat([layer.self_attn.k_proj(x).view(b, -1, kv_heads, head_dim) for layer, x in zip(layers, normed)], 1)
+        v = torch.cat([layer.self_attn.v_proj(x).view(b, -1, kv_heads, head_dim) for layer, x in zip(layers, normed)], 1)
+        q, k, v = q.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2)
+        q = q * cos + rotate_half(q) * sin
+        k = k * cos + rotate_half(k) * sin
+        if write_cache and cache is not None:
+            cache.k.append(k)
+            cache.v.append(v)
+        elif reading:
+            k = torch.cat([cache.k[layer_idx], k], dim=2)
+            v = torch.cat([cache.v[layer_idx], v], dim=2)
+        if k.shape[2] != additive.shape[-1]:
+            raise ValueError(f"the mask has {additive.shape[-1]} key columns, the layer {k.shape[2]} keys")
+        if kv_heads != heads:  # multi-query: each K/V head serves heads / kv_heads query heads
+            k = k.repeat_interleave(heads // kv_heads, dim=1)
+            v = v.repeat_interleave(heads // kv_heads, dim=1)
+        out = F.scaled_dot_product_attention(q, k, v, attn_mask=additive, scale=scale)
+        flops.add(flops.attention_flops(b, heads, s, k.shape[2], head_dim))
+        if capture is not None:
+            capture.observe(layer_idx, q, k, additive, scale)
+        out = out.transpose(1, 2).reshape(b, s, heads * head_dim)
+        outputs = []
+        for layer, h, part in zip(layers, states, out.split(lengths, dim=1)):
+            h = h + layer.self_attn.o_proj(part)
+            outputs.append(h + layer.mlp(layer.post_attention_layernorm(h)))
+        states = outputs
+    result: list[torch.Tensor | None] = [None] * len(hiddens)
+    for (i, _), h in zip(present, states):
+        result[i] = stacks[i].norm(h)
+    return result

@@ -1,0 +1,279 @@
+"""pi0 in plain PyTorch: SigLIP (timm), the projector, PaliGemma's Gemma and the action expert, flow matching.
+
+One query (`step`), SPEC 15:
+
+    prefix  [camera 0: 256 image tokens] [camera 1] [camera 2] [prompt: up to 48 tokens, x sqrt(width)]
+            bidirectional; a masked camera's slots and the prompt's padding are masked out; computed once into
+            a K/V cache
+    suffix  [state token] [50 action tokens: action_in_proj(x_t) ++ time embedding -> MLP]
+            the state sees the prefix and itself, the actions the prefix, the state and each other; run once per
+            Euler step (10, t = 1 -> 0) reading the cache; v = action_out_proj of the action rows, x += dt * v
+
+Positions are cumsum(pad mask) - 1 over prefix then suffix. Where TTF touches it: the SigLIP tokens before the
+projector (`vision_tokens`, per camera), the pixels each camera's masks compare (`fusion_pixels`), and one prefix
+layer's attention from the prompt's real tokens to each camera's patches (`relevance`). The suffix is untouched,
+so a keyframe equals the TTF-off step exactly.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Mapping
+
+import timm
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from ... import flops
+from ...fusion import CameraFusion, FusionStep, TTFConfig
+from .config import Pi0Config
+from .gemma import GemmaStack, PrefixCache, PrefixCapture, attention_mask_2d, joint_layers
+
+TOWER = "siglip"  # the one token group per camera
+SIGLIP_ID = "vit_so400m_patch14_siglip_224"
+SUFFIX_MODULES = ("state_proj", "action_in_proj", "action_out_proj", "action_time_mlp_in", "action_time_mlp_out")
+
+
+@dataclass
+class Pi0StepOutput:
+    actions: torch.Tensor  # [B, chunk, max_action_dim], normalised (the first action_dim are the dataset's)
+    fusion: dict[str, FusionStep] | None  # each fused camera's FusionStep (None with TTF off)
+
+
+def siglip_tower(config: Pi0Config) -> nn.Module:
+    """SigLIP as timm builds So400m/14, sized by the config; its final norm is HF's post_layernorm (PaliGemma reads
+    the last hidden state, no pooling head)."""
+    v = config.vision
+    return timm.create_model(SIGLIP_ID, pretrained=False, num_classes=0, global_pool="", img_size=config.image_size,
+                             patch_size=v.patch_size, embed_dim=v.width, depth=v.depth, num_heads=v.num_heads,
+                             mlp_ratio=(v.mlp_dim + 0.5) / v.width)  # timm takes int(width * ratio) units
+
+
+def time_embedding(time: torch.Tensor, dim: int, min_period: float, max_period: float) -> torch.Tensor:
+    """openpi's sine-cosine embedding of t [B] -> [B, dim], computed in float64, returned in t's dtype."""
+    if dim % 2:
+        raise ValueError(f"the time embedding needs an even width, got {dim}")
+    fraction = torch.linspace(0.0, 1.0, dim // 2, dtype=torch.float64, device=time.device)
+    period = min_period * (max_period / min_period) ** fraction
+    angle = (2 * math.pi / period)[None, :] * time[:, None].double()
+    return torch.cat([torch.sin(angle), torch.cos(angle)], dim=1).to(time.dtype)
+
+
+class Pi0(nn.Module):
+    def __init__(self, config: Pi0Config):
+        super().__init__()
+        self.config = config
+        c = config
+        self.vision = siglip_tower(c)
+        self.projector = nn.Linear(c.vision.width, c.paligemma.width)
+        self.language = GemmaStack(c.paligemma, c.rms_norm_eps, c.vocab_size)
+        self.expert = GemmaStack(c.expert, c.rms_norm_eps)
+        width = c.expert.width
+        self.state_proj = nn.Linear(c.max_state_dim, width)
+        self.action_in_proj = nn.Linear(c.max_action_dim, width)
+        self.action_out_proj = nn.Linear(width, c.max_action_dim)
+        self.action_time_mlp_in = nn.Linear(2 * width, width)
+        self.action_time_mlp_out = nn.Linear(width, width)
+        flops.install_hooks(self)  # every Linear, the patch conv and timm's attention; joint attention counts itself
+
+    @property
+    def cameras(self) -> tuple[str, ...]:
+        return self.config.image_keys
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.projector.weight.dtype
+
+    @property
+    def device(self) -> torch.device:
+        return self.projector.weight.device
+
+    # ------------------------------------------------------------------------------------------ TTF touch points
+
+    def vision_tokens(self, images: Mapping[str, torch.Tensor]) -> dict[str, dict[str, torch.Tensor]]:
+        """{camera: {"siglip": [B, N, width]}}: SigLIP's output before the projector, the cameras as one batch.
+        images: {camera: [B, 3, H, W] in [-1, 1]}."""
+        names = list(images)
+        if not names:
+            return {}
+        batch = images[names[0]].shape[0]
+        stacked = torch.cat([images[n].to(self.dtype) for n in names])
+        with flops.phase("vision"):
+            tokens = self.vision.forward_features(stacked)
+        return {n: {TOWER: t} for n, t in zip(names, tokens.split(batch))}
+
+    def fusion_pixels(self, config: TTFConfig, images: Mapping[str, torch.Tensor],
+                      rgb: Mapping[str, torch.Tensor] | None = None) -> dict[str, torch.Tensor]:
+        """Per camera, what its pixel detector compares: SigLIP's own input (normalised = [-1, 1], mean = std = 0.5,
+        the reference's units), or the camera's [0, 1] RGB image (pixel_space='rgb')."""
+        if config.pixel_space == "rgb":
+            missing = [n for n in images if rgb is None or n not in rgb]
+            if missing:
+                raise ValueError(f"this TTF config compares [0, 1] RGB images (pixel_space='rgb'); pass rgb= with the "
+                                 f"cameras {', '.join(missing)}")
+            return {n: rgb[n].to(images[n].device) for n in images}
+        return dict(images)
+
+    def relevance(self, probs: torch.Tensor, lang_masks: torch.Tensor, cameras: list[str],
+                  max_text_rows: int | None = None) -> dict[str, torch.Tensor]:
+        """{camera: [B, N]}: the captured prompt rows' probabilities [B, heads, L, prefix] averaged over heads and
+        over the prompt's real tokens (its first `max_text_rows`; never padding), read at each camera's patches."""
+        n = self.config.num_patches
+        real = lang_masks.bool()
+        if max_text_rows is not None:
+            real = real & (torch.cumsum(real.long(), dim=1) <= max_text_rows)
+        counts = real.sum(dim=1)
+        if bool((counts == 0).any()):
+            raise ValueError("a prompt has no real token: relevance reads the prompt's rows")
+        weights = real.float() / counts[:, None].float()
+        scores = torch.einsum("bl,blk->bk", weights, probs.float().mean(dim=1))
+        slot = {name: i for i, name in enumerate(self.cameras)}
+        return {c: scores[:, slot[c] * n : (slot[c] + 1) * n] for c in cameras}
+
+    # ------------------------------------------------------------------------------------------ the query
+
+    @torch.inference_mode()
+    def step(self, images: Mapping[str, torch.Tensor], image_masks: Mapping[str, torch.Tensor] | None,
+             lang_tokens: torch.Tensor, lang_masks: torch.Tensor, state: torch.Tensor, noise: torch.Tensor,
+             fusion: CameraFusion | None = None, rgb: Mapping[str, torch.Tensor] | None = None) -> Pi0StepOutput:
+        """Normalised actions [B, chunk, max_action_dim] for one query.
+
+        images {camera: [B, 3, H, W] in [-1, 1]} for the cameras that have one (the config's `image_keys`; a camera
+        left out is absent: its slots are masked, as pi0 masks an empty camera); image_masks {camera: [B] bool} (None:
+        every given image is real); lang_tokens / lang_masks [B, L] (the prompt, right-padded); state [B,
+        max_state_dim] normalised and padded; noise [B, chunk, max_action_dim]. fusion: the episode's TTF state over
+        the cameras present at this step (an absent camera is not fused); rgb {camera: [B, 3, H, W] in [0, 1]} for
+        a config that compares RGB images."""
+        present, masks = self._check_inputs(images, image_masks, lang_tokens, lang_masks, state, noise)
+        run = {c: images[c] for c in present}
+        tokens = self.vision_tokens(run)
+        steps = None
+        if fusion is not None:
+            self.check_fusion(fusion, present, masks)
+            tokens, steps = fusion.fuse(tokens, self.fusion_pixels(fusion.config, run, rgb))
+        capture = None
+        if fusion is not None and fusion.needs_attention:
+            start = len(self.cameras) * self.config.num_patches
+            capture = PrefixCapture(fusion.config.attention_layer, slice(start, start + lang_tokens.shape[1]))
+        embeds, pad = self.embed_prefix(tokens, masks, lang_tokens, lang_masks)
+        cache = self.prefill(embeds, pad, capture)
+        actions = self.denoise(cache, pad, state, noise)
+        if capture is not None:
+            fusion.observe_attention(self.relevance(capture.probs, lang_masks, list(fusion.cameras),
+                                                    fusion.config.max_text_rows))
+        return Pi0StepOutput(actions, steps)
+
+    def check_fusion(self, fusion: CameraFusion, present: list[str], masks: Mapping[str, torch.Tensor]) -> None:
+        c = fusion.config
+        if c.num_patches != self.config.num_patches:
+            raise ValueError(f"TTF num_patches={c.num_patches} but this pi0 has {self.config.num_patches} patches per camera")
+        if c.uses_attention and c.attention_layer >= self.config.num_layers:
+            raise ValueError(f"TTF attention_layer={c.attention_layer} but pi0's decoders have {self.config.num_layers} "
+                             f"layers (0..{self.config.num_layers - 1})")
+        if c.uses_attention and c.attention_source != "text":
+            raise ValueError("pi0's TTF reads the prompt's rows of a prefix layer (attention_source='text'); the actions "
+                             "attend to the prefix from the suffix, which this step does not capture")
+        partial = [n for n in present if not bool(masks[n].all())]
+        if set(fusion.cameras) != set(present) or partial:
+            raise ValueError(f"the TTF state fuses cameras {sorted(fusion.cameras)}; this step has images of "
+                             f"{sorted(n for n in present if n not in partial)}: a camera is fused when every batch row "
+                             f"has its image, and an absent camera is not")
+
+    def embed_prefix(self, tokens: Mapping[str, Mapping[str, torch.Tensor]], masks: Mapping[str, torch.Tensor],
+                     lang_tokens: torch.Tensor, lang_masks: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """[B, prefix, width] and its pad mask [B, prefix]: every camera slot in order (zeros where no camera ran:
+        those slots are masked), then the prompt scaled by sqrt(width) (PaliGemma's; the images are not scaled)."""
+        b, n, width = lang_tokens.shape[0], self.config.num_patches, self.config.paligemma.width
+        parts, pads = [], []
+        with flops.phase("projector"):
+            for name in self.cameras:
+                if name in tokens:
+                    parts.append(self.projector(tokens[name][TOWER]))
+                else:
+                    parts.append(torch.zeros(b, n, width, dtype=self.dtype, device=lang_tokens.device))
+                pads.append(masks[name][:, None].expand(b, n))
+        language = self.language.embed_tokens(lang_tokens) * math.sqrt(width)
+        return torch.cat(parts + [language], dim=1), torch.cat(pads + [lang_masks.bool()], dim=1)
+
+    def prefill(self, embeds: torch.Tensor, pad: torch.Tensor, capture: PrefixCapture | None = None) -> PrefixCache:
+        """The prefix through PaliGemma's Gemma, bidirectional over its real tokens; each layer's K/V cached."""
+        cache = PrefixCache()
+        positions = torch.cumsum(pad.long(), dim=1) - 1
+        mask = attention_mask_2d(pad, torch.zeros_like(pad, dtype=torch.long))
+        with flops.phase("prefill"):
+            joint_layers((self.language, self.expert), (embeds, None), positions, mask, self.config.rope_theta,
+                         cache, write_cache=True, capture=capture)
+        return cache
+
+    def embed_suffix(self, state: torch.Tensor, x: torch.Tensor, time: torch.Tensor) -> torch.Tensor:
+        """[B, 1 + chunk, expert width]: the state token, then each noisy action with the time embedding, through
+        the action-time MLP (in the suffix projections' own dtype)."""
+        dtype = self.state_proj.weight.dtype
+        state_token = self.state_proj(state.to(dtype))[:, None]
+        actions = self.action_in_proj(x.to(dtype))
+        t = time_embedding(time, actions.shape[-1], self.config.min_period, self.config.max_period).to(dtype)
+        h = torch.cat([actions, t[:, None].expand_as(actions)], dim=2)
+        h = self.action_time_mlp_out(F.silu(self.action_time_mlp_in(h)))
+        return torch.cat([state_token, h], dim=1)
+
+    def velocity(self, cache: PrefixCache, prefix_pad: torch.Tensor, state: torch.Tensor, x: torch.Tensor,
+                 time: torch.Tensor) -> torch.Tensor:
+        """v(x, t) [B, chunk, max_action_dim] in fp32: the suffix through the action expert, reading the prefix."""
+        suffix = self.embed_suffix(state, x, time).to(self.expert.layers[0].self_attn.q_proj.weight.dtype)
+        b, s = suffix.shape[:2]
+        ar = torch.zeros(b, s, dtype=torch.long, device=suffix.device)
+        ar[:, :2] = 1  # the state opens a block, the actions a second one (they see the state, not it them)
+        suffix_pad = torch.ones(b, s, dtype=torch.bool, device=suffix.device)
+        mask = torch.cat([prefix_pad[:, None, :].expand(b, s, -1), attention_mask_2d(suffix_pad, ar)], dim=2)
+        positions = prefix_pad.long().sum(dim=1, keepdim=True) + torch.arange(s, device=suffix.device)[None]
+        _, out = joint_layers((self.language, self.expert), (None, suffix), positions, mask, self.config.rope_theta, cache)
+        rows = out[:, -self.config.chunk_size:]
+        return self.action_out_proj(rows.to(self.action_out_proj.weight.dtype)).float()
+
+    def denoise(self, cache: PrefixCache, prefix_pad: torch.Tensor, state: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
+        """Euler from t = 1 (noise) to 0 in num_inference_steps steps: x += dt * v(x, t), dt = -1 / steps; fp32."""
+        steps = self.config.num_inference_steps
+        dt = -1.0 / steps
+        x = noise.float()
+        b = x.shape[0]
+        with flops.phase("suffix"):
+            for i in range(steps):
+                time = torch.full((b,), 1.0 + i * dt, dtype=torch.float32, device=x.device)
+                x = x + dt * self.velocity(cache, prefix_pad, state, x, time)
+        return x
+
+    def _check_inputs(self, images, image_masks, lang_tokens, lang_masks, state, noise):
+        c = self.config
+        unknown = sorted(set(images) - set(self.cameras)) + sorted(set(image_masks or {}) - set(self.cameras))
+        if unknown:
+            raise ValueError(f"unknown camera {', '.join(unknown)}; this pi0 takes {', '.join(self.cameras)}")
+        if lang_tokens.dim() != 2 or lang_masks.shape != lang_tokens.shape:
+            raise ValueError(f"lang_tokens and lang_masks must be [B, L] alike, got {tuple(lang_tokens.shape)} and "
+                             f"{tuple(lang_masks.shape)}")
+        b = lang_tokens.shape[0]
+        if state.shape != (b, c.max_state_dim):
+            raise ValueError(f"state must be [B={b}, {c.max_state_dim}] (normalised, zero-padded), got {tuple(state.shape)}")
+        if noise.shape != (b, c.chunk_size, c.max_action_dim):
+            raise ValueError(f"noise must be [B={b}, {c.chunk_size}, {c.max_action_dim}], got {tuple(noise.shape)}")
+        size = c.image_size
+        masks = {}
+        for name in self.cameras:
+            if name in images:
+                image = images[name]
+                if image.shape != (b, 3, size, size):
+                    raise ValueError(f"image {name} must be [B={b}, 3, {size}, {size}] in [-1, 1], got {tuple(image.shape)}")
+                given = (image_masks or {}).get(name)
+                mask = torch.ones(b, dtype=torch.bool, device=image.device) if given is None else given.bool()
+                if mask.shape != (b,):
+                    raise ValueError(f"image_masks[{name!r}] must be [B={b}] bool, got {tuple(mask.shape)}")
+            else:
+                if image_masks is not None and name in image_masks and bool(image_masks[name].any()):
+                    raise ValueError(f"image_masks marks camera {name} present, but images has none for it")
+                mask = torch.zeros(b, dtype=torch.bool, device=lang_tokens.device)
+            masks[name] = mask.to(lang_tokens.device)
+        present = [n for n in self.cameras if bool(masks[n].any())]
+        if not present:
+            raise ValueError(f"no camera has an image; pi0 needs at least one of {', '.join(self.cameras)}")
+        return present, masks
