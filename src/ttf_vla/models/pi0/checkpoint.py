@@ -192,7 +192,8 @@ def load_pi0_checkpoint(path: str | Path, dtype: torch.dtype = torch.bfloat16, d
             return f.get_tensor(prefix + key)
 
         state = from_checkpoint(read, list(model.state_dict()))
-    state = {k: v.to(device=device, dtype=torch.float32 if k.split(".")[0] in SUFFIX_MODULES else dtype)
+    # clone: safetensors' buffers need not be aligned as torch allocates, and CPU kernels then round differently
+    state = {k: v.to(device=device, dtype=torch.float32 if k.split(".")[0] in SUFFIX_MODULES else dtype).clone()
              for k, v in state.items()}
     model.load_state_dict(state, strict=True, assign=True)
     model.eval().requires_grad_(False)

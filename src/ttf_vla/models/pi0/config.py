@@ -144,9 +144,10 @@ class Pi0Config:
             _fail(f"config.json has type {d.get('type')!r}; this loader reads LeRobot's {TYPE!r} policies only"
                   + (" (pi0.5 differs: adaptive norms, a discretised state, quantile statistics)" if d.get("type") == "pi05" else ""))
         sizes = d.get(SIZES_KEY)
+        # LeRobot's loader checks the names whatever the sizes; so do we.
+        paligemma = _variant(d, "paligemma_variant", "gemma_2b")
+        expert = _variant(d, "action_expert_variant", "gemma_300m")
         if sizes is None:
-            paligemma = _variant(d, "paligemma_variant", "gemma_2b")
-            expert = _variant(d, "action_expert_variant", "gemma_300m")
             vision, vocab = VisionSize(), PALIGEMMA_VOCAB
             names = (d.get("paligemma_variant", "gemma_2b"), d.get("action_expert_variant", "gemma_300m"))
         else:

@@ -161,6 +161,9 @@ class Pi0(nn.Module):
         cache = self.prefill(embeds, pad, capture)
         actions = self.denoise(cache, pad, state, noise)
         if capture is not None:
+            if capture.probs is None:  # never fall back to recomputing everything (SPEC 3): say so
+                raise RuntimeError(f"TTF reads layer {capture.layer}'s prefix attention probabilities, but none were "
+                                   f"captured; the next step's attention top-k has nothing to rank")
             fusion.observe_attention(self.relevance(capture.probs, lang_masks, list(fusion.cameras),
                                                     fusion.config.max_text_rows))
         return Pi0StepOutput(actions, steps)
