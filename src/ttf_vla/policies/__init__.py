@@ -5,10 +5,11 @@ from .base import (EpisodePolicy, Observation, Policy, SwitchableTTF, check_obse
                    shared_model)
 from .oft import ChunkRecord, OFTPolicy, act_chunk_batch, oft_setting
 from .openvla import OpenVLAPolicy, StepRecord, act_batch, setting_for
+from .pi0 import Pi0Policy, pi0_setting
 from .registry import (FAMILIES, Family, check_setting, family_for, family_named, family_of, inspect_any_checkpoint, load_any_checkpoint,
                        norm_stats_of, policy_for)
 
-__all__ = ["FAMILIES", "ChunkRecord", "EpisodePolicy", "Family", "OFTPolicy", "Observation", "OpenVLAPolicy", "Policy", "StepRecord",
+__all__ = ["FAMILIES", "ChunkRecord", "EpisodePolicy", "Family", "OFTPolicy", "Observation", "OpenVLAPolicy", "Pi0Policy", "Policy", "StepRecord",
            "SwitchableTTF", "act_batch", "act_chunk_batch", "check_observation", "check_setting", "family_for", "family_named", "family_of",
-           "infer_batch", "inspect_any_checkpoint", "load_any_checkpoint", "norm_stats_of", "oft_setting", "policy_for",
+           "infer_batch", "inspect_any_checkpoint", "load_any_checkpoint", "norm_stats_of", "oft_setting", "pi0_setting", "policy_for",
            "restart_on_failure", "setting_for", "shared_model"]

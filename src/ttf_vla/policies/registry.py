@@ -16,9 +16,12 @@ import torch
 from ..models.oft import (OFTCheckpoint, OFTConfig, camera_names, inspect_oft_checkpoint, is_oft_checkpoint, load_oft_checkpoint,
                           make_oft_checkpoint)
 from ..models.openvla import Checkpoint, OpenVLAConfig, inspect_checkpoint, load_checkpoint, make_checkpoint
+from ..models.pi0 import (Pi0Checkpoint, Pi0Config, inspect_pi0_checkpoint, is_pi0_checkpoint, load_pi0_checkpoint,
+                          make_pi0_checkpoint)
 from ..settings import InferenceSetting
 from .oft import OFTPolicy, oft_setting
 from .openvla import OpenVLAPolicy, setting_for
+from .pi0 import CAMERAS as PI0_CAMERAS, Pi0Policy, pi0_setting
 
 
 @dataclass(frozen=True)
@@ -47,6 +50,15 @@ OFT = Family(
     inputs=lambda config: (camera_names(config.num_images), config.proprio_dim),
     make_tiny=make_oft_checkpoint, deploy_prepares_images=True,
 )
+# LeRobot's layout (config.json of "type": "pi0"). Its statistics are one set (no per-dataset keys), kept beside the
+# model in the processor's files, not in the config: an inspected config carries none. Its serving clients (openpi's)
+# send images as the checkpoint expects them.
+PI0 = Family(
+    name="pi0", title="pi0", holds=is_pi0_checkpoint, inspect=inspect_pi0_checkpoint, load=load_pi0_checkpoint,
+    policy=Pi0Policy, config_type=Pi0Config, checkpoint_type=Pi0Checkpoint, setting_for=pi0_setting,
+    norm_stats=lambda config: {}, inputs=lambda config: (PI0_CAMERAS, config.state_dim),
+    make_tiny=make_pi0_checkpoint, deploy_prepares_images=False,
+)
 # The layout every other family here builds on, and the last entry: it takes what no other family claims, so
 # that its loader names what is missing from a directory that is no checkpoint at all.
 OPENVLA = Family(
@@ -56,7 +68,7 @@ OPENVLA = Family(
     inputs=lambda config: (OpenVLAPolicy.cameras, OpenVLAPolicy.proprio_dim),
     make_tiny=make_checkpoint, deploy_prepares_images=False,
 )
-FAMILIES = (OFT, OPENVLA)
+FAMILIES = (OFT, PI0, OPENVLA)
 
 
 def family_named(name: str) -> Family:

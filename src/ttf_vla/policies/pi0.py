@@ -1,0 +1,210 @@
+"""pi0 as a policy: the third-person and wrist images, the 8-d proprio and an instruction -> a chunk of 50 actions.
+
+Inputs as LeRobot's pi0 and openpi's LIBERO client prepare them (SPEC 15): each image resized with padding to
+224 (`resize_with_pad`, black bars; a no-op on 224 x 224) and scaled to [-1, 1]; the state (eef position,
+axis-angle, gripper qpos) normalised with the checkpoint's mean/std, then zero-padded to 32; the prompt by
+`Pi0Tokenizer`. The chunk comes back in dataset units (the first 7 of 32 dims, un-normalised). The flow's noise
+comes from the policy's own generator, seeded at construction and again at every `reset()`, so an episode's
+chunks are reproducible whatever ran before it. openpi's LIBERO loop executes the first 5 (`replan_steps`).
+
+The checkpoint's third image slot (LeRobot's empty camera) is absent: masked, as pi0 masks it. TTF runs per
+camera on SigLIP's tokens (`models.pi0.model`); `pi0_setting` says which settings pi0 runs.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from .. import flops, timing
+from ..fusion import CameraFusion, TTFConfig
+from ..models.pi0 import Pi0Checkpoint, Pi0Config
+from ..models.pi0.model import TOWER
+from ..settings import InferenceSetting, parse_setting, with_checkpoint_defaults
+from .base import EpisodePolicy, Observation, check_observation, restart_on_failure, shared_model
+from .oft import ChunkRecord
+
+CAMERAS = ("primary", "wrist")
+# Our camera -> the image keys pi0 checkpoints give it: LeRobot's LIBERO datasets (image, image2), LIBERO's own
+# names, openpi's (base_0_rgb, left_wrist_0_rgb).
+CAMERA_KEYS = {
+    "primary": ("observation.images.image", "observation.images.agentview_image", "observation.images.base_0_rgb"),
+    "wrist": ("observation.images.image2", "observation.images.wrist_image", "observation.images.left_wrist_0_rgb"),
+}
+EXECUTE = 5  # openpi's examples/libero replan_steps
+SEED = 0
+
+
+def camera_keys(config: Pi0Config) -> dict[str, str]:
+    """{our camera: the checkpoint's image key}; a clear error when the checkpoint names a camera otherwise."""
+    found = {}
+    for camera in CAMERAS:
+        keys = [k for k in CAMERA_KEYS[camera] if k in config.image_keys]
+        if len(keys) != 1:
+            raise ValueError(f"this pi0 checkpoint's cameras are {', '.join(config.image_keys)}; the policy reads {camera} "
+                             f"as exactly one of {', '.join(CAMERA_KEYS[camera])}")
+        found[camera] = keys[0]
+    return found
+
+
+def pi0_setting(spec: TTFConfig | InferenceSetting | str | None, config: Pi0Config | None = None) -> InferenceSetting:
+    """What `spec` means on pi0: `off` or plain TTF (presets with overrides; per camera), reading attention at
+    mid-depth (num_layers // 2, as OpenVLA's 15 of 32) when the label leaves the layer out. A clear error for what
+    pi0 does not run (yet)."""
+    setting = parse_setting(spec)
+    if setting.kind not in ("off", "ttf"):
+        raise ValueError(f"setting {setting.label or setting.kind!r} does not run on pi0 (yet): VLA-Cache and ttf-kqv reuse "
+                         f"decoder K/V across queries, which pi0's prefix cache does not offer; pi0 runs off and the TTF presets")
+    if config is None or setting.ttf is None:
+        return setting
+    setting = with_checkpoint_defaults(setting, config.num_layers // 2)
+    ttf = setting.ttf
+    if ttf.uses_attention and ttf.attention_layer >= config.num_layers:
+        raise ValueError(f"TTF attention_layer={ttf.attention_layer} but pi0's decoders have {config.num_layers} layers "
+                         f"(0..{config.num_layers - 1})")
+    if ttf.uses_attention and ttf.attention_source != "text":
+        raise ValueError("pi0's TTF reads the prompt's rows of a prefix layer: attention_source must be 'text'")
+    if ttf.num_patches != config.num_patches:
+        raise ValueError(f"TTF num_patches={ttf.num_patches} but this pi0 has {config.num_patches} patches per camera")
+    fused = ttf.fused_cameras
+    if fused is not None and not set(fused) <= set(CAMERAS):
+        raise ValueError(f"setting {setting.label or 'TTF'!r} fuses cameras {'/'.join(fused)}; pi0's policy sees "
+                         f"{', '.join(CAMERAS)}")
+    return setting
+
+
+def resize_with_pad(image: torch.Tensor, size: int) -> torch.Tensor:
+    """[B, 3, H, W] in [0, 1] -> [B, 3, size, size]: bilinear to fit, aspect kept, centred on black (LeRobot's
+    resize_with_pad_torch; it pads -1 in [0, 1] units, below black, where openpi's client pads black: we pad black)."""
+    h, w = image.shape[-2:]
+    if (h, w) == (size, size):
+        return image
+    ratio = max(w / size, h / size)
+    rh, rw = int(h / ratio), int(w / ratio)
+    resized = F.interpolate(image, size=(rh, rw), mode="bilinear", align_corners=False).clamp(0.0, 1.0)
+    top, left = (size - rh) // 2, (size - rw) // 2
+    return F.pad(resized, (left, size - rw - left, top, size - rh - top), value=0.0)
+
+
+@dataclass
+class PreparedQuery:
+    images: dict  # {image key: [1, 3, 224, 224] in [-1, 1]}
+    rgb: dict  # {image key: [1, 3, 224, 224] in [0, 1]}
+    tokens: torch.Tensor  # [1, 48]
+    mask: torch.Tensor  # [1, 48]
+    state: torch.Tensor  # [1, 32] normalised, padded
+    noise: torch.Tensor  # [1, 50, 32]
+
+
+class Pi0Policy(EpisodePolicy):
+    """pi0 with optional TTF (a mask per camera)."""
+
+    def __init__(self, checkpoint: Pi0Checkpoint, setting: TTFConfig | InferenceSetting | str | None = None,
+                 keep_history: bool = False, seed: int = SEED):
+        self.checkpoint = checkpoint
+        self.model = checkpoint.model
+        config = self.model.config
+        self.setting = pi0_setting(setting, config)
+        self.keys = camera_keys(config)
+        self.cameras = CAMERAS
+        self.proprio_dim = config.state_dim
+        self.chunk_size = config.chunk_size
+        self.execute = min(EXECUTE, config.n_action_steps)
+        self.slots_per_query = len(CAMERAS) * config.num_patches
+        ttf = self.setting.ttf
+        if ttf is not None:  # CameraFusion names the checkpoint's keys, as the model's tokens do
+            if ttf.fused_cameras is not None:
+                ttf = ttf.replace(cameras="/".join(self.keys[c] for c in ttf.fused_cameras))
+            self.fusion = CameraFusion(ttf, [self.keys[c] for c in CAMERAS], keep_history)
+        else:
+            self.fusion = None
+        self.seed = seed
+        self.generator = torch.Generator().manual_seed(seed)
+        self.profile = False  # True: phase times wait for the GPU at phase boundaries (costs syncs)
+        self.step = 0
+        self.episode_flops = 0
+        self.last: ChunkRecord | None = None
+
+    @property
+    def batchable(self) -> bool:
+        return self.fusion is None  # TTF streams run alone for now (one CameraFusion per forward)
+
+    def reset(self) -> None:
+        super().reset()
+        self.generator.manual_seed(self.seed)
+
+    def infer(self, observation: Observation) -> np.ndarray:
+        """[chunk, action_dim] in dataset units from the two cameras' images, the raw proprio and the instruction."""
+        return self.infer_batch([self], [observation])[0]
+
+    @staticmethod
+    def infer_batch(policies: list["Pi0Policy"], observations: list[Observation]) -> list[np.ndarray]:
+        for policy, observation in zip(policies, observations):
+            check_observation(policy, observation)
+        fusing = [p for p in policies if p.fusion is not None and p._ttf_enabled]
+        if fusing and len(policies) > 1:
+            raise ValueError("pi0 batches TTF-off streams only (for now): a stream with TTF on runs alone")
+        model = shared_model(policies)
+        start = timing.clock(model.device)
+        prepared = [p._prepare(o) for p, o in zip(policies, observations)]
+        cat = lambda get: {k: torch.cat([get(q)[k] for q in prepared]) for k in get(prepared[0])}  # noqa: E731
+        meter = flops.Meter(sync=any(p.profile for p in policies))
+        with restart_on_failure(policies), flops.metering(meter):
+            out = model.step(cat(lambda q: q.images), None, torch.cat([q.tokens for q in prepared]),
+                             torch.cat([q.mask for q in prepared]), torch.cat([q.state for q in prepared]),
+                             torch.cat([q.noise for q in prepared]), fusing[0].fusion if fusing else None,
+                             cat(lambda q: q.rgb))
+        ms = (timing.clock(model.device) - start) * 1000.0
+        return [p._finish(out, row, ms, meter, len(policies)) for row, p in enumerate(policies)]
+
+    def _prepare(self, observation: Observation) -> PreparedQuery:
+        """Everything before the forward (and every input check); the noise is drawn last, so a refused query
+        leaves the generator where it was."""
+        if observation.unnorm_key is not None:
+            raise ValueError(f"pi0 checkpoints carry one set of statistics (LeRobot's processor files), so unnorm_key "
+                             f"{observation.unnorm_key!r} names nothing; pass None")
+        c, device = self.model.config, self.model.device
+        proprio = np.asarray(observation.proprio, dtype=np.float64)
+        if proprio.shape != (c.state_dim,) or not np.all(np.isfinite(proprio)):
+            raise ValueError(f"proprio must be {c.state_dim} finite values (eef position, axis-angle, gripper qpos), got "
+                             f"shape {proprio.shape}")
+        stats = self.checkpoint.stats["observation.state"]
+        state = torch.zeros(1, c.max_state_dim)
+        state[0, : c.state_dim] = torch.from_numpy((proprio - stats["mean"]) / (stats["std"] + self.checkpoint.eps))
+        images, rgb = {}, {}
+        for camera in CAMERAS:
+            image = np.asarray(observation.images[camera])
+            if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+                raise ValueError(f"the {camera} image must be [H, W, 3] uint8, got {image.dtype} {image.shape}")
+            x = torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1)[None].float() / 255.0
+            x = resize_with_pad(x, c.image_size)
+            rgb[self.keys[camera]] = x.to(device)
+            images[self.keys[camera]] = (x * 2.0 - 1.0).to(device)
+        tokens, mask = self.checkpoint.tokenizer.encode(observation.instruction)
+        noise = torch.randn(1, c.chunk_size, c.max_action_dim, generator=self.generator)
+        return PreparedQuery(images, rgb, tokens.to(device), mask.to(device), state.to(device), noise.to(device))
+
+    def _finish(self, out, row: int, ms: float, meter: flops.Meter, batch: int) -> np.ndarray:
+        c = self.model.config
+        stats = self.checkpoint.stats["action"]
+        actions = out.actions[row, :, : c.action_dim].double().cpu().numpy()
+        chunk = actions * stats["std"] + stats["mean"]
+        self.last = self._record(out, chunk, ms, meter, batch)
+        self.episode_flops += self.last.flops
+        self.step += 1
+        return chunk
+
+    def _record(self, out, chunk: np.ndarray, ms: float, meter: flops.Meter, batch: int) -> ChunkRecord:
+        n = self.model.config.num_patches
+        names = {key: camera for camera, key in self.keys.items()}
+        if out.fusion is not None:
+            recompute = {f"{names[key]}.{TOWER}": torch.nonzero(step.recompute[TOWER][0]).flatten().tolist()
+                         for key, step in out.fusion.items()}
+            keyframe = all(step.is_keyframe for step in out.fusion.values())
+        else:
+            recompute, keyframe = {f"{camera}.{TOWER}": list(range(n)) for camera in CAMERAS}, False
+        return ChunkRecord(self.step, chunk, ms, keyframe, {g: n - len(v) for g, v in recompute.items()}, recompute,
+                           meter.total // batch, {k: v // batch for k, v in meter.flops.items()}, dict(meter.ms), batch)
