@@ -2,7 +2,8 @@
 
 A `Meter` counts the floating-point operations of the matmuls a step actually executes (2 per
 multiply-accumulate, the convention of ``torch.utils.flop_counter``), split by phase (``vision``,
-``projector``, ``prefill``, ``probe``, ``decode``; OFT's action ``head``), and the wall time of each phase.
+``projector``, ``prefill``, ``probe``, ``decode``; OFT's action ``head``; pi0's denoising ``suffix``), and the wall
+time of each phase.
 Counting is integer arithmetic on the shapes of each call; nothing is traced:
 
 - our Llama decoder calls `add` itself (projections, attention, lm_head, the attention probes);
@@ -25,7 +26,7 @@ from typing import Iterator
 import torch
 from torch import nn
 
-PHASES = ("vision", "projector", "prefill", "probe", "decode", "head")
+PHASES = ("vision", "projector", "prefill", "probe", "decode", "head", "suffix")
 
 _ACTIVE: ContextVar["Meter | None"] = ContextVar("ttf_vla_meter", default=None)
 
