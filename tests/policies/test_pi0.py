@@ -34,7 +34,7 @@ def observation(pi0, seed=0, size=256, **changes):
 def test_it_declares_what_it_reads(pi0):
     off, ttf = Pi0Policy(pi0), Pi0Policy(pi0, setting="libero")
     assert (off.cameras, off.proprio_dim, off.chunk_size, off.execute, off.slots_per_query) == (("primary", "wrist"), 8, 50, 5, 512)
-    assert off.batchable and not ttf.batchable
+    assert off.batchable and ttf.batchable
 
 
 def test_infer_is_the_models_step_on_pi0s_inputs_in_dataset_units(pi0):
@@ -117,14 +117,26 @@ def test_the_settings_pi0_runs(pi0):
         pi0_setting("libero:cameras=side", config)
 
 
-def test_batches_of_ttf_off_streams_answer_each_as_alone(pi0):
-    streams = [Pi0Policy(pi0, seed=i) for i in range(2)]
-    answers = infer_batch(streams, [observation(pi0, seed=i) for i in range(2)])
-    for i, answer in enumerate(answers):
-        np.testing.assert_allclose(answer, Pi0Policy(pi0, seed=i).infer(observation(pi0, seed=i)), atol=1e-5, rtol=0)
-        assert streams[i].last.batch == 2
-    with pytest.raises(ValueError, match="TTF-off streams only"):
-        infer_batch([Pi0Policy(pi0, setting="libero"), Pi0Policy(pi0)], [observation(pi0)] * 2)
+def test_a_batch_of_streams_answers_each_as_alone_each_with_its_own_ttf_state(pi0):
+    """A TTF stream, a TTF-off stream and another TTF stream in one forward, over four queries (a keyframe, two fused
+    ones, a keyframe): each chunk and record as the stream's own `infer`."""
+    settings = ["libero", "off", "libero:mode=pixel"]
+    streams = [Pi0Policy(pi0, setting=s, seed=i) for i, s in enumerate(settings)]
+    alone = [Pi0Policy(pi0, setting=s, seed=i) for i, s in enumerate(settings)]
+    base = [observation(pi0, seed=i) for i in range(3)]
+    for t in range(4):
+        seen = []
+        for o in base:  # the top patch row changes a little each query; the rest stays
+            images = {c: x.copy() for c, x in o.images.items()}
+            for x in images.values():
+                x[:14] = np.clip(x[:14].astype(int) + 9 * t, 0, 255).astype(np.uint8)
+            seen.append(Observation(images, TEXT, o.proprio))
+        answers = infer_batch(streams, seen)
+        for policy, batched, answer, o in zip(alone, streams, answers, seen):
+            np.testing.assert_allclose(answer, policy.infer(o), atol=1e-5, rtol=0)
+            assert batched.last.batch == 3
+            assert (batched.last.is_keyframe, batched.last.reused) == (policy.last.is_keyframe, policy.last.reused)
+    assert streams[0].stats.reused_slots > 0 and streams[2].stats.reused_slots > 0
 
 
 def test_bad_observations_are_refused_before_the_model(pi0):

@@ -130,7 +130,7 @@ class Pi0Policy(EpisodePolicy):
 
     @property
     def batchable(self) -> bool:
-        return self.fusion is None  # TTF streams run alone for now (one CameraFusion per forward)
+        return True  # no decoder cache across queries; each stream's TTF state fuses its own row
 
     def reset(self) -> None:
         super().reset()
@@ -144,9 +144,6 @@ class Pi0Policy(EpisodePolicy):
     def infer_batch(policies: list["Pi0Policy"], observations: list[Observation]) -> list[np.ndarray]:
         for policy, observation in zip(policies, observations):
             check_observation(policy, observation)
-        fusing = [p for p in policies if p.fusion is not None and p._ttf_enabled]
-        if fusing and len(policies) > 1:
-            raise ValueError("pi0 batches TTF-off streams only (for now): a stream with TTF on runs alone")
         model = shared_model(policies)
         start = timing.clock(model.device)
         prepared = [p._prepare(o) for p, o in zip(policies, observations)]
@@ -155,8 +152,8 @@ class Pi0Policy(EpisodePolicy):
         with restart_on_failure(policies), flops.metering(meter):
             out = model.step(cat(lambda q: q.images), None, torch.cat([q.tokens for q in prepared]),
                              torch.cat([q.mask for q in prepared]), torch.cat([q.state for q in prepared]),
-                             torch.cat([q.noise for q in prepared]), fusing[0].fusion if fusing else None,
-                             cat(lambda q: q.rgb))
+                             torch.cat([q.noise for q in prepared]),
+                             [p.fusion if p._ttf_enabled else None for p in policies], cat(lambda q: q.rgb))
         ms = (timing.clock(model.device) - start) * 1000.0
         return [p._finish(out, row, ms, meter, len(policies)) for row, p in enumerate(policies)]
 
@@ -192,18 +189,19 @@ class Pi0Policy(EpisodePolicy):
         stats = self.checkpoint.stats["action"]
         actions = out.actions[row, :, : c.action_dim].double().cpu().numpy()
         chunk = actions * stats["std"] + stats["mean"]
-        self.last = self._record(out, chunk, ms, meter, batch)
+        self.last = self._record(out, row, chunk, ms, meter, batch)
         self.episode_flops += self.last.flops
         self.step += 1
         return chunk
 
-    def _record(self, out, chunk: np.ndarray, ms: float, meter: flops.Meter, batch: int) -> ChunkRecord:
+    def _record(self, out, row: int, chunk: np.ndarray, ms: float, meter: flops.Meter, batch: int) -> ChunkRecord:
         n = self.model.config.num_patches
         names = {key: camera for camera, key in self.keys.items()}
-        if out.fusion is not None:
+        steps = out.fusion[row] if out.fusion is not None else None
+        if steps is not None:
             recompute = {f"{names[key]}.{TOWER}": torch.nonzero(step.recompute[TOWER][0]).flatten().tolist()
-                         for key, step in out.fusion.items()}
-            keyframe = all(step.is_keyframe for step in out.fusion.values())
+                         for key, step in steps.items()}
+            keyframe = all(step.is_keyframe for step in steps.values())
         else:
             recompute, keyframe = {f"{camera}.{TOWER}": list(range(n)) for camera in CAMERAS}, False
         return ChunkRecord(self.step, chunk, ms, keyframe, {g: n - len(v) for g, v in recompute.items()}, recompute,

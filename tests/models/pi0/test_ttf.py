@@ -121,3 +121,15 @@ def test_settings_pi0_cannot_run_are_refused(pi0):
         run(pi0, q[0], q, fuse=fusion(LIBERO.replace(attention_layer=4)))
     with pytest.raises(ValueError, match="attention_source='text'"):
         run(pi0, q[0], q, fuse=fusion(LIBERO.replace(attention_source="action")))
+
+
+def test_one_state_per_row_is_checked(pi0):
+    q = query(pi0, seed=5, batch=2)
+    ttf = fusion()
+    with pytest.raises(ValueError, match=r"one CameraFusion \(or None\) per row \(2\); got 1 items"):
+        run(pi0, q[0], q, fuse=[ttf])
+    with pytest.raises(ValueError, match="one TTF state appears twice in the batch"):
+        run(pi0, q[0], q, fuse=[ttf, ttf])
+    out = run(pi0, q[0], q, fuse=[None, ttf])
+    assert out.fusion[0] is None and set(out.fusion[1]) == {PRIMARY, WRIST}
+    assert out.fusion[1][PRIMARY].recompute["siglip"].shape == (1, 256)  # its own row only

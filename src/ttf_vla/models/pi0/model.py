@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Mapping
+from typing import Mapping, Sequence
 
 import timm
 import torch
@@ -39,7 +39,8 @@ SUFFIX_MODULES = ("state_proj", "action_in_proj", "action_out_proj", "action_tim
 @dataclass
 class Pi0StepOutput:
     actions: torch.Tensor  # [B, chunk, max_action_dim], normalised (the first action_dim are the dataset's)
-    fusion: dict[str, FusionStep] | None  # each fused camera's FusionStep (None with TTF off)
+    # each fused camera's FusionStep: one dict for one TTF state, a list (None per row without) for one per row
+    fusion: dict[str, FusionStep] | list[dict[str, FusionStep] | None] | None
 
 
 def siglip_tower(config: Pi0Config) -> nn.Module:
@@ -137,36 +138,75 @@ class Pi0(nn.Module):
     @torch.inference_mode()
     def step(self, images: Mapping[str, torch.Tensor], image_masks: Mapping[str, torch.Tensor] | None,
              lang_tokens: torch.Tensor, lang_masks: torch.Tensor, state: torch.Tensor, noise: torch.Tensor,
-             fusion: CameraFusion | None = None, rgb: Mapping[str, torch.Tensor] | None = None) -> Pi0StepOutput:
-        """Normalised actions [B, chunk, max_action_dim] for one query.
+             fusion: CameraFusion | Sequence[CameraFusion | None] | None = None,
+             rgb: Mapping[str, torch.Tensor] | None = None) -> Pi0StepOutput:
+        """Normalised actions [B, chunk, max_action_dim] for one query of B rows.
 
         images {camera: [B, 3, H, W] in [-1, 1]} for the cameras that have one (the config's `image_keys`; a camera
         left out is absent: its slots are masked, as pi0 masks an empty camera); image_masks {camera: [B] bool} (None:
         every given image is real); lang_tokens / lang_masks [B, L] (the prompt, right-padded); state [B,
-        max_state_dim] normalised and padded; noise [B, chunk, max_action_dim]. fusion: the episode's TTF state over
-        the cameras present at this step (an absent camera is not fused); rgb {camera: [B, 3, H, W] in [0, 1]} for
-        a config that compares RGB images."""
+        max_state_dim] normalised and padded; noise [B, chunk, max_action_dim]; rgb {camera: [B, 3, H, W] in [0, 1]}
+        for a TTF config that compares RGB images.
+
+        fusion: one episode's TTF state over all B rows (a `CameraFusion`), or one per row (a list of B, None for a
+        row without TTF: B episode streams in one forward). A state fuses the cameras present in its rows (an absent
+        camera is not fused). The output's `fusion` is that state's {camera: FusionStep}, or the list of them."""
         present, masks = self._check_inputs(images, image_masks, lang_tokens, lang_masks, state, noise)
+        b = lang_tokens.shape[0]
+        streams = self._streams(fusion, b)
         run = {c: images[c] for c in present}
         tokens = self.vision_tokens(run)
-        steps = None
-        if fusion is not None:
-            self.check_fusion(fusion, present, masks)
-            tokens, steps = fusion.fuse(tokens, self.fusion_pixels(fusion.config, run, rgb))
+        steps: list = []
+        for rows, state_ in streams:
+            own = [c for c in present if bool(masks[c][rows].any())]
+            self.check_fusion(state_, own, {c: masks[c][rows] for c in own})
+            pixels = self.fusion_pixels(state_.config, {c: run[c][rows] for c in own},
+                                        None if rgb is None else {c: rgb[c][rows] for c in rgb})
+            fused, step = state_.fuse({c: {TOWER: tokens[c][TOWER][rows]} for c in own}, pixels)
+            for c in own:
+                if len(streams) == 1 and rows == slice(0, b):
+                    tokens[c][TOWER] = fused[c][TOWER]
+                else:
+                    tokens[c][TOWER] = tokens[c][TOWER].clone()
+                    tokens[c][TOWER][rows] = fused[c][TOWER]
+            steps.append(step)
+        watching = [(rows, f) for rows, f in streams if f.needs_attention]
         capture = None
-        if fusion is not None and fusion.needs_attention:
+        if watching:
+            layers = {f.config.attention_layer for _, f in watching}
+            if len(layers) > 1:
+                raise ValueError(f"streams batched together must read one attention layer, got layers {sorted(layers)}")
             start = len(self.cameras) * self.config.num_patches
-            capture = PrefixCapture(fusion.config.attention_layer, slice(start, start + lang_tokens.shape[1]))
+            capture = PrefixCapture(layers.pop(), slice(start, start + lang_tokens.shape[1]))
         embeds, pad = self.embed_prefix(tokens, masks, lang_tokens, lang_masks)
         cache = self.prefill(embeds, pad, capture)
         actions = self.denoise(cache, pad, state, noise)
-        if capture is not None:
-            if capture.probs is None:  # never fall back to recomputing everything (SPEC 3): say so
-                raise RuntimeError(f"TTF reads layer {capture.layer}'s prefix attention probabilities, but none were "
-                                   f"captured; the next step's attention top-k has nothing to rank")
-            fusion.observe_attention(self.relevance(capture.probs, lang_masks, list(fusion.cameras),
-                                                    fusion.config.max_text_rows))
-        return Pi0StepOutput(actions, steps)
+        if capture is not None and capture.probs is None:  # never fall back to recomputing everything (SPEC 3)
+            raise RuntimeError(f"TTF reads layer {capture.layer}'s prefix attention probabilities, but none were "
+                               f"captured; the next step's attention top-k has nothing to rank")
+        for rows, f in watching:
+            f.observe_attention(self.relevance(capture.probs[rows], lang_masks[rows], list(f.cameras), f.config.max_text_rows))
+        if fusion is None:
+            return Pi0StepOutput(actions, None)
+        if isinstance(fusion, CameraFusion):
+            return Pi0StepOutput(actions, steps[0])
+        by_row = iter(steps)
+        return Pi0StepOutput(actions, [None if f is None else next(by_row) for f in fusion])
+
+    def _streams(self, fusion, b: int) -> list[tuple[slice, CameraFusion]]:
+        """(rows, TTF state) of each stream: all rows for one state, a row each for a list."""
+        if fusion is None:
+            return []
+        if isinstance(fusion, CameraFusion):
+            return [(slice(0, b), fusion)]
+        fusion = list(fusion)
+        if len(fusion) != b or not all(f is None or isinstance(f, CameraFusion) for f in fusion):
+            raise ValueError(f"fusion must be a CameraFusion, None, or one CameraFusion (or None) per row ({b}); got "
+                             f"{len(fusion)} items")
+        live = [f for f in fusion if f is not None]
+        if len({id(f) for f in live}) != len(live):
+            raise ValueError("one TTF state appears twice in the batch: each stream needs its own")
+        return [(slice(i, i + 1), f) for i, f in enumerate(fusion) if f is not None]
 
     def check_fusion(self, fusion: CameraFusion, present: list[str], masks: Mapping[str, torch.Tensor]) -> None:
         c = fusion.config
