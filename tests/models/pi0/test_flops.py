@@ -23,7 +23,10 @@ def test_each_phase_counts_what_ran(pi0):
     prefix, suffix, w = c.prefix_length, 1 + c.chunk_size, c.expert.width
     assert set(meter.flops) == {"vision", "projector", "prefill", "suffix"}
     assert meter.flops["projector"] == 2 * 2 * 256 * c.vision.width * c.paligemma.width  # two cameras ran, not three
-    assert meter.flops["prefill"] == gemma_flops(c.paligemma, prefix, prefix)
+    g = c.paligemma  # the last layer stops at its K/V (nobody reads the prefix's outputs)
+    skipped = (2 * prefix * 2 * g.width * g.num_heads * g.head_dim  # q and o projections
+               + 2 * prefix * 3 * g.width * g.mlp_dim + 4 * g.num_heads * prefix * prefix * g.head_dim)
+    assert meter.flops["prefill"] == gemma_flops(g, prefix, prefix) - skipped
     embed = 2 * (c.max_state_dim * w + c.chunk_size * (c.max_action_dim * w + 2 * w * w + w * w + w * c.max_action_dim))
     assert meter.flops["suffix"] == c.num_inference_steps * (gemma_flops(c.expert, suffix, prefix + suffix) + embed)
     v = c.vision

@@ -133,3 +133,22 @@ def test_one_state_per_row_is_checked(pi0):
     out = run(pi0, q[0], q, fuse=[None, ttf])
     assert out.fusion[0] is None and set(out.fusion[1]) == {PRIMARY, WRIST}
     assert out.fusion[1][PRIMARY].recompute["siglip"].shape == (1, 256)  # its own row only
+
+
+def test_the_prefix_stops_at_the_last_layers_kv_and_its_capture_is_unchanged(pi0):
+    from ttf_vla.models.pi0.gemma import PrefixCache, attention_mask_2d, joint_layers
+
+    model = pi0.model
+    images, tokens, mask, state, noise = query(pi0, seed=6)
+    masks = {c: torch.tensor([c in images]) for c in model.cameras}
+    embeds, pad = model.embed_prefix(model.vision_tokens(images), masks, tokens, mask)
+    rows = slice(3 * 256, 3 * 256 + 48)
+    short, full = PrefixCapture(3, rows), PrefixCapture(3, rows)
+    cache = model.prefill(embeds, pad, short)
+    reference = PrefixCache()
+    positions = torch.cumsum(pad.long(), 1) - 1
+    out = joint_layers((model.language, model.expert), (embeds, None), positions,
+                       attention_mask_2d(pad, torch.zeros_like(positions)), model.config.rope_theta, reference,
+                       write_cache=True, capture=full)
+    assert out[0] is not None and torch.equal(short.probs, full.probs)
+    assert all(torch.equal(a, b) for a, b in zip(cache.k + cache.v, reference.k + reference.v))

@@ -130,13 +130,15 @@ def attention_mask_2d(pad: torch.Tensor, ar: torch.Tensor) -> torch.Tensor:
 
 def joint_layers(stacks: Sequence[GemmaStack], hiddens: Sequence[torch.Tensor | None], positions: torch.Tensor,
                  mask: torch.Tensor, rope_theta: float, cache: PrefixCache | None = None, write_cache: bool = False,
-                 capture: PrefixCapture | None = None) -> list[torch.Tensor | None]:
+                 capture: PrefixCapture | None = None, outputs: bool = True) -> list[torch.Tensor | None]:
     """Run every layer of the experts whose `hiddens` are given (None: that expert has no tokens in this pass) and
     return each one's final normed hidden states. The rows are the given experts' tokens in order; `positions`
     [B, S] and `mask` [B, S, K] bool are theirs, K = the cached prefix (when reading `cache`) + S.
 
     write_cache: store each layer's K/V of these rows in `cache` (the prefix pass); otherwise, with a cache, the
-    rows attend to the cached K/V before their own (the suffix pass)."""
+    rows attend to the cached K/V before their own (the suffix pass). outputs=False (a prefix pass whose hidden
+    states nobody reads, only its K/V): the last layer stops at its K/V (and the capture's probabilities), and
+    None is returned for every expert."""
     present = [(i, h) for i, h in enumerate(hiddens) if h is not None]
     if not present:
         raise ValueError("joint_layers needs the tokens of at least one expert")
@@ -150,6 +152,8 @@ def joint_layers(stacks: Sequence[GemmaStack], hiddens: Sequence[torch.Tensor | 
         raise ValueError(f"the prefix cache holds {len(cache.k)} layers, the decoder has {size.depth}: run the prefix first")
     if write_cache and cache is not None:
         cache.k, cache.v = [], []
+    if not outputs and not write_cache:
+        raise ValueError("outputs=False skips what only the K/V cache does not need: it needs write_cache=True")
     heads, kv_heads, head_dim = size.num_heads, size.num_kv_heads, size.head_dim
     scale = head_dim ** -0.5
     states = [h for _, h in present]
@@ -157,12 +161,16 @@ def joint_layers(stacks: Sequence[GemmaStack], hiddens: Sequence[torch.Tensor | 
     for layer_idx in range(size.depth):
         layers = [stacks[i].layers[layer_idx] for i, _ in present]
         normed = [layer.input_layernorm(h) for layer, h in zip(layers, states)]
-        q = torch.cat([layer.self_attn.q_proj(x).view(b, -1, heads, head_dim) for layer, x in zip(layers, normed)], 1)
+        kv_only = not outputs and layer_idx == size.depth - 1  # nobody reads this layer's output, only its K/V
+        wants_q = not kv_only or (capture is not None and capture.layer == layer_idx)
         k = torch.cat([layer.self_attn.k_proj(x).view(b, -1, kv_heads, head_dim) for layer, x in zip(layers, normed)], 1)
         v = torch.cat([layer.self_attn.v_proj(x).view(b, -1, kv_heads, head_dim) for layer, x in zip(layers, normed)], 1)
-        q, k, v = q.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2)
-        q = q * cos + rotate_half(q) * sin
+        k, v = k.transpose(1, 2), v.transpose(1, 2)
         k = k * cos + rotate_half(k) * sin
+        if wants_q:
+            q = torch.cat([layer.self_attn.q_proj(x).view(b, -1, heads, head_dim) for layer, x in zip(layers, normed)], 1)
+            q = q.transpose(1, 2)
+            q = q * cos + rotate_half(q) * sin
         if write_cache and cache is not None:
             cache.k.append(k)
             cache.v.append(v)
@@ -174,16 +182,20 @@ def joint_layers(stacks: Sequence[GemmaStack], hiddens: Sequence[torch.Tensor | 
         if kv_heads != heads:  # multi-query: each K/V head serves heads / kv_heads query heads
             k = k.repeat_interleave(heads // kv_heads, dim=1)
             v = v.repeat_interleave(heads // kv_heads, dim=1)
+        if kv_only:
+            if wants_q:
+                capture.observe(layer_idx, q, k, additive, scale)
+            return [None] * len(hiddens)
         out = F.scaled_dot_product_attention(q, k, v, attn_mask=additive, scale=scale)
         flops.add(flops.attention_flops(b, heads, s, k.shape[2], head_dim))
         if capture is not None:
             capture.observe(layer_idx, q, k, additive, scale)
         out = out.transpose(1, 2).reshape(b, s, heads * head_dim)
-        outputs = []
+        new_states = []
         for layer, h, part in zip(layers, states, out.split(lengths, dim=1)):
             h = h + layer.self_attn.o_proj(part)
-            outputs.append(h + layer.mlp(layer.post_attention_layernorm(h)))
-        states = outputs
+            new_states.append(h + layer.mlp(layer.post_attention_layernorm(h)))
+        states = new_states
     result: list[torch.Tensor | None] = [None] * len(hiddens)
     for (i, _), h in zip(present, states):
         result[i] = stacks[i].norm(h)

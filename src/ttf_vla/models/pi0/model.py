@@ -241,13 +241,14 @@ class Pi0(nn.Module):
         return torch.cat(parts + [language], dim=1), torch.cat(pads + [lang_masks.bool()], dim=1)
 
     def prefill(self, embeds: torch.Tensor, pad: torch.Tensor, capture: PrefixCapture | None = None) -> PrefixCache:
-        """The prefix through PaliGemma's Gemma, bidirectional over its real tokens; each layer's K/V cached."""
+        """The prefix through PaliGemma's Gemma, bidirectional over its real tokens; each layer's K/V cached. Its
+        hidden states are never read (LeRobot computes and drops them), so the last layer stops at its K/V."""
         cache = PrefixCache()
         positions = torch.cumsum(pad.long(), dim=1) - 1
         mask = attention_mask_2d(pad, torch.zeros_like(pad, dtype=torch.long))
         with flops.phase("prefill"):
             joint_layers((self.language, self.expert), (embeds, None), positions, mask, self.config.rope_theta,
-                         cache, write_cache=True, capture=capture)
+                         cache, write_cache=True, capture=capture, outputs=False)  # only the K/V are read
         return cache
 
     def embed_suffix(self, state: torch.Tensor, x: torch.Tensor, time: torch.Tensor) -> torch.Tensor:
