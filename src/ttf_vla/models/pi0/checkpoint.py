@@ -81,55 +81,43 @@ class Pi0Checkpoint:
 # ---------------------------------------------------------------------------------------------- the name table
 
 
+def checkpoint_names(name: str) -> list[str]:
+    """The checkpoint tensor(s) (without LeRobot's `model.` prefix) behind one module tensor: three for timm's fused
+    qkv (HF's q, k, v in that order), one otherwise."""
+    if name.startswith(VISION_MODULE):
+        inner = name[len(VISION_MODULE):]
+        match = QKV.fullmatch(inner)
+        if match:
+            layer, kind = match.groups()
+            return [f"{VISION_CHECKPOINT}encoder.layers.{layer}.self_attn.{p}_proj.{kind}" for p in "qkv"]
+        for pattern, replacement in VISION_RULES:
+            if re.fullmatch(pattern, inner):
+                return [VISION_CHECKPOINT + re.sub(pattern, replacement, inner)]
+        raise KeyError(f"no checkpoint name for SigLIP tensor {inner}")
+    for module, checkpoint in RENAMES:
+        if name.startswith(module):
+            return [checkpoint + name[len(module):]]
+    raise KeyError(f"no checkpoint name for module tensor {name}")
+
+
 def to_checkpoint(state: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     """Module state dict -> the checkpoint's tensors (without LeRobot's `model.` prefix)."""
     out = {}
     for name, tensor in state.items():
-        if name.startswith(VISION_MODULE):
-            out.update(_vision_to_checkpoint(name[len(VISION_MODULE):], tensor))
-            continue
-        for module, checkpoint in RENAMES:
-            if name.startswith(module):
-                out[checkpoint + name[len(module):]] = tensor
-                break
-        else:
-            raise KeyError(f"no checkpoint name for module tensor {name}")
+        names = checkpoint_names(name)
+        if name == VISION_MODULE + "pos_embed":
+            tensor = tensor[0]  # timm's [1, N, D]; HF's embedding table [N, D]
+        out.update(zip(names, tensor.chunk(3, dim=0) if len(names) == 3 else [tensor]))
     return out
-
-
-def _vision_to_checkpoint(name: str, tensor: torch.Tensor) -> dict[str, torch.Tensor]:
-    match = QKV.fullmatch(name)
-    if match:
-        layer, kind = match.groups()
-        return {f"{VISION_CHECKPOINT}encoder.layers.{layer}.self_attn.{p}_proj.{kind}": part
-                for p, part in zip("qkv", tensor.chunk(3, dim=0))}
-    for pattern, replacement in VISION_RULES:
-        if re.fullmatch(pattern, name):
-            if name == "pos_embed":
-                tensor = tensor[0]  # timm [1, N, D]; HF's embedding table [N, D]
-            return {VISION_CHECKPOINT + re.sub(pattern, replacement, name): tensor}
-    raise KeyError(f"no checkpoint name for SigLIP tensor {name}")
 
 
 def from_checkpoint(read: Callable[[str], torch.Tensor], module_names: list[str]) -> dict[str, torch.Tensor]:
     """The module state dict, reading each checkpoint tensor by name (`read`, prefix already resolved)."""
-    meta = {name: None for name in module_names}
     state = {}
-    for name in meta:
-        if name.startswith(VISION_MODULE):
-            inner = name[len(VISION_MODULE):]
-            match = QKV.fullmatch(inner)
-            if match:
-                layer, kind = match.groups()
-                state[name] = torch.cat([read(f"{VISION_CHECKPOINT}encoder.layers.{layer}.self_attn.{p}_proj.{kind}")
-                                         for p in "qkv"])
-                continue
-            (key, _), = _vision_to_checkpoint(inner, torch.empty(1, 1)).items()
-            tensor = read(key)
-            state[name] = tensor[None] if inner == "pos_embed" else tensor
-            continue
-        (key, _), = to_checkpoint({name: torch.empty(0)}).items()
-        state[name] = read(key)
+    for name in module_names:
+        parts = [read(key) for key in checkpoint_names(name)]
+        tensor = torch.cat(parts) if len(parts) == 3 else parts[0]
+        state[name] = tensor[None] if name == VISION_MODULE + "pos_embed" else tensor
     return state
 
 
