@@ -157,18 +157,20 @@ class Pi0(nn.Module):
         run = {c: images[c] for c in present}
         tokens = self.vision_tokens(run)
         steps: list = []
-        for rows, state_ in streams:
+        copied: set[str] = set()
+        for rows, ttf in streams:
             own = [c for c in present if bool(masks[c][rows].any())]
-            self.check_fusion(state_, own, {c: masks[c][rows] for c in own})
-            pixels = self.fusion_pixels(state_.config, {c: run[c][rows] for c in own},
+            self.check_fusion(ttf, own, {c: masks[c][rows] for c in own})
+            pixels = self.fusion_pixels(ttf.config, {c: run[c][rows] for c in own},
                                         None if rgb is None else {c: rgb[c][rows] for c in rgb})
-            fused, step = state_.fuse({c: {TOWER: tokens[c][TOWER][rows]} for c in own}, pixels)
+            fused, step = ttf.fuse({c: {TOWER: tokens[c][TOWER][rows]} for c in own}, pixels)
             for c in own:
-                if len(streams) == 1 and rows == slice(0, b):
+                if rows == slice(0, b):  # one state over every row: its tokens as they are
                     tokens[c][TOWER] = fused[c][TOWER]
-                else:
-                    tokens[c][TOWER] = tokens[c][TOWER].clone()
-                    tokens[c][TOWER][rows] = fused[c][TOWER]
+                    continue
+                if c not in copied:  # a row each: write into one copy of the batch's tokens
+                    tokens[c][TOWER], copied = tokens[c][TOWER].clone(), copied | {c}
+                tokens[c][TOWER][rows] = fused[c][TOWER]
             steps.append(step)
         watching = [(rows, f) for rows, f in streams if f.needs_attention]
         capture = None
