@@ -9,8 +9,8 @@ adapter (`models/<family>/adapter.py`) that answers three questions for its mode
    `CameraFusion` {camera: {group: [B, N, D]}}.
 2. **One layer's attention as relevance** (`attention_capture`: that layer's probabilities recorded beside the
    fast kernel; `relevance`: one score per patch from the rows that say what matters, the prompt's).
-3. **The decoder over some positions** (`decoder_rows`): the rows that must be computed, at their true
-   positions, the others' K/V read from an earlier query's cache. Only the K/V-reuse paths use it.
+3. **The decoder over some positions** (`decoder_rows`, `KVReuseAdapter`): the rows that must be computed, at
+   their true positions, the others' K/V read from an earlier query's cache. Only a K/V-reuse path needs it.
 
 The model's own class runs its step from these (a batch of one is a batch): `fuse_streams` fuses each episode
 stream's row against that stream's state, the model runs its forward once for the batch, and `observe_streams`
@@ -56,6 +56,10 @@ class TTFAdapter(Protocol, Generic[Inputs]):
 
     def relevance(self, probs: torch.Tensor, inputs: Inputs, row: int, config: TTFConfig) -> Any:
         """2: stream `row`'s relevance per patch ([1, N] per camera) from the captured probabilities."""
+
+
+class KVReuseAdapter(TTFAdapter[Inputs], Protocol):
+    """A family with a K/V-reuse path (ttf-kqv) also answers touch point 3."""
 
     def decoder_rows(self, tokens: Tokens, inputs: Inputs, skipped: torch.Tensor | None
                      ) -> tuple[torch.Tensor, torch.Tensor]:
