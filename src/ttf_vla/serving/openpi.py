@@ -28,7 +28,7 @@ from starlette.concurrency import run_in_threadpool
 from starlette.websockets import WebSocketDisconnect
 
 from ..policies import Observation
-from .errors import RequestError
+from .errors import RequestError, image_field
 from .msgpack_numpy import MsgpackNumpyError, packb, unpackb
 
 log = logging.getLogger("ttf_vla.serving")
@@ -108,16 +108,7 @@ class OpenpiInputs:
 
 
 def _image(payload: dict, key: str) -> np.ndarray:
-    image = payload.get(key)
-    if image is None:
-        raise RequestError(400, f'"{key}" is missing: send {IMAGE_HINT}')
-    if not isinstance(image, np.ndarray):
-        raise RequestError(400, f'"{key}" is not an array (got a msgpack {type(image).__name__}): send {IMAGE_HINT}')
-    if image.dtype != np.uint8:
-        raise RequestError(400, f'"{key}" must have dtype uint8 (0-255), got {image.dtype}')
-    if image.ndim != 3 or image.shape[2] != 3 or 0 in image.shape:
-        raise RequestError(400, f'"{key}" must have shape [H, W, 3] (RGB), got {list(image.shape)}')
-    return image
+    return image_field(payload, key, IMAGE_HINT, f"a msgpack {type(payload.get(key)).__name__}")
 
 
 def _proprio(payload: dict, size: int, family: str) -> np.ndarray:

@@ -55,7 +55,7 @@ from ..models.openvla.checkpoint import Checkpoint
 from ..policies import Observation, Policy, family_for, policy_for
 from ..settings import parse_setting
 from .batcher import Batcher
-from .errors import RequestError
+from .errors import RequestError, image_field
 from .jsonnumpy import JsonNumpyError, encode_array
 from .jsonnumpy import dumps as jsonnumpy_dumps
 from .jsonnumpy import loads as jsonnumpy_loads
@@ -474,16 +474,7 @@ def _parse_object(text: bytes | str, what: str) -> dict:
 
 
 def _image(payload: dict, name: str) -> np.ndarray:
-    image = payload.get(name)
-    if image is None:
-        raise RequestError(400, f'"{name}" is missing: send {IMAGE_HINT}')
-    if not isinstance(image, np.ndarray):
-        raise RequestError(400, f'"{name}" is not an image array (got a JSON {_json_type(image)}): send {IMAGE_HINT}')
-    if image.dtype != np.uint8:
-        raise RequestError(400, f'"{name}" must have dtype uint8 (0-255), got {image.dtype}')
-    if image.ndim != 3 or image.shape[2] != 3 or 0 in image.shape:
-        raise RequestError(400, f'"{name}" must have shape [H, W, 3] (RGB), got {list(image.shape)}')
-    return image
+    return image_field(payload, name, IMAGE_HINT, f"a JSON {_json_type(payload.get(name))}")
 
 
 def _proprio(payload: dict, size: int) -> np.ndarray:
