@@ -7,6 +7,10 @@ axis-angle, gripper qpos) normalised with the checkpoint's mean/std, then zero-p
 comes from the policy's own generator, seeded at construction and again at every `reset()`, so an episode's
 chunks are reproducible whatever ran before it. openpi's LIBERO loop executes the first 5 (`replan_steps`).
 
+pi0.5 (`config.pi05`): the state is normalised with the checkpoint's q01/q99 (QUANTILES, float32 as LeRobot), padded
+to 32 and written into the prompt in 256 bins (`models.pi0.pi05`); the model gets no state tensor; the actions come
+back through the same quantiles.
+
 The checkpoint's third image slot (LeRobot's empty camera) is absent: masked, as pi0 masks it. TTF runs per
 camera on SigLIP's tokens (`models.pi0.model`); `pi0_setting` says which settings pi0 runs.
 """
@@ -22,6 +26,7 @@ import torch.nn.functional as F
 from ..measure import flops, timing
 from ..fusion import CameraFusion, TTFConfig
 from ..models.pi0 import Pi0Checkpoint, Pi0Config
+from ..models.pi0 import pi05
 from ..models.pi0.adapter import TOWER
 from ..settings import InferenceSetting, parse_setting, with_checkpoint_defaults
 from .base import EpisodePolicy, Observation, QueryRecord, check_observation, restart_on_failure, shared_model
@@ -92,9 +97,9 @@ def resize_with_pad(image: torch.Tensor, size: int) -> torch.Tensor:
 class PreparedQuery:
     images: dict  # {image key: [1, 3, 224, 224] in [-1, 1]}
     rgb: dict  # {image key: [1, 3, 224, 224] in [0, 1]}
-    tokens: torch.Tensor  # [1, 48]
+    tokens: torch.Tensor  # [1, 48] (pi0.5: [1, 200])
     mask: torch.Tensor  # [1, 48]
-    state: torch.Tensor  # [1, 32] normalised, padded
+    state: torch.Tensor | None  # [1, 32] normalised, padded (pi0.5: None, the prompt carries it)
     noise: torch.Tensor  # [1, 50, 32]
 
 
@@ -151,7 +156,8 @@ class Pi0Policy(EpisodePolicy):
         meter = flops.Meter(sync=any(p.profile for p in policies))
         with restart_on_failure(policies), flops.metering(meter):
             out = model.step(cat(lambda q: q.images), None, torch.cat([q.tokens for q in prepared]),
-                             torch.cat([q.mask for q in prepared]), torch.cat([q.state for q in prepared]),
+                             torch.cat([q.mask for q in prepared]),
+                             None if prepared[0].state is None else torch.cat([q.state for q in prepared]),
                              torch.cat([q.noise for q in prepared]),
                              [p.fusion if p._ttf_enabled else None for p in policies], cat(lambda q: q.rgb))
         ms = (timing.clock(model.device) - start) * 1000.0
@@ -169,8 +175,13 @@ class Pi0Policy(EpisodePolicy):
             raise ValueError(f"proprio must be {c.state_dim} finite values (eef position, axis-angle, gripper qpos), got "
                              f"shape {proprio.shape}")
         stats = self.checkpoint.stats["observation.state"]
-        state = torch.zeros(1, c.max_state_dim)
-        state[0, : c.state_dim] = torch.from_numpy((proprio - stats["mean"]) / (stats["std"] + self.checkpoint.eps))
+        if c.pi05:
+            padded = np.zeros(c.max_state_dim, dtype=np.float32)  # LeRobot pads after normalising, then bins
+            padded[: c.state_dim] = pi05.quantile_normalise(proprio, stats, self.checkpoint.eps)
+            state = None
+        else:
+            state = torch.zeros(1, c.max_state_dim)
+            state[0, : c.state_dim] = torch.from_numpy((proprio - stats["mean"]) / (stats["std"] + self.checkpoint.eps))
         images, rgb = {}, {}
         for camera in CAMERAS:
             image = np.asarray(observation.images[camera])
@@ -180,15 +191,23 @@ class Pi0Policy(EpisodePolicy):
             x = resize_with_pad(x, c.image_size)
             rgb[self.keys[camera]] = x.to(device)
             images[self.keys[camera]] = (x * 2.0 - 1.0).to(device)
-        tokens, mask = self.checkpoint.tokenizer.encode(observation.instruction)
+        if c.pi05:
+            tokens, mask = self.checkpoint.tokenizer.encode(observation.instruction, states=padded)
+        else:
+            tokens, mask = self.checkpoint.tokenizer.encode(observation.instruction)
         noise = torch.randn(1, c.chunk_size, c.max_action_dim, generator=self.generator)
-        return PreparedQuery(images, rgb, tokens.to(device), mask.to(device), state.to(device), noise.to(device))
+        return PreparedQuery(images, rgb, tokens.to(device), mask.to(device), None if state is None else state.to(device),
+                             noise.to(device))
 
     def _finish(self, out, row: int, ms: float, meter: flops.Meter, batch: int) -> np.ndarray:
         c = self.model.config
         stats = self.checkpoint.stats["action"]
-        actions = out.actions[row, :, : c.action_dim].double().cpu().numpy()
-        chunk = actions * stats["std"] + stats["mean"]
+        if c.pi05:
+            chunk = pi05.quantile_unnormalise(out.actions[row, :, : c.action_dim].float().cpu().numpy(), stats,
+                                              self.checkpoint.eps)
+        else:
+            actions = out.actions[row, :, : c.action_dim].double().cpu().numpy()
+            chunk = actions * stats["std"] + stats["mean"]
         self.last = self._record(out, row, chunk, ms, meter, batch)
         self.episode_flops += self.last.flops
         self.step += 1

@@ -9,6 +9,11 @@
     tokenizer.json                       not LeRobot's: it loads PaliGemma's tokenizer by name from the Hub; put that
                                          file here (or pass tokenizer=) for an offline load
 
+pi0.5 (config.json `"type": "pi05"`) has the same files: no `state_proj` nor `action_time_mlp_*` but `time_mlp_in/out`,
+the expert's norms as `...layernorm.dense.weight/.bias` and `gemma_expert.model.norm.dense.*` (adaptive), the
+normaliser after the batch step (`policy_preprocessor_step_2_normalizer_processor.safetensors`) and statistics
+`observation.state.q01/.q99`, `action.q01/.q99` (QUANTILES); then `pi05_prepare_state_tokenizer_processor_step`.
+
 openpi's converted PyTorch checkpoints (`PI0Pytorch` saved alone) have the same names without the leading
 ``model.``; both load. SigLIP runs as timm's ViT: `VISION_RULES` (the one mapping table) renames HF's SigLIP
 tensors, fuses q/k/v into timm's qkv and reshapes the position embedding.
@@ -29,8 +34,9 @@ from safetensors.torch import save_file
 from tokenizers import Tokenizer
 
 from ..openvla.checkpoint import CheckpointError
-from .config import ACTION_KEY, NORM_MODES, STATE_KEY, TYPE, Pi0Config
+from .config import ACTION_KEY, STATE_KEY, TYPES, Pi0Config
 from .model import SUFFIX_MODULES, Pi0
+from .pi05 import QUANTILE_STATS, SUFFIX_MODULES_PI05
 from .tokenizer import REAL_TOKENIZER, TOKENIZER_FILE, Pi0Tokenizer
 
 CONFIG_FILE = "config.json"
@@ -48,8 +54,11 @@ RENAMES = (
     ("language.", "paligemma_with_expert.paligemma.model.language_model."),
     ("expert.", "paligemma_with_expert.gemma_expert.model."),
     ("projector.", "paligemma_with_expert.paligemma.model.multi_modal_projector.linear."),
-    *((f"{name}.", f"{name}.") for name in SUFFIX_MODULES),
+    *((f"{name}.", f"{name}.") for name in dict.fromkeys(SUFFIX_MODULES + SUFFIX_MODULES_PI05)),
 )
+PI05_STEP = "pi05_prepare_state_tokenizer_processor_step"
+# The tensors only one of the two variants has: a checkpoint holding the other's is named for what it is.
+ONLY = {False: ("state_proj.", "action_time_mlp_in.", "action_time_mlp_out."), True: ("time_mlp_in.", "time_mlp_out.")}
 VISION_MODULE, VISION_CHECKPOINT = "vision.", "paligemma_with_expert.paligemma.model.vision_tower.vision_model."
 # timm's SigLIP name -> HF's (below the prefixes); qkv and pos_embed are handled beside (shapes change).
 VISION_RULES = (
@@ -73,7 +82,7 @@ class Pi0Checkpoint:
 
     model: Pi0
     tokenizer: Pi0Tokenizer
-    stats: dict  # {"observation.state": {"mean", "std"}, "action": {...}}: float64 numpy arrays
+    stats: dict  # {"observation.state": {"mean", "std"}, "action": {...}} (pi0.5: "q01", "q99"): float64 numpy arrays
     path: Path | None  # None for an in-memory model
     eps: float = EPS
 
@@ -124,15 +133,22 @@ def from_checkpoint(read: Callable[[str], torch.Tensor], module_names: list[str]
 # ---------------------------------------------------------------------------------------------- reading
 
 
-def is_pi0_checkpoint(path: str | Path) -> bool:
-    """A directory whose config.json says `"type": "pi0"` (LeRobot's PI0Config)."""
+def checkpoint_type(path: str | Path) -> str | None:
+    """config.json's "type" of a directory, or None (no file, not JSON, not an object)."""
     file = Path(path) / CONFIG_FILE
     if not file.is_file():
-        return False
+        return None
     try:
-        return json.loads(file.read_text()).get("type") == TYPE
+        kind = json.loads(file.read_text()).get("type")
     except (ValueError, AttributeError):
-        return False
+        return None
+    return kind if isinstance(kind, str) else None
+
+
+def is_pi0_checkpoint(path: str | Path, types: tuple[str, ...] = TYPES) -> bool:
+    """A directory whose config.json says `"type": "pi0"` or `"pi05"` (LeRobot's PI0Config, PI05Config), or one of
+    `types`."""
+    return checkpoint_type(path) in types
 
 
 def read_config(path: Path) -> Pi0Config:
@@ -181,11 +197,16 @@ def load_pi0_checkpoint(path: str | Path, dtype: torch.dtype = torch.bfloat16, d
 
         state = from_checkpoint(read, list(model.state_dict()))
     # clone: safetensors' buffers need not be aligned as torch allocates, and CPU kernels then round differently
-    state = {k: v.to(device=device, dtype=torch.float32 if k.split(".")[0] in SUFFIX_MODULES else dtype).clone()
+    state = {k: v.to(device=device, dtype=torch.float32 if _kept_fp32(model, k) else dtype).clone()
              for k, v in state.items()}
     model.load_state_dict(state, strict=True, assign=True)
     model.eval().requires_grad_(False)
     return Pi0Checkpoint(model, prompt, stats, path, _normalizer_eps(path))
+
+
+def _kept_fp32(model: Pi0, name: str) -> bool:
+    """LeRobot keeps the suffix projections in fp32, and pi0.5's adaptive norms' `dense` (its norms are kept fp32)."""
+    return name.split(".")[0] in model.suffix_modules or ".dense." in name
 
 
 def load_tokenizer(path: Path, config: Pi0Config, tokenizer: str | Path | None = None) -> Pi0Tokenizer:
@@ -194,7 +215,7 @@ def load_tokenizer(path: Path, config: Pi0Config, tokenizer: str | Path | None =
         where = f"the tokenizer {file} does not exist" if tokenizer is not None else f"{path} has no {TOKENIZER_FILE}"
         raise CheckpointError(f"pi0 checkpoint: {where}. {TOKENIZER_NOTE.format(real=REAL_TOKENIZER, path=path)}")
     try:
-        prompt = Pi0Tokenizer.from_file(file, config.tokenizer_max_length)
+        prompt = Pi0Tokenizer.from_file(file, config.tokenizer_max_length, config.pi05)
     except Exception as error:  # not a tokenizer.json, or not PaliGemma's ids
         raise CheckpointError(f"cannot read {file} as PaliGemma's tokenizer: {error}") from error
     if prompt.vocab_size > config.vocab_size:
@@ -221,6 +242,11 @@ def _check_tensors(path: Path, model: Pi0) -> str:
     expected = {k: tuple(v.shape) for k, v in to_checkpoint(model.state_dict()).items()}
     if TIED_EMBEDDING[0] not in found and TIED_EMBEDDING[1] in found:
         found[TIED_EMBEDDING[0]] = found[TIED_EMBEDDING[1]]
+    pi05 = model.config.pi05
+    other = sorted(k for k in found if k.startswith(ONLY[not pi05]))
+    if other:
+        raise CheckpointError(f"{file} holds {'pi0' if pi05 else 'pi0.5'}'s weights (e.g. {prefix}{other[0]}) but "
+                              f"{CONFIG_FILE} says type {model.config.type!r}: the config and the weights disagree")
     missing = sorted(set(expected) - set(found))
     if missing:
         raise CheckpointError(f"{file} lacks {len(missing)} tensor(s) pi0 needs, e.g. {prefix}{missing[0]} "
@@ -263,22 +289,24 @@ def _normalizer_eps(path: Path) -> float:
 
 
 def read_stats(path: Path, config: Pi0Config) -> dict:
-    """{"observation.state": {"mean", "std"}, "action": {...}}: the state's from the normaliser, the action's from
-    the unnormaliser (float64 arrays of the dataset's dims)."""
+    """{"observation.state": {"mean", "std"}, "action": {...}} (pi0.5: {"q01", "q99"}, QUANTILES): the state's from the
+    normaliser, the action's from the unnormaliser (float64 arrays of the dataset's dims)."""
+    names = QUANTILE_STATS if config.pi05 else ("mean", "std")
+    mode = config.norm_modes["STATE"]
     stats = {}
     for pipeline, step, key, dim in ((PREPROCESSOR_FILE, NORMALIZER_STEP, STATE_KEY, config.state_dim),
                                      (POSTPROCESSOR_FILE, UNNORMALIZER_STEP, ACTION_KEY, config.action_dim)):
         file, _ = _pipeline_state(path, pipeline, step)
         try:
             with safe_open(str(file), framework="pt") as f:
-                tensors = {k: f.get_tensor(k) for k in f.keys() if k in (f"{key}.mean", f"{key}.std")}
+                tensors = {k: f.get_tensor(k) for k in f.keys() if k in [f"{key}.{n}" for n in names]}
         except Exception as error:
             raise CheckpointError(f"cannot read {file} as safetensors: {error}") from error
         entry = {}
-        for stat in ("mean", "std"):
+        for stat in names:
             tensor = tensors.get(f"{key}.{stat}")
             if tensor is None:
-                raise CheckpointError(f"{file.name} has no {key}.{stat}: pi0 normalises {key} with MEAN_STD")
+                raise CheckpointError(f"{file.name} has no {key}.{stat}: {config.type} normalises {key} with {mode}")
             if tuple(tensor.shape) != (dim,):
                 raise CheckpointError(f"{key}.{stat} in {file.name} has shape {tuple(tensor.shape)}, the config's {key} "
                                       f"has {dim} values")
@@ -294,8 +322,8 @@ def read_stats(path: Path, config: Pi0Config) -> dict:
 
 
 def save_pi0_checkpoint(model: Pi0, path: str | Path, tokenizer: Tokenizer, stats: Mapping[str, Mapping]) -> Path:
-    """LeRobot's layout (PI0Policy's names under `model.`, its processor files with the statistics), plus
-    tokenizer.json. `stats`: {"observation.state": {"mean", "std"}, "action": {...}}."""
+    """LeRobot's layout (PI0Policy's / PI05Policy's names under `model.`, its processor files with the statistics),
+    plus tokenizer.json. `stats`: {"observation.state": {"mean", "std"}, "action": {...}} (pi0.5: "q01", "q99")."""
     path = Path(path)
     path.mkdir(parents=True, exist_ok=True)
     config = model.config
@@ -304,22 +332,27 @@ def save_pi0_checkpoint(model: Pi0, path: str | Path, tokenizer: Tokenizer, stat
     save_file(tensors, str(path / WEIGHTS_FILE))
     features = {STATE_KEY: {"type": "STATE", "shape": [config.state_dim]},
                 ACTION_KEY: {"type": "ACTION", "shape": [config.action_dim]}}
-    flat = {f"{k}.{s}": torch.tensor(np.asarray(v[s], dtype=np.float32)) for k, v in stats.items() for s in ("mean", "std")}
-    norm = {"eps": EPS, "features": features, "norm_map": dict(NORM_MODES)}
-    pre_state, post_state = f"policy_preprocessor_step_5_{NORMALIZER_STEP}.safetensors", \
+    names = QUANTILE_STATS if config.pi05 else ("mean", "std")
+    flat = {f"{k}.{s}": torch.tensor(np.asarray(v[s], dtype=np.float32)) for k, v in stats.items() for s in names}
+    norm = {"eps": EPS, "features": features, "norm_map": config.norm_modes}
+    index = 2 if config.pi05 else 5  # the normaliser's place in LeRobot's pipeline
+    pre_state, post_state = f"policy_preprocessor_step_{index}_{NORMALIZER_STEP}.safetensors", \
         f"policy_postprocessor_step_0_{UNNORMALIZER_STEP}.safetensors"
     save_file(flat, str(path / pre_state))
     save_file({k: v for k, v in flat.items() if k.startswith(ACTION_KEY + ".")}, str(path / post_state))
-    pre = {"name": "policy_preprocessor", "steps": [
-        {"registry_name": "rename_observations_processor", "config": {"rename_map": {}}},
-        {"registry_name": "to_batch_processor", "config": {}},
-        {"registry_name": "pi0_new_line_processor", "config": {}},
-        {"registry_name": "tokenizer_processor", "config": {
-            "max_length": config.tokenizer_max_length, "task_key": "task", "padding_side": "right",
-            "padding": "max_length", "truncation": True, "tokenizer_name": REAL_TOKENIZER}},
-        {"registry_name": "device_processor", "config": {"device": "cpu", "float_dtype": None}},
-        {"registry_name": NORMALIZER_STEP, "config": norm, "state_file": pre_state},
-    ]}
+    tokenize = {"registry_name": "tokenizer_processor", "config": {
+        "max_length": config.tokenizer_max_length, "task_key": "task", "padding_side": "right",
+        "padding": "max_length", "truncation": True, "tokenizer_name": REAL_TOKENIZER}}
+    device = {"registry_name": "device_processor", "config": {"device": "cpu", "float_dtype": None}}
+    normalize = {"registry_name": NORMALIZER_STEP, "config": norm, "state_file": pre_state}
+    start = [{"registry_name": "rename_observations_processor", "config": {"rename_map": {}}},
+             {"registry_name": "to_batch_processor", "config": {}}]
+    if config.pi05:  # processor_pi05: normalise first, the state then goes into the prompt
+        steps = start + [normalize, {"registry_name": PI05_STEP, "config": {"max_state_dim": config.max_state_dim,
+                                                                            "task_key": "task"}}, tokenize, device]
+    else:
+        steps = start + [{"registry_name": "pi0_new_line_processor", "config": {}}, tokenize, device, normalize]
+    pre = {"name": "policy_preprocessor", "steps": steps}
     post = {"name": "policy_postprocessor", "steps": [
         {"registry_name": UNNORMALIZER_STEP, "config": {**norm, "features": {ACTION_KEY: features[ACTION_KEY]}},
          "state_file": post_state},

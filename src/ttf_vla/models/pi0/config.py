@@ -1,9 +1,12 @@
-"""pi0's architecture and inputs, read from LeRobot's `config.json` (``"type": "pi0"``, SPEC section 15).
+"""pi0's architecture and inputs, read from LeRobot's `config.json` (``"type": "pi0"`` or ``"pi05"``, SPEC section 15).
 
 LeRobot's file names the two Gemma variants (``gemma_2b``, ``gemma_300m``), the chunk, the padded state/action
 sizes, the denoising steps, the prompt length and the cameras (`input_features` of type VISUAL, plus
 `empty_cameras` slots it adds itself); the sizes behind the variant names are fixed in its code and ours. Our
 small models state their sizes under `SIZES_KEY`, a key LeRobot does not write.
+
+pi0.5 (``"type": "pi05"``, LeRobot's PI05Config) has the same fields but its own defaults: the prompt up to 200
+tokens (it carries the discretised state) and QUANTILES statistics for state and action.
 """
 
 from __future__ import annotations
@@ -15,12 +18,16 @@ from typing import Any, Mapping
 from ..openvla.checkpoint import CheckpointError
 
 TYPE = "pi0"
+TYPE_PI05 = "pi05"
+TYPES = (TYPE, TYPE_PI05)
 SIZES_KEY = "ttf_vla_pi0_sizes"  # ours: the sizes of a small model (a real checkpoint names variants)
 IMAGE_PREFIX = "observation.images."
 STATE_KEY = "observation.state"
 ACTION_KEY = "action"
 PALIGEMMA_VOCAB = 257152
+DTYPES = ("bfloat16", "float32")
 NORM_MODES = {"VISUAL": "IDENTITY", "STATE": "MEAN_STD", "ACTION": "MEAN_STD"}  # LeRobot's pi0 defaults
+NORM_MODES_PI05 = {"VISUAL": "IDENTITY", "STATE": "QUANTILES", "ACTION": "QUANTILES"}  # PI05Config's
 
 
 def _fail(message: str):
@@ -98,6 +105,7 @@ class Pi0Config:
     rms_norm_eps: float = 1e-6
     layer_norm_eps: float = 1e-6
     rope_theta: float = 10000.0
+    pi05: bool = False  # pi0.5: adaptive norms in the expert, the state in the prompt, quantile statistics
     raw: dict = field(default_factory=dict, compare=False, repr=False)  # the file as read, written back unchanged
 
     def __post_init__(self) -> None:
@@ -120,8 +128,18 @@ class Pi0Config:
         if self.state_dim > self.max_state_dim or self.action_dim > self.max_action_dim:
             fail(f"state {self.state_dim} / action {self.action_dim} dims exceed max_state_dim {self.max_state_dim} / "
                  f"max_action_dim {self.max_action_dim}")
+        if self.expert.width % 2:
+            fail(f"the action expert's width {self.expert.width} must be even: the time embedding is half sines, half cosines")
         if not self.image_keys or len(set(self.image_keys)) != len(self.image_keys):
             fail(f"input_features must name distinct cameras (type VISUAL), got {list(self.image_keys)}")
+
+    @property
+    def type(self) -> str:
+        return TYPE_PI05 if self.pi05 else TYPE
+
+    @property
+    def norm_modes(self) -> dict[str, str]:
+        return dict(NORM_MODES_PI05 if self.pi05 else NORM_MODES)
 
     @property
     def num_layers(self) -> int:
@@ -140,9 +158,13 @@ class Pi0Config:
         """LeRobot's config.json -> Pi0Config; a clear error for another policy type or a misshaped field."""
         if not isinstance(d, Mapping):
             _fail(f"config.json must hold a JSON object, got {type(d).__name__}")
-        if d.get("type") != TYPE:
-            _fail(f"config.json has type {d.get('type')!r}; this loader reads LeRobot's {TYPE!r} policies only"
-                  + (" (pi0.5 differs: adaptive norms, a discretised state, quantile statistics)" if d.get("type") == "pi05" else ""))
+        if d.get("type") not in TYPES:
+            _fail(f"config.json has type {d.get('type')!r}; this loader reads LeRobot's {' and '.join(map(repr, TYPES))} "
+                  f"policies only")
+        pi05 = d["type"] == TYPE_PI05
+        modes = NORM_MODES_PI05 if pi05 else NORM_MODES
+        if d.get("dtype", "float32") not in DTYPES:  # LeRobot's PI0Config/PI05Config refuse the rest too
+            _fail(f"dtype {d.get('dtype')!r} is unknown; accepted: {', '.join(DTYPES)}")
         sizes = d.get(SIZES_KEY)
         # LeRobot's loader checks the names whatever the sizes; so do we.
         paligemma = _variant(d, "paligemma_variant", "gemma_2b")
@@ -159,11 +181,12 @@ class Pi0Config:
         if not (isinstance(resolution, (list, tuple)) and len(resolution) == 2 and resolution[0] == resolution[1]
                 and _positive_int(resolution[0])):
             _fail(f"image_resolution must be a square [size, size], got {resolution!r}")
-        mapping = d.get("normalization_mapping", NORM_MODES)
+        mapping = d.get("normalization_mapping", modes)
         for kind in ("STATE", "ACTION"):
-            mode = mapping.get(kind, NORM_MODES[kind]) if isinstance(mapping, Mapping) else None
-            if mode != "MEAN_STD":
-                _fail(f"normalization_mapping {kind} is {mode!r}; pi0 here reads MEAN_STD statistics (LeRobot's pi0 default)")
+            mode = mapping.get(kind, modes[kind]) if isinstance(mapping, Mapping) else None
+            if mode != modes[kind]:
+                _fail(f"normalization_mapping {kind} is {mode!r}; {d['type']} here reads {modes[kind]} statistics "
+                      f"(LeRobot's {d['type']} default)")
         inputs, outputs = _features(d, "input_features"), _features(d, "output_features")
         image_keys = [k for k, f in inputs.items() if f["type"] == "VISUAL"]
         empty = d.get("empty_cameras", 0)
@@ -181,8 +204,8 @@ class Pi0Config:
             max_state_dim=max_state, max_action_dim=max_action,
             num_inference_steps=d.get("num_inference_steps", 10),
             min_period=float(d.get("min_period", 4e-3)), max_period=float(d.get("max_period", 4.0)),
-            tokenizer_max_length=d.get("tokenizer_max_length", 48),
-            paligemma_variant=names[0], action_expert_variant=names[1], raw=dict(d),
+            tokenizer_max_length=d.get("tokenizer_max_length", 200 if pi05 else 48),
+            paligemma_variant=names[0], action_expert_variant=names[1], pi05=pi05, raw=dict(d),
         )
 
     def to_dict(self) -> dict:
@@ -193,10 +216,10 @@ class Pi0Config:
                   for k in self.image_keys if not k.startswith(IMAGE_PREFIX + "empty_camera_")}
         inputs[STATE_KEY] = feature("STATE", self.state_dim)
         d = dict(
-            type=TYPE, chunk_size=self.chunk_size, n_action_steps=self.n_action_steps, max_state_dim=self.max_state_dim,
+            type=self.type, chunk_size=self.chunk_size, n_action_steps=self.n_action_steps, max_state_dim=self.max_state_dim,
             max_action_dim=self.max_action_dim, num_inference_steps=self.num_inference_steps, min_period=self.min_period,
             max_period=self.max_period, image_resolution=[self.image_size, self.image_size],
-            tokenizer_max_length=self.tokenizer_max_length, normalization_mapping=dict(NORM_MODES),
+            tokenizer_max_length=self.tokenizer_max_length, normalization_mapping=self.norm_modes,
             input_features=self.raw.get("input_features", inputs),
             output_features=self.raw.get("output_features", {ACTION_KEY: feature("ACTION", self.action_dim)}),
             empty_cameras=self.raw.get("empty_cameras", sum(k.startswith(IMAGE_PREFIX + "empty_camera_") for k in self.image_keys)),

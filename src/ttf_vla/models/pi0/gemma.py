@@ -10,6 +10,11 @@ own tokens, and one attention runs over the concatenation of both experts' token
 attend to (a padded position) stays finite instead of turning to NaN. Positions are per batch row ([B, S]):
 cumsum(pad mask) - 1, so they differ between rows with different padding.
 
+pi0.5's action expert replaces each RMSNorm's (1 + w) by an adaptive one (`AdaptiveRMSNorm`), conditioned on the
+time embedding: its `dense` maps the condition to (scale, shift, gate); the norm returns x_hat * (1 + scale) + shift,
+and the residual it opens adds its branch times the gate (openpi's `_gated_residual`). The final norm is adaptive too
+(its gate unused).
+
 Every nn.Linear is counted by the model's FLOP hooks (`flops.install_hooks`); attention, which runs here, reports
 itself.
 """
@@ -42,6 +47,36 @@ class GemmaRMSNorm(nn.Module):
         return (h * (1.0 + self.weight.float())).to(x.dtype)
 
 
+class AdaptiveRMSNorm(nn.Module):
+    """pi0.5's norm (openpi's `RMSNorm` given a `cond`): no weight of its own; `dense` (cond -> 3 * dim) gives scale,
+    shift and gate, in that order along the last axis."""
+
+    def __init__(self, dim: int, cond_dim: int, eps: float) -> None:
+        super().__init__()
+        self.dense = nn.Linear(cond_dim, 3 * dim)
+        self.eps = eps
+
+    def forward(self, x: torch.Tensor, cond: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """x [B, S, dim], cond [B, cond_dim] -> (normed x in x's dtype, gate [B, 1, dim] in x's dtype)."""
+        h = x.float()
+        h = h * torch.rsqrt(h.pow(2).mean(-1, keepdim=True) + self.eps)
+        scale, shift, gate = self.dense(cond.to(self.dense.weight.dtype))[:, None].chunk(3, dim=-1)
+        return (h * (1.0 + scale.float()) + shift.float()).to(x.dtype), gate.to(x.dtype)
+
+
+def norm_and_gate(norm: nn.Module, x: torch.Tensor, cond: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """A plain norm's output and no gate, or an adaptive one's output and gate (it needs its condition)."""
+    if isinstance(norm, AdaptiveRMSNorm):
+        if cond is None:
+            raise ValueError("pi0.5's adaptive norms need the time condition: pass conds= for the action expert")
+        return norm(x, cond)
+    return norm(x), None
+
+
+def gated(residual: torch.Tensor, branch: torch.Tensor, gate: torch.Tensor | None) -> torch.Tensor:
+    return residual + branch if gate is None else residual + branch * gate
+
+
 class GemmaMLP(nn.Module):
     def __init__(self, size: GemmaSize) -> None:
         super().__init__()
@@ -64,25 +99,30 @@ class GemmaAttention(nn.Module):
         self.o_proj = nn.Linear(size.num_heads * size.head_dim, size.width, bias=False)
 
 
+def rms_norm(width: int, eps: float, cond_dim: int | None) -> nn.Module:
+    return GemmaRMSNorm(width, eps) if cond_dim is None else AdaptiveRMSNorm(width, cond_dim, eps)
+
+
 class GemmaLayer(nn.Module):
-    def __init__(self, size: GemmaSize, eps: float) -> None:
+    def __init__(self, size: GemmaSize, eps: float, cond_dim: int | None = None) -> None:
         super().__init__()
-        self.input_layernorm = GemmaRMSNorm(size.width, eps)
+        self.input_layernorm = rms_norm(size.width, eps, cond_dim)
         self.self_attn = GemmaAttention(size)
-        self.post_attention_layernorm = GemmaRMSNorm(size.width, eps)
+        self.post_attention_layernorm = rms_norm(size.width, eps, cond_dim)
         self.mlp = GemmaMLP(size)
 
 
 class GemmaStack(nn.Module):
-    """One expert: its layers and final norm (and, for PaliGemma's, the token embedding)."""
+    """One expert: its layers and final norm (and, for PaliGemma's, the token embedding). cond_dim: adaptive norms
+    of that condition width (pi0.5's action expert)."""
 
-    def __init__(self, size: GemmaSize, eps: float, vocab_size: int | None = None) -> None:
+    def __init__(self, size: GemmaSize, eps: float, vocab_size: int | None = None, cond_dim: int | None = None) -> None:
         super().__init__()
         self.size = size
         if vocab_size is not None:
             self.embed_tokens = nn.Embedding(vocab_size, size.width)
-        self.layers = nn.ModuleList(GemmaLayer(size, eps) for _ in range(size.depth))
-        self.norm = GemmaRMSNorm(size.width, eps)
+        self.layers = nn.ModuleList(GemmaLayer(size, eps, cond_dim) for _ in range(size.depth))
+        self.norm = rms_norm(size.width, eps, cond_dim)
 
 
 class PrefixCache:
@@ -130,7 +170,8 @@ def attention_mask_2d(pad: torch.Tensor, ar: torch.Tensor) -> torch.Tensor:
 
 def joint_layers(stacks: Sequence[GemmaStack], hiddens: Sequence[torch.Tensor | None], positions: torch.Tensor,
                  mask: torch.Tensor, rope_theta: float, cache: PrefixCache | None = None, write_cache: bool = False,
-                 capture: PrefixCapture | None = None, outputs: bool = True) -> list[torch.Tensor | None]:
+                 capture: PrefixCapture | None = None, outputs: bool = True,
+                 conds: Sequence[torch.Tensor | None] | None = None) -> list[torch.Tensor | None]:
     """Run every layer of the experts whose `hiddens` are given (None: that expert has no tokens in this pass) and
     return each one's final normed hidden states. The rows are the given experts' tokens in order; `positions`
     [B, S] and `mask` [B, S, K] bool are theirs, K = the cached prefix (when reading `cache`) + S.
@@ -138,8 +179,13 @@ def joint_layers(stacks: Sequence[GemmaStack], hiddens: Sequence[torch.Tensor | 
     write_cache: store each layer's K/V of these rows in `cache` (the prefix pass); otherwise, with a cache, the
     rows attend to the cached K/V before their own (the suffix pass). outputs=False (a prefix pass whose hidden
     states nobody reads, only its K/V): the last layer stops at its K/V (and the capture's probabilities), and
-    None is returned for every expert."""
+    None is returned for every expert. conds: per expert, the condition [B, cond_dim] of its adaptive norms (pi0.5's
+    time embedding for the action expert), None for plain norms."""
     present = [(i, h) for i, h in enumerate(hiddens) if h is not None]
+    conds = [None] * len(hiddens) if conds is None else list(conds)
+    if len(conds) != len(hiddens):
+        raise ValueError(f"conds must give one condition (or None) per expert ({len(hiddens)}), got {len(conds)}")
+    cond_of = [conds[i] for i, _ in present]
     if not present:
         raise ValueError("joint_layers needs the tokens of at least one expert")
     size = stacks[present[0][0]].size
@@ -160,7 +206,7 @@ def joint_layers(stacks: Sequence[GemmaStack], hiddens: Sequence[torch.Tensor | 
     lengths = [h.shape[1] for h in states]
     for layer_idx in range(size.depth):
         layers = [stacks[i].layers[layer_idx] for i, _ in present]
-        normed = [layer.input_layernorm(h) for layer, h in zip(layers, states)]
+        normed, gates = zip(*(norm_and_gate(layer.input_layernorm, h, c) for layer, h, c in zip(layers, states, cond_of)))
         kv_only = not outputs and layer_idx == size.depth - 1  # nobody reads this layer's output, only its K/V
         wants_q = not kv_only or (capture is not None and capture.layer == layer_idx)
         k = torch.cat([layer.self_attn.k_proj(x).view(b, -1, kv_heads, head_dim) for layer, x in zip(layers, normed)], 1)
@@ -192,11 +238,12 @@ def joint_layers(stacks: Sequence[GemmaStack], hiddens: Sequence[torch.Tensor | 
             capture.observe(layer_idx, q, k, additive, scale)
         out = out.transpose(1, 2).reshape(b, s, heads * head_dim)
         new_states = []
-        for layer, h, part in zip(layers, states, out.split(lengths, dim=1)):
-            h = h + layer.self_attn.o_proj(part)
-            new_states.append(h + layer.mlp(layer.post_attention_layernorm(h)))
+        for layer, h, part, gate, c in zip(layers, states, out.split(lengths, dim=1), gates, cond_of):
+            h = gated(h, layer.self_attn.o_proj(part), gate)
+            x, gate = norm_and_gate(layer.post_attention_layernorm, h, c)
+            new_states.append(gated(h, layer.mlp(x), gate))
         states = new_states
     result: list[torch.Tensor | None] = [None] * len(hiddens)
-    for (i, _), h in zip(present, states):
-        result[i] = stacks[i].norm(h)
+    for (i, _), h, c in zip(present, states, cond_of):
+        result[i] = norm_and_gate(stacks[i].norm, h, c)[0]
     return result

@@ -9,6 +9,9 @@ One query (`step`), SPEC 15:
             the state sees the prefix and itself, the actions the prefix, the state and each other; run once per
             Euler step (10, t = 1 -> 0) reading the cache; v = action_out_proj of the action rows, x += dt * v
 
+pi0.5 (`config.pi05`, `pi05.py`): the same prefix and cache; the suffix is the actions alone, and the expert's norms
+are adaptive, conditioned on the time; the state comes in the prompt (`state=None`).
+
 Positions are cumsum(pad mask) - 1 over prefix then suffix. Where TTF touches it (`adapter.py`, `models.adapter`'s
 contract): the SigLIP tokens before the projector, per camera, the pixels each camera's masks compare, and one
 prefix layer's attention from the prompt's real tokens to each camera's patches. The suffix is untouched, so a
@@ -30,6 +33,7 @@ from ...fusion import CameraFusion, FusionStep
 from ...measure import flops
 from ..adapter import check_streams, fuse_streams, observe_streams
 from .adapter import TOWER, Pi0Adapter, Pi0Inputs
+from . import pi05
 from .config import Pi0Config
 from .gemma import GemmaStack, PrefixCache, PrefixCapture, attention_mask_2d, joint_layers
 SIGLIP_ID = "vit_so400m_patch14_siglip_224"
@@ -70,15 +74,25 @@ class Pi0(nn.Module):
         self.vision = siglip_tower(c)
         self.projector = nn.Linear(c.vision.width, c.paligemma.width)
         self.language = GemmaStack(c.paligemma, c.rms_norm_eps, c.vocab_size)
-        self.expert = GemmaStack(c.expert, c.rms_norm_eps)
         width = c.expert.width
-        self.state_proj = nn.Linear(c.max_state_dim, width)
+        self.expert = GemmaStack(c.expert, c.rms_norm_eps, cond_dim=width if c.pi05 else None)
+        if not c.pi05:
+            self.state_proj = nn.Linear(c.max_state_dim, width)
         self.action_in_proj = nn.Linear(c.max_action_dim, width)
         self.action_out_proj = nn.Linear(width, c.max_action_dim)
-        self.action_time_mlp_in = nn.Linear(2 * width, width)
-        self.action_time_mlp_out = nn.Linear(width, width)
+        if c.pi05:  # the time conditions the norms instead of joining the action tokens
+            self.time_mlp_in = nn.Linear(width, width)
+            self.time_mlp_out = nn.Linear(width, width)
+        else:
+            self.action_time_mlp_in = nn.Linear(2 * width, width)
+            self.action_time_mlp_out = nn.Linear(width, width)
         flops.install_hooks(self)  # every Linear, the patch conv and timm's attention; joint attention counts itself
         self.ttf = Pi0Adapter(self)
+
+    @property
+    def suffix_modules(self) -> tuple[str, ...]:
+        """The projections outside the two Gemmas (kept in fp32 as LeRobot keeps them)."""
+        return pi05.SUFFIX_MODULES_PI05 if self.config.pi05 else SUFFIX_MODULES
 
     @property
     def cameras(self) -> tuple[str, ...]:
@@ -104,8 +118,8 @@ class Pi0(nn.Module):
         images {camera: [B, 3, H, W] in [-1, 1]} for the cameras that have one (the config's `image_keys`; a camera
         left out is absent: its slots are masked, as pi0 masks an empty camera); image_masks {camera: [B] bool} (None:
         every given image is real); lang_tokens / lang_masks [B, L] (the prompt, right-padded); state [B,
-        max_state_dim] normalised and padded; noise [B, chunk, max_action_dim]; rgb {camera: [B, 3, H, W] in [0, 1]}
-        for a TTF config that compares RGB images.
+        max_state_dim] normalised and padded (pi0.5: None, its prompt carries the state); noise [B, chunk,
+        max_action_dim]; rgb {camera: [B, 3, H, W] in [0, 1]} for a TTF config that compares RGB images.
 
         fusion: one episode stream's TTF state (a `CameraFusion`, B = 1), or one per row (a list of B, None for a row
         without TTF: B episode streams in one forward). A state fuses the cameras present in its row (an absent
@@ -203,6 +217,8 @@ class Pi0(nn.Module):
     def velocity(self, cache: PrefixCache, prefix_pad: torch.Tensor, state: torch.Tensor, x: torch.Tensor,
                  time: torch.Tensor) -> torch.Tensor:
         """v(x, t) [B, chunk, max_action_dim] in fp32: the suffix through the action expert, reading the prefix."""
+        if self.config.pi05:
+            return pi05.velocity(self, cache, prefix_pad, x, time)
         suffix = self.embed_suffix(state, x, time).to(self.expert.layers[0].self_attn.q_proj.weight.dtype)
         b, s = suffix.shape[:2]
         ar = torch.zeros(b, s, dtype=torch.long, device=suffix.device)
@@ -235,8 +251,12 @@ class Pi0(nn.Module):
             raise ValueError(f"lang_tokens and lang_masks must be [B, L] alike, got {tuple(lang_tokens.shape)} and "
                              f"{tuple(lang_masks.shape)}")
         b = lang_tokens.shape[0]
-        if state.shape != (b, c.max_state_dim):
-            raise ValueError(f"state must be [B={b}, {c.max_state_dim}] (normalised, zero-padded), got {tuple(state.shape)}")
+        if c.pi05:
+            if state is not None:
+                raise ValueError("pi0.5 reads the state from its prompt (Pi0Tokenizer.encode(..., states=)); pass state=None")
+        elif state is None or state.shape != (b, c.max_state_dim):
+            raise ValueError(f"state must be [B={b}, {c.max_state_dim}] (normalised, zero-padded), got "
+                             f"{None if state is None else tuple(state.shape)}")
         if noise.shape != (b, c.chunk_size, c.max_action_dim):
             raise ValueError(f"noise must be [B={b}, {c.chunk_size}, {c.max_action_dim}], got {tuple(noise.shape)}")
         size = c.image_size
