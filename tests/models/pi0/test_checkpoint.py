@@ -107,8 +107,9 @@ def test_the_real_config_has_spec_15s_sizes():
 
 
 @pytest.mark.parametrize("change, message", [
-    (dict(type="pi05"), "type 'pi05'.*pi0.5 differs"),
-    (dict(type="act"), "type 'act'; this loader reads LeRobot's 'pi0' policies only"),
+    (dict(type="pi05"), "STATE is 'MEAN_STD'; pi05 here reads QUANTILES"),  # pi0's file relabelled
+    (dict(type="act"), "type 'act'; this loader reads LeRobot's 'pi0' and 'pi05' policies only"),
+    (dict(dtype="float16"), "dtype 'float16' is unknown; accepted: bfloat16, float32"),
     (dict(paligemma_variant="gemma_7b"), "paligemma_variant 'gemma_7b' is unknown; accepted: gemma_2b, gemma_300m"),
     (dict(image_resolution=[224, 256]), "image_resolution must be a square"),
     (dict(chunk_size="50"), "chunk_size must be a positive integer"),
@@ -135,7 +136,7 @@ def test_a_missing_or_misshaped_tensor_is_named_with_its_shapes(pi0_dir, tmp_pat
     with pytest.raises(CheckpointError, match=rf"tensor {name} has shape \(32, 32\).*expects \(16, 32\)"):
         load_pi0_checkpoint(path)
     save_file({**tensors, "model.time_mlp_in.weight": torch.zeros(2, 2)}, str(path / "model.safetensors"))
-    with pytest.raises(CheckpointError, match="does not know, e.g. model.time_mlp_in.weight"):
+    with pytest.raises(CheckpointError, match="holds pi0.5's weights .e.g. model.time_mlp_in.weight. but config.json says type 'pi0'"):
         inspect_pi0_checkpoint(path)
 
 
