@@ -99,7 +99,7 @@ def test_the_registry_tells_a_directory_family_and_loads_it(tmp_path, tiny_check
     assert check_setting("ttf-kqv", inspect_any_checkpoint(tiny_checkpoint_dir)).kind == "ttf-kqv"
     with pytest.raises(CheckpointError):  # a folder that is no checkpoint: the OpenVLA loader names what is missing
         load_any_checkpoint(tmp_path / "empty")
-    with pytest.raises(ValueError, match="no model family named 'pi9'; the families: oft, pi0, openvla"):
+    with pytest.raises(ValueError, match="no model family named 'pi9'; the families: oft, pi0, pi05, openvla"):
         family_named("pi9")
     with pytest.raises(TypeError, match="no checkpoint or config of a known family"):
         family_for(object())

@@ -23,12 +23,14 @@ from transformers import SiglipVisionConfig, SiglipVisionModel  # noqa: E402
 from transformers.models.gemma import modeling_gemma  # noqa: E402
 
 from ttf_vla.fusion import CameraFusion, preset  # noqa: E402
+from ttf_vla.measure import flops  # noqa: E402
 from ttf_vla.models.openvla.checkpoint import CheckpointError  # noqa: E402
 from ttf_vla.models.pi0 import (inspect_pi0_checkpoint, load_pi0_checkpoint, make_pi0_checkpoint,  # noqa: E402
                                 random_pi0_checkpoint)
 from ttf_vla.models.pi0.checkpoint import VISION_CHECKPOINT, to_checkpoint  # noqa: E402
 from ttf_vla.models.pi0.pi05 import discretise_state, pi05_prompt  # noqa: E402
 
+from .test_flops import gemma_flops  # noqa: E402
 from .test_parity import EXPERT, LANG, Expert, cumsum_mask, gemma_config  # noqa: E402
 
 TEXT = "pick up the alphabet soup and place it in the basket"
@@ -320,3 +322,37 @@ def test_a_pi05_keyframe_equals_the_ttf_off_step_bit_for_bit(pi05):
         else:
             assert sum(int(s.reused["siglip"]) for s in out.fusion.values()) > 0
             assert not torch.equal(out.actions, off)
+
+
+def test_the_pi05_suffix_counts_its_flops(pi05):
+    """No state token and no action-time MLP over the chunk: the time MLP runs once per step on the condition, and
+    each adaptive norm's dense (2 per layer + the final) once per step too."""
+    c = pi05.model.config
+    images, masks, tokens, lang, noise = inputs(pi05)
+    meter = flops.Meter()
+    with flops.metering(meter):
+        pi05.model.step(images, masks, tokens, lang, None, noise)
+    w, chunk = c.expert.width, c.chunk_size
+    embed = 2 * (chunk * c.max_action_dim * w + 2 * w * w + chunk * w * c.max_action_dim)
+    norms = (2 * c.expert.depth + 1) * 2 * w * 3 * w
+    assert meter.flops["suffix"] == c.num_inference_steps * (gemma_flops(c.expert, chunk, c.prefix_length + chunk)
+                                                              + embed + norms)
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda steps: [s for s in steps if s["registry_name"] != "pi05_prepare_state_tokenizer_processor_step"],
+     "has no 'pi05_prepare_state_tokenizer_processor_step' step"),
+    (lambda steps: [{**s, "config": {**s["config"], "norm_map": {**s["config"]["norm_map"], "STATE": "MEAN_STD"}}}
+                    if s["registry_name"] == "normalizer_processor" else s for s in steps],
+     "norm_map STATE is 'MEAN_STD'; pi05 here reads QUANTILES"),
+    (lambda steps: [{**s, "config": {"max_state_dim": 16, "task_key": "task"}}
+                    if s["registry_name"] == "pi05_prepare_state_tokenizer_processor_step" else s for s in steps],
+     "pads the state to 16, config.json's max_state_dim is 32"),
+])
+def test_a_preprocessor_that_is_not_pi05s_is_named(pi05_dir, tmp_path, edit, message):
+    path = copy(pi05_dir, tmp_path)
+    file = path / "policy_preprocessor.json"
+    pipeline = json.loads(file.read_text())
+    file.write_text(json.dumps({**pipeline, "steps": edit(pipeline["steps"])}))
+    with pytest.raises(CheckpointError, match=message):
+        inspect_pi0_checkpoint(path)

@@ -281,6 +281,27 @@ def _pipeline_state(path: Path, pipeline: str, step: str) -> tuple[Path, dict]:
     return state, entry.get("config") or {}
 
 
+def _check_pi05_pipeline(path: Path, config: Pi0Config) -> None:
+    """pi0.5's preprocessor as processor_pi05 saves it: its normaliser reads QUANTILES (LeRobot rebuilds the step from
+    this file, not from config.json), and the state step pads to the config's max_state_dim."""
+    file = path / PREPROCESSOR_FILE
+    norm_map = _pipeline_state(path, PREPROCESSOR_FILE, NORMALIZER_STEP)[1].get("norm_map", {})
+    for kind in ("STATE", "ACTION"):
+        if norm_map.get(kind, config.norm_modes[kind]) != config.norm_modes[kind]:
+            raise CheckpointError(f"{file}: the normaliser's norm_map {kind} is {norm_map[kind]!r}; pi05 here reads "
+                                  f"{config.norm_modes[kind]}")
+    try:
+        steps = json.loads(file.read_text())["steps"]
+        entry = next(s for s in steps if s.get("registry_name") == PI05_STEP)
+    except StopIteration:
+        raise CheckpointError(f"{file} has no {PI05_STEP!r} step: not pi0.5's pipeline (its state goes into the "
+                              f"prompt there)") from None
+    padded = (entry.get("config") or {}).get("max_state_dim", config.max_state_dim)
+    if padded != config.max_state_dim:
+        raise CheckpointError(f"{file}: {PI05_STEP} pads the state to {padded!r}, config.json's max_state_dim is "
+                              f"{config.max_state_dim}")
+
+
 def _normalizer_eps(path: Path) -> float:
     eps = _pipeline_state(path, PREPROCESSOR_FILE, NORMALIZER_STEP)[1].get("eps", EPS)
     if not isinstance(eps, (int, float)) or isinstance(eps, bool) or eps < 0:
@@ -293,6 +314,8 @@ def read_stats(path: Path, config: Pi0Config) -> dict:
     normaliser, the action's from the unnormaliser (float64 arrays of the dataset's dims)."""
     names = QUANTILE_STATS if config.pi05 else ("mean", "std")
     mode = config.norm_modes["STATE"]
+    if config.pi05:
+        _check_pi05_pipeline(path, config)
     stats = {}
     for pipeline, step, key, dim in ((PREPROCESSOR_FILE, NORMALIZER_STEP, STATE_KEY, config.state_dim),
                                      (POSTPROCESSOR_FILE, UNNORMALIZER_STEP, ACTION_KEY, config.action_dim)):
