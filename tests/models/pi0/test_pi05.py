@@ -25,8 +25,8 @@ from transformers.models.gemma import modeling_gemma  # noqa: E402
 from ttf_vla.fusion import CameraFusion, preset  # noqa: E402
 from ttf_vla.measure import flops  # noqa: E402
 from ttf_vla.models.openvla.checkpoint import CheckpointError  # noqa: E402
-from ttf_vla.models.pi0 import (inspect_pi0_checkpoint, load_pi0_checkpoint, make_pi0_checkpoint,  # noqa: E402
-                                random_pi0_checkpoint)
+from ttf_vla.models.pi0 import (Pi0, Pi0Config, inspect_pi0_checkpoint, load_pi0_checkpoint,  # noqa: E402
+                                make_pi0_checkpoint, random_pi0_checkpoint)
 from ttf_vla.models.pi0.checkpoint import VISION_CHECKPOINT, to_checkpoint  # noqa: E402
 from ttf_vla.models.pi0.pi05 import discretise_state, pi05_prompt  # noqa: E402
 
@@ -272,6 +272,10 @@ def test_the_pi05_layout_round_trips_with_lerobots_names(pi05_dir):
     assert bf16.model.expert.layers[0].input_layernorm.dense.weight.dtype == torch.float32
     assert bf16.model.time_mlp_in.weight.dtype == torch.float32
     assert bf16.model.expert.layers[0].self_attn.q_proj.weight.dtype == torch.bfloat16
+    images, masks, tokens, lang, noise = inputs(loaded)
+    half = bf16.model.step(images, masks, tokens, lang, None, noise).actions  # bf16 tokens meet fp32 conditions
+    full = loaded.model.step(images, masks, tokens, lang, None, noise).actions
+    assert half.dtype == torch.float32 and 0 < float((half - full).abs().max()) < 0.1 * float(full.abs().max())
 
 
 def copy(src, tmp_path):
@@ -356,3 +360,27 @@ def test_a_preprocessor_that_is_not_pi05s_is_named(pi05_dir, tmp_path, edit, mes
     file.write_text(json.dumps({**pipeline, "steps": edit(pipeline["steps"])}))
     with pytest.raises(CheckpointError, match=message):
         inspect_pi0_checkpoint(path)
+
+
+def test_the_real_pi05_config_has_lerobots_sizes_and_names():
+    """PI05Config's defaults (gemma_2b + gemma_300m, 200 tokens) on the meta device: the adaptive norms' dense is
+    [3 x 1024, 1024] (37 of them: 2 per layer + the final), the time MLP 1024 -> 1024; against pi0 it drops the state
+    token and the action-time MLP's concatenated input."""
+    features = {"input_features": {PRIMARY: {"type": "VISUAL", "shape": [3, 256, 256]},
+                                   WRIST: {"type": "VISUAL", "shape": [3, 256, 256]},
+                                   "observation.state": {"type": "STATE", "shape": [8]}},
+                "output_features": {"action": {"type": "ACTION", "shape": [7]}}, "empty_cameras": 1}
+    config = Pi0Config.from_dict({"type": "pi05", **features})
+    assert config.pi05 and config.tokenizer_max_length == 200 and config.norm_modes["STATE"] == "QUANTILES"
+    with torch.device("meta"):
+        shapes = {k: tuple(v.shape) for k, v in to_checkpoint(Pi0(config).state_dict()).items()}
+        pi0 = {k: tuple(v.shape) for k, v in to_checkpoint(Pi0(Pi0Config.from_dict({"type": "pi0", **features})).state_dict()).items()}
+    assert shapes[EXPERT + "layers.17.input_layernorm.dense.weight"] == (3072, 1024)
+    assert shapes[EXPERT + "norm.dense.bias"] == (3072,) and shapes["time_mlp_in.weight"] == (1024, 1024)
+    assert shapes[LANG + "layers.0.input_layernorm.weight"] == (2048,)  # PaliGemma's norms stay plain
+    assert sum(k.endswith(".dense.weight") for k in shapes) == 37
+    count = lambda table: sum(torch.Size(s).numel() for s in table.values())  # noqa: E731
+    # state_proj; time_mlp_in's input is the time alone (1024, not action ++ time 2048); the plain norms' weights
+    removed = (32 * 1024 + 1024) + (2048 - 1024) * 1024 + 37 * 1024
+    added = 37 * (3072 * 1024 + 3072)  # the adaptive norms' dense
+    assert count(shapes) - count(pi0) == added - removed
