@@ -25,8 +25,7 @@ import torch.nn.functional as F
 
 from ..measure import flops, timing
 from ..fusion import CameraFusion, TTFConfig
-from ..models.pi0 import Pi0Checkpoint, Pi0Config
-from ..models.pi0 import pi05
+from ..models.pi0 import Pi0Checkpoint, Pi0Config, pi05
 from ..models.pi0.adapter import TOWER
 from ..settings import InferenceSetting, parse_setting, with_checkpoint_defaults
 from .base import EpisodePolicy, Observation, QueryRecord, check_observation, restart_on_failure, shared_model

@@ -182,12 +182,12 @@ def joint_layers(stacks: Sequence[GemmaStack], hiddens: Sequence[torch.Tensor | 
     None is returned for every expert. conds: per expert, the condition [B, cond_dim] of its adaptive norms (pi0.5's
     time embedding for the action expert), None for plain norms."""
     present = [(i, h) for i, h in enumerate(hiddens) if h is not None]
+    if not present:
+        raise ValueError("joint_layers needs the tokens of at least one expert")
     conds = [None] * len(hiddens) if conds is None else list(conds)
     if len(conds) != len(hiddens):
         raise ValueError(f"conds must give one condition (or None) per expert ({len(hiddens)}), got {len(conds)}")
     cond_of = [conds[i] for i, _ in present]
-    if not present:
-        raise ValueError("joint_layers needs the tokens of at least one expert")
     size = stacks[present[0][0]].size
     b, s = positions.shape
     dtype = present[0][1].dtype
