@@ -298,13 +298,19 @@ def test_missing_quantiles_are_named(pi05_dir, tmp_path):
         inspect_pi0_checkpoint(path)
 
 
-def test_a_pi05_config_reading_mean_std_is_refused(pi05_dir, tmp_path):
+@pytest.mark.parametrize("change, message", [
+    (lambda c: {**c, "normalization_mapping": {**c["normalization_mapping"], "ACTION": "MEAN_STD"}},
+     "ACTION is 'MEAN_STD'; pi05 here reads QUANTILES"),
+    (lambda c: {**c, "rtc_config": {"enabled": True}}, "real-time chunking .* is not implemented here"),
+    (lambda c: {**c, "dtype": "half"}, "dtype 'half' is unknown; accepted: bfloat16, float32"),
+    (lambda c: {**c, "action_expert_variant": "gemma_1b"}, "action_expert_variant 'gemma_1b' is unknown"),
+])
+def test_a_bad_pi05_config_is_refused_by_name(pi05_dir, tmp_path, change, message):
     path = copy(pi05_dir, tmp_path)
-    config = json.loads((path / "config.json").read_text())
-    config["normalization_mapping"]["ACTION"] = "MEAN_STD"
-    (path / "config.json").write_text(json.dumps(config))
-    with pytest.raises(CheckpointError, match="ACTION is 'MEAN_STD'; pi05 here reads QUANTILES"):
+    (path / "config.json").write_text(json.dumps(change(json.loads((path / "config.json").read_text()))))
+    with pytest.raises(CheckpointError, match=message):
         inspect_pi0_checkpoint(path)
+    assert inspect_pi0_checkpoint(pi05_dir).pi05  # the file as written is accepted
 
 
 # ---------------------------------------------------------------------------------------------- TTF

@@ -165,6 +165,10 @@ class Pi0Config:
         modes = NORM_MODES_PI05 if pi05 else NORM_MODES
         if d.get("dtype", "float32") not in DTYPES:  # LeRobot's PI0Config/PI05Config refuse the rest too
             _fail(f"dtype {d.get('dtype')!r} is unknown; accepted: {', '.join(DTYPES)}")
+        rtc = d.get("rtc_config")
+        if rtc is not None and (not isinstance(rtc, Mapping) or rtc.get("enabled", False)):
+            _fail(f"rtc_config {rtc!r}: real-time chunking (denoising guided by the previous chunk) is not implemented "
+                  f"here; accepted: null or enabled false")
         sizes = d.get(SIZES_KEY)
         # LeRobot's loader checks the names whatever the sizes; so do we.
         paligemma = _variant(d, "paligemma_variant", "gemma_2b")
