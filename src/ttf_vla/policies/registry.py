@@ -7,11 +7,10 @@ caller outside the families and this table tests which family it holds.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
-
-import functools
 
 import torch
 
@@ -56,7 +55,7 @@ OFT = Family(
 # model in the processor's files, not in the config: an inspected config carries none. Its serving clients (openpi's)
 # send images as the checkpoint expects them.
 PI0 = Family(
-    name="pi0", title="pi0", holds=functools.partial(is_pi0_checkpoint, types=("pi0",)), inspect=inspect_pi0_checkpoint, load=load_pi0_checkpoint,
+    name="pi0", title="pi0", holds=is_pi0_checkpoint, inspect=inspect_pi0_checkpoint, load=load_pi0_checkpoint,
     policy=Pi0Policy, config_type=Pi0Config, checkpoint_type=Pi0Checkpoint, setting_for=pi0_setting,
     norm_stats=lambda config: {}, inputs=lambda config: (PI0_CAMERAS, config.state_dim),
     make_tiny=make_pi0_checkpoint, deploy_prepares_images=False,
@@ -64,9 +63,10 @@ PI0 = Family(
 # pi0.5 ("type": "pi05"): pi0's loader, model and policy with its variant's parts; its own entry for its directories
 # and `make-tiny-checkpoint --arch pi05`. A loaded one is a Pi0Checkpoint, which `family_for` gives PI0 (the same).
 PI05 = Family(
-    name="pi05", title="pi0.5", holds=functools.partial(is_pi0_checkpoint, types=("pi05",)), inspect=inspect_pi0_checkpoint,
-    load=load_pi0_checkpoint, policy=Pi0Policy, config_type=Pi0Config, checkpoint_type=Pi0Checkpoint,
-    setting_for=pi0_setting, norm_stats=lambda config: {}, inputs=lambda config: (PI0_CAMERAS, config.state_dim),
+    name="pi05", title="pi0.5", holds=functools.partial(is_pi0_checkpoint, types=("pi05",)),
+    inspect=inspect_pi0_checkpoint, load=load_pi0_checkpoint, policy=Pi0Policy, config_type=Pi0Config,
+    checkpoint_type=Pi0Checkpoint, setting_for=pi0_setting, norm_stats=lambda config: {},
+    inputs=lambda config: (PI0_CAMERAS, config.state_dim),
     make_tiny=functools.partial(make_pi0_checkpoint, variant="pi05"), deploy_prepares_images=False,
 )
 # The layout every other family here builds on, and the last entry: it takes what no other family claims, so

@@ -150,7 +150,8 @@ def reference_chunk(pi05, images, image_masks, tokens, lang_masks, noise, use_ga
             cos, sin = rotary(v, positions)
             q, k = modeling_gemma.apply_rotary_pos_emb(q, k, cos, sin, unsqueeze_dim=1)
             k, v = k.repeat_interleave(heads // kv, 1), v.repeat_interleave(heads // kv, 1)
-            out = ((q @ k.transpose(-1, -2) * hd ** -0.5 + additive).softmax(-1) @ v).transpose(1, 2).reshape(b, -1, heads * hd)
+            probs = (q @ k.transpose(-1, -2) * hd ** -0.5 + additive).softmax(-1)
+            out = (probs @ v).transpose(1, 2).reshape(b, -1, heads * hd)
             h0 = hs[0] + lp[1].o_proj(out[:, :p])
             h0 = h0 + lp[3](lp[2](h0))
             branch = ep[1].o_proj(out[:, p:])
@@ -286,7 +287,8 @@ def test_pi0_weights_under_a_pi05_config_are_named(pi05_dir, tmp_path):
     path = copy(pi05_dir, tmp_path)
     tensors = load_file(str(path / "model.safetensors"))
     save_file({**tensors, "model.state_proj.weight": torch.zeros(32, 32)}, str(path / "model.safetensors"))
-    with pytest.raises(CheckpointError, match="holds pi0's weights .e.g. model.state_proj.weight. but config.json says type 'pi05'"):
+    message = "holds pi0's weights .e.g. model.state_proj.weight. but config.json says type 'pi05'"
+    with pytest.raises(CheckpointError, match=message):
         inspect_pi0_checkpoint(path)
 
 
@@ -380,7 +382,8 @@ def test_the_real_pi05_config_has_lerobots_sizes_and_names():
     assert config.pi05 and config.tokenizer_max_length == 200 and config.norm_modes["STATE"] == "QUANTILES"
     with torch.device("meta"):
         shapes = {k: tuple(v.shape) for k, v in to_checkpoint(Pi0(config).state_dict()).items()}
-        pi0 = {k: tuple(v.shape) for k, v in to_checkpoint(Pi0(Pi0Config.from_dict({"type": "pi0", **features})).state_dict()).items()}
+        pi0_model = Pi0(Pi0Config.from_dict({"type": "pi0", **features}))
+        pi0 = {k: tuple(v.shape) for k, v in to_checkpoint(pi0_model.state_dict()).items()}
     assert shapes[EXPERT + "layers.17.input_layernorm.dense.weight"] == (3072, 1024)
     assert shapes[EXPERT + "norm.dense.bias"] == (3072,) and shapes["time_mlp_in.weight"] == (1024, 1024)
     assert shapes[LANG + "layers.0.input_layernorm.weight"] == (2048,)  # PaliGemma's norms stay plain

@@ -34,7 +34,7 @@ from safetensors.torch import save_file
 from tokenizers import Tokenizer
 
 from ..openvla.checkpoint import CheckpointError
-from .config import ACTION_KEY, STATE_KEY, TYPES, Pi0Config
+from .config import ACTION_KEY, STATE_KEY, TYPE, Pi0Config
 from .model import SUFFIX_MODULES, Pi0
 from .pi05 import QUANTILE_STATS, SUFFIX_MODULES_PI05
 from .tokenizer import REAL_TOKENIZER, TOKENIZER_FILE, Pi0Tokenizer
@@ -145,9 +145,9 @@ def checkpoint_type(path: str | Path) -> str | None:
     return kind if isinstance(kind, str) else None
 
 
-def is_pi0_checkpoint(path: str | Path, types: tuple[str, ...] = TYPES) -> bool:
-    """A directory whose config.json says `"type": "pi0"` or `"pi05"` (LeRobot's PI0Config, PI05Config), or one of
-    `types`."""
+def is_pi0_checkpoint(path: str | Path, types: tuple[str, ...] = (TYPE,)) -> bool:
+    """A directory whose config.json says `"type": "pi0"` (LeRobot's PI0Config), or one of `types` (TYPES: pi0 or
+    pi0.5, both of which this loader reads)."""
     return checkpoint_type(path) in types
 
 

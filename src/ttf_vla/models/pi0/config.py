@@ -129,7 +129,8 @@ class Pi0Config:
             fail(f"state {self.state_dim} / action {self.action_dim} dims exceed max_state_dim {self.max_state_dim} / "
                  f"max_action_dim {self.max_action_dim}")
         if self.expert.width % 2:
-            fail(f"the action expert's width {self.expert.width} must be even: the time embedding is half sines, half cosines")
+            fail(f"the action expert's width {self.expert.width} must be even: the time embedding is half sines, "
+                 f"half cosines")
         if not self.image_keys or len(set(self.image_keys)) != len(self.image_keys):
             fail(f"input_features must name distinct cameras (type VISUAL), got {list(self.image_keys)}")
 
