@@ -7,6 +7,7 @@ caller outside the families and this table tests which family it holds.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
@@ -59,6 +60,15 @@ PI0 = Family(
     norm_stats=lambda config: {}, inputs=lambda config: (PI0_CAMERAS, config.state_dim),
     make_tiny=make_pi0_checkpoint, deploy_prepares_images=False,
 )
+# pi0.5 ("type": "pi05"): pi0's loader, model and policy with its variant's parts; its own entry for its directories
+# and `make-tiny-checkpoint --arch pi05`. A loaded one is a Pi0Checkpoint, which `family_for` gives PI0 (the same).
+PI05 = Family(
+    name="pi05", title="pi0.5", holds=functools.partial(is_pi0_checkpoint, types=("pi05",)),
+    inspect=inspect_pi0_checkpoint, load=load_pi0_checkpoint, policy=Pi0Policy, config_type=Pi0Config,
+    checkpoint_type=Pi0Checkpoint, setting_for=pi0_setting, norm_stats=lambda config: {},
+    inputs=lambda config: (PI0_CAMERAS, config.state_dim),
+    make_tiny=functools.partial(make_pi0_checkpoint, variant="pi05"), deploy_prepares_images=False,
+)
 # The layout every other family here builds on, and the last entry: it takes what no other family claims, so
 # that its loader names what is missing from a directory that is no checkpoint at all.
 OPENVLA = Family(
@@ -68,7 +78,7 @@ OPENVLA = Family(
     inputs=lambda config: (OpenVLAPolicy.cameras, OpenVLAPolicy.proprio_dim),
     make_tiny=make_checkpoint, deploy_prepares_images=False,
 )
-FAMILIES = (OFT, PI0, OPENVLA)
+FAMILIES = (OFT, PI0, PI05, OPENVLA)
 
 
 def family_named(name: str) -> Family:
