@@ -106,9 +106,13 @@ def test_the_settings_pi0_runs(pi0):
     assert pi0_setting("off", config).ttf is None
     assert pi0_setting("libero", config).ttf.attention_layer == 2  # mid-depth of the tiny model's 4 layers
     assert pi0_setting("libero:layer=1", config).ttf.attention_layer == 1
-    for label in ("vla-cache", "vla-cache+ttf", "ttf-kqv"):
-        with pytest.raises(ValueError, match=f"setting {re.escape(repr(label))} does not run on pi0"):
+    kqv = pi0_setting("ttf-kqv", config)
+    assert kqv.kind == "ttf-kqv" and kqv.ttf.attention_layer == 2 and kqv.ttf.keyframe == 3
+    for label in ("vla-cache", "vla-cache+ttf"):
+        with pytest.raises(ValueError, match=f"setting {re.escape(repr(label))} does not run on pi0: VLA-Cache"):
             pi0_setting(label, config)
+    with pytest.raises(ValueError, match="towers=1 reuses K/V inside OpenVLA's vision towers, and pi0's SigLIP runs in full"):
+        pi0_setting("ttf-kqv:towers=1", config)
     with pytest.raises(ValueError, match="attention_source must be 'text'"):
         pi0_setting("libero:attention=action", config)
     with pytest.raises(ValueError, match="attention_layer=4 but pi0's decoders have 4 layers"):
@@ -156,5 +160,40 @@ def test_the_registry_knows_pi0(tmp_path):
     assert family.name == "pi0" and family.inputs(inspect_any_checkpoint(path)) == (("primary", "wrist"), 8)
     policy = policy_for(load_any_checkpoint(path, dtype=torch.float32), setting="libero")
     assert isinstance(policy, Pi0Policy) and policy.fusion is not None
+    assert check_setting("ttf-kqv", inspect_any_checkpoint(path)).kind == "ttf-kqv"
     with pytest.raises(ValueError, match="does not run on pi0"):
-        check_setting("ttf-kqv", inspect_any_checkpoint(path))
+        check_setting("vla-cache", inspect_any_checkpoint(path))
+
+
+def moving(pi0, t, seed=0):
+    """An observation whose top patch rows brighten with t, the rest still: some patches fused, some not."""
+    o = observation(pi0, seed=seed)
+    images = {c: x.copy() for c, x in o.images.items()}
+    for x in images.values():
+        x[:32] = np.clip(x[:32].astype(int) + 40 * t, 0, 255).astype(np.uint8)
+    return Observation(images, TEXT, o.proprio)
+
+
+def test_ttf_kqv_runs_alone_records_its_reuse_and_resets_with_the_episode(pi0):
+    kqv, off = Pi0Policy(pi0, setting="ttf-kqv:mode=pixel"), Pi0Policy(pi0)
+    assert not kqv.batchable and kqv.reuse is not None
+    first = kqv.infer(moving(pi0, 0))
+    np.testing.assert_array_equal(first, off.infer(moving(pi0, 0)))  # a keyframe is the baseline, bit for bit
+    assert kqv.last.is_keyframe and kqv.last.kv_reused == [] and kqv.last.prefill_rows == 3 * 256 + 48
+    kqv.infer(moving(pi0, 1))
+    off.infer(moving(pi0, 1))  # the same noise draws from here on
+    n = 256
+    fused = {camera: sorted(set(range(n)) - set(kqv.last.recompute[f"{camera}.siglip"])) for camera in ("primary", "wrist")}
+    assert fused["primary"] and fused["wrist"]  # the still rows fuse, the brightened ones do not
+    assert kqv.last.kv_reused == fused["primary"] + [n + i for i in fused["wrist"]]  # slot 0 primary, slot 1 wrist
+    assert kqv.last.prefill_rows == 3 * n + 48 - len(kqv.last.kv_reused)
+    with pytest.raises(ValueError, match="ttf-kqv.* keeps a prefix cache per stream and does not batch"):
+        infer_batch([kqv, Pi0Policy(pi0)], [moving(pi0, 2)] * 2)
+    with kqv.ttf_disabled():  # the plain model, batchable, its reuse state untouched
+        assert kqv.batchable
+        cache = kqv.reuse.cache
+        np.testing.assert_array_equal(kqv.infer(moving(pi0, 2)), off.infer(moving(pi0, 2)))
+        assert kqv.reuse.cache is cache and kqv.last.kv_reused == []
+    kqv.reset()
+    assert kqv.reuse.cache is None and kqv.fusion.step == 0
+    np.testing.assert_array_equal(kqv.infer(moving(pi0, 0)), first)  # a new episode: a keyframe, the same noise

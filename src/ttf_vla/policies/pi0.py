@@ -8,7 +8,9 @@ comes from the policy's own generator, seeded at construction and again at every
 chunks are reproducible whatever ran before it. openpi's LIBERO loop executes the first 5 (`replan_steps`).
 
 The checkpoint's third image slot (LeRobot's empty camera) is absent: masked, as pi0 masks it. TTF runs per
-camera on SigLIP's tokens (`models.pi0.model`); `pi0_setting` says which settings pi0 runs.
+camera on SigLIP's tokens (`models.pi0.model`); `pi0_setting` says which settings pi0 runs. Under `ttf-kqv` the
+fused patches' prefix rows keep the episode's cached K/V (`models.pi0.kv_reuse`, an approximation): such a policy
+runs one stream, alone.
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ import torch.nn.functional as F
 
 from ..measure import flops, timing
 from ..fusion import CameraFusion, TTFConfig
-from ..models.pi0 import Pi0Checkpoint, Pi0Config
+from ..models.pi0 import Pi0Checkpoint, Pi0Config, Pi0KVReuse
 from ..models.pi0.adapter import TOWER
 from ..settings import InferenceSetting, parse_setting, with_checkpoint_defaults
 from .base import EpisodePolicy, Observation, QueryRecord, check_observation, restart_on_failure, shared_model
@@ -50,13 +52,19 @@ def camera_keys(config: Pi0Config) -> dict[str, str]:
 
 
 def pi0_setting(spec: TTFConfig | InferenceSetting | str | None, config: Pi0Config | None = None) -> InferenceSetting:
-    """What `spec` means on pi0: `off` or plain TTF (presets with overrides; per camera), reading attention at
-    mid-depth (num_layers // 2, as OpenVLA's 15 of 32) when the label leaves the layer out. A clear error for what
-    pi0 does not run (yet)."""
+    """What `spec` means on pi0: `off`, plain TTF (presets with overrides; per camera) or `ttf-kqv` (TTF whose
+    fused patches keep their prefix K/V), reading attention at mid-depth (num_layers // 2, as OpenVLA's 15 of 32)
+    when the label leaves the layer out. A clear error for what pi0 does not run."""
     setting = parse_setting(spec)
-    if setting.kind not in ("off", "ttf"):
-        raise ValueError(f"setting {setting.label or setting.kind!r} does not run on pi0 (yet): VLA-Cache and ttf-kqv reuse "
-                         f"decoder K/V across queries, which pi0's prefix cache does not offer; pi0 runs off and the TTF presets")
+    label = setting.label or setting.kind
+    if setting.vla_cache is not None:
+        raise ValueError(f"setting {label!r} does not run on pi0: VLA-Cache drops rows inside OpenVLA's causal "
+                         f"decoder by its layer schedule; pi0 runs off, the TTF presets and ttf-kqv")
+    if setting.reuse_towers:
+        raise ValueError(f"setting {label!r} does not run on pi0: towers=1 reuses K/V inside OpenVLA's vision "
+                         f"towers, and pi0's SigLIP runs in full; use ttf-kqv (the prefix's K/V only)")
+    if setting.kind not in ("off", "ttf", "ttf-kqv"):
+        raise ValueError(f"setting {label!r} does not run on pi0; pi0 runs off, the TTF presets and ttf-kqv")
     if config is None or setting.ttf is None:
         return setting
     setting = with_checkpoint_defaults(setting, config.num_layers // 2)
@@ -121,6 +129,7 @@ class Pi0Policy(EpisodePolicy):
             self.fusion = CameraFusion(ttf, [self.keys[c] for c in CAMERAS], keep_history)
         else:
             self.fusion = None
+        self.reuse = Pi0KVReuse() if self.setting.kv_reuse else None  # the episode's prefix cache (ttf-kqv)
         self.seed = seed
         self.generator = torch.Generator().manual_seed(seed)
         self.profile = False  # True: phase times wait for the GPU at phase boundaries (costs syncs)
@@ -130,10 +139,14 @@ class Pi0Policy(EpisodePolicy):
 
     @property
     def batchable(self) -> bool:
-        return True  # no decoder cache across queries; each stream's TTF state fuses its own row
+        """Whether `infer_batch` can run this policy's next query with others: ttf-kqv keeps one prefix cache per
+        stream and runs alone (unless TTF is switched off for the call)."""
+        return self.reuse is None or not self._ttf_enabled
 
     def reset(self) -> None:
         super().reset()
+        if self.reuse is not None:
+            self.reuse.reset()
         self.generator.manual_seed(self.seed)
 
     def infer(self, observation: Observation) -> np.ndarray:
@@ -145,6 +158,11 @@ class Pi0Policy(EpisodePolicy):
         for policy, observation in zip(policies, observations):
             check_observation(policy, observation)
         model = shared_model(policies)
+        alone = [p.setting.label or p.setting.kind for p in policies if not p.batchable]
+        if alone and len(policies) > 1:
+            raise ValueError(f"{', '.join(sorted(set(alone)))} keeps a prefix cache per stream and does not batch: call "
+                             f"infer() per policy")
+        reuse = policies[0].reuse if alone else None
         start = timing.clock(model.device)
         prepared = [p._prepare(o) for p, o in zip(policies, observations)]
         cat = lambda get: {k: torch.cat([get(q)[k] for q in prepared]) for k in get(prepared[0])}  # noqa: E731
@@ -153,7 +171,8 @@ class Pi0Policy(EpisodePolicy):
             out = model.step(cat(lambda q: q.images), None, torch.cat([q.tokens for q in prepared]),
                              torch.cat([q.mask for q in prepared]), torch.cat([q.state for q in prepared]),
                              torch.cat([q.noise for q in prepared]),
-                             [p.fusion if p._ttf_enabled else None for p in policies], cat(lambda q: q.rgb))
+                             [p.fusion if p._ttf_enabled else None for p in policies] if reuse is None else policies[0].fusion,
+                             cat(lambda q: q.rgb), reuse=reuse)
         ms = (timing.clock(model.device) - start) * 1000.0
         return [p._finish(out, row, ms, meter, len(policies)) for row, p in enumerate(policies)]
 
@@ -197,12 +216,16 @@ class Pi0Policy(EpisodePolicy):
     def _record(self, out, row: int, chunk: np.ndarray, ms: float, meter: flops.Meter, batch: int) -> QueryRecord:
         n = self.model.config.num_patches
         names = {key: camera for camera, key in self.keys.items()}
-        steps = out.fusion[row] if out.fusion is not None else None
+        steps = out.fusion if isinstance(out.fusion, dict) else out.fusion[row] if out.fusion is not None else None
         if steps is not None:
             recompute = {f"{names[key]}.{TOWER}": torch.nonzero(step.recompute[TOWER][0]).flatten().tolist()
                          for key, step in steps.items()}
             keyframe = all(step.is_keyframe for step in steps.values())
         else:
             recompute, keyframe = {f"{camera}.{TOWER}": list(range(n)) for camera in CAMERAS}, False
+        prefix = self.model.config.prefix_length
+        reuse = self.reuse if self._ttf_enabled else None
+        skipped = [] if reuse is None or reuse.skipped is None else reuse.skipped.tolist()
         return QueryRecord(self.step, keyframe, chunk, {g: n - len(v) for g, v in recompute.items()}, recompute, ms,
-                           meter.total // batch, {k: v // batch for k, v in meter.flops.items()}, dict(meter.ms), batch)
+                           meter.total // batch, {k: v // batch for k, v in meter.flops.items()}, dict(meter.ms), batch,
+                           kv_reused=skipped, prefill_rows=prefix - len(skipped))

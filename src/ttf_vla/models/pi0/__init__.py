@@ -3,6 +3,7 @@
 from .checkpoint import (Pi0Checkpoint, inspect_pi0_checkpoint, is_pi0_checkpoint, load_pi0_checkpoint,
                          save_pi0_checkpoint)
 from .config import GemmaSize, Pi0Config, VisionSize
+from .kv_reuse import Pi0KVReuse, reuse_step
 from .model import Pi0, Pi0StepOutput
 from .tiny import build_pi0_model, make_pi0_checkpoint, pi0_config, random_pi0_checkpoint, tiny_pi0_tokenizer
 from .tokenizer import Pi0Tokenizer
@@ -12,6 +13,7 @@ __all__ = [
     "Pi0",
     "Pi0Checkpoint",
     "Pi0Config",
+    "Pi0KVReuse",
     "Pi0StepOutput",
     "Pi0Tokenizer",
     "VisionSize",
@@ -22,6 +24,7 @@ __all__ = [
     "make_pi0_checkpoint",
     "pi0_config",
     "random_pi0_checkpoint",
+    "reuse_step",
     "save_pi0_checkpoint",
     "tiny_pi0_tokenizer",
 ]

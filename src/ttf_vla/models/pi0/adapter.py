@@ -6,7 +6,9 @@
 2. **One layer's attention as relevance**: that prefix layer's probabilities of the prompt's rows, averaged over
    the prompt's real tokens (never its padding), read at each camera's patches. The prefix is bidirectional, so
    the prompt's rows see every image; the suffix (the actions) is untouched, and a keyframe is the TTF-off step.
-3. **The decoder over some positions**: pi0 has no K/V-reuse path (yet), so it implements 1 and 2 only.
+3. **The decoder over some positions** (`decoder_rows`, for ttf-kqv: `kv_reuse.py`): the prefix rows that run,
+   embedded (the projector on their patches only), and their slots in the prefix; the skipped slots are the
+   fused patches', whose K/V the episode's cache keeps. The suffix always reads the whole prefix.
 """
 
 from __future__ import annotations
@@ -32,6 +34,13 @@ class Pi0Inputs:
     lang_tokens: torch.Tensor
     lang_masks: torch.Tensor
     rgb: Mapping[str, torch.Tensor] | None = None
+    masks: Mapping[str, torch.Tensor] | None = None  # {camera: [B] bool} for every slot (None: images' cameras real)
+
+    def camera_masks(self, cameras) -> dict[str, torch.Tensor]:
+        if self.masks is not None:
+            return dict(self.masks)
+        b, device = self.lang_tokens.shape[0], self.lang_tokens.device
+        return {c: torch.full((b,), c in self.images, dtype=torch.bool, device=device) for c in cameras}
 
 
 class Pi0Adapter:
@@ -62,10 +71,31 @@ class Pi0Adapter:
             return {n: rgb[n][row : row + 1].to(images[n].device) for n in images}
         return {n: x[row : row + 1] for n, x in images.items()}
 
-    def attention_capture(self, layer: int, inputs: Pi0Inputs) -> PrefixCapture:
-        """Records prefix `layer`'s probabilities of the prompt's rows (after every camera slot)."""
-        start = len(self.model.cameras) * self.model.config.num_patches
+    def attention_capture(self, layer: int, inputs: Pi0Inputs, skipped: torch.Tensor | None = None) -> PrefixCapture:
+        """Records prefix `layer`'s probabilities of the prompt's rows (after every camera slot; with `skipped`
+        image slots left out of the pass, that many rows earlier)."""
+        start = len(self.model.cameras) * self.model.config.num_patches - (0 if skipped is None else len(skipped))
         return PrefixCapture(layer, slice(start, start + inputs.lang_tokens.shape[1]))
+
+    def decoder_rows(self, tokens: Mapping[str, Mapping[str, torch.Tensor]], inputs: Pi0Inputs,
+                     skipped: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+        """The prefix rows that run, embedded [B, S, width], and their slots [S] in the prefix (sorted): all, or all
+        but the slots `skipped`, which must be image slots (the prompt always runs). The RoPE positions and the
+        mask follow from the slots and the prefix's pad mask (`Pi0.prefill`)."""
+        model = self.model
+        total = len(model.cameras) * model.config.num_patches + inputs.lang_tokens.shape[1]
+        slots = torch.arange(total, device=inputs.lang_tokens.device)
+        keep = None
+        if skipped is not None:
+            images = len(model.cameras) * model.config.num_patches
+            if skipped.numel() and (int(skipped.min()) < 0 or int(skipped.max()) >= images):
+                raise ValueError(f"skipped rows must be image slots (0..{images - 1}): the prompt's rows always run")
+            keep = torch.ones(total, dtype=torch.bool, device=slots.device)
+            keep[skipped.to(slots.device)] = False
+            slots = slots[keep]
+        embeds, _ = model.embed_prefix(tokens, inputs.camera_masks(model.cameras), inputs.lang_tokens,
+                                       inputs.lang_masks, keep)
+        return embeds, slots
 
     def relevance(self, probs: torch.Tensor, inputs: Pi0Inputs, row: int, config: TTFConfig) -> dict[str, torch.Tensor]:
         """Stream `row`'s {camera: [1, N]} for the cameras it fused."""

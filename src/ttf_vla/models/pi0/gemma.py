@@ -86,8 +86,8 @@ class GemmaStack(nn.Module):
 
 
 class PrefixCache:
-    """Each layer's K/V of the prefix ([B, kv_heads, P, head_dim]), written once per query, read by every
-    denoising step."""
+    """Each layer's K/V of the prefix ([B, kv_heads, P, head_dim]), written once per query (K/V reuse: updated in
+    place at the rows it ran, `kv_reuse.py`), read by every denoising step."""
 
     def __init__(self) -> None:
         self.k: list[torch.Tensor] = []
@@ -130,7 +130,8 @@ def attention_mask_2d(pad: torch.Tensor, ar: torch.Tensor) -> torch.Tensor:
 
 def joint_layers(stacks: Sequence[GemmaStack], hiddens: Sequence[torch.Tensor | None], positions: torch.Tensor,
                  mask: torch.Tensor, rope_theta: float, cache: PrefixCache | None = None, write_cache: bool = False,
-                 capture: PrefixCapture | None = None, outputs: bool = True) -> list[torch.Tensor | None]:
+                 capture: PrefixCapture | None = None, outputs: bool = True, cache_rows: torch.Tensor | None = None
+                 ) -> list[torch.Tensor | None]:
     """Run every layer of the experts whose `hiddens` are given (None: that expert has no tokens in this pass) and
     return each one's final normed hidden states. The rows are the given experts' tokens in order; `positions`
     [B, S] and `mask` [B, S, K] bool are theirs, K = the cached prefix (when reading `cache`) + S.
@@ -138,7 +139,11 @@ def joint_layers(stacks: Sequence[GemmaStack], hiddens: Sequence[torch.Tensor | 
     write_cache: store each layer's K/V of these rows in `cache` (the prefix pass); otherwise, with a cache, the
     rows attend to the cached K/V before their own (the suffix pass). outputs=False (a prefix pass whose hidden
     states nobody reads, only its K/V): the last layer stops at its K/V (and the capture's probabilities), and
-    None is returned for every expert."""
+    None is returned for every expert.
+
+    cache_rows [S] (with write_cache; K/V reuse): the rows' slots in a cache an earlier prefix pass filled. Their
+    K/V overwrite those slots, every other slot keeps the earlier pass's, and the rows attend to the whole cache
+    (`mask` [B, S, slots])."""
     present = [(i, h) for i, h in enumerate(hiddens) if h is not None]
     if not present:
         raise ValueError("joint_layers needs the tokens of at least one expert")
@@ -150,7 +155,15 @@ def joint_layers(stacks: Sequence[GemmaStack], hiddens: Sequence[torch.Tensor | 
     reading = cache is not None and not write_cache
     if reading and len(cache.k) != size.depth:
         raise ValueError(f"the prefix cache holds {len(cache.k)} layers, the decoder has {size.depth}: run the prefix first")
-    if write_cache and cache is not None:
+    updating = cache_rows is not None
+    if updating:
+        if not write_cache or cache is None or len(cache.k) != size.depth:
+            raise ValueError("cache_rows updates a filled prefix cache in place: pass it with write_cache=True and the "
+                             "cache of an earlier prefix pass")
+        if cache_rows.shape != (s,) or cache.k[0].shape[2] != mask.shape[-1]:
+            raise ValueError(f"cache_rows must name one slot per row ({s}) of a cache of {mask.shape[-1]} slots, got "
+                             f"{tuple(cache_rows.shape)} rows and {cache.k[0].shape[2]} slots")
+    elif write_cache and cache is not None:
         cache.k, cache.v = [], []
     if not outputs and not write_cache:
         raise ValueError("outputs=False skips what only the K/V cache does not need: it needs write_cache=True")
@@ -171,7 +184,11 @@ def joint_layers(stacks: Sequence[GemmaStack], hiddens: Sequence[torch.Tensor | 
             q = torch.cat([layer.self_attn.q_proj(x).view(b, -1, heads, head_dim) for layer, x in zip(layers, normed)], 1)
             q = q.transpose(1, 2)
             q = q * cos + rotate_half(q) * sin
-        if write_cache and cache is not None:
+        if updating:  # the rows' new K/V into their slots; the skipped slots keep the earlier query's
+            cache.k[layer_idx][:, :, cache_rows] = k
+            cache.v[layer_idx][:, :, cache_rows] = v
+            k, v = cache.k[layer_idx], cache.v[layer_idx]
+        elif write_cache and cache is not None:
             cache.k.append(k)
             cache.v.append(v)
         elif reading:

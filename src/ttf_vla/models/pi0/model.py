@@ -32,6 +32,7 @@ from ..adapter import check_streams, fuse_streams, observe_streams
 from .adapter import TOWER, Pi0Adapter, Pi0Inputs
 from .config import Pi0Config
 from .gemma import GemmaStack, PrefixCache, PrefixCapture, attention_mask_2d, joint_layers
+from .kv_reuse import Pi0KVReuse, reuse_step
 SIGLIP_ID = "vit_so400m_patch14_siglip_224"
 SUFFIX_MODULES = ("state_proj", "action_in_proj", "action_out_proj", "action_time_mlp_in", "action_time_mlp_out")
 
@@ -98,7 +99,7 @@ class Pi0(nn.Module):
     def step(self, images: Mapping[str, torch.Tensor], image_masks: Mapping[str, torch.Tensor] | None,
              lang_tokens: torch.Tensor, lang_masks: torch.Tensor, state: torch.Tensor, noise: torch.Tensor,
              fusion: CameraFusion | Sequence[CameraFusion | None] | None = None,
-             rgb: Mapping[str, torch.Tensor] | None = None) -> Pi0StepOutput:
+             rgb: Mapping[str, torch.Tensor] | None = None, reuse: Pi0KVReuse | None = None) -> Pi0StepOutput:
         """Normalised actions [B, chunk, max_action_dim] for one query of B rows.
 
         images {camera: [B, 3, H, W] in [-1, 1]} for the cameras that have one (the config's `image_keys`; a camera
@@ -109,9 +110,20 @@ class Pi0(nn.Module):
 
         fusion: one episode stream's TTF state (a `CameraFusion`, B = 1), or one per row (a list of B, None for a row
         without TTF: B episode streams in one forward). A state fuses the cameras present in its row (an absent
-        camera is not fused). The output's `fusion` is that state's {camera: FusionStep}, or the list of them."""
+        camera is not fused). The output's `fusion` is that state's {camera: FusionStep}, or the list of them.
+
+        reuse: the episode's K/V-reuse state (ttf-kqv, one stream, with its `fusion`): the fused patches' prefix
+        rows skip the prefix and keep the cache's K/V (`kv_reuse.reuse_step`, an approximation)."""
         present, masks = self._check_inputs(images, image_masks, lang_tokens, lang_masks, state, noise)
         b = lang_tokens.shape[0]
+        if reuse is not None:
+            if not isinstance(fusion, CameraFusion):
+                raise ValueError("K/V reuse skips the rows of the tokens TTF fused: it needs one stream's TTF state "
+                                 "(fusion= a CameraFusion)")
+            self.check_fusion(fusion, present, masks)
+            actions, steps = reuse_step(self, Pi0Inputs({c: images[c] for c in present}, lang_tokens, lang_masks, rgb,
+                                                        masks), state, noise, fusion, reuse)
+            return Pi0StepOutput(actions, steps)
         fusions = self._streams(fusion, b)
         layer = check_streams(fusions, b)
         for row, f in enumerate(fusions):
@@ -163,30 +175,49 @@ class Pi0(nn.Module):
                              f"stream's row has its image (and every other TTF row of the batch too), an absent one is not")
 
     def embed_prefix(self, tokens: Mapping[str, Mapping[str, torch.Tensor]], masks: Mapping[str, torch.Tensor],
-                     lang_tokens: torch.Tensor, lang_masks: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+                     lang_tokens: torch.Tensor, lang_masks: torch.Tensor, keep: torch.Tensor | None = None
+                     ) -> tuple[torch.Tensor, torch.Tensor]:
         """[B, prefix, width] and its pad mask [B, prefix]: every camera slot in order (zeros where no camera ran:
-        those slots are masked), then the prompt scaled by sqrt(width) (PaliGemma's; the images are not scaled)."""
+        those slots are masked), then the prompt scaled by sqrt(width) (PaliGemma's; the images are not scaled).
+        keep [prefix] bool (K/V reuse): only those rows are embedded (the projector runs on their patches alone);
+        the pad mask is the whole prefix's."""
         b, n, width = lang_tokens.shape[0], self.config.num_patches, self.config.paligemma.width
-        parts, pads = [], []
+        parts = []
         with flops.phase("projector"):
-            for name in self.cameras:
+            for i, name in enumerate(self.cameras):
+                rows = slice(None) if keep is None else keep[i * n : (i + 1) * n]
                 if name in tokens:
-                    parts.append(self.projector(tokens[name][TOWER]))
+                    parts.append(self.projector(tokens[name][TOWER][:, rows]))
                 else:
-                    parts.append(torch.zeros(b, n, width, dtype=self.dtype, device=lang_tokens.device))
-                pads.append(masks[name][:, None].expand(b, n))
+                    parts.append(torch.zeros(b, n, width, dtype=self.dtype, device=lang_tokens.device)[:, rows])
         language = self.language.embed_tokens(lang_tokens) * math.sqrt(width)
-        return torch.cat(parts + [language], dim=1), torch.cat(pads + [lang_masks.bool()], dim=1)
+        if keep is not None:
+            language = language[:, keep[len(self.cameras) * n :]]
+        return torch.cat(parts + [language], dim=1), self.prefix_pad(masks, lang_masks)
 
-    def prefill(self, embeds: torch.Tensor, pad: torch.Tensor, capture: PrefixCapture | None = None) -> PrefixCache:
+    def prefix_pad(self, masks: Mapping[str, torch.Tensor], lang_masks: torch.Tensor) -> torch.Tensor:
+        """[B, prefix] bool: each camera slot's 256 rows real where its image is, then the prompt's real tokens."""
+        b, n = lang_masks.shape[0], self.config.num_patches
+        return torch.cat([masks[name][:, None].expand(b, n) for name in self.cameras] + [lang_masks.bool()], dim=1)
+
+    def prefill(self, embeds: torch.Tensor, pad: torch.Tensor, capture: PrefixCapture | None = None,
+                cache: PrefixCache | None = None, rows: torch.Tensor | None = None) -> PrefixCache:
         """The prefix through PaliGemma's Gemma, bidirectional over its real tokens; each layer's K/V cached. Its
-        hidden states are never read (LeRobot computes and drops them), so the last layer stops at its K/V."""
-        cache = PrefixCache()
+        hidden states are never read (LeRobot computes and drops them), so the last layer stops at its K/V.
+
+        K/V reuse: `embeds` are the rows at the prefix slots `rows` only, at their true positions; they update
+        `cache` (an earlier query's) in place and attend to all of it, the other slots' K/V being that query's."""
+        if (cache is None) != (rows is None):
+            raise ValueError("prefill updates an earlier cache at some rows: pass both cache= and rows=, or neither")
         positions = torch.cumsum(pad.long(), dim=1) - 1
         mask = attention_mask_2d(pad, torch.zeros_like(pad, dtype=torch.long))
+        if rows is None:
+            cache = PrefixCache()
+        else:
+            positions, mask = positions[:, rows], mask[:, rows]
         with flops.phase("prefill"):
             joint_layers((self.language, self.expert), (embeds, None), positions, mask, self.config.rope_theta,
-                         cache, write_cache=True, capture=capture, outputs=False)  # only the K/V are read
+                         cache, write_cache=True, capture=capture, outputs=False, cache_rows=rows)  # only the K/V are read
         return cache
 
     def embed_suffix(self, state: torch.Tensor, x: torch.Tensor, time: torch.Tensor) -> torch.Tensor:
