@@ -10,7 +10,8 @@ further at every query (the hand moves, so nearly every wrist patch changes). Ea
 `Pi0Policy` with the same seed, so every query of every setting draws the same flow noise: chunks are comparable.
 
 Per setting: ms per query (`policy.last.ms`, read on the device's clock after it finished) median / p90 / p99
-over the queries after the first, GFLOPs per query by phase (`ttf_vla.measure.flops`, every executed matmul;
+over the queries after the first, and the median over the queries that are not keyframes (the same ones in every
+setting), GFLOPs per query by phase (`ttf_vla.measure.flops`, every executed matmul;
 mean over all queries, keyframes included) and the ratios off / setting, the fusion rate and the prefix rows run.
 
 For ttf-kqv, per query that is not a keyframe, in normalised action units (what the flow predicts; mean |a| over
@@ -76,6 +77,7 @@ def bench(size: str, frames: np.ndarray, seed: int) -> dict:
     shadow = Pi0Policy(checkpoint, kqv.setting.ttf)  # plain TTF over kqv's fused tokens (its state copied each query)
     wrist = wrist_frames(frames)
     ms = {s: [] for s in SETTINGS}
+    fused_ms = {s: [] for s in SETTINGS}  # the queries that are not keyframes (the same ones in every setting: K = 3)
     phase = {s: {p: [] for p in PHASES} for s in SETTINGS}
     totals = {s: [] for s in SETTINGS}
     rows, gaps = [], {"vs_same_tokens": [], "vs_ttf": [], "vs_off": [], "ttf_vs_off": []}
@@ -89,6 +91,8 @@ def bench(size: str, frames: np.ndarray, seed: int) -> dict:
             last = policies[s].last
             if i:  # the first query is a full one everywhere (and the warm-up)
                 ms[s].append(last.ms)
+            if i % kqv.setting.ttf.keyframe:
+                fused_ms[s].append(last.ms)
             for p in PHASES:
                 phase[s][p].append(last.flops_by_phase.get(p, 0))
             totals[s].append(last.flops)
@@ -109,6 +113,8 @@ def bench(size: str, frames: np.ndarray, seed: int) -> dict:
         result["settings"][s] = {
             "ms": {**tail_latency(ms[s]), "median": round(statistics.median(ms[s]), 1)},
             "speed_vs_off": round(base_ms / statistics.median(ms[s]), 3),
+            "ms_non_keyframe_median": round(statistics.median(fused_ms[s]), 1),
+            "speed_vs_off_non_keyframe": round(statistics.median(fused_ms["off"]) / statistics.median(fused_ms[s]), 3),
             "gflops": {p: round(mean(phase[s][p]) / 1e9, 3) for p in PHASES} | {"total": round(mean(totals[s]) / 1e9, 3)},
             "flops_off_over_setting": {"total": round(mean(totals["off"]) / mean(totals[s]), 3),
                                        "prefill": round(mean(phase["off"]["prefill"]) / mean(phase[s]["prefill"]), 3)},
@@ -126,14 +132,16 @@ def bench(size: str, frames: np.ndarray, seed: int) -> dict:
 
 
 def table(r: dict) -> str:
-    lines = ["| setting | ms/query median | p90 / p99 | speed vs off | GFLOPs vision / projector / prefill / suffix "
-             "| GFLOPs/query | FLOPs off/setting (all / prefill) | fusion rate (primary / wrist) |",
-             "|---|---|---|---|---|---|---|---|"]
+    lines = ["| setting | ms/query median | p90 / p99 | speed vs off | non-keyframe ms median (speed vs off) "
+             "| GFLOPs vision / projector / prefill / suffix | GFLOPs/query | FLOPs off/setting (all / prefill) "
+             "| fusion rate (primary / wrist) |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for s, x in r["settings"].items():
         g, cams = x["gflops"], x["fusion_rate_per_camera"]
         per_camera = f" ({cams['primary']:.1%} / {cams['wrist']:.1%})" if cams else ""
         lines.append(f"| {s} | {x['ms']['median']:.0f} | {x['ms']['p90']:.0f} / {x['ms']['p99']:.0f} | "
-                     f"{x['speed_vs_off']:.2f}x | {g['vision']:.2f} / {g['projector']:.3f} / {g['prefill']:.2f} / "
+                     f"{x['speed_vs_off']:.2f}x | {x['ms_non_keyframe_median']:.0f} ({x['speed_vs_off_non_keyframe']:.2f}x) | "
+                     f"{g['vision']:.2f} / {g['projector']:.3f} / {g['prefill']:.2f} / "
                      f"{g['suffix']:.2f} | {g['total']:.2f} | {x['flops_off_over_setting']['total']:.2f}x / "
                      f"{x['flops_off_over_setting']['prefill']:.2f}x | {x['fusion_rate']:.1%}{per_camera} |")
     lines += ["", "| chunk distance (non-keyframe queries, normalised units) | mean abs: median | p90 | max abs |",

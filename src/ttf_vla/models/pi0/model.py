@@ -12,7 +12,8 @@ One query (`step`), SPEC 15:
 Positions are cumsum(pad mask) - 1 over prefix then suffix. Where TTF touches it (`adapter.py`, `models.adapter`'s
 contract): the SigLIP tokens before the projector, per camera, the pixels each camera's masks compare, and one
 prefix layer's attention from the prompt's real tokens to each camera's patches. The suffix is untouched, so a
-keyframe equals the TTF-off step exactly.
+keyframe equals the TTF-off step exactly. Under ttf-kqv (`kv_reuse.py`) the fused patches' rows also skip the
+prefix, their K/V kept from the episode's cache.
 """
 
 from __future__ import annotations
