@@ -69,7 +69,14 @@ def test_the_rows_skipped_are_exactly_the_fused_patches_slots(pi0):
     q = query(pi0, seed=3)
     fusion, reuse = CameraFusion(LIBERO, [PRIMARY, WRIST]), Pi0KVReuse()
     step(pi0, frames(q, 0), q, fusion, reuse)
+    before = copy.deepcopy(reuse.cache)
     out = step(pi0, frames(q, 1), q, fusion, reuse)
+    skipped = torch.zeros(3 * N + 48, dtype=torch.bool)
+    skipped[reuse.skipped] = True
+    for old, new in zip(before.k + before.v, reuse.cache.k + reuse.cache.v):
+        assert torch.equal(old[:, :, skipped], new[:, :, skipped])  # the skipped slots keep the last query's K/V
+    changed = torch.tensor([c for c in range(2 * N) if not skipped[c] and c % N < 32])  # the brightened rows' patches
+    assert changed.numel() and not torch.isclose(before.k[0][:, :, changed], reuse.cache.k[0][:, :, changed]).all()
     slots = pi0.model.cameras
     expected = torch.cat([slots.index(c) * N + torch.nonzero(~s.recompute["siglip"][0]).flatten()
                           for c, s in out.fusion.items()]).sort().values
