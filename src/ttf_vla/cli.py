@@ -37,25 +37,27 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--libero-steps", type=int, default=None, help="cap on the policy steps of the LIBERO episode pair (default: the suite's 280; 0 skips it)")
     demo.set_defaults(run=_demo)
 
-    tiny = commands.add_parser("make-tiny-checkpoint", help="write a small random OpenVLA (or OpenVLA-OFT) in the real checkpoint layout")
+    tiny = commands.add_parser("make-tiny-checkpoint", help="write a small random OpenVLA (or OpenVLA-OFT, or pi0) in the real checkpoint layout")
     tiny.add_argument("dir")
     tiny.add_argument("--size", default="tiny", choices=["tiny", "mid"])
     tiny.add_argument("--arch", default="openvla", choices=[family.name for family in FAMILIES],
-                      help="oft: OpenVLA-OFT's layout, the VLA plus action_head--0_checkpoint.pt and proprio_projector--0_checkpoint.pt")
+                      help="oft: OpenVLA-OFT's layout, the VLA plus action_head--0_checkpoint.pt and proprio_projector--0_checkpoint.pt; "
+                      "pi0: LeRobot's layout (config.json, model.safetensors, the processor files with the statistics)")
     tiny.add_argument("--seed", type=int, default=0)
     tiny.set_defaults(run=_make_tiny)
 
     act = commands.add_parser("act", help="run a frame sequence through the policy, one line per frame")
     act.add_argument("--checkpoint", default=None, type=checkpoint_arg,
-                     help="OpenVLA or OpenVLA-OFT checkpoint directory, or an embedded model's name (libero-object-small, oft-object-small) "
+                     help="OpenVLA, OpenVLA-OFT or pi0 checkpoint directory, or an embedded model's name (libero-object-small, oft-object-small) "
                      "(default: libero-object-small)")
     act.add_argument("--frames", required=True, help="a folder of PNG/JPEG frames (sorted by name) or a [T,H,W,3] uint8 .npy")
-    act.add_argument("--wrist-frames", default=None, help="OpenVLA-OFT: the wrist camera's frames, as --frames (one per frame)")
-    act.add_argument("--proprio", default=None, help="OpenVLA-OFT: a [T, 8] .npy of raw proprio (eef position, axis-angle, finger joints)")
+    act.add_argument("--wrist-frames", default=None, help="OpenVLA-OFT, pi0: the wrist camera's frames, as --frames (one per frame)")
+    act.add_argument("--proprio", default=None, help="OpenVLA-OFT, pi0: a [T, 8] .npy of raw proprio (eef position, axis-angle, finger joints)")
     act.add_argument("--instruction", required=True)
-    act.add_argument("--unnorm-key", default=None, help="action statistics key (needed when the checkpoint has several)")
+    act.add_argument("--unnorm-key", default=None, help="action statistics key (needed when the checkpoint has several; "
+                     "pi0 carries one set and takes none)")
     act.add_argument("--ttf", default="libero", help="'off', a TTF preset, vla-cache, vla-cache+ttf or ttf-kqv, each with :key=value,... "
-                     "(e.g. libero:keyframe=5, ttf-kqv:towers=1; OpenVLA-OFT: off and the presets)")
+                     "(e.g. libero:keyframe=5, ttf-kqv:towers=1; OpenVLA-OFT and pi0: off and the presets)")
     act.add_argument("--json", action="store_true", help="print one JSON object per frame and nothing else on stdout")
     add_placement_args(act)
     act.set_defaults(run=_act)
@@ -63,12 +65,13 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate = commands.add_parser("eval", help="closed-loop evaluation").add_subparsers(dest="benchmark", required=True)
     libero = evaluate.add_parser(
         "libero",
-        help="the LIBERO protocol of OpenVLA and the TTF paper; several TTF settings on the same (paired) episodes",
+        help="LIBERO as the checkpoint's family evaluates it (OpenVLA's and OFT's protocol, or openpi's for pi0); "
+        "several TTF settings on the same (paired) episodes",
         description="Example: ttf-vla eval libero --checkpoint DIR --suite libero_object --ttf off,libero "
         "--trials 20 --tasks 0-9 --workers 2 --out runs/object. Keyframe sweep: --ttf off,libero:K=2,libero,libero:K=5,libero:K=10.",
     )
     libero.add_argument("--checkpoint", default=None, type=checkpoint_arg,
-                        help="OpenVLA or OpenVLA-OFT checkpoint directory, or an embedded model's name (libero-object-small, oft-object-small) (default: libero-object-small, on its tasks)")
+                        help="OpenVLA, OpenVLA-OFT or pi0 checkpoint directory, or an embedded model's name (libero-object-small, oft-object-small) (default: libero-object-small, on its tasks)")
     libero.add_argument("--suite", default="libero_object", help="one or more suites, comma-separated (libero_spatial, libero_object, libero_goal, libero_10, or a LIBERO-PRO variant)")
     libero.add_argument("--ttf", default="off,libero", help="comma-separated settings: off, presets, vla-cache, vla-cache+ttf, ttf-kqv, each with :key=value (default: off,libero)")
     libero.add_argument("--trials", type=int, default=20, help="initial states per task: the first N (paper: 20, OpenVLA: 50)")
@@ -85,7 +88,8 @@ def build_parser() -> argparse.ArgumentParser:
     libero.add_argument("--cpus-per-worker", type=float, default=1.0, help="with --executor ray: CPUs per actor (its torch threads)")
     libero.add_argument("--out", required=True, help="results folder; rerunning with the same --out resumes")
     libero.add_argument("--max-steps", type=int, default=None, help="cap the policy steps per episode (quick runs)")
-    libero.add_argument("--no-center-crop", action="store_true", help="skip the 0.9-area centre crop (use for checkpoints not trained with it)")
+    libero.add_argument("--no-center-crop", action="store_true", help="skip the 0.9-area centre crop of OpenVLA's protocol (use for "
+                        "checkpoints not trained with it; openpi's protocol, pi0's, has none)")
     libero.add_argument("--seed", type=int, default=7)
     libero.add_argument("--video", action="store_true", help="save each episode as a GIF with the recompute mask drawn over it")
     libero.add_argument("--allow-errors", action="store_true", help="exit 0 even when episodes raised")
@@ -240,7 +244,7 @@ def _eval_libero(args) -> int:
         tasks=tasks,
         workers=args.workers,
         max_steps=args.max_steps,
-        center_crop=not args.no_center_crop,
+        center_crop=False if args.no_center_crop else None,  # None: the checkpoint's LIBERO protocol decides
         seed=args.seed,
         dtype="bf16" if str(dtype).endswith("bfloat16") else "fp32",
         device=str(device),
@@ -347,7 +351,7 @@ def load_frames(path: str | Path) -> np.ndarray:
 
 def _act(args) -> int:
     """One query per frame through the policy the checkpoint's family runs: a line (or a JSON object) per query."""
-    from .policies import Observation, family_of, policy_for
+    from .policies import Observation, family_of, policy_for, refuse_unnorm_key
     from .settings import parse_setting_list
 
     args.checkpoint = checkpoint_or_default(args.checkpoint)
@@ -355,11 +359,13 @@ def _act(args) -> int:
     settings = parse_setting_list(args.ttf)  # a bad setting fails before the (slow) model load
     if len(settings) != 1:
         raise ValueError(f"act takes one setting, got {len(settings)}: {[label for label, _ in settings]}")
-    cameras, proprio_dim = family.inputs(family.inspect(args.checkpoint))  # checked before the (slow) model load
+    config = family.inspect(args.checkpoint)  # checked before the (slow) model load
+    cameras, proprio_dim = family.inputs(config)
+    refuse_unnorm_key(config, args.unnorm_key, "--unnorm-key")
     frames = {"primary": load_frames(args.frames)}
     reads_wrist, reads_proprio = "wrist" in cameras, bool(proprio_dim)
     if (args.wrist_frames or args.proprio) and not (reads_wrist or reads_proprio):
-        raise ValueError(f"--wrist-frames and --proprio are OpenVLA-OFT inputs; {args.checkpoint} is an {family.title} checkpoint")
+        raise ValueError(f"--wrist-frames and --proprio are OpenVLA-OFT and pi0 inputs; {args.checkpoint} is an {family.title} checkpoint")
     if (reads_wrist and not args.wrist_frames) or (reads_proprio and not args.proprio):
         raise ValueError(f"{args.checkpoint} is an {family.title} checkpoint: pass --wrist-frames and --proprio beside --frames")
     if reads_wrist:

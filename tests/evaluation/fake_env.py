@@ -131,3 +131,26 @@ class TwoCameraEnv(ScriptedEnv):
 
 def two_camera_env(suite, task, resolution, wrist=False):
     return TwoCameraEnv(suite, task, resolution, wrist=wrist)
+
+
+class OpenpiEnv(TwoCameraEnv):
+    """TwoCameraEnv as openpi's protocol builds and steps it: it keeps the env seed it was built with, reads its
+    proprio in the dtype asked for, and steps any finite action (pi0's raw chunks: a continuous gripper)."""
+
+    def __init__(self, suite, task, resolution=256, wrist=False, seed=0, **kwargs):
+        super().__init__(suite, task, resolution, wrist=wrist, **kwargs)
+        self.seed, self.proprio_dtypes = seed, []
+
+    def proprio(self, obs, dtype=np.float32):
+        self.proprio_dtypes.append(np.dtype(dtype))
+        return (np.array([0.0, 0.1, 1.0, 3.1, 0.0, 0.0, 0.03, -0.03]) + 0.01 * obs["t"] + 1e-9).astype(dtype)
+
+    def step(self, action):
+        assert action.shape == (7,) and np.all(np.isfinite(action))
+        self.executed.append(np.array(action))
+        self.t += 1
+        return {"t": self.t, "init": self.inits[-1]}, self.succeed_at is not None and self.t >= self.succeed_at
+
+
+def openpi_env(suite, task, resolution, wrist=False, seed=0):
+    return OpenpiEnv(suite, task, resolution, wrist=wrist, seed=seed)

@@ -5,7 +5,7 @@ built, headless (`headless`: ``MUJOCO_GL=egl`` unless the user chose otherwise) 
 sent to stderr. Suites and tasks: `tasks`.
 
 Protocol (OpenVLA's ``run_libero_eval``): ``OffScreenRenderEnv`` from the task's BDDL file with a
-256x256 camera, ``env.seed(0)``; per episode ``env.reset()``, ``env.set_init_state(states[i])``,
+256x256 camera, ``env.seed(0)`` (``seed``: openpi's protocol seeds it with the run's seed, `envs.protocols`); per episode ``env.reset()``, ``env.set_init_state(states[i])``,
 :data:`NUM_WAIT_STEPS` steps of :data:`WAIT_ACTION` while objects settle, then up to
 :func:`max_steps` policy steps; success is the ``done`` flag of ``env.step``.
 """
@@ -40,13 +40,14 @@ WRIST_CAMERA = "robot0_eye_in_hand"
 _rendering: "weakref.ReferenceType[LiberoEnv] | None" = None
 
 
-def proprio(obs: dict[str, Any]) -> np.ndarray:
-    """The 8-D proprioceptive state OpenVLA-OFT reads: end-effector position (3), its orientation as an
-    axis-angle vector (3) and the two finger joints (2), float32."""
+def proprio(obs: dict[str, Any], dtype=np.float32) -> np.ndarray:
+    """The 8-D proprioceptive state OpenVLA-OFT and pi0 read: end-effector position (3), its orientation as an
+    axis-angle vector (3) and the two finger joints (2), computed in float64, returned as `dtype` (float32 for
+    OFT's episodes; openpi's LIBERO client sends the float64 itself)."""
     return np.concatenate(
         [np.asarray(obs["robot0_eef_pos"], np.float64), quat_to_axis_angle(obs["robot0_eef_quat"]),
          np.asarray(obs["robot0_gripper_qpos"], np.float64)]
-    ).astype(np.float32)
+    ).astype(dtype)
 
 
 def quat_to_axis_angle(quat_xyzw) -> np.ndarray:
@@ -67,16 +68,20 @@ class LiberoEnv:
     In one process only the env built or reset last can step (robosuite renders into the current GL context).
     """
 
-    def __init__(self, suite: str, task_index: int, resolution: int = 256, camera: str = "agentview", wrist: bool = False):
+    def __init__(self, suite: str, task_index: int, resolution: int = 256, camera: str = "agentview", wrist: bool = False,
+                 seed: int = 0):
         name = suite.lower()
         task_index = check_task_index(name, task_index)
         if isinstance(resolution, bool) or not isinstance(resolution, (int, np.integer)) or resolution < 1:
             raise ValueError(f"resolution must be a positive int, got {resolution!r}")
+        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+            raise ValueError(f"seed must be an int >= 0, got {seed!r}")
         self.suite = name
         self.task_index = task_index
         self.resolution = int(resolution)
         self.camera = str(camera)
         self.wrist = bool(wrist)
+        self.seed = int(seed)
         self._states = load_states(name, task_index)
         task = benchmark_suite(name).get_task(task_index)
         self.task_name: str = task.name
@@ -94,7 +99,7 @@ class LiberoEnv:
                 camera_widths=self.resolution,
                 camera_names=[self.camera, WRIST_CAMERA] if self.wrist else [self.camera],
             )
-            env.seed(0)
+            env.seed(self.seed)  # OpenVLA's protocol: 0; openpi's: the run's seed (it moves objects even from a fixed state)
         self._env = env
         self._claim_renderer()
         self._scene_change: Any = None  # called once, on the model of the next hard reset, before it renders
@@ -238,9 +243,9 @@ class LiberoEnv:
             raise KeyError(f"observation has no {key!r}; keys: {sorted(obs)}")
         return np.asarray(obs[key])
 
-    def proprio(self, obs: dict[str, Any]) -> np.ndarray:
-        """OpenVLA-OFT's 8-D proprio of ``obs`` (see `proprio`)."""
-        return proprio(obs)
+    def proprio(self, obs: dict[str, Any], dtype=np.float32) -> np.ndarray:
+        """The 8-D proprio of ``obs`` (see `proprio`)."""
+        return proprio(obs, dtype)
 
     def wrist_frame(self, obs: dict[str, Any]) -> np.ndarray:
         """The wrist camera's image (an env built with ``wrist=True``), as rendered."""
@@ -265,5 +270,5 @@ class LiberoEnv:
         state = "closed" if self._env is None else "open"
         return (
             f"LiberoEnv(suite={self.suite!r}, task_index={self.task_index}, "
-            f"resolution={self.resolution}, camera={self.camera!r}, wrist={self.wrist}, {state})"
+            f"resolution={self.resolution}, camera={self.camera!r}, wrist={self.wrist}, seed={self.seed}, {state})"
         )

@@ -19,8 +19,8 @@ import numpy as np
 import torch
 
 from ..envs.simulator import simulator_stack
-from ..policies import Observation, Policy, load_any_checkpoint, policy_for
-from .simulators import EpisodeCamera, libero_env
+from ..policies import Observation, Policy, load_any_checkpoint, policy_for, unnorm_keys_of
+from .simulators import EpisodeCamera, env_options, libero_env
 from .workers import first_line
 
 SEED = 7  # OpenVLA's LIBERO evaluation seeds everything with 7
@@ -36,11 +36,12 @@ class EpisodeSpec:
     init_state: int
     setting: str  # `off`, a preset, or `preset:key=value,...`
     max_steps: int
-    unnorm_key: str
+    unnorm_key: str | None  # None: the checkpoint carries one set of statistics (its family's, no keys)
     center_crop: bool = True
     seed: int = SEED
     resolution: int = 256
     perturb: str = ""  # a canonical perturbation label (envs.perturb), "" for the unperturbed arm
+    protocol: str = "openvla"  # the family's LIBERO protocol (envs.protocols), by name
 
     @property
     def key(self) -> tuple:
@@ -50,6 +51,8 @@ class EpisodeSpec:
         fields = asdict(self)
         if not self.perturb:
             del fields["perturb"]  # unperturbed lines stay exactly as they were before perturbations existed
+        if self.protocol == "openvla":
+            del fields["protocol"]  # so do the lines of OpenVLA's protocol, from before protocols were declared
         return fields
 
 
@@ -83,17 +86,18 @@ class WorkerContext:
     def _warm_up(self, policy: Policy) -> None:
         """One throw-away query, so the first episode's step times do not include one-off start-up costs."""
         black = np.zeros((224, 224, 3), np.uint8)
-        policy.infer(warm_up_observation(policy, sorted(self.checkpoint.norm_stats)[0], black))
+        keys = unnorm_keys_of(self.checkpoint)
+        policy.infer(warm_up_observation(policy, None if keys is None else keys[0], black))
 
     def env(self, spec: EpisodeSpec):
         """The task's env, built when the task changes; `last_build_ms` says what building it cost."""
-        key = (spec.suite, spec.task, spec.resolution)
+        options = env_options(asdict(spec), self.probe.cameras)  # a wrist camera, the protocol's env seed
+        key = (spec.suite, spec.task, spec.resolution, options)
         self.last_build_ms = 0.0
         if self._env_key != key:
             self.close_env()
             start = time.perf_counter()
-            wrist = {"wrist": True} if "wrist" in self.probe.cameras else {}  # a second camera, where the policy reads one
-            self._env = self.env_factory(spec.suite, spec.task, resolution=spec.resolution, **wrist)
+            self._env = self.env_factory(spec.suite, spec.task, resolution=spec.resolution, **options)
             self.last_build_ms = (time.perf_counter() - start) * 1000
             self._env_key = key
         return self._env
@@ -116,8 +120,6 @@ class WorkerContext:
 
 def run_episode(spec: EpisodeSpec, context: WorkerContext) -> dict:
     """Run one episode; an exception becomes an `error` (with `traceback`), never a silent failure."""
-    from ..envs.preprocess import postprocess_action
-
     start = time.perf_counter()
     result: dict[str, Any] = {**spec.to_dict(), "success": False, "steps": 0, "error": None, "simulator": simulator_stack()}
     env_ms = 0.0
@@ -142,7 +144,7 @@ def run_episode(spec: EpisodeSpec, context: WorkerContext) -> dict:
             if not chunk:
                 if context.video_dir is not None:
                     frames.append(images)
-                observation = Observation(images, env.instruction, env.proprio(obs) if policy.proprio_dim else None,
+                observation = Observation(images, env.instruction, camera.proprio(env, obs) if policy.proprio_dim else None,
                                           spec.unnorm_key)
                 t = time.perf_counter()
                 chunk = list(policy.infer(observation)[:policy.execute])
@@ -150,7 +152,7 @@ def run_episode(spec: EpisodeSpec, context: WorkerContext) -> dict:
             action = chunk.pop(0)
             actions.update(np.asarray(action, dtype=np.float64).tobytes())
             t = time.perf_counter()
-            obs, done = env.step(postprocess_action(action))
+            obs, done = env.step(camera.action(action))
             env_ms += (time.perf_counter() - t) * 1000
             result["steps"] += 1
             if done:
@@ -196,7 +198,7 @@ def episode_fields(policy: Policy | None, actions, step_ms: list[float], env_ms:
     return fields
 
 
-def warm_up_observation(policy: Policy, unnorm_key: str, image: np.ndarray) -> Observation:
+def warm_up_observation(policy: Policy, unnorm_key: str | None, image: np.ndarray) -> Observation:
     """A throw-away query's observation: `image` for every camera, a zero proprio where one is read."""
     proprio = np.zeros(policy.proprio_dim) if policy.proprio_dim else None
     return Observation({camera: image for camera in policy.cameras}, "warm up", proprio, unnorm_key)

@@ -6,11 +6,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..envs.perturb import parse_perturbation_list
+from ..envs.protocols import LiberoProtocol, protocol_named
 from ..envs.simulator import check_simulator, describe_stack
 from ..settings import parse_setting_list
 from ..models.defaults import recorded_path
 from ..models.checkpoints import weights_fingerprint
-from ..policies import check_setting, inspect_any_checkpoint, norm_stats_of
+from ..policies import check_setting, family_of, inspect_any_checkpoint, libero_protocol_of, unnorm_keys_of
 from ..runs.processes import exclusive
 from .episode import SEED, EpisodeSpec, ModelSource
 from ..runs.progress import Progress, duration
@@ -30,7 +31,7 @@ class EvalConfig:
     tasks: list[int] | None = None  # None = every task of the suite
     workers: int = 1
     max_steps: int | None = None  # cap below the suite's budget, for quick runs
-    center_crop: bool = True
+    center_crop: bool | None = None  # None: the protocol's (OpenVLA's: on; openpi's has none); False: off
     seed: int = SEED
     resolution: int = 256
     dtype: str = "fp32"
@@ -74,6 +75,9 @@ def plan(config: EvalConfig) -> list[EpisodeSpec]:
         raise ValueError("--perturb-only needs --perturb: without perturbations there is no arm left to run")
     arms = perturbations if config.perturb_only else ["", *perturbations]
     model_config = inspect_any_checkpoint(config.checkpoint)
+    libero = protocol_named(libero_protocol_of(model_config))  # the family's declared protocol
+    center_crop = libero.check_center_crop(config.center_crop)
+    keys = unnorm_keys_of(model_config)  # None: one set of statistics, no key to pick per suite
     for label, setting in parsed:  # a setting that cannot run on this model fails here, not in every episode
         try:
             check_setting(setting, model_config)
@@ -84,7 +88,7 @@ def plan(config: EvalConfig) -> list[EpisodeSpec]:
     for suite in config.suites:
         if suite not in known:
             raise ValueError(f"unknown suite {suite!r}; this LIBERO install has: {', '.join(sorted(known))}")
-        unnorm_key = benchmark.unnorm_key_for_suite(norm_stats_of(model_config), suite)
+        unnorm_key = None if keys is None else benchmark.unnorm_key_for_suite(keys, suite)
         budget = benchmark.max_steps(suite)
         steps = min(budget, config.max_steps) if config.max_steps else budget
         tasks = benchmark.suite_tasks(suite)
@@ -101,19 +105,27 @@ def plan(config: EvalConfig) -> list[EpisodeSpec]:
                 for arm in arms:
                     for setting in settings:
                         specs.append(EpisodeSpec(
-                            suite, task, init, setting, steps, unnorm_key, config.center_crop, config.seed, config.resolution, arm
+                            suite, task, init, setting, steps, unnorm_key, center_crop, config.seed, config.resolution, arm,
+                            libero.name,
                         ))
     return specs
 
 
+def libero_protocol(config: EvalConfig) -> LiberoProtocol:
+    """The LIBERO protocol the checkpoint's family declares (policies.registry)."""
+    return protocol_named(family_of(config.checkpoint).libero)
+
+
 def protocol(config: EvalConfig, simulator: dict | None = None) -> dict:
+    libero = libero_protocol(config)
     return {
         "simulator": simulator,
         "checkpoint": recorded_path(config.checkpoint, config.out),  # by name or relative; `weights` identifies it
         "weights": weights_fingerprint(config.checkpoint),
+        "protocol": libero.to_dict(),
         "dtype": config.dtype,
         "max_steps": config.max_steps,
-        "center_crop": config.center_crop,
+        "center_crop": libero.check_center_crop(config.center_crop),
         "seed": config.seed,
         "resolution": config.resolution,
         "suites": config.suites,
@@ -155,6 +167,8 @@ def dry_run(config: EvalConfig, parallel: int | None = None) -> str:
     text = [f"{config.out}: {len(finished)} of {len(specs)} planned episodes done, {left} to run "
             f"({sum(bool(l['success']) for l in finished)} successes, {sum(l.get('error') is not None for l in finished)} errors so far)"]
     text += [f"  {suite} {perturb or 'clean'}: {done}/{total}" for (suite, perturb), (done, total) in arms.items()]
+    libero = libero_protocol(config)
+    text.append("  " + libero.describe(config.seed, libero.check_center_crop(config.center_crop)))
     # This plan's own episodes when it has some: an arm whose episodes fail runs all its steps, slower than the folder.
     timed, source = finished, "this plan's"
     if not any(line.get("episode_s") for line in finished):

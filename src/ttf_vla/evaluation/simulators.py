@@ -13,19 +13,28 @@ from typing import Callable
 import numpy as np
 
 from ..envs.perturb import FramePerturber, episode_seed, parse_perturbation
-from ..envs.preprocess import postprocess_action, preprocess_libero_frame
+from ..envs.protocols import protocol_named
 from ..runs.processes import die_with_parent
 from .workers import first_line
 
 
 PRIMARY, WRIST = "primary", "wrist"
-CAMERAS = {PRIMARY: "frame", WRIST: "wrist_frame"}  # a policy's camera -> the LIBERO env's frame of it
 
 
-def libero_env(suite: str, task: int, resolution: int, wrist: bool = False):
+def libero_env(suite: str, task: int, resolution: int, wrist: bool = False, seed: int = 0):
     from ..envs.libero import LiberoEnv
 
-    return LiberoEnv(suite, task, resolution=resolution, wrist=wrist)
+    return LiberoEnv(suite, task, resolution=resolution, wrist=wrist, seed=seed)
+
+
+def env_options(spec: dict, cameras: tuple[str, ...]) -> dict:
+    """The env factory's keyword arguments beyond (suite, task, resolution): only those that differ from LIBERO's
+    defaults, so a factory written for one camera and OpenVLA's seed keeps working."""
+    options = {"wrist": True} if WRIST in cameras else {}  # a second camera, where the policy reads one
+    seed = protocol_named(spec["protocol"]).seed_for(spec["seed"])
+    if seed != 0:
+        options["seed"] = seed
+    return options
 
 
 class EpisodeCamera:
@@ -35,6 +44,7 @@ class EpisodeCamera:
 
     def __init__(self, spec: dict):
         self.init_state, self.center_crop = spec["init_state"], spec["center_crop"]
+        self.protocol = protocol_named(spec["protocol"])
         perturbation = parse_perturbation(spec["perturb"]) if spec["perturb"] else None
         seed = () if perturbation is None else episode_seed(spec["seed"], spec["suite"], spec["task"], spec["init_state"],
                                                             perturbation.label)
@@ -59,15 +69,20 @@ class EpisodeCamera:
         delivered); only a query's step (`query`) preprocesses them, the others answer None."""
         frames = {}
         for camera in cameras:
-            if camera not in CAMERAS:
-                raise ValueError(f"LIBERO renders the cameras {', '.join(CAMERAS)}; the policy reads {camera!r}")
-            frame = getattr(env, CAMERAS[camera])(obs)
+            frame = getattr(env, self.protocol.frame_method(camera))(obs)
             if camera in self.perturbers:  # what the camera delivers, before the protocol's preprocessing
                 frame = self.perturbers[camera](frame, step)
             frames[camera] = frame
         if not query:
             return None
-        return {camera: preprocess_libero_frame(frame, center_crop=self.center_crop) for camera, frame in frames.items()}
+        return {camera: self.protocol.prepare(frame, self.center_crop) for camera, frame in frames.items()}
+
+    def proprio(self, env, obs):
+        return self.protocol.read_proprio(env, obs)
+
+    def action(self, action):
+        """What the env steps for a policy's action."""
+        return self.protocol.env_action(action)
 
 
 def _simulator_main(conn: Connection, env_factory: Callable | None) -> None:
@@ -83,7 +98,7 @@ def _simulator_main(conn: Connection, env_factory: Callable | None) -> None:
     env, key, spec, camera, step, cameras, proprio = None, None, None, None, 0, (PRIMARY,), False
 
     def observe(obs, query: bool):
-        return camera.images(env, obs, step, cameras, query), env.proprio(obs) if query and proprio else None
+        return camera.images(env, obs, step, cameras, query), camera.proprio(env, obs) if query and proprio else None
 
     while True:
         message = conn.recv()
@@ -92,14 +107,14 @@ def _simulator_main(conn: Connection, env_factory: Callable | None) -> None:
         try:
             if message[0] == "reset":
                 (_, spec, cameras, proprio), info = message, {}
-                if key != (spec["suite"], spec["task"], spec["resolution"], cameras):
+                options = env_options(spec, cameras)
+                if key != (spec["suite"], spec["task"], spec["resolution"], cameras, options):
                     if env is not None:
                         env.close()
                     env, key = None, None
                     start = time.perf_counter()
-                    wrist = {"wrist": True} if WRIST in cameras else {}  # a second camera, where the policy reads one
-                    env = factory(spec["suite"], spec["task"], resolution=spec["resolution"], **wrist)
-                    key = (spec["suite"], spec["task"], spec["resolution"], cameras)
+                    env = factory(spec["suite"], spec["task"], resolution=spec["resolution"], **options)
+                    key = (spec["suite"], spec["task"], spec["resolution"], cameras, options)
                     info["env_build_ms"] = round((time.perf_counter() - start) * 1000, 3)
                 np.random.seed(spec["seed"])
                 camera = EpisodeCamera(spec)
@@ -111,7 +126,7 @@ def _simulator_main(conn: Connection, env_factory: Callable | None) -> None:
                 conn.send(("obs", observe(obs, True), info))
             else:  # ("step", action, query_next)
                 start = time.perf_counter()
-                obs, done = env.step(postprocess_action(message[1]))
+                obs, done = env.step(camera.action(message[1]))
                 env_ms = (time.perf_counter() - start) * 1000
                 step += 1
                 finished = done or step >= spec["max_steps"]

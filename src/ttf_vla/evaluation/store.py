@@ -13,7 +13,7 @@ LOG_FILE = "eval.log"
 
 # What must not change between a run and its resumption: a different value would mix incomparable episodes.
 # `weights` (models.checkpoints.weights_fingerprint) tells a new model shipped under the same path from the old.
-PROTOCOL_FIELDS = ("checkpoint", "weights", "dtype", "max_steps", "center_crop", "seed", "resolution")
+PROTOCOL_FIELDS = ("checkpoint", "weights", "protocol", "dtype", "max_steps", "center_crop", "seed", "resolution")
 
 
 def episode_key(line: dict) -> tuple:

@@ -35,12 +35,15 @@ class Family:
     config_type: type
     checkpoint_type: type
     setting_for: Callable[[Any, Any], InferenceSetting]  # (label or setting, config): what it means there, or a clear error
-    norm_stats: Callable[[Any], dict]  # the action (and proprio) statistics of an inspected config
+    # {unnorm key: action (and proprio) statistics} of an inspected config; None for a family whose checkpoints carry
+    # one set (no key to choose: its observations name none).
+    norm_stats: Callable[[Any], dict] | None
     inputs: Callable[[Any], tuple[tuple[str, ...], int]]  # (cameras, proprio_dim) its policy reads, from the config
     make_tiny: Callable[..., Path]  # (dir, size=, seed=): a small random checkpoint in the real layout
     # Whether the family's own deploy server prepares each image (OFT's `prepare_images_for_vla`: JPEG round trip,
     # Lanczos resize, centre crop) or hands it to the processor as it came (OpenVLA's).
     deploy_prepares_images: bool
+    libero: str  # the name of what `eval libero` does around its policy: "openvla" or "openpi" (envs.protocols)
 
 
 OFT = Family(
@@ -48,16 +51,16 @@ OFT = Family(
     policy=OFTPolicy, config_type=OFTConfig, checkpoint_type=OFTCheckpoint, setting_for=oft_setting,
     norm_stats=lambda config: config.vla.norm_stats,
     inputs=lambda config: (camera_names(config.num_images), config.proprio_dim),
-    make_tiny=make_oft_checkpoint, deploy_prepares_images=True,
+    make_tiny=make_oft_checkpoint, deploy_prepares_images=True, libero="openvla",  # OFT's run_libero_eval is OpenVLA's
 )
 # LeRobot's layout (config.json of "type": "pi0"). Its statistics are one set (no per-dataset keys), kept beside the
-# model in the processor's files, not in the config: an inspected config carries none. Its serving clients (openpi's)
-# send images as the checkpoint expects them.
+# model in the processor's files. Its serving clients (openpi's) send images as the checkpoint expects them; its
+# LIBERO protocol is openpi's examples/libero.
 PI0 = Family(
     name="pi0", title="pi0", holds=is_pi0_checkpoint, inspect=inspect_pi0_checkpoint, load=load_pi0_checkpoint,
     policy=Pi0Policy, config_type=Pi0Config, checkpoint_type=Pi0Checkpoint, setting_for=pi0_setting,
-    norm_stats=lambda config: {}, inputs=lambda config: (PI0_CAMERAS, config.state_dim),
-    make_tiny=make_pi0_checkpoint, deploy_prepares_images=False,
+    norm_stats=None, inputs=lambda config: (PI0_CAMERAS, config.state_dim),
+    make_tiny=make_pi0_checkpoint, deploy_prepares_images=False, libero="openpi",
 )
 # The layout every other family here builds on, and the last entry: it takes what no other family claims, so
 # that its loader names what is missing from a directory that is no checkpoint at all.
@@ -66,7 +69,7 @@ OPENVLA = Family(
     policy=OpenVLAPolicy, config_type=OpenVLAConfig, checkpoint_type=Checkpoint, setting_for=setting_for,
     norm_stats=lambda config: config.norm_stats,
     inputs=lambda config: (OpenVLAPolicy.cameras, OpenVLAPolicy.proprio_dim),
-    make_tiny=make_checkpoint, deploy_prepares_images=False,
+    make_tiny=make_checkpoint, deploy_prepares_images=False, libero="openvla",
 )
 FAMILIES = (OFT, PI0, OPENVLA)
 
@@ -103,8 +106,37 @@ def load_any_checkpoint(path: str | Path, dtype: torch.dtype = torch.bfloat16, d
 
 
 def norm_stats_of(config) -> dict:
-    """The action (and, where the family reads one, proprio) statistics an inspected config carries."""
-    return family_for(config).norm_stats(config)
+    """The action (and, where the family reads one, proprio) statistics an inspected config carries, per key."""
+    family = family_for(config)
+    if family.norm_stats is None:
+        raise ValueError(f"{family.title} checkpoints carry one set of statistics, not one per dataset: no unnorm_key "
+                         f"chooses among them")
+    return family.norm_stats(config)
+
+
+def unnorm_keys_of(checkpoint_or_config) -> list[str] | None:
+    """The statistics keys (unnorm_key) a loaded checkpoint or an inspected config offers, sorted; None for a family
+    with one set of statistics, whose observations name no key."""
+    family = family_for(checkpoint_or_config)
+    if family.norm_stats is None:
+        return None
+    if isinstance(checkpoint_or_config, family.config_type):
+        return sorted(family.norm_stats(checkpoint_or_config))
+    return sorted(checkpoint_or_config.norm_stats)  # a keyed family's loaded checkpoint keeps them by key
+
+
+def refuse_unnorm_key(checkpoint_or_config, unnorm_key: str | None, where: str) -> None:
+    """A clear error when `unnorm_key` is given for a checkpoint with one set of statistics (`where`: how it came)."""
+    if unnorm_key is not None and unnorm_keys_of(checkpoint_or_config) is None:
+        title = family_for(checkpoint_or_config).title
+        raise ValueError(f"{where} {unnorm_key!r}: this {title} checkpoint carries one set of statistics, not one per "
+                         f"dataset, so there is no key to choose; leave it out")
+
+
+def libero_protocol_of(checkpoint_or_config) -> str:
+    """The name of the LIBERO protocol (envs.protocols) the family of a loaded checkpoint or an inspected config
+    declares."""
+    return family_for(checkpoint_or_config).libero
 
 
 def check_setting(spec, config) -> InferenceSetting:

@@ -101,7 +101,7 @@ def _serve(args) -> int:
     import torch
 
     from ..settings import parse_setting_list
-    from ..policies import load_any_checkpoint
+    from ..policies import inspect_any_checkpoint, load_any_checkpoint, refuse_unnorm_key
     from .server import serve
 
     settings = parse_setting_list(args.ttf)  # a bad setting fails before the (slow) model load
@@ -119,6 +119,7 @@ def _serve(args) -> int:
 
         print(f"model: {DEFAULT_LABEL}", file=sys.stderr)
         args.checkpoint = str(default_checkpoint())
+    refuse_unnorm_key(inspect_any_checkpoint(args.checkpoint), args.unnorm_key, "--unnorm-key")  # before the slow load
     if args.threads is not None:
         torch.set_num_threads(args.threads)
     device, dtype = resolve_placement(args.device, args.dtype)
@@ -176,14 +177,14 @@ def _robot(args) -> int:
     return 0
 
 
-def _robot_policies(args) -> list[tuple[str, object, list[str]]]:
+def _robot_policies(args) -> list[tuple[str, object, list[str] | None]]:
     """(label, policy, unnorm keys): the server's one session, or with --checkpoint one in-process policy per setting."""
     if args.checkpoint is None:
         from .client import PolicyClient
 
         client = PolicyClient(args.url, session=args.session or f"libero-{args.suite}-{args.task}", api_key=args.api_key)
         return [(f"server {args.url}", client, client.health()["unnorm_keys"])]
-    from ..policies import load_any_checkpoint, policy_for
+    from ..policies import load_any_checkpoint, policy_for, unnorm_keys_of
     from ..settings import parse_setting_list
 
     settings = parse_setting_list(args.ttf)  # read once: each policy takes its object
@@ -193,16 +194,17 @@ def _robot_policies(args) -> list[tuple[str, object, list[str]]]:
         args.checkpoint = str(default_checkpoint())
     device, dtype = resolve_placement(args.device, args.dtype)
     checkpoint = load_any_checkpoint(args.checkpoint, dtype=dtype, device=device)
-    return [(label, policy_for(checkpoint, setting), sorted(checkpoint.norm_stats)) for label, setting in settings]
+    return [(label, policy_for(checkpoint, setting), unnorm_keys_of(checkpoint)) for label, setting in settings]
 
 
-def _drive(robot, label: str, policy, keys: list[str], episode: int, total: dict, args) -> None:
+def _drive(robot, label: str, policy, keys: list[str] | None, episode: int, total: dict, args) -> None:
     """One episode of one policy; adds its steps, overruns and policy step times to `total`."""
     from ..envs.tasks import unnorm_key_for_suite
     from ..measure.latency import format_tail
     from .robot import run_control_loop
 
-    unnorm_key = args.unnorm_key or unnorm_key_for_suite(keys, args.suite)
+    # keys None: the checkpoint carries one set of statistics (its policy refuses a key, with the reason).
+    unnorm_key = args.unnorm_key or (None if keys is None else unnorm_key_for_suite(keys, args.suite))
 
     def print_tick(tick) -> None:
         record = {k: round(v, 3) if isinstance(v, float) else v for k, v in vars(tick).items()}

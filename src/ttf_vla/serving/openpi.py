@@ -68,6 +68,7 @@ class OpenpiInputs:
     check_instruction: Callable[[Any, str], str]  # the HTTP route's checks (length, tokens)
     resolve_key: Callable[[Any, str], str]
     preprocess: Callable[[np.ndarray], np.ndarray]  # the family's server-side image preparation, as for HTTP
+    keyed_stats: bool = True  # whether the checkpoint's statistics are per dataset (a message may name its key)
 
     @property
     def keys(self) -> dict[str, str]:
@@ -75,7 +76,8 @@ class OpenpiInputs:
         keys = {image_key(camera, i == 0): f"camera {camera}" for i, camera in enumerate(self.cameras)}
         if self.proprio_dim:
             keys[STATE] = f"{self.proprio_dim}-d proprio"
-        return {**keys, PROMPT: "instruction", UNNORM_KEY: "statistics key (optional)"}
+        key = "statistics key (optional)" if self.keyed_stats else "statistics key: none to send (one set of statistics)"
+        return {**keys, PROMPT: "instruction", UNNORM_KEY: key}
 
     def read(self, message: bytes, max_bytes: int) -> Observation | Control:
         """One message as an observation (or a control), or a RequestError saying what is wrong."""

@@ -52,7 +52,7 @@ from ..envs.preprocess import CROP_SCALE, IMAGE_SIZE, jpeg_decoder, prepare_depl
 from ..fusion import TTFConfig
 from ..models.openvla.actions import resolve_unnorm_key
 from ..models.openvla.checkpoint import Checkpoint
-from ..policies import Observation, Policy, family_for, policy_for
+from ..policies import Observation, Policy, family_for, policy_for, refuse_unnorm_key, unnorm_keys_of
 from ..settings import parse_setting
 from .batcher import Batcher
 from .errors import RequestError
@@ -256,7 +256,8 @@ def create_app(
     setting, cameras, proprio_dim = probe.setting, probe.cameras, probe.proprio_dim
     # A request names the first camera "image" (OpenVLA's name) or "full_image" (OFT's), the others "<camera>_image".
     fields = {camera: f"{camera}_image" for camera in cameras[1:]}
-    unnorm_keys = sorted(checkpoint.norm_stats)
+    unnorm_keys = unnorm_keys_of(checkpoint)  # None: one set of statistics (pi0's), requests name no key
+    refuse_unnorm_key(checkpoint, unnorm_key, "--unnorm-key")
     if unnorm_key is not None:
         unnorm_key = resolve_unnorm_key(checkpoint.norm_stats, unnorm_key)
     preprocess = ImagePreprocessing.for_checkpoint(family, center_crop)
@@ -322,11 +323,17 @@ def create_app(
             raise RequestError(400, f'"{name}" is too long: its prompt has {prompt_tokens} tokens, the model takes at most {max_prompt_tokens}')
         return instruction
 
-    def resolve_key(key, wire: str) -> str:
-        """The statistics key a request names, else the server's, else the checkpoint's only one. `wire`: how the
-        request came ("a JSON", "a msgpack"), to name what it sent."""
+    def resolve_key(key, wire: str) -> str | None:
+        """The statistics key a request names, else the server's, else the checkpoint's only one (None where the
+        checkpoint carries one set of statistics and the request names none). `wire`: how the request came ("a
+        JSON", "a msgpack"), to name what it sent."""
         if key is not None and not isinstance(key, str):
             raise RequestError(400, f'"unnorm_key" must be a string, got {wire} {_json_type(key)}', unnorm_keys=unnorm_keys)
+        if unnorm_keys is None:
+            if key is not None:
+                raise RequestError(400, f'"unnorm_key" {key!r}: this {family.title} checkpoint carries one set of statistics, '
+                                        'not one per dataset; send no unnorm_key', unnorm_keys=None)
+            return None
         try:
             return resolve_unnorm_key(checkpoint.norm_stats, unnorm_key if key is None else key)
         except ValueError as error:
@@ -442,7 +449,8 @@ def create_app(
         return {"status": "ok"}  # openpi's server's probe; /health says more
 
     # openpi's websocket protocol (openpi.py), on this port: what a client may need to know comes first.
-    openpi_inputs = OpenpiInputs(family.title, cameras, proprio_dim, check_instruction, resolve_key, preprocess)
+    openpi_inputs = OpenpiInputs(family.title, cameras, proprio_dim, check_instruction, resolve_key, preprocess,
+                                 keyed_stats=unnorm_keys is not None)
     metadata = {
         "server": "ttf-vla", "family": family.title, "cameras": list(cameras), "observation_keys": openpi_inputs.keys,
         "image_keys": {camera: image_key(camera, i == 0) for i, camera in enumerate(cameras)},
