@@ -1,7 +1,7 @@
 """pi0 through `eval libero`'s episode code on a stand-in env: openpi's LIBERO protocol, as its family declares it."""
 
 import json
-from dataclasses import asdict
+from dataclasses import asdict, replace
 
 import numpy as np
 import pytest
@@ -105,3 +105,37 @@ def test_the_protocol_refuses_a_centre_crop_and_names_its_steps():
         OPENPI.env_action(np.zeros(6))
     assert OPENPI.describe(7, False) == ("LIBERO protocol openpi: env.seed(7), images rotate 180, resize_with_pad to 224 "
                                          "(PIL bilinear, black bars), proprio float64, actions stepped as answered")
+
+
+def test_a_pi0_plan_takes_its_protocol_and_its_one_set_of_statistics_from_the_registry(pi0_source, tmp_path):
+    from ttf_vla.evaluation.libero_eval import EvalConfig, plan, protocol
+
+    pytest.importorskip("libero")
+    config = EvalConfig(checkpoint=pi0_source.checkpoint, suites=["libero_object"], settings=["off,libero"],
+                        out=str(tmp_path), trials=1, tasks=[0])
+    specs = plan(config)
+    assert [(s.setting, s.protocol, s.unnorm_key, s.center_crop, s.max_steps) for s in specs] == [
+        ("off", "openpi", None, False, 280), ("libero", "openpi", None, False, 280)]  # no "no action statistics" stop
+    run = protocol(config)
+    assert run["protocol"] == {"name": "openpi", "env_seed": 7, "image": "openpi", "proprio": "float64", "action": "raw"}
+    assert run["center_crop"] is False and protocol(replace(config, seed=3))["protocol"]["env_seed"] == 3
+    with pytest.raises(ValueError, match="the openpi LIBERO protocol has no centre crop"):
+        plan(replace(config, center_crop=True))
+
+
+def test_a_resumed_run_refuses_a_protocol_change(pi0_source, tiny_checkpoint_dir, tmp_path):
+    from ttf_vla.evaluation.libero_eval import EvalConfig, protocol
+    from ttf_vla.evaluation.store import ResultsStore
+
+    openvla = protocol(EvalConfig(checkpoint=str(tiny_checkpoint_dir), suites=["libero_object"], settings=["off"], out=""))
+    assert openvla["protocol"]["name"] == "openvla" and openvla["protocol"]["env_seed"] == 0 and openvla["center_crop"] is True
+    store = ResultsStore(tmp_path)
+    store.check_protocol(openvla)
+    store.append({"suite": "libero_object", "task": 0, "init_state": 0, "setting": "off"})
+    changed = {**openvla, "protocol": {**openvla["protocol"], "image": "openpi"}}
+    with pytest.raises(ValueError, match="different protocol \\(protocol: .*'image': 'openvla'.* -> .*'image': 'openpi'"):
+        ResultsStore(tmp_path).check_protocol(changed)
+    before = ResultsStore(tmp_path / "before")  # a folder from before protocols were recorded resumes as before
+    before.check_protocol({k: v for k, v in openvla.items() if k != "protocol"})
+    before.append({"suite": "libero_object", "task": 0, "init_state": 0, "setting": "off"})
+    ResultsStore(tmp_path / "before").check_protocol(openvla)

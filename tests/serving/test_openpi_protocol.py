@@ -384,3 +384,131 @@ def test_a_failing_model_gets_a_text_frame_and_a_1011_close(oft_checkpoint):
         assert "the policy failed: RuntimeError: boom; the connection closes, and its session with it" in str(failed.value)
         assert closed_with(client._ws) == 1011
         assert gone(url, session)
+
+
+# --------------------------------------------------------------------------------------------- pi0
+
+
+class RenderedLibero:
+    """A stand-in for the LIBERO env of openpi's main.py: 256 x 256 renders of both cameras, upside down as LIBERO
+    renders them, and the robot's eef pose and fingers, all moved by the executed actions."""
+
+    def __init__(self, seed: int):
+        self.rng = np.random.default_rng(seed)
+        self.x, self.executed = 30, []
+
+    def obs(self) -> dict:
+        agentview = np.full((256, 256, 3), 80, np.uint8)
+        agentview[90:140, self.x : self.x + 40] = (210, 50, 40)
+        quat = self.rng.normal(size=4)
+        return {"agentview_image": agentview, "robot0_eye_in_hand_image": np.roll(agentview, 70, axis=1) // 2 + 40,
+                "robot0_eef_pos": np.array([self.x / 256.0, 0.05, 0.9]), "robot0_eef_quat": quat / np.linalg.norm(quat),
+                "robot0_gripper_qpos": self.rng.normal(0, 0.02, 2)}
+
+    def step(self, action: list) -> dict:
+        assert len(action) == 7 and all(isinstance(a, float) for a in action)
+        self.executed.append(action)
+        self.x = (self.x + 5) % 200
+        return self.obs()
+
+
+def main_py_episode(client, env: RenderedLibero, max_steps: int, replan_steps: int = 5) -> tuple[list, list, list]:
+    """examples/libero/main.py's loop after its wait steps, as written there (its image_tools, its state). Returns
+    the raw observations of each query, the elements sent and the answers."""
+    from openpi_client import image_tools
+
+    from ttf_vla.envs.libero import quat_to_axis_angle  # the same values as main.py's _quat2axisangle (tests/envs)
+
+    action_plan, raw, sent, answers = collections.deque(), [], [], []
+    obs = env.obs()
+    for _ in range(max_steps):
+        img = np.ascontiguousarray(obs["agentview_image"][::-1, ::-1])
+        wrist_img = np.ascontiguousarray(obs["robot0_eye_in_hand_image"][::-1, ::-1])
+        img = image_tools.convert_to_uint8(image_tools.resize_with_pad(img, 224, 224))
+        wrist_img = image_tools.convert_to_uint8(image_tools.resize_with_pad(wrist_img, 224, 224))
+        if not action_plan:
+            element = {"observation/image": img, "observation/wrist_image": wrist_img,
+                       "observation/state": np.concatenate((obs["robot0_eef_pos"], quat_to_axis_angle(obs["robot0_eef_quat"]),
+                                                            obs["robot0_gripper_qpos"])),
+                       "prompt": PROMPT}
+            answer = client.infer(element)
+            action_chunk = answer["actions"]
+            assert len(action_chunk) >= replan_steps
+            action_plan.extend(action_chunk[:replan_steps])
+            raw.append(obs)
+            sent.append(element)
+            answers.append(answer)
+        obs = env.step(action_plan.popleft().tolist())
+    return raw, sent, answers
+
+
+class EnvView:
+    """`eval libero`'s view of one raw observation: the env methods its protocol reads."""
+
+    def __init__(self, obs: dict):
+        self.obs = obs
+
+    def frame(self, obs):
+        return obs["agentview_image"]
+
+    def wrist_frame(self, obs):
+        return obs["robot0_eye_in_hand_image"]
+
+    def proprio(self, obs, dtype=np.float32):
+        from ttf_vla.envs.libero import proprio
+
+        return proprio(obs, dtype)
+
+
+@pytest.fixture(scope="module")
+def pi0_checkpoint():
+    from ttf_vla.models.pi0 import random_pi0_checkpoint
+
+    return random_pi0_checkpoint("tiny", seed=0)
+
+
+def test_openpis_client_drives_a_pi0_through_main_pys_loop_and_gets_its_own_chunks(pi0_checkpoint):
+    """The answers equal the policy's own `infer` on what `eval libero`'s openpi protocol makes of the same renders:
+    the client's images and state are the protocol's, bit for bit."""
+    from ttf_vla.envs.protocols import OPENPI
+    from ttf_vla.policies import Pi0Policy
+
+    with serve_in_thread(create_app(pi0_checkpoint, "libero")) as url:
+        client = client_policy.WebsocketClientPolicy("127.0.0.1", port_of(url))
+        meta = client.get_server_metadata()
+        assert {k: meta[k] for k in ("family", "cameras", "proprio_dim", "action_dim", "chunk_size", "execute",
+                                     "unnorm_keys", "default_unnorm_key")} == {
+            "family": "pi0", "cameras": ["primary", "wrist"], "proprio_dim": 8, "action_dim": 7, "chunk_size": 50,
+            "execute": 5, "unnorm_keys": None, "default_unnorm_key": None}
+        env = RenderedLibero(0)
+        raw, sent, answers = main_py_episode(client, env, max_steps=12)  # 3 queries: 5 + 5 + 2
+        assert len(answers) == 3 and len(env.executed) == 12
+        reference = Pi0Policy(pi0_checkpoint, setting="libero")
+        for i, (obs, element, answer) in enumerate(zip(raw, sent, answers)):
+            view = EnvView(obs)
+            images = {camera: OPENPI.prepare(getattr(view, OPENPI.frame_method(camera))(obs), center_crop=False)
+                      for camera in ("primary", "wrist")}
+            np.testing.assert_array_equal(images["primary"], element["observation/image"])
+            np.testing.assert_array_equal(images["wrist"], element["observation/wrist_image"])
+            state = OPENPI.read_proprio(view, obs)
+            np.testing.assert_array_equal(state, element["observation/state"])
+            assert answer["actions"].shape == (50, 7)
+            np.testing.assert_array_equal(answer["actions"], reference.infer(Observation(images, PROMPT, state)),
+                                          err_msg=f"query {i}")
+            assert answer["ttf"]["step"] == i and answer["ttf"]["keyframe"] == (i % 3 == 0)
+        # openpi's loop steps the first 5 of each chunk as they came.
+        np.testing.assert_array_equal(np.array(env.executed[:5]), answers[0]["actions"][:5])
+
+        # pi0 carries one set of statistics: a key is refused, saying so.
+        client = client_policy.WebsocketClientPolicy("127.0.0.1", port_of(url))
+        with pytest.raises(RuntimeError) as refused:
+            client.infer({**sent[0], "unnorm_key": KEY})
+        assert (f'"unnorm_key" {KEY!r}: this pi0 checkpoint carries one set of statistics, not one per dataset; '
+                "send no unnorm_key") in str(refused.value)
+        assert get(url, "/health")[1]["unnorm_keys"] is None
+
+
+def test_a_pi0_server_refuses_a_default_unnorm_key(pi0_checkpoint):
+    with pytest.raises(ValueError, match="--unnorm-key 'libero_object_no_noops': this pi0 checkpoint carries one set "
+                                         "of statistics, not one per dataset, so there is no key to choose; leave it out"):
+        create_app(pi0_checkpoint, "off", unnorm_key=KEY)

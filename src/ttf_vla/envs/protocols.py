@@ -79,7 +79,7 @@ class LiberoProtocol:
         return action
 
     def to_dict(self) -> dict:
-        return {"name": self.name, "env_seed": "the run's seed" if self.env_seed is None else self.env_seed,
+        return {"name": self.name, "env_seed": "--seed" if self.env_seed is None else self.env_seed,
                 "image": self.image, "proprio": self.proprio_dtype, "action": self.action}
 
     def describe(self, run_seed: int, center_crop: bool) -> str:

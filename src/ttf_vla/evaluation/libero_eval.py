@@ -122,7 +122,7 @@ def protocol(config: EvalConfig, simulator: dict | None = None) -> dict:
         "simulator": simulator,
         "checkpoint": recorded_path(config.checkpoint, config.out),  # by name or relative; `weights` identifies it
         "weights": weights_fingerprint(config.checkpoint),
-        "protocol": libero.to_dict(),
+        "protocol": {**libero.to_dict(), "env_seed": libero.seed_for(config.seed)},  # the seed the envs get
         "dtype": config.dtype,
         "max_steps": config.max_steps,
         "center_crop": libero.check_center_crop(config.center_crop),

@@ -44,6 +44,19 @@ class Family:
     # Lanczos resize, centre crop) or hands it to the processor as it came (OpenVLA's).
     deploy_prepares_images: bool
     libero: str  # the name of what `eval libero` does around its policy: "openvla" or "openpi" (envs.protocols)
+    # (loaded checkpoint, instruction) -> (its prompt's tokens, the most the model reads): a server refuses a longer
+    # prompt before the query rather than let it be cut.
+    prompt_length: Callable[[Any, str], tuple[int, int]]
+
+
+def _prompt_ids_length(checkpoint, instruction: str) -> tuple[int, int]:
+    return len(checkpoint.tokenizer.prompt_ids(instruction)), checkpoint.model.max_prompt_tokens
+
+
+def _pi0_prompt_length(checkpoint, instruction: str) -> tuple[int, int]:
+    # Counted before the cut: LeRobot's processor truncates to tokenizer_max_length, which the server refuses to do.
+    tokenizer = checkpoint.tokenizer
+    return 1 + len(tokenizer.tokenizer.encode(tokenizer.prompt(instruction), add_special_tokens=False).ids), tokenizer.max_length
 
 
 OFT = Family(
@@ -52,6 +65,7 @@ OFT = Family(
     norm_stats=lambda config: config.vla.norm_stats,
     inputs=lambda config: (camera_names(config.num_images), config.proprio_dim),
     make_tiny=make_oft_checkpoint, deploy_prepares_images=True, libero="openvla",  # OFT's run_libero_eval is OpenVLA's
+    prompt_length=_prompt_ids_length,
 )
 # LeRobot's layout (config.json of "type": "pi0"). Its statistics are one set (no per-dataset keys), kept beside the
 # model in the processor's files. Its serving clients (openpi's) send images as the checkpoint expects them; its
@@ -61,6 +75,7 @@ PI0 = Family(
     policy=Pi0Policy, config_type=Pi0Config, checkpoint_type=Pi0Checkpoint, setting_for=pi0_setting,
     norm_stats=None, inputs=lambda config: (PI0_CAMERAS, config.state_dim),
     make_tiny=make_pi0_checkpoint, deploy_prepares_images=False, libero="openpi",
+    prompt_length=_pi0_prompt_length,
 )
 # The layout every other family here builds on, and the last entry: it takes what no other family claims, so
 # that its loader names what is missing from a directory that is no checkpoint at all.
@@ -69,7 +84,7 @@ OPENVLA = Family(
     policy=OpenVLAPolicy, config_type=OpenVLAConfig, checkpoint_type=Checkpoint, setting_for=setting_for,
     norm_stats=lambda config: config.norm_stats,
     inputs=lambda config: (OpenVLAPolicy.cameras, OpenVLAPolicy.proprio_dim),
-    make_tiny=make_checkpoint, deploy_prepares_images=False, libero="openvla",
+    make_tiny=make_checkpoint, deploy_prepares_images=False, libero="openvla", prompt_length=_prompt_ids_length,
 )
 FAMILIES = (OFT, PI0, OPENVLA)
 

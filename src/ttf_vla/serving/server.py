@@ -261,8 +261,6 @@ def create_app(
     if unnorm_key is not None:
         unnorm_key = resolve_unnorm_key(checkpoint.norm_stats, unnorm_key)
     preprocess = ImagePreprocessing.for_checkpoint(family, center_crop)
-    model = checkpoint.model
-    max_prompt_tokens = model.max_prompt_tokens
     batcher = Batcher(max_batch, batch_window_ms)
     registry = SessionRegistry(lambda: policy_for(checkpoint, setting=ttf), session_timeout_s, max_sessions)
 
@@ -318,7 +316,7 @@ def create_app(
         # Checked before tokenising, so its cost is bounded; at most 4 UTF-8 bytes per character, this bounds the bytes too.
         if len(instruction) > max_instruction_chars:
             raise RequestError(400, f'"{name}" is too long: {len(instruction)} characters, at most {max_instruction_chars}')
-        prompt_tokens = len(checkpoint.tokenizer.prompt_ids(instruction))
+        prompt_tokens, max_prompt_tokens = family.prompt_length(checkpoint, instruction)
         if prompt_tokens > max_prompt_tokens:
             raise RequestError(400, f'"{name}" is too long: its prompt has {prompt_tokens} tokens, the model takes at most {max_prompt_tokens}')
         return instruction
