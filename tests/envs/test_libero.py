@@ -121,3 +121,25 @@ def test_env_reset_step_and_quiet_stdout(capfd):
         env.step(np.zeros(7))
     assert capfd.readouterr().out == ""
     assert time.perf_counter() - t0 < 60
+
+
+def test_a_bad_env_seed_is_refused_before_the_env_is_built():
+    with pytest.raises(ValueError, match="seed must be an int >= 0, got -1"):
+        L.LiberoEnv("libero_object", 0, seed=-1)
+    with pytest.raises(ValueError, match="seed must be an int >= 0, got True"):
+        L.LiberoEnv("libero_object", 0, seed=True)
+
+
+@pytest.mark.slow
+def test_the_env_seed_reaches_libero_and_the_proprio_reads_in_either_dtype(monkeypatch):
+    from libero.libero.envs import OffScreenRenderEnv
+
+    seeds = []
+    seed = OffScreenRenderEnv.seed
+    monkeypatch.setattr(OffScreenRenderEnv, "seed", lambda self, value: (seeds.append(value), seed(self, value))[1])
+    with L.LiberoEnv("libero_object", 0, wrist=True, seed=7) as env:  # openpi's protocol: env.seed(7), both cameras
+        obs = env.reset(0)
+        assert env.wrist_frame(obs).shape == (256, 256, 3)
+        state = env.proprio(obs, np.float64)
+        assert state.dtype == np.float64 and np.array_equal(env.proprio(obs), state.astype(np.float32))
+    assert seeds == [7]
