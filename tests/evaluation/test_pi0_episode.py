@@ -99,7 +99,7 @@ def test_the_protocol_refuses_a_centre_crop_and_names_its_steps():
     assert OPENPI.check_center_crop(None) is False and OPENPI.check_center_crop(False) is False
     with pytest.raises(ValueError, match="the openpi LIBERO protocol has no centre crop"):
         OPENPI.check_center_crop(True)
-    with pytest.raises(ValueError, match="renders the cameras primary, wrist; the policy reads 'left'"):
+    with pytest.raises(ValueError, match="LIBERO renders the cameras primary, wrist; the policy reads left"):
         OPENPI.frame_method("left")
     with pytest.raises(ValueError, match="a LIBERO action has 7 values, got shape \\(6,\\)"):
         OPENPI.env_action(np.zeros(6))

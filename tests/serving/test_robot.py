@@ -154,6 +154,21 @@ def test_libero_robot_processes_frames_and_actions_as_openvla():
     assert env.closed
 
 
+def test_libero_robot_runs_openpis_protocol_for_a_pi0():
+    from ttf_vla.envs.protocols import resize_with_pad
+
+    env = FakeLiberoEnv()
+    robot = LiberoRobot("libero_goal", 0, env=env, center_crop=None, protocol="openpi")
+    robot.reset()
+    images, _ = robot.observe(("primary",), False)
+    np.testing.assert_array_equal(images["primary"], resize_with_pad(np.ascontiguousarray(env.image[::-1, ::-1]), 224, 224))
+    action = np.array([0.1, -0.2, 0.3, 0.0, 0.0, 0.1, 0.37])  # pi0 answers in LIBERO's units: stepped as it is
+    robot.apply(action)
+    np.testing.assert_array_equal(env.steps[-1], action)
+    with pytest.raises(ValueError, match="the openpi LIBERO protocol has no centre crop"):
+        LiberoRobot("libero_goal", 0, env=env, center_crop=True, protocol="openpi")
+
+
 def test_whole_loop_over_http_matches_the_policy_in_process(tiny_checkpoint, moving_frames):
     pytest.importorskip("fastapi")
     from ttf_vla.serving.client import PolicyClient

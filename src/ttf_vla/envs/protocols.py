@@ -24,6 +24,7 @@ from PIL import Image
 
 from .preprocess import IMAGE_SIZE, _check_uint8, postprocess_action, preprocess_libero_frame, rotate_180
 
+REFERENCE_SEED = 7  # every reference evaluation's default seed (OpenVLA's, OFT's, openpi's --seed)
 # A policy's camera -> the LIBERO env's method that returns its frame (as rendered, upside down).
 LIBERO_CAMERAS = {"primary": "frame", "wrist": "wrist_frame"}
 
@@ -52,8 +53,7 @@ class LiberoProtocol:
 
     def frame_method(self, camera: str) -> str:
         if camera not in self.cameras:
-            raise ValueError(f"the {self.name} LIBERO protocol renders the cameras {', '.join(self.cameras)}; "
-                             f"the policy reads {camera!r}")
+            raise ValueError(f"LIBERO renders the cameras {', '.join(self.cameras)}; the policy reads {camera}")
         return LIBERO_CAMERAS[camera]
 
     def prepare(self, frame: np.ndarray, center_crop: bool) -> np.ndarray:

@@ -154,10 +154,10 @@ def _robot(args) -> int:
     if args.max_steps is None:
         args.max_steps = max_steps(args.suite)
     logging.basicConfig(level=logging.WARNING, stream=sys.stderr, format="%(name)s: %(message)s")
-    policies = _robot_policies(args)  # before the env: a bad setting or checkpoint fails first
+    policies, protocol = _robot_policies(args)  # before the env: a bad setting or checkpoint fails first
     wrist = any("wrist" in policy.cameras for _, policy, _ in policies)  # render the wrist camera where one is read
-    robot = LiberoRobot(args.suite, args.task, init_state_index=args.init_state, center_crop=not args.no_center_crop,
-                        wrist=wrist)
+    robot = LiberoRobot(args.suite, args.task, init_state_index=args.init_state,
+                        center_crop=False if args.no_center_crop else None, wrist=wrist, protocol=protocol)
     totals = [{"steps": 0, "overruns": 0, "act_ms": []} for _ in policies]  # by position: a label may repeat
     try:
         # Episode by episode, every setting in turn: the settings meet the same machine load, so their
@@ -177,14 +177,17 @@ def _robot(args) -> int:
     return 0
 
 
-def _robot_policies(args) -> list[tuple[str, object, list[str] | None]]:
-    """(label, policy, unnorm keys): the server's one session, or with --checkpoint one in-process policy per setting."""
+def _robot_policies(args) -> tuple[list[tuple[str, object, list[str] | None]], str]:
+    """[(label, policy, unnorm keys)] and the family's LIBERO protocol: the server's one session, or with
+    --checkpoint one in-process policy per setting."""
     if args.checkpoint is None:
+        from ..policies import family_named
         from .client import PolicyClient
 
         client = PolicyClient(args.url, session=args.session or f"libero-{args.suite}-{args.task}", api_key=args.api_key)
-        return [(f"server {args.url}", client, client.health()["unnorm_keys"])]
-    from ..policies import load_any_checkpoint, policy_for, unnorm_keys_of
+        health = client.health()
+        return [(f"server {args.url}", client, health["unnorm_keys"])], family_named(health["policy"]["family"]).libero
+    from ..policies import libero_protocol_of, load_any_checkpoint, policy_for, unnorm_keys_of
     from ..settings import parse_setting_list
 
     settings = parse_setting_list(args.ttf)  # read once: each policy takes its object
@@ -194,7 +197,8 @@ def _robot_policies(args) -> list[tuple[str, object, list[str] | None]]:
         args.checkpoint = str(default_checkpoint())
     device, dtype = resolve_placement(args.device, args.dtype)
     checkpoint = load_any_checkpoint(args.checkpoint, dtype=dtype, device=device)
-    return [(label, policy_for(checkpoint, setting), unnorm_keys_of(checkpoint)) for label, setting in settings]
+    policies = [(label, policy_for(checkpoint, setting), unnorm_keys_of(checkpoint)) for label, setting in settings]
+    return policies, libero_protocol_of(checkpoint)
 
 
 def _drive(robot, label: str, policy, keys: list[str] | None, episode: int, total: dict, args) -> None:

@@ -43,30 +43,33 @@ class Robot(Protocol):
     def close(self) -> None: ...
 
 
-FRAMES = {"primary": "frame", "wrist": "wrist_frame"}  # a policy's camera -> the LIBERO env's frame of it
-
-
 class LiberoRobot:
-    """A LIBERO task as the robot: OpenVLA's observation processing and action post-processing around it (the
-    wrist camera rendered when `wrist`, for policies that read it)."""
+    """A LIBERO task as the robot: a LIBERO protocol's observation processing and action handling around it
+    (`envs.protocols`: OpenVLA's by default, openpi's for pi0; the wrist camera rendered when `wrist`, for policies
+    that read it). `center_crop` None: the protocol's."""
 
     def __init__(
         self,
         suite: str,
         task_index: int,
         init_state_index: int = 0,
-        center_crop: bool = True,
+        center_crop: bool | None = True,
         resolution: int = 256,
         env=None,
         wrist: bool = False,
+        protocol: str = "openvla",
     ):
+        from ..envs.protocols import REFERENCE_SEED, protocol_named
+
+        self.protocol = protocol_named(protocol)
+        self.center_crop = self.protocol.check_center_crop(center_crop)
         if env is None:
             from ..envs.libero import LiberoEnv
 
-            env = LiberoEnv(suite, task_index, resolution=resolution, wrist=wrist)
+            seed = self.protocol.seed_for(REFERENCE_SEED)  # no run here: its default seed, where the protocol takes the run's
+            env = LiberoEnv(suite, task_index, resolution=resolution, wrist=wrist, seed=seed)
         self.env = env
         self.init_state_index = init_state_index
-        self.center_crop = center_crop
         self._obs = None
 
     @property
@@ -77,21 +80,14 @@ class LiberoRobot:
         self._obs = self.env.reset(self.init_state_index)  # includes the settling wait steps
 
     def observe(self, cameras: tuple[str, ...] = ("primary",), proprio: bool = False):
-        from ..envs.preprocess import preprocess_libero_frame
-
         if self._obs is None:
             raise RuntimeError("LiberoRobot.observe() before reset()")
-        unknown = [c for c in cameras if c not in FRAMES]
-        if unknown:
-            raise ValueError(f"LIBERO renders the cameras {', '.join(FRAMES)}; the policy reads {', '.join(unknown)}")
-        images = {c: preprocess_libero_frame(getattr(self.env, FRAMES[c])(self._obs), center_crop=self.center_crop)
-                  for c in cameras}
-        return images, self.env.proprio(self._obs) if proprio else None
+        methods = {c: self.protocol.frame_method(c) for c in cameras}  # a camera LIBERO does not render: refused
+        images = {c: self.protocol.prepare(getattr(self.env, m)(self._obs), self.center_crop) for c, m in methods.items()}
+        return images, self.protocol.read_proprio(self.env, self._obs) if proprio else None
 
     def apply(self, action: np.ndarray) -> bool:
-        from ..envs.preprocess import postprocess_action
-
-        self._obs, done = self.env.step(postprocess_action(action))
+        self._obs, done = self.env.step(self.protocol.env_action(action))
         return bool(done)
 
     def close(self) -> None:
