@@ -54,6 +54,10 @@ def test_every_family_declares_a_known_protocol():
     assert all(protocol_named(f.libero) is PROTOCOLS[f.libero] for f in FAMILIES)
     with pytest.raises(ValueError, match="no LIBERO protocol named 'lerobot'; the protocols: openvla, openpi"):
         protocol_named("lerobot")
+    from ttf_vla.envs.protocols import LiberoProtocol
+
+    with pytest.raises(ValueError, match="LIBERO protocol 'x': image 'tf' is none of openvla, openpi"):
+        LiberoProtocol("x", env_seed=0, image="tf", center_crop=False, proprio_dtype="float64", action="raw")
 
 
 def test_the_state_is_openpis_in_float64_and_ofts_is_its_float32():

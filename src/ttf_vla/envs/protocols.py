@@ -39,6 +39,12 @@ class LiberoProtocol:
     action: str  # "openvla": gripper binarised and inverted; "raw": stepped as answered
     cameras: tuple[str, ...] = tuple(LIBERO_CAMERAS)  # the policy cameras it can render
 
+    def __post_init__(self):
+        for field, value, accepted in (("image", self.image, ("openvla", "openpi")), ("action", self.action, ("openvla", "raw")),
+                                       ("proprio_dtype", self.proprio_dtype, ("float32", "float64"))):
+            if value not in accepted:
+                raise ValueError(f"LIBERO protocol {self.name!r}: {field} {value!r} is none of {', '.join(accepted)}")
+
     def seed_for(self, run_seed: int) -> int:
         """The env seed of a run whose --seed is `run_seed`."""
         return run_seed if self.env_seed is None else self.env_seed
