@@ -131,6 +131,22 @@ def test_make_tiny_checkpoint_writes_the_oft_layout_that_act_runs(capsys, tmp_pa
     assert "got 3 frames, 3 wrist frames, 2 proprio rows" in capsys.readouterr().err
 
 
+def test_make_tiny_checkpoint_writes_a_pi0_that_act_runs_without_a_key(capsys, tmp_path, moving_frames) -> None:
+    assert main(["make-tiny-checkpoint", "--arch", "pi0", str(tmp_path / "pi0")]) == 0
+    assert "tiny random pi0 checkpoint" in capsys.readouterr().out
+    np.save(tmp_path / "frames.npy", moving_frames[:2])
+    np.save(tmp_path / "wrist.npy", moving_frames[2:4])
+    np.save(tmp_path / "proprio.npy", np.zeros((2, 8)))
+    base = ["act", "--checkpoint", str(tmp_path / "pi0"), "--frames", str(tmp_path / "frames.npy"), "--wrist-frames",
+            str(tmp_path / "wrist.npy"), "--proprio", str(tmp_path / "proprio.npy"), "--instruction", DEMO_INSTRUCTION]
+    assert main(base + ["--json"]) == 0
+    lines = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    assert [line["step"] for line in lines] == [0, 1] and all(len(line["chunk"]) == 50 for line in lines)
+    assert main(base + ["--unnorm-key", DEMO_UNNORM_KEY]) == 2  # one set of statistics: refused before the load
+    assert (f"--unnorm-key {DEMO_UNNORM_KEY!r}: this pi0 checkpoint carries one set of statistics, not one per dataset"
+            in capsys.readouterr().err)
+
+
 def test_every_command_of_the_robustness_study_parses():
     """`make robustness-study` runs for many hours: a typo in a setting or a perturbation must fail here, not there."""
     import shlex
