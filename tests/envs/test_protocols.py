@@ -50,7 +50,7 @@ def test_openvlas_protocol_is_what_the_episodes_always_did():
 def test_every_family_declares_a_known_protocol():
     from ttf_vla.policies import FAMILIES
 
-    assert {f.name: f.libero for f in FAMILIES} == {"oft": "openvla", "pi0": "openpi", "openvla": "openvla"}
+    assert {f.name: f.libero for f in FAMILIES} == {"oft": "openvla", "pi0": "openpi", "pi05": "openpi", "openvla": "openvla"}
     assert all(protocol_named(f.libero) is PROTOCOLS[f.libero] for f in FAMILIES)
     with pytest.raises(ValueError, match="no LIBERO protocol named 'lerobot'; the protocols: openvla, openpi"):
         protocol_named("lerobot")

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
+import numpy as np
 import torch
 
 from ..models.oft import (OFTCheckpoint, OFTConfig, camera_names, inspect_oft_checkpoint, is_oft_checkpoint, load_oft_checkpoint,
@@ -56,8 +57,10 @@ def _prompt_ids_length(checkpoint, instruction: str) -> tuple[int, int]:
 
 def _pi0_prompt_length(checkpoint, instruction: str) -> tuple[int, int]:
     # Counted before the cut: LeRobot's processor truncates to tokenizer_max_length, which the server refuses to do.
+    # pi0.5's prompt also carries the state's 32 bins: counted at their widest ("255"), the longest they can be.
     tokenizer = checkpoint.tokenizer
-    return 1 + len(tokenizer.tokenizer.encode(tokenizer.prompt(instruction), add_special_tokens=False).ids), tokenizer.max_length
+    state = np.ones(checkpoint.model.config.max_state_dim) if checkpoint.model.config.pi05 else None
+    return tokenizer.length(instruction, state), tokenizer.max_length
 
 
 OFT = Family(
@@ -83,9 +86,10 @@ PI0 = Family(
 PI05 = Family(
     name="pi05", title="pi0.5", holds=functools.partial(is_pi0_checkpoint, types=("pi05",)),
     inspect=inspect_pi0_checkpoint, load=load_pi0_checkpoint, policy=Pi0Policy, config_type=Pi0Config,
-    checkpoint_type=Pi0Checkpoint, setting_for=pi0_setting, norm_stats=lambda config: {},
+    checkpoint_type=Pi0Checkpoint, setting_for=pi0_setting, norm_stats=None,
     inputs=lambda config: (PI0_CAMERAS, config.state_dim),
-    make_tiny=functools.partial(make_pi0_checkpoint, variant="pi05"), deploy_prepares_images=False,
+    make_tiny=functools.partial(make_pi0_checkpoint, variant="pi05"), deploy_prepares_images=False, libero="openpi",
+    prompt_length=_pi0_prompt_length,
 )
 # The layout every other family here builds on, and the last entry: it takes what no other family claims, so
 # that its loader names what is missing from a directory that is no checkpoint at all.

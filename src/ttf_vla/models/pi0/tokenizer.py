@@ -61,8 +61,14 @@ class Pi0Tokenizer:
 
     def ids(self, instruction: str, state=None) -> list[int]:
         """The real tokens: <bos>, the prompt's, truncated to max_length."""
-        encoded = self.tokenizer.encode(self.prompt(instruction, state), add_special_tokens=False).ids
-        return ([BOS_ID] + encoded)[: self.max_length]
+        return self._ids(instruction, state)[: self.max_length]
+
+    def length(self, instruction: str, state=None) -> int:
+        """The prompt's tokens before the cut at max_length (<bos> included): what a server checks up front."""
+        return len(self._ids(instruction, state))
+
+    def _ids(self, instruction: str, state) -> list[int]:
+        return [BOS_ID] + self.tokenizer.encode(self.prompt(instruction, state), add_special_tokens=False).ids
 
     def encode(self, instructions: list[str] | str, states=None) -> tuple[torch.Tensor, torch.Tensor]:
         """tokens [B, max_length] long and mask [B, max_length] bool (a string: B = 1). states (pi0.5 only): the
