@@ -38,6 +38,7 @@ from . import pi05
 from .config import Pi0Config
 from .gemma import GemmaStack, PrefixCache, PrefixCapture, attention_mask_2d, joint_layers
 from .kv_reuse import Pi0KVReuse, reuse_step
+from .timesteps import time_embedding
 SIGLIP_ID = "vit_so400m_patch14_siglip_224"
 SUFFIX_MODULES = ("state_proj", "action_in_proj", "action_out_proj", "action_time_mlp_in", "action_time_mlp_out")
 
@@ -56,16 +57,6 @@ def siglip_tower(config: Pi0Config) -> nn.Module:
     return timm.create_model(SIGLIP_ID, pretrained=False, num_classes=0, global_pool="", img_size=config.image_size,
                              patch_size=v.patch_size, embed_dim=v.width, depth=v.depth, num_heads=v.num_heads,
                              mlp_ratio=(v.mlp_dim + 0.5) / v.width)  # timm takes int(width * ratio) units
-
-
-def time_embedding(time: torch.Tensor, dim: int, min_period: float, max_period: float) -> torch.Tensor:
-    """openpi's sine-cosine embedding of t [B] -> [B, dim], computed in float64, returned in t's dtype."""
-    if dim % 2:
-        raise ValueError(f"the time embedding needs an even width, got {dim}")
-    fraction = torch.linspace(0.0, 1.0, dim // 2, dtype=torch.float64, device=time.device)
-    period = min_period * (max_period / min_period) ** fraction
-    angle = (2 * math.pi / period)[None, :] * time[:, None].double()
-    return torch.cat([torch.sin(angle), torch.cos(angle)], dim=1).to(time.dtype)
 
 
 class Pi0(nn.Module):

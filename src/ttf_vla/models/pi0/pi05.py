@@ -22,6 +22,7 @@ import torch
 import torch.nn.functional as F
 
 from .gemma import PrefixCache, attention_mask_2d, joint_layers
+from .timesteps import time_embedding
 
 SUFFIX_MODULES_PI05 = ("action_in_proj", "action_out_proj", "time_mlp_in", "time_mlp_out")
 BINS = 256
@@ -68,8 +69,6 @@ def quantile_unnormalise(a: np.ndarray, stats: Mapping[str, np.ndarray], eps: fl
 
 def embed_suffix(model, x: torch.Tensor, time: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """(action tokens [B, chunk, width], the adaptive norms' condition [B, width]), in the projections' dtype."""
-    from .model import time_embedding  # model imports this module
-
     dtype = model.action_in_proj.weight.dtype
     actions = model.action_in_proj(x.to(dtype))
     t = time_embedding(time, actions.shape[-1], model.config.min_period, model.config.max_period).to(dtype)
