@@ -92,6 +92,9 @@ def test_ttf_records_per_camera_and_ttf_disabled_runs_the_plain_model(pi0):
     ttf.infer(seen)  # the same frame again: the pixel detector reuses every token
     assert not ttf.last.is_keyframe and ttf.last.reused == {"primary.siglip": 256, "wrist.siglip": 256}
     assert ttf.stats.queries == 2 and ttf.stats.reused_slots == 512
+    per_camera = ttf.stats_per_camera  # by the policy's camera names, as evaluation records them
+    assert set(per_camera) == {"primary", "wrist"} and per_camera["wrist"].reused_slots == 256
+    assert set(off.stats_per_camera) == {"primary", "wrist"} and off.stats_per_camera["primary"].reused_slots == 0
 
 
 def test_a_ttf_subset_of_cameras_leaves_the_other_fresh(pi0):

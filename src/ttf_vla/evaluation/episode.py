@@ -192,7 +192,7 @@ def episode_fields(policy: Policy | None, actions, step_ms: list[float], env_ms:
     if policy.fusion is None:  # the baseline reuses nothing; count its slots so fusion rates compare like for like
         fields["total_slots"] = len(step_ms) * policy.slots_per_query
     elif len(policy.cameras) > 1:  # each camera's own slots: the wrist view moves with the hand, the third-person one mostly not
-        per_camera = policy.fusion.stats_per_camera
+        per_camera = policy.stats_per_camera
         fields["reused_slots_per_camera"] = {camera: s.reused_slots for camera, s in per_camera.items()}
         fields["total_slots_per_camera"] = {camera: s.total_slots for camera, s in per_camera.items()}
     return fields

@@ -142,6 +142,14 @@ class EpisodePolicy(SwitchableTTF):
     def stats(self) -> FusionStats:
         return self.fusion.stats if self.fusion is not None else FusionStats()
 
+    @property
+    def stats_per_camera(self) -> dict[str, FusionStats]:
+        """Each camera's own fusion statistics, by the policy's camera names (one camera: all of them)."""
+        if self.fusion is None:
+            return {camera: FusionStats() for camera in self.cameras}
+        per_camera = getattr(self.fusion, "stats_per_camera", None)
+        return dict(per_camera) if per_camera is not None else {self.cameras[0]: self.fusion.stats}
+
     def reset(self) -> None:
         """Start a new episode: the next query is query 0 (a keyframe)."""
         self.step = 0

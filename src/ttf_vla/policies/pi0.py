@@ -147,6 +147,14 @@ class Pi0Policy(EpisodePolicy):
         stream and runs alone (unless TTF is switched off for the call)."""
         return self.reuse is None or not self._ttf_enabled
 
+    @property
+    def stats_per_camera(self):
+        """By the policy's camera names (the TTF state names the checkpoint's image keys, as the model's tokens)."""
+        per_key = super().stats_per_camera
+        if self.fusion is None:
+            return per_key
+        return {camera: per_key[key] for camera, key in self.keys.items()}
+
     def reset(self) -> None:
         super().reset()
         if self.reuse is not None:

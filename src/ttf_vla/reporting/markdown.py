@@ -262,8 +262,9 @@ def _timing_lines(summary: dict, table) -> list[str]:
         lines.append("GFLOPs/step: the matmuls every query executed, counted, over the same steps; unlike the times, "
                      "load does not move it.")
     if chunked:
-        lines.append("An OpenVLA-OFT query answers a chunk of actions, executed open loop before the next query: its "
-                     "steps are actions, and its tail latencies are per query.")
+        lines.append("A query of a chunking policy (OpenVLA-OFT, pi0) answers a chunk of actions, whose first ones the "
+                     "protocol executes open loop before the next query: its steps are actions, and its tail latencies "
+                     "are per query.")
     workers = (summary.get("run") or {}).get("workers") or 1
     if workers > 1:
         lines.append(f"The episodes ran on {workers} workers at once, sharing the machine: these times include "
