@@ -11,8 +11,8 @@ import torch.nn.functional as F
 
 from ttf_vla.cli import main
 from ttf_vla.models.pi0 import random_pi0_checkpoint
-from ttf_vla.policies import (Observation, Pi0Policy, family_named, family_of, infer_batch, inspect_any_checkpoint,
-                              load_any_checkpoint, policy_for)
+from ttf_vla.policies import (Observation, Pi0Policy, family_for, family_named, family_of, infer_batch,
+                              inspect_any_checkpoint, load_any_checkpoint, policy_for)
 
 TEXT = "put the bowl on the plate"
 PRIMARY, WRIST = "observation.images.image", "observation.images.image2"
@@ -82,6 +82,9 @@ def test_the_registry_and_the_cli_know_pi05(tmp_path, capsys):
     path = tmp_path / "pi05"
     assert family_of(path).name == "pi05" and family_named("pi05").title == "pi0.5"
     assert family_of(path).inputs(inspect_any_checkpoint(path)) == (("primary", "wrist"), 8)
-    policy = policy_for(load_any_checkpoint(path, dtype=torch.float32), setting="libero")
+    loaded = load_any_checkpoint(path, dtype=torch.float32)
+    assert family_for(loaded).name == "pi05" and family_for(inspect_any_checkpoint(path)).title == "pi0.5"
+    assert family_for(random_pi0_checkpoint("tiny", seed=0)).name == "pi0"  # the same types, told by the config
+    policy = policy_for(loaded, setting="libero")
     assert isinstance(policy, Pi0Policy) and policy.model.config.pi05
     assert policy.infer(observation(policy.checkpoint)).shape == (50, 7)

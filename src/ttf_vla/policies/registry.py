@@ -49,6 +49,9 @@ class Family:
     # (loaded checkpoint, instruction) -> (its prompt's tokens, the most the model reads): a server refuses a longer
     # prompt before the query rather than let it be cut.
     prompt_length: Callable[[Any, str], tuple[int, int]]
+    # For families that share their types (pi0, pi0.5): whether a loaded checkpoint's or an inspected config's
+    # config is this family's (None: the types say it alone).
+    claims: Callable[[Any], bool] | None = None
 
 
 def _prompt_ids_length(checkpoint, instruction: str) -> tuple[int, int]:
@@ -79,17 +82,17 @@ PI0 = Family(
     policy=Pi0Policy, config_type=Pi0Config, checkpoint_type=Pi0Checkpoint, setting_for=pi0_setting,
     norm_stats=None, inputs=lambda config: (PI0_CAMERAS, config.state_dim),
     make_tiny=make_pi0_checkpoint, deploy_prepares_images=False, libero="openpi",
-    prompt_length=_pi0_prompt_length,
+    prompt_length=_pi0_prompt_length, claims=lambda config: not config.pi05,
 )
 # pi0.5 ("type": "pi05"): pi0's loader, model and policy with its variant's parts; its own entry for its directories
-# and `make-tiny-checkpoint --arch pi05`. A loaded one is a Pi0Checkpoint, which `family_for` gives PI0 (the same).
+# and `make-tiny-checkpoint --arch pi05`; a loaded one is a Pi0Checkpoint whose config says pi05.
 PI05 = Family(
     name="pi05", title="pi0.5", holds=functools.partial(is_pi0_checkpoint, types=("pi05",)),
     inspect=inspect_pi0_checkpoint, load=load_pi0_checkpoint, policy=Pi0Policy, config_type=Pi0Config,
     checkpoint_type=Pi0Checkpoint, setting_for=pi0_setting, norm_stats=None,
     inputs=lambda config: (PI0_CAMERAS, config.state_dim),
     make_tiny=functools.partial(make_pi0_checkpoint, variant="pi05"), deploy_prepares_images=False, libero="openpi",
-    prompt_length=_pi0_prompt_length,
+    prompt_length=_pi0_prompt_length, claims=lambda config: config.pi05,
 )
 # The layout every other family here builds on, and the last entry: it takes what no other family claims, so
 # that its loader names what is missing from a directory that is no checkpoint at all.
@@ -119,7 +122,13 @@ def family_of(path: str | Path) -> Family:
 def family_for(checkpoint_or_config) -> Family:
     """The family of a loaded checkpoint or an inspected config."""
     for family in FAMILIES:
-        if isinstance(checkpoint_or_config, (family.checkpoint_type, family.config_type)):
+        if isinstance(checkpoint_or_config, family.checkpoint_type):
+            config = checkpoint_or_config.model.config
+        elif isinstance(checkpoint_or_config, family.config_type):
+            config = checkpoint_or_config
+        else:
+            continue
+        if family.claims is None or family.claims(config):
             return family
     raise TypeError(f"{type(checkpoint_or_config).__name__} is no checkpoint or config of a known family "
                     f"({', '.join(f.title for f in FAMILIES)})")
