@@ -590,7 +590,7 @@ def test_oft_requests_that_name_no_key_use_the_servers(oft_server, moving_frames
 
 @pytest.mark.parametrize("change, message", [
     (lambda p: p.pop("wrist_image"), '"wrist_image" is missing'),
-    (lambda p: p.pop("state"), '"state" is missing: this is an OpenVLA-OFT checkpoint'),
+    (lambda p: p.pop("state"), '"state" is missing: this OpenVLA-OFT checkpoint reads a 8-d proprio'),
     (lambda p: p.update(state=[0.0] * 7), r'"state" must be 8 numbers .* got shape \[7\]'),
     (lambda p: p.update(state="high"), '"state" must be 8 numbers'),
     (lambda p: p.update(proprio=[0.0] * 8), 'send the proprio once'),

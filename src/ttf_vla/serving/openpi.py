@@ -28,7 +28,7 @@ from starlette.concurrency import run_in_threadpool
 from starlette.websockets import WebSocketDisconnect
 
 from ..policies import Observation
-from .errors import RequestError, image_field
+from .errors import RequestError, image_field, proprio_field
 from .msgpack_numpy import MsgpackNumpyError, packb, unpackb
 
 log = logging.getLogger("ttf_vla.serving")
@@ -115,18 +115,7 @@ def _image(payload: dict, key: str) -> np.ndarray:
 
 def _proprio(payload: dict, size: int, family: str) -> np.ndarray:
     hint = f"a [{size}] float array (LIBERO: eef position, axis-angle, gripper joints), raw as the robot reads it"
-    value = payload.get(STATE)
-    if value is None:
-        raise RequestError(400, f'"{STATE}" is missing: this {family} checkpoint reads a {size}-d proprio; send {hint}')
-    if isinstance(value, np.ndarray) and value.dtype.kind not in "iuf":
-        raise RequestError(400, f'"{STATE}" must be {hint}, got dtype {value.dtype}')
-    try:
-        proprio = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise RequestError(400, f'"{STATE}" must be {hint}, got a msgpack {type(value).__name__}') from None
-    if proprio.shape != (size,) or not np.all(np.isfinite(proprio)):
-        raise RequestError(400, f'"{STATE}" must be {hint} (finite), got shape {list(proprio.shape)}')
-    return proprio
+    return proprio_field(payload, STATE, size, family, hint, f"a msgpack {type(payload.get(STATE)).__name__}")
 
 
 def authorised(headers, api_key: str) -> bool:

@@ -55,7 +55,7 @@ from ..models.openvla.checkpoint import Checkpoint
 from ..policies import Observation, Policy, family_for, policy_for, refuse_unnorm_key, unnorm_keys_of
 from ..settings import parse_setting
 from .batcher import Batcher
-from .errors import RequestError, image_field
+from .errors import RequestError, image_field, proprio_field
 from .jsonnumpy import JsonNumpyError, encode_array
 from .jsonnumpy import dumps as jsonnumpy_dumps
 from .jsonnumpy import loads as jsonnumpy_loads
@@ -349,7 +349,7 @@ def create_app(
         oft_form = "full_image" in payload  # OFT's deploy field names: OFT's answer form too
         images = {cameras[0]: _image(payload, "full_image" if oft_form else "image")}
         images.update({camera: _image(payload, field) for camera, field in fields.items()})
-        proprio = _proprio(payload, proprio_dim) if proprio_dim else None
+        proprio = _proprio(payload, proprio_dim, family.title) if proprio_dim else None
         unread = ({"wrist_image"} - set(fields.values())) | (set() if proprio_dim else {"state", "proprio"})
         extra = sorted(unread & set(payload))
         if extra:
@@ -483,22 +483,14 @@ def _image(payload: dict, name: str) -> np.ndarray:
     return image_field(payload, name, IMAGE_HINT, f"a JSON {_json_type(payload.get(name))}")
 
 
-def _proprio(payload: dict, size: int) -> np.ndarray:
-    """OFT's proprio: "state" (its deploy script's name) or "proprio", raw, as a json-numpy array or a JSON list."""
+def _proprio(payload: dict, size: int, family: str) -> np.ndarray:
+    """The proprio: "state" (OpenVLA-OFT's deploy script's name) or "proprio", raw, as a json-numpy array or a JSON
+    list."""
     if "state" in payload and "proprio" in payload:
         raise RequestError(400, 'send the proprio once: "state" (OpenVLA-OFT\'s name) or "proprio"')
     name = "proprio" if "proprio" in payload else "state"
     hint = f"{size} numbers (eef position, axis-angle, finger joints) as a JSON list or a json-numpy array"
-    value = payload.get(name)
-    if value is None:
-        raise RequestError(400, f'"state" is missing: this is an OpenVLA-OFT checkpoint; send {hint}')
-    try:
-        proprio = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise RequestError(400, f'"{name}" must be {hint}, got {_preview(value)}') from None
-    if proprio.shape != (size,) or not np.all(np.isfinite(proprio)):
-        raise RequestError(400, f'"{name}" must be {hint} (finite), got shape {list(proprio.shape)}')
-    return proprio
+    return proprio_field(payload, name, size, family, hint, _preview(payload.get(name)))
 
 
 def _session_id(payload: dict) -> str:

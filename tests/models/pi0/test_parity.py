@@ -36,6 +36,18 @@ def gemma_config(size, eps):
                        hidden_act="gelu_pytorch_tanh", rms_norm_eps=eps, vocab_size=8)
 
 
+def stock_projections(config, tensors, p, i):
+    """Layer i's attention projections and MLP as stock transformers modules, the weights read by the checkpoint's
+    names (`p`: the layer's prefix)."""
+    attn = modeling_gemma.GemmaAttention(config, layer_idx=i)
+    mlp = modeling_gemma.GemmaMLP(config)
+    for name in ("q_proj", "k_proj", "v_proj", "o_proj"):
+        getattr(attn, name).weight.data.copy_(tensors[f"{p}self_attn.{name}.weight"])
+    for name in ("gate_proj", "up_proj", "down_proj"):
+        getattr(mlp, name).weight.data.copy_(tensors[f"{p}mlp.{name}.weight"])
+    return attn, mlp
+
+
 class Expert:
     """One expert's layers as stock transformers modules, the weights read from the checkpoint's names."""
 
@@ -44,13 +56,8 @@ class Expert:
         self.layers = []
         for i in range(size.depth):
             p = f"{prefix}layers.{i}."
-            attn = modeling_gemma.GemmaAttention(self.config, layer_idx=i)
-            mlp = modeling_gemma.GemmaMLP(self.config)
+            attn, mlp = stock_projections(self.config, tensors, p, i)
             norms = [modeling_gemma.GemmaRMSNorm(size.width, eps=eps) for _ in range(2)]
-            for name in ("q_proj", "k_proj", "v_proj", "o_proj"):
-                getattr(attn, name).weight.data.copy_(tensors[f"{p}self_attn.{name}.weight"])
-            for name in ("gate_proj", "up_proj", "down_proj"):
-                getattr(mlp, name).weight.data.copy_(tensors[f"{p}mlp.{name}.weight"])
             norms[0].weight.data.copy_(tensors[f"{p}input_layernorm.weight"])
             norms[1].weight.data.copy_(tensors[f"{p}post_attention_layernorm.weight"])
             self.layers.append((norms[0], attn, norms[1], mlp))
@@ -69,44 +76,75 @@ def cumsum_mask(pad, ar):
     return mask
 
 
-def reference_chunk(pi0, images, image_masks, tokens, lang_masks, state, noise, causal_prefix=False, causal_actions=False):
-    model = pi0.model
-    c = model.config
-    t = {k: v.float() for k, v in to_checkpoint(model.state_dict()).items()}
+def reference_prefix(c, t, images, image_masks, tokens, lang_masks):
+    """The prefix's rows and pad mask: stock SigLIP per camera slot (a masked camera's image is -1 everywhere, as
+    LeRobot pads it), the projector, then the prompt's embeddings scaled by sqrt(width)."""
     vcfg = SiglipVisionConfig(hidden_size=c.vision.width, intermediate_size=c.vision.mlp_dim,
                               num_hidden_layers=c.vision.depth, num_attention_heads=c.vision.num_heads,
                               image_size=c.image_size, patch_size=c.vision.patch_size, hidden_act="gelu_pytorch_tanh",
                               layer_norm_eps=c.layer_norm_eps, vision_use_head=False, attn_implementation="eager")
     siglip = SiglipVisionModel(vcfg).eval()
-    siglip.load_state_dict({k[len(VISION_CHECKPOINT):]: v for k, v in t.items()
-                            if k.startswith(VISION_CHECKPOINT)}, strict=True)
-    language = Expert(t, LANG, c.paligemma, c.rms_norm_eps)
-    expert = Expert(t, EXPERT, c.expert, c.rms_norm_eps)
-    rotary = modeling_gemma.GemmaRotaryEmbedding(language.config)
+    siglip.load_state_dict({k[len(VISION_CHECKPOINT):]: v for k, v in t.items() if k.startswith(VISION_CHECKPOINT)},
+                           strict=True)
     proj = "paligemma_with_expert.paligemma.model.multi_modal_projector.linear."
     b, n = tokens.shape[0], c.num_patches
-
-    # Prefix: each camera slot (a masked camera's image is -1 everywhere, as LeRobot pads it), then the prompt.
     embs, pads = [], []
     for name in c.image_keys:
         pixels = images.get(name, torch.full((b, 3, c.image_size, c.image_size), -1.0))
-        feats = siglip(pixel_values=pixels).last_hidden_state
-        embs.append(F.linear(feats, t[proj + "weight"], t[proj + "bias"]))
+        embs.append(F.linear(siglip(pixel_values=pixels).last_hidden_state, t[proj + "weight"], t[proj + "bias"]))
         pads.append(image_masks[name][:, None].expand(b, n))
     embs.append(F.embedding(tokens, t[LANG + "embed_tokens.weight"]) * math.sqrt(c.paligemma.width))
     pads.append(lang_masks)
-    prefix, prefix_pad = torch.cat(embs, 1), torch.cat(pads, 1)
+    return torch.cat(embs, 1), torch.cat(pads, 1)
+
+
+def time_features(c, time):
+    """openpi's sine-cosine embedding of t [B], by the published formula (periods from min to max, geometric)."""
+    half = c.expert.width // 2
+    period = c.min_period * (c.max_period / c.min_period) ** (torch.arange(half, dtype=torch.float64) / (half - 1))
+    angle = time.double()[:, None] * 2 * math.pi / period[None]
+    return torch.cat([angle.sin(), angle.cos()], 1).float()
+
+
+def joint_attention(c, parts, positions, additive, rotary):
+    """One attention over both experts' rows: each (attention module, its normed rows) projects its own; rotary at
+    `positions`, grouped K/V repeated, the additive mask; the output rows in the same order."""
+    b, hd, heads, kv = parts[0][1].shape[0], c.paligemma.head_dim, c.paligemma.num_heads, c.paligemma.num_kv_heads
+    q = torch.cat([a.q_proj(h).view(b, -1, heads, hd) for a, h in parts], 1).transpose(1, 2)
+    k = torch.cat([a.k_proj(h).view(b, -1, kv, hd) for a, h in parts], 1).transpose(1, 2)
+    v = torch.cat([a.v_proj(h).view(b, -1, kv, hd) for a, h in parts], 1).transpose(1, 2)
+    cos, sin = rotary(v, positions)
+    q, k = modeling_gemma.apply_rotary_pos_emb(q, k, cos, sin, unsqueeze_dim=1)
+    k, v = k.repeat_interleave(heads // kv, 1), v.repeat_interleave(heads // kv, 1)
+    probs = (q @ k.transpose(-1, -2) * hd ** -0.5 + additive).softmax(-1)
+    return (probs @ v).transpose(1, 2).reshape(b, -1, heads * hd)
+
+
+def euler(c, velocity, noise):
+    """x from t = 1 (noise) to 0 in num_inference_steps steps: x += dt * v(x, t)."""
+    b, x, dt = noise.shape[0], noise.clone(), -1.0 / c.num_inference_steps
+    for i in range(c.num_inference_steps):
+        x = x + dt * velocity(x, torch.full((b,), 1.0 + i * dt))
+    return x
+
+
+def reference_chunk(pi0, images, image_masks, tokens, lang_masks, state, noise, causal_prefix=False, causal_actions=False):
+    model = pi0.model
+    c = model.config
+    t = {k: v.float() for k, v in to_checkpoint(model.state_dict()).items()}
+    language = Expert(t, LANG, c.paligemma, c.rms_norm_eps)
+    expert = Expert(t, EXPERT, c.expert, c.rms_norm_eps)
+    rotary = modeling_gemma.GemmaRotaryEmbedding(language.config)
+    b = tokens.shape[0]
+    prefix, prefix_pad = reference_prefix(c, t, images, image_masks, tokens, lang_masks)
     prefix_ar = torch.ones_like(prefix_pad, dtype=torch.long) if causal_prefix else torch.zeros_like(prefix_pad, dtype=torch.long)
 
     def lin(x, name):
         return F.linear(x, t[name + ".weight"], t[name + ".bias"])
 
     def velocity(x, time):
-        half = c.expert.width // 2
-        period = c.min_period * (c.max_period / c.min_period) ** (torch.arange(half, dtype=torch.float64) / (half - 1))
-        angle = time.double()[:, None] * 2 * math.pi / period[None]
-        temb = torch.cat([angle.sin(), angle.cos()], 1).float()
         a = lin(x, "action_in_proj")
+        temb = time_features(c, time)
         h = lin(F.silu(lin(torch.cat([a, temb[:, None].expand_as(a)], 2), "action_time_mlp_in")), "action_time_mlp_out")
         suffix = torch.cat([lin(state, "state_proj")[:, None], h], 1)
         s = suffix.shape[1]
@@ -122,16 +160,7 @@ def reference_chunk(pi0, images, image_masks, tokens, lang_masks, state, noise, 
         for layer in range(c.num_layers):
             parts = [e.layers[layer] for e in (language, expert)]
             normed = [part[0](h) for part, h in zip(parts, hs)]
-            hd = c.paligemma.head_dim
-            q = torch.cat([pt[1].q_proj(x).view(b, -1, c.paligemma.num_heads, hd) for pt, x in zip(parts, normed)], 1).transpose(1, 2)
-            k = torch.cat([pt[1].k_proj(x).view(b, -1, c.paligemma.num_kv_heads, hd) for pt, x in zip(parts, normed)], 1).transpose(1, 2)
-            v = torch.cat([pt[1].v_proj(x).view(b, -1, c.paligemma.num_kv_heads, hd) for pt, x in zip(parts, normed)], 1).transpose(1, 2)
-            cos, sin = rotary(v, positions)
-            q, k = modeling_gemma.apply_rotary_pos_emb(q, k, cos, sin, unsqueeze_dim=1)
-            rep = c.paligemma.num_heads // c.paligemma.num_kv_heads
-            k, v = k.repeat_interleave(rep, 1), v.repeat_interleave(rep, 1)
-            probs = (q @ k.transpose(-1, -2) * hd ** -0.5 + additive).softmax(-1)
-            out = (probs @ v).transpose(1, 2).reshape(b, -1, c.paligemma.num_heads * hd)
+            out = joint_attention(c, [(pt[1], x) for pt, x in zip(parts, normed)], positions, additive, rotary)
             new = []
             for pt, h, o in zip(parts, hs, (out[:, :p], out[:, p:])):
                 h = h + pt[1].o_proj(o)
@@ -139,10 +168,7 @@ def reference_chunk(pi0, images, image_masks, tokens, lang_masks, state, noise, 
             hs = new
         return lin(expert.norm(hs[1])[:, -c.chunk_size:], "action_out_proj")
 
-    x, dt = noise.clone(), -1.0 / c.num_inference_steps
-    for i in range(c.num_inference_steps):
-        x = x + dt * velocity(x, torch.full((b,), 1.0 + i * dt))
-    return x
+    return euler(c, velocity, noise)
 
 
 def inputs(pi0, batch=1, seed=0, absent=("observation.images.empty_camera_0",), prompts=(TEXT,)):

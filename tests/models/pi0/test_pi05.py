@@ -8,7 +8,6 @@ discretised state; the checkpoint layout, its refusals; a TTF keyframe equals TT
 from __future__ import annotations
 
 import json
-import math
 import shutil
 
 import numpy as np
@@ -19,7 +18,6 @@ from safetensors import safe_open
 from safetensors.torch import load_file, save_file
 
 transformers = pytest.importorskip("transformers")
-from transformers import SiglipVisionConfig, SiglipVisionModel  # noqa: E402
 from transformers.models.gemma import modeling_gemma  # noqa: E402
 
 from ttf_vla.fusion import CameraFusion, preset  # noqa: E402
@@ -27,11 +25,12 @@ from ttf_vla.measure import flops  # noqa: E402
 from ttf_vla.models.openvla.checkpoint import CheckpointError  # noqa: E402
 from ttf_vla.models.pi0 import (Pi0, Pi0Config, inspect_pi0_checkpoint, load_pi0_checkpoint,  # noqa: E402
                                 make_pi0_checkpoint, random_pi0_checkpoint)
-from ttf_vla.models.pi0.checkpoint import VISION_CHECKPOINT, to_checkpoint  # noqa: E402
+from ttf_vla.models.pi0.checkpoint import to_checkpoint  # noqa: E402
 from ttf_vla.models.pi0.pi05 import discretise_state, pi05_prompt  # noqa: E402
 
 from .test_flops import gemma_flops  # noqa: E402
-from .test_parity import EXPERT, LANG, Expert, cumsum_mask, gemma_config  # noqa: E402
+from .test_parity import (EXPERT, LANG, Expert, cumsum_mask, euler, gemma_config, joint_attention,  # noqa: E402
+                          reference_prefix, stock_projections, time_features)
 
 TEXT = "pick up the alphabet soup and place it in the basket"
 PRIMARY, WRIST = "observation.images.image", "observation.images.image2"
@@ -74,12 +73,7 @@ class AdaptiveExpert:
         self.layers = []
         for i in range(size.depth):
             p = f"{EXPERT}layers.{i}."
-            attn = modeling_gemma.GemmaAttention(self.config, layer_idx=i)
-            mlp = modeling_gemma.GemmaMLP(self.config)
-            for name in ("q_proj", "k_proj", "v_proj", "o_proj"):
-                getattr(attn, name).weight.data.copy_(tensors[f"{p}self_attn.{name}.weight"])
-            for name in ("gate_proj", "up_proj", "down_proj"):
-                getattr(mlp, name).weight.data.copy_(tensors[f"{p}mlp.{name}.weight"])
+            attn, mlp = stock_projections(self.config, tensors, p, i)
             dense = [(tensors[f"{p}{n}.dense.weight"], tensors[f"{p}{n}.dense.bias"])
                      for n in ("input_layernorm", "post_attention_layernorm")]
             self.layers.append((dense[0], attn, dense[1], mlp))
@@ -98,27 +92,11 @@ def reference_chunk(pi05, images, image_masks, tokens, lang_masks, noise, use_ga
     model = pi05.model
     c = model.config
     t = {k: v.float() for k, v in to_checkpoint(model.state_dict()).items()}
-    vcfg = SiglipVisionConfig(hidden_size=c.vision.width, intermediate_size=c.vision.mlp_dim,
-                              num_hidden_layers=c.vision.depth, num_attention_heads=c.vision.num_heads,
-                              image_size=c.image_size, patch_size=c.vision.patch_size, hidden_act="gelu_pytorch_tanh",
-                              layer_norm_eps=c.layer_norm_eps, vision_use_head=False, attn_implementation="eager")
-    siglip = SiglipVisionModel(vcfg).eval()
-    siglip.load_state_dict({k[len(VISION_CHECKPOINT):]: v for k, v in t.items() if k.startswith(VISION_CHECKPOINT)},
-                           strict=True)
     language = Expert(t, LANG, c.paligemma, c.rms_norm_eps)
     expert = AdaptiveExpert(t, c.expert, c.rms_norm_eps)
     rotary = modeling_gemma.GemmaRotaryEmbedding(language.config)
-    proj = "paligemma_with_expert.paligemma.model.multi_modal_projector.linear."
-    b, n = tokens.shape[0], c.num_patches
-
-    embs, pads = [], []
-    for name in c.image_keys:
-        pixels = images.get(name, torch.full((b, 3, c.image_size, c.image_size), -1.0))
-        embs.append(F.linear(siglip(pixel_values=pixels).last_hidden_state, t[proj + "weight"], t[proj + "bias"]))
-        pads.append(image_masks[name][:, None].expand(b, n))
-    embs.append(F.embedding(tokens, t[LANG + "embed_tokens.weight"]) * math.sqrt(c.paligemma.width))
-    pads.append(lang_masks)
-    prefix, prefix_pad = torch.cat(embs, 1), torch.cat(pads, 1)
+    b = tokens.shape[0]
+    prefix, prefix_pad = reference_prefix(c, t, images, image_masks, tokens, lang_masks)
 
     # The actions are one block after the bidirectional prefix: they see it and each other, it never sees them.
     s = c.chunk_size
@@ -131,27 +109,14 @@ def reference_chunk(pi05, images, image_masks, tokens, lang_masks, noise, use_ga
         return F.linear(x, t[name + ".weight"], t[name + ".bias"])
 
     def velocity(x, time):
-        half = c.expert.width // 2
-        period = c.min_period * (c.max_period / c.min_period) ** (torch.arange(half, dtype=torch.float64) / (half - 1))
-        angle = time.double()[:, None] * 2 * math.pi / period[None]
-        temb = torch.cat([angle.sin(), angle.cos()], 1).float()
-        cond = F.silu(lin(F.silu(lin(temb, "time_mlp_in")), "time_mlp_out"))  # LeRobot's embed_suffix
+        cond = F.silu(lin(F.silu(lin(time_features(c, time), "time_mlp_in")), "time_mlp_out"))  # LeRobot's embed_suffix
         suffix = lin(x, "action_in_proj")
         hs, p = [prefix, suffix], prefix.shape[1]
-        hd, heads, kv = c.paligemma.head_dim, c.paligemma.num_heads, c.paligemma.num_kv_heads
         for layer in range(c.num_layers):
             lp, ep = language.layers[layer], expert.layers[layer]
-            ln, gate1 = lp[0](hs[0]), None
+            ln = lp[0](hs[0])
             en, egate1 = adaptive_norm(hs[1], ep[0], cond, c.rms_norm_eps, one_plus)
-            parts = ((lp[1], ln), (ep[1], en))
-            q = torch.cat([a.q_proj(h).view(b, -1, heads, hd) for a, h in parts], 1).transpose(1, 2)
-            k = torch.cat([a.k_proj(h).view(b, -1, kv, hd) for a, h in parts], 1).transpose(1, 2)
-            v = torch.cat([a.v_proj(h).view(b, -1, kv, hd) for a, h in parts], 1).transpose(1, 2)
-            cos, sin = rotary(v, positions)
-            q, k = modeling_gemma.apply_rotary_pos_emb(q, k, cos, sin, unsqueeze_dim=1)
-            k, v = k.repeat_interleave(heads // kv, 1), v.repeat_interleave(heads // kv, 1)
-            probs = (q @ k.transpose(-1, -2) * hd ** -0.5 + additive).softmax(-1)
-            out = (probs @ v).transpose(1, 2).reshape(b, -1, heads * hd)
+            out = joint_attention(c, ((lp[1], ln), (ep[1], en)), positions, additive, rotary)
             h0 = hs[0] + lp[1].o_proj(out[:, :p])
             h0 = h0 + lp[3](lp[2](h0))
             branch = ep[1].o_proj(out[:, p:])
@@ -162,10 +127,7 @@ def reference_chunk(pi05, images, image_masks, tokens, lang_masks, noise, use_ga
         final, _ = adaptive_norm(hs[1], expert.norm, cond, c.rms_norm_eps, one_plus)
         return lin(final, "action_out_proj")
 
-    x, dt = noise.clone(), -1.0 / c.num_inference_steps
-    for i in range(c.num_inference_steps):
-        x = x + dt * velocity(x, torch.full((b,), 1.0 + i * dt))
-    return x
+    return euler(c, velocity, noise)
 
 
 # ---------------------------------------------------------------------------------------------- parity
